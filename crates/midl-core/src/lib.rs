@@ -1,0 +1,33 @@
+//! midl-core: the math under midl, and nothing about reinforcement learning.
+//!
+//! - Tensors are faer matrices, rows = batch, columns = features ([`Mat`]).
+//! - [`Tape`]: reverse-mode autodiff on an arena tape that keeps its allocations across steps.
+//! - [`nn`]: `Linear`, `LayerNorm`, `Mlp`, initialisers; [`ParamStore`] holds the parameters.
+//! - [`optim`]: Adam, global-norm clipping, Polyak (EMA) updates.
+//! - [`dist`]: Gaussian log-densities, mixture log-likelihood (paper Eq. 25) and its Jensen
+//!   bound (Eq. 27), noise and categorical sampling.
+//! - [`ot`]: log-domain Sinkhorn.
+//! - [`rng`]: one run seed forked into named streams.
+//! - [`checkpoint`]: safetensors in PyTorch's layout.
+//!
+//! Everything is generic over [`Float`] (`f32` for training, `f64` for gradient checks).
+
+pub mod checkpoint;
+pub mod dist;
+mod error;
+mod float;
+pub mod kernels;
+pub mod nn;
+pub mod optim;
+pub mod ot;
+mod param;
+pub mod rng;
+mod tape;
+mod threads;
+
+pub use error::{Error, Result};
+pub use faer::{Mat, MatMut, MatRef, Par};
+pub use float::Float;
+pub use param::{ParamId, ParamStore};
+pub use tape::{Tape, Var};
+pub use threads::{par, set_threads, threads};
