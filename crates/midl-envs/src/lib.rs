@@ -1,0 +1,52 @@
+//! midl-envs: the environments midl trains on, behind one object-safe [`Env`] trait with
+//! Gymnasium's conventions.
+//!
+//! It owns the trait and its specs ([`EnvSpec`], [`BoxSpec`]), the wrappers ([`TimeLimit`],
+//! [`ActionRepeat`] with summed rewards, [`RescaleAction`] to `[-1, 1]`), the [`contract`]
+//! suite that every environment must pass, and native environments in pure Rust, starting with
+//! the paper's quadrant-wind point mass ([`point_mass_wind`], Section 4.1 and H.2). It knows
+//! nothing about models, agents or planning, and does not depend on midl-core.
+//!
+//! Conventions: every number is `f64` (observations, actions, rewards, states); `step` writes
+//! into caller-provided buffers and allocates nothing; randomness is an argument of `reset`, and
+//! `step` is deterministic, so `set_state` replays exactly; every environment has named
+//! downstream tasks, whose reward pretraining ignores. Bad actions, states, task names and
+//! config values are [`Error`]s that name the offending index or key; nothing is clipped.
+//!
+//! ```
+//! use midl_envs::{point_mass_wind::quadrant, Env, PointMassWindConfig};
+//! use rand::SeedableRng;
+//!
+//! // The toy as the paper runs it: 100-step episodes, actions in [-0.1, 0.1]^2.
+//! let mut env = PointMassWindConfig::default().make()?;
+//! let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+//! let mut obs = [0.0; 2];
+//! env.reset(&mut rng, &mut obs)?;
+//! let s = obs;
+//! let out = env.step(&[0.05, -0.1], &mut obs)?;
+//! // s' = s + a + w(s), with w the wind of the quadrant s is in.
+//! let w = env.inner().wind(s);
+//! assert_eq!(w, env.inner().winds()[quadrant(s)]);
+//! assert_eq!(obs, [(s[0] + 0.05) + w[0], (s[1] - 0.1) + w[1]]);
+//! assert_eq!((out.reward, out.terminated, out.truncated), (0.0, false, false));
+//!
+//! // Out-of-bounds actions are refused, naming the coordinate.
+//! let err = env.step(&[0.0, 0.3], &mut obs).unwrap_err();
+//! assert_eq!(err.to_string(), "action[1] = 0.3 is not a finite number in [-0.1, 0.1]");
+//! # Ok::<(), midl_envs::Error>(())
+//! ```
+//!
+//! Features: none yet; DeepMind Control on MuJoCo will come behind `mujoco`.
+
+pub mod contract;
+mod env;
+mod error;
+pub mod point_mass_wind;
+mod spec;
+mod wrappers;
+
+pub use env::{Env, StepOutcome};
+pub use error::{Error, Result};
+pub use point_mass_wind::{PointMassWind, PointMassWindConfig};
+pub use spec::{BoxSpec, EnvSpec};
+pub use wrappers::{ActionRepeat, RescaleAction, TimeLimit};

@@ -1,0 +1,76 @@
+//! `step` allocates nothing, through every wrapper and behind `Box<dyn Env>`.
+//!
+//! A counting global allocator, per thread so that the test harness does not interfere.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+
+use midl_envs::{ActionRepeat, Env, PointMassWindConfig, RescaleAction, TimeLimit};
+use rand::SeedableRng;
+
+struct Counting;
+
+thread_local! {
+    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
+}
+
+// SAFETY: every call is forwarded to the system allocator unchanged; the counter is a
+// thread-local `Cell` with a const initialiser, which never allocates.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.with(|n| n.set(n.get() + 1));
+        // SAFETY: the caller upholds `GlobalAlloc::alloc`'s contract, which `System` shares.
+        unsafe { System.alloc(layout) }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: `ptr` was returned by `System.alloc` with this layout.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn allocations() -> usize {
+    ALLOCATIONS.with(|n| n.get())
+}
+
+#[test]
+fn stepping_a_wrapped_boxed_env_allocates_nothing() {
+    let config = PointMassWindConfig {
+        task: "reach_origin".into(),
+        ..Default::default()
+    };
+    let raw: Box<dyn Env> = Box::new(RescaleAction::new(config.make().unwrap()).unwrap());
+    let mut env: Box<dyn Env> = Box::new(TimeLimit::new(ActionRepeat::new(raw, 2), 30));
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let mut obs = [0.0; 2];
+    let mut state = vec![0.0; env.state_dim()];
+    let actions = [[0.3, -0.7], [1.0, -1.0], [0.0, 0.0], [-0.5, 0.25]];
+
+    let before = allocations();
+    let mut steps = 0;
+    let mut sum = 0.0;
+    env.reset(&mut rng, &mut obs).unwrap();
+    for t in 0..1000 {
+        let out = env.step(&actions[t % 4], &mut obs).unwrap();
+        sum += out.reward;
+        steps += 1;
+        env.state(&mut state);
+        env.set_state(&state).unwrap();
+        if out.done() {
+            env.reset(&mut rng, &mut obs).unwrap();
+        }
+    }
+    let used = allocations() - before;
+    assert_eq!(used, 0, "{used} allocations in {steps} steps");
+    // The counter itself works: one boxed value is one allocation.
+    let probe = std::hint::black_box(Box::new(steps));
+    assert_eq!(
+        allocations() - before,
+        1,
+        "the allocation counter missed a Box ({probe})"
+    );
+    assert!(sum.is_finite() && sum < 0.0);
+}
