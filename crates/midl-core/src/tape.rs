@@ -1,7 +1,1064 @@
-//! tape (being written)
-/// placeholder until the tape lands
+//! Reverse-mode automatic differentiation on an arena tape.
+//!
+//! A [`Tape`] records one gradient step: every op appends a node holding its value, so node ids
+//! increase and the record is already in topological order. [`Tape::backward`] walks it once in
+//! reverse. [`Tape::clear`] forgets the nodes but keeps every buffer, so a step that builds the
+//! same graph as the one before allocates nothing.
+//!
+//! Parameters live in a [`ParamStore`] outside the tape: [`Tape::param`] copies a value in (once
+//! per step, however often the parameter is used), and [`Tape::accumulate_grads`] adds the
+//! gradients back into the store.
+//!
+//! Binary element-wise ops broadcast: each operand has the output's shape, or 1 row, or 1
+//! column, or both (`(n, d) + (1, d)` is a bias add, `(n, d) * (n, 1)` weights rows).
+//!
+//! ```
+//! use midl_core::{Mat, Tape};
+//! let mut tape = Tape::<f64>::new();
+//! let x = tape.input(Mat::from_fn(2, 3, |i, j| (i + j) as f64).as_ref());
+//! let y = tape.square(x);
+//! let loss = tape.sum(y);
+//! tape.backward(loss);
+//! // d/dx Σ x² = 2x
+//! assert_eq!(tape.grad(x).unwrap()[(1, 2)], 6.0);
+//! ```
+
+use faer::linalg::matmul::matmul;
+use faer::{Accum, Mat, MatRef};
+
+use crate::kernels::{unary_backward, unary_forward, Unary};
+use crate::{Float, ParamId, ParamStore};
+
+/// A node of a [`Tape`]: cheap to copy, valid until the tape is cleared.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct Var(u32);
+
+impl Var {
+    fn idx(self) -> usize {
+        self.0 as usize
+    }
+}
+
+/// An element-wise function of two (broadcast) inputs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Binary {
+    Add,
+    Sub,
+    Mul,
+    Div,
+    Min,
+    Max,
+}
+
+/// Reduction over a whole matrix, its rows or its columns.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Reduce {
+    /// `(n, d) -> (1, 1)`.
+    All,
+    /// Each row over its columns: `(n, d) -> (n, 1)`.
+    Rows,
+    /// Each column over its rows: `(n, d) -> (1, d)`.
+    Cols,
+}
+
+#[derive(Clone, Copy, Debug)]
+enum Op<T> {
+    /// Data that needs no gradient.
+    Constant,
+    /// Data whose gradient is wanted (gradient checks, inputs of interest).
+    Input,
+    Param,
+    /// `op(a) · op(b)`, `op` transposing where the flag says so.
+    MatMul {
+        a: Var,
+        b: Var,
+        ta: bool,
+        tb: bool,
+    },
+    Binary(Binary, Var, Var),
+    Unary(Unary<T>, Var),
+    /// Over the columns of each row, with gain and bias of shape `(1, d)`. The node's aux
+    /// buffer holds each row's mean and reciprocal standard deviation, `(n, 2)`.
+    LayerNorm {
+        x: Var,
+        gain: Var,
+        bias: Var,
+    },
+    Sum(Reduce, Var),
+    Mean(Reduce, Var),
+    /// Operands are `lists[start..start + len]`.
+    ConcatCols {
+        start: u32,
+        len: u32,
+    },
+    SliceCols {
+        a: Var,
+        start: usize,
+    },
+    /// Row indices are `indices[start..start + len]`.
+    GatherRows {
+        a: Var,
+        start: u32,
+        len: u32,
+    },
+    /// Over the columns of each row.
+    LogSoftmax(Var),
+    /// Over the columns of each row.
+    Softmax(Var),
+    /// Over the columns of each row: `(n, d) -> (n, 1)`.
+    LogSumExp(Var),
+    StopGrad,
+}
+
+/// A reusable record of one differentiable computation. See the [module docs](self).
 #[derive(Debug)]
-pub struct Tape;
-/// placeholder until the tape lands
-#[derive(Debug)]
-pub struct Var;
+pub struct Tape<T> {
+    ops: Vec<Op<T>>,
+    needs_grad: Vec<bool>,
+    values: Vec<Mat<T>>,
+    grads: Vec<Mat<T>>,
+    aux: Vec<Mat<T>>,
+    lists: Vec<Var>,
+    indices: Vec<usize>,
+    /// `param_vars[k]` is the node that holds parameter `k` in this step, if any.
+    param_vars: Vec<Option<Var>>,
+    /// Per-row scratch for reductions, `(n, 2)` at most.
+    scratch: Mat<T>,
+    backward_done: bool,
+}
+
+impl<T: Float> Default for Tape<T> {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl<T: Float> Tape<T> {
+    /// An empty tape.
+    pub fn new() -> Self {
+        Self {
+            ops: Vec::new(),
+            needs_grad: Vec::new(),
+            values: Vec::new(),
+            grads: Vec::new(),
+            aux: Vec::new(),
+            lists: Vec::new(),
+            indices: Vec::new(),
+            param_vars: Vec::new(),
+            scratch: Mat::new(),
+            backward_done: false,
+        }
+    }
+
+    /// Forgets every node, keeping all buffers for the next step.
+    pub fn clear(&mut self) {
+        self.ops.clear();
+        self.needs_grad.clear();
+        self.lists.clear();
+        self.indices.clear();
+        self.param_vars.iter_mut().for_each(|p| *p = None);
+        self.backward_done = false;
+    }
+
+    /// Number of nodes recorded since the last [`clear`](Self::clear).
+    pub fn len(&self) -> usize {
+        self.ops.len()
+    }
+
+    /// Whether no node is recorded.
+    pub fn is_empty(&self) -> bool {
+        self.ops.is_empty()
+    }
+
+    /// The value of a node.
+    pub fn value(&self, v: Var) -> &Mat<T> {
+        &self.values[v.idx()]
+    }
+
+    /// The value of a `(1, 1)` node as a scalar.
+    #[track_caller]
+    pub fn scalar(&self, v: Var) -> T {
+        let m = self.value(v);
+        assert_eq!((m.nrows(), m.ncols()), (1, 1), "scalar() of a non-scalar node");
+        m[(0, 0)]
+    }
+
+    /// `(rows, cols)` of a node.
+    pub fn shape(&self, v: Var) -> (usize, usize) {
+        let m = self.value(v);
+        (m.nrows(), m.ncols())
+    }
+
+    /// The gradient of the last [`backward`](Self::backward) target with respect to `v`, or
+    /// `None` when `v` does not depend on an input or parameter (or backward has not run).
+    pub fn grad(&self, v: Var) -> Option<&Mat<T>> {
+        (self.backward_done && self.needs_grad[v.idx()]).then(|| &self.grads[v.idx()])
+    }
+
+    // ---------------------------------------------------------------- recording helpers
+
+    /// Appends a node whose value buffer has shape `(rows, cols)`; the op must overwrite it.
+    fn push(&mut self, op: Op<T>, needs_grad: bool, rows: usize, cols: usize) -> usize {
+        let i = self.ops.len();
+        assert!(i < u32::MAX as usize, "tape has too many nodes");
+        self.ops.push(op);
+        self.needs_grad.push(needs_grad);
+        if self.values.len() <= i {
+            self.values.push(Mat::new());
+            self.grads.push(Mat::new());
+            self.aux.push(Mat::new());
+        }
+        self.values[i].resize_with(rows, cols, |_, _| T::ZERO);
+        i
+    }
+
+    /// The buffers of node `i` (mutable) and of all earlier nodes (shared).
+    fn split(&mut self, i: usize) -> (&[Mat<T>], &mut Mat<T>) {
+        let (before, rest) = self.values.split_at_mut(i);
+        (before, &mut rest[0])
+    }
+
+    fn ng(&self, v: Var) -> bool {
+        self.needs_grad[v.idx()]
+    }
+
+    fn leaf(&mut self, op: Op<T>, needs_grad: bool, x: MatRef<'_, T>) -> Var {
+        let i = self.push(op, needs_grad, x.nrows(), x.ncols());
+        self.values[i].copy_from(x);
+        Var(i as u32)
+    }
+
+    // ---------------------------------------------------------------- leaves
+
+    /// Data that needs no gradient (a batch of observations, targets).
+    pub fn constant(&mut self, x: MatRef<'_, T>) -> Var {
+        self.leaf(Op::Constant, false, x)
+    }
+
+    /// Data whose gradient is wanted: [`grad`](Self::grad) reports it after backward.
+    pub fn input(&mut self, x: MatRef<'_, T>) -> Var {
+        self.leaf(Op::Input, true, x)
+    }
+
+    /// A parameter of `store`. The value is copied in on first use in this step; later calls
+    /// return the same node, so gradients from every use add up.
+    pub fn param(&mut self, store: &ParamStore<T>, id: ParamId) -> Var {
+        if self.param_vars.len() <= id.index() {
+            self.param_vars.resize(id.index() + 1, None);
+        }
+        if let Some(v) = self.param_vars[id.index()] {
+            return v;
+        }
+        let v = self.leaf(Op::Param, true, store.value(id).as_ref());
+        self.param_vars[id.index()] = Some(v);
+        v
+    }
+
+    // ---------------------------------------------------------------- products
+
+    /// `a · b`: `(m, k) · (k, n) -> (m, n)`.
+    #[track_caller]
+    pub fn matmul(&mut self, a: Var, b: Var) -> Var {
+        self.matmul_op(a, b, false, false)
+    }
+
+    /// `a · bᵀ`: `(m, k) · (n, k)ᵀ -> (m, n)`. With `b` a weight stored `[out, in]` as in
+    /// PyTorch's `nn.Linear`, this is the layer's product.
+    #[track_caller]
+    pub fn matmul_t(&mut self, a: Var, b: Var) -> Var {
+        self.matmul_op(a, b, false, true)
+    }
+
+    /// `aᵀ · b`: `(k, m)ᵀ · (k, n) -> (m, n)`.
+    #[track_caller]
+    pub fn t_matmul(&mut self, a: Var, b: Var) -> Var {
+        self.matmul_op(a, b, true, false)
+    }
+
+    #[track_caller]
+    fn matmul_op(&mut self, a: Var, b: Var, ta: bool, tb: bool) -> Var {
+        let (ar, ac) = self.shape(a);
+        let (br, bc) = self.shape(b);
+        let (m, k) = if ta { (ac, ar) } else { (ar, ac) };
+        let (k2, n) = if tb { (bc, br) } else { (br, bc) };
+        assert_eq!(k, k2, "matmul: inner dimensions differ ({ar}x{ac} and {br}x{bc}, ta={ta}, tb={tb})");
+        let ng = self.ng(a) || self.ng(b);
+        let i = self.push(Op::MatMul { a, b, ta, tb }, ng, m, n);
+        let (vals, out) = self.split(i);
+        let av = transpose_if(vals[a.idx()].as_ref(), ta);
+        let bv = transpose_if(vals[b.idx()].as_ref(), tb);
+        matmul(out.as_mut(), Accum::Replace, av, bv, T::ONE, crate::par());
+        Var(i as u32)
+    }
+
+    // ---------------------------------------------------------------- element-wise
+
+    #[track_caller]
+    fn binary(&mut self, op: Binary, a: Var, b: Var) -> Var {
+        let (ar, ac) = self.shape(a);
+        let (br, bc) = self.shape(b);
+        let rows = broadcast_dim(ar, br, "rows");
+        let cols = broadcast_dim(ac, bc, "columns");
+        let ng = self.ng(a) || self.ng(b);
+        let i = self.push(Op::Binary(op, a, b), ng, rows, cols);
+        let (vals, out) = self.split(i);
+        let (av, bv) = (&vals[a.idx()], &vals[b.idx()]);
+        for j in 0..cols {
+            let ay = col_or_first(av, j);
+            let by = col_or_first(bv, j);
+            let o = out.col_as_slice_mut(j);
+            let f = binary_fn::<T>(op);
+            match (ay.len() == rows, by.len() == rows) {
+                (true, true) => o.iter_mut().zip(ay).zip(by).for_each(|((o, &x), &y)| *o = f(x, y)),
+                (true, false) => {
+                    let y = by[0];
+                    o.iter_mut().zip(ay).for_each(|(o, &x)| *o = f(x, y))
+                }
+                (false, true) => {
+                    let x = ay[0];
+                    o.iter_mut().zip(by).for_each(|(o, &y)| *o = f(x, y))
+                }
+                (false, false) => o.iter_mut().for_each(|o| *o = f(ay[0], by[0])),
+            }
+        }
+        Var(i as u32)
+    }
+
+    /// `a + b`, broadcasting.
+    #[track_caller]
+    pub fn add(&mut self, a: Var, b: Var) -> Var {
+        self.binary(Binary::Add, a, b)
+    }
+
+    /// `x + bias` with `bias` of shape `(1, d)` added to every row of `x: (n, d)`.
+    #[track_caller]
+    pub fn add_bias(&mut self, x: Var, bias: Var) -> Var {
+        assert_eq!(self.shape(bias).0, 1, "add_bias: the bias must have one row");
+        assert_eq!(self.shape(bias).1, self.shape(x).1, "add_bias: bias width differs");
+        self.binary(Binary::Add, x, bias)
+    }
+
+    /// `a − b`, broadcasting.
+    #[track_caller]
+    pub fn sub(&mut self, a: Var, b: Var) -> Var {
+        self.binary(Binary::Sub, a, b)
+    }
+
+    /// `a · b` element-wise, broadcasting.
+    #[track_caller]
+    pub fn mul(&mut self, a: Var, b: Var) -> Var {
+        self.binary(Binary::Mul, a, b)
+    }
+
+    /// `a / b` element-wise, broadcasting.
+    #[track_caller]
+    pub fn div(&mut self, a: Var, b: Var) -> Var {
+        self.binary(Binary::Div, a, b)
+    }
+
+    /// `min(a, b)` element-wise, broadcasting; the gradient goes to `a` on ties.
+    #[track_caller]
+    pub fn min(&mut self, a: Var, b: Var) -> Var {
+        self.binary(Binary::Min, a, b)
+    }
+
+    /// `max(a, b)` element-wise, broadcasting; the gradient goes to `a` on ties.
+    #[track_caller]
+    pub fn max(&mut self, a: Var, b: Var) -> Var {
+        self.binary(Binary::Max, a, b)
+    }
+
+    fn unary(&mut self, op: Unary<T>, x: Var) -> Var {
+        let (r, c) = self.shape(x);
+        let i = self.push(Op::Unary(op, x), self.ng(x), r, c);
+        let (vals, out) = self.split(i);
+        let xv = &vals[x.idx()];
+        for j in 0..c {
+            unary_forward(op, xv.col_as_slice(j), out.col_as_slice_mut(j));
+        }
+        Var(i as u32)
+    }
+
+    /// `c · x`.
+    pub fn scale(&mut self, x: Var, c: T) -> Var {
+        self.unary(Unary::Scale(c), x)
+    }
+    /// `x + c`.
+    pub fn add_scalar(&mut self, x: Var, c: T) -> Var {
+        self.unary(Unary::AddScalar(c), x)
+    }
+    /// `−x`.
+    pub fn neg(&mut self, x: Var) -> Var {
+        self.unary(Unary::Neg, x)
+    }
+    /// `e^x`.
+    pub fn exp(&mut self, x: Var) -> Var {
+        self.unary(Unary::Exp, x)
+    }
+    /// `ln x`.
+    pub fn log(&mut self, x: Var) -> Var {
+        self.unary(Unary::Log, x)
+    }
+    /// `x²`.
+    pub fn square(&mut self, x: Var) -> Var {
+        self.unary(Unary::Square, x)
+    }
+    /// `√x`.
+    pub fn sqrt(&mut self, x: Var) -> Var {
+        self.unary(Unary::Sqrt, x)
+    }
+    /// `|x|`.
+    pub fn abs(&mut self, x: Var) -> Var {
+        self.unary(Unary::Abs, x)
+    }
+    /// `x^p` for a constant `p`.
+    pub fn powf(&mut self, x: Var, p: T) -> Var {
+        self.unary(Unary::Powf(p), x)
+    }
+    /// `min(max(x, lo), hi)`; the gradient passes where `lo ≤ x ≤ hi`.
+    #[track_caller]
+    pub fn clamp(&mut self, x: Var, lo: T, hi: T) -> Var {
+        assert!(lo <= hi, "clamp: lo > hi");
+        self.unary(Unary::Clamp(lo, hi), x)
+    }
+    /// `max(x, 0)`.
+    pub fn relu(&mut self, x: Var) -> Var {
+        self.unary(Unary::Relu, x)
+    }
+    /// ELU with slope `alpha` on the negative side (PyTorch's default is 1).
+    pub fn elu(&mut self, x: Var, alpha: T) -> Var {
+        self.unary(Unary::Elu(alpha), x)
+    }
+    /// `tanh x`.
+    pub fn tanh(&mut self, x: Var) -> Var {
+        self.unary(Unary::Tanh, x)
+    }
+    /// `1 / (1 + e^−x)`.
+    pub fn sigmoid(&mut self, x: Var) -> Var {
+        self.unary(Unary::Sigmoid, x)
+    }
+    /// `ln(1 + e^x)`, overflow-free.
+    pub fn softplus(&mut self, x: Var) -> Var {
+        self.unary(Unary::Softplus, x)
+    }
+    /// `x · tanh(softplus(x))`.
+    pub fn mish(&mut self, x: Var) -> Var {
+        self.unary(Unary::Mish, x)
+    }
+
+    /// The value of `x` with no gradient flowing back through it.
+    pub fn stop_grad(&mut self, x: Var) -> Var {
+        let (r, c) = self.shape(x);
+        let i = self.push(Op::StopGrad, false, r, c);
+        let (vals, out) = self.split(i);
+        out.copy_from(&vals[x.idx()]);
+        Var(i as u32)
+    }
+
+    // ---------------------------------------------------------------- layer norm
+
+    /// Layer normalisation over the columns of each row, `x: (n, d)`, with learnable
+    /// `gain, bias: (1, d)`: `(x − mean) / √(var + eps) · gain + bias`, the variance biased
+    /// (divided by `d`) as in PyTorch's `nn.LayerNorm`.
+    #[track_caller]
+    pub fn layer_norm(&mut self, x: Var, gain: Var, bias: Var, eps: T) -> Var {
+        let (n, d) = self.shape(x);
+        assert_eq!(self.shape(gain), (1, d), "layer_norm: gain must be (1, d)");
+        assert_eq!(self.shape(bias), (1, d), "layer_norm: bias must be (1, d)");
+        let ng = self.ng(x) || self.ng(gain) || self.ng(bias);
+        let i = self.push(Op::LayerNorm { x, gain, bias }, ng, n, d);
+        self.aux[i].resize_with(n, 2, |_, _| T::ZERO);
+        let inv_d = T::ONE / T::of(d as f64);
+        let (vals, out) = self.values.split_at_mut(i);
+        let (out, aux) = (&mut out[0], &mut self.aux[i]);
+        let xv = &vals[x.idx()];
+        // Mean, then variance about it (two passes: stable for large offsets).
+        aux.col_as_slice_mut(0).fill(T::ZERO);
+        aux.col_as_slice_mut(1).fill(T::ZERO);
+        for j in 0..d {
+            let mean = aux.col_as_slice_mut(0);
+            mean.iter_mut().zip(xv.col_as_slice(j)).for_each(|(m, &x)| *m += x);
+        }
+        aux.col_as_slice_mut(0).iter_mut().for_each(|m| *m *= inv_d);
+        for j in 0..d {
+            let (mean, var) = two_cols(aux);
+            var.iter_mut().zip(mean.iter()).zip(xv.col_as_slice(j)).for_each(|((v, &m), &x)| {
+                let c = x - m;
+                *v += c * c;
+            });
+        }
+        aux.col_as_slice_mut(1).iter_mut().for_each(|v| *v = T::ONE / (*v * inv_d + eps).sqrt());
+        let (gv, bv) = (&vals[gain.idx()], &vals[bias.idx()]);
+        for j in 0..d {
+            let (g, b) = (gv[(0, j)], bv[(0, j)]);
+            let (mean, rstd) = (aux.col_as_slice(0), aux.col_as_slice(1));
+            out.col_as_slice_mut(j)
+                .iter_mut()
+                .zip(xv.col_as_slice(j))
+                .zip(mean.iter().zip(rstd))
+                .for_each(|((o, &x), (&m, &r))| *o = (x - m) * r * g + b);
+        }
+        Var(i as u32)
+    }
+
+    // ---------------------------------------------------------------- reductions
+
+    fn reduce(&mut self, mean: bool, how: Reduce, x: Var) -> Var {
+        let (n, d) = self.shape(x);
+        let (r, c) = match how {
+            Reduce::All => (1, 1),
+            Reduce::Rows => (n, 1),
+            Reduce::Cols => (1, d),
+        };
+        let op = if mean { Op::Mean(how, x) } else { Op::Sum(how, x) };
+        let i = self.push(op, self.ng(x), r, c);
+        let (vals, out) = self.split(i);
+        let xv = &vals[x.idx()];
+        let count = match how {
+            Reduce::All => n * d,
+            Reduce::Rows => d,
+            Reduce::Cols => n,
+        };
+        let k = if mean { T::ONE / T::of(count as f64) } else { T::ONE };
+        match how {
+            Reduce::All => {
+                let s: T = (0..d).map(|j| xv.col_as_slice(j).iter().copied().sum::<T>()).sum();
+                out[(0, 0)] = s * k;
+            }
+            Reduce::Rows => {
+                let o = out.col_as_slice_mut(0);
+                o.fill(T::ZERO);
+                for j in 0..d {
+                    o.iter_mut().zip(xv.col_as_slice(j)).for_each(|(o, &x)| *o += x);
+                }
+                o.iter_mut().for_each(|o| *o *= k);
+            }
+            Reduce::Cols => {
+                for j in 0..d {
+                    out[(0, j)] = xv.col_as_slice(j).iter().copied().sum::<T>() * k;
+                }
+            }
+        }
+        Var(i as u32)
+    }
+
+    /// Sum of all elements, `(1, 1)`.
+    pub fn sum(&mut self, x: Var) -> Var {
+        self.reduce(false, Reduce::All, x)
+    }
+    /// Mean of all elements, `(1, 1)`.
+    pub fn mean(&mut self, x: Var) -> Var {
+        self.reduce(true, Reduce::All, x)
+    }
+    /// Sum of each row over its columns: `(n, d) -> (n, 1)`.
+    pub fn row_sum(&mut self, x: Var) -> Var {
+        self.reduce(false, Reduce::Rows, x)
+    }
+    /// Mean of each row over its columns: `(n, d) -> (n, 1)`.
+    pub fn row_mean(&mut self, x: Var) -> Var {
+        self.reduce(true, Reduce::Rows, x)
+    }
+    /// Sum of each column over its rows: `(n, d) -> (1, d)`.
+    pub fn col_sum(&mut self, x: Var) -> Var {
+        self.reduce(false, Reduce::Cols, x)
+    }
+    /// Mean of each column over its rows: `(n, d) -> (1, d)`.
+    pub fn col_mean(&mut self, x: Var) -> Var {
+        self.reduce(true, Reduce::Cols, x)
+    }
+
+    // ---------------------------------------------------------------- shape ops
+
+    /// Columns of `xs` side by side; all have the same number of rows.
+    #[track_caller]
+    pub fn concat_cols(&mut self, xs: &[Var]) -> Var {
+        assert!(!xs.is_empty(), "concat_cols of nothing");
+        let n = self.shape(xs[0]).0;
+        let mut d = 0;
+        let mut ng = false;
+        for &x in xs {
+            assert_eq!(self.shape(x).0, n, "concat_cols: row counts differ");
+            d += self.shape(x).1;
+            ng |= self.ng(x);
+        }
+        let start = self.lists.len();
+        self.lists.extend_from_slice(xs);
+        let op = Op::ConcatCols { start: start as u32, len: xs.len() as u32 };
+        let i = self.push(op, ng, n, d);
+        let (vals, out) = self.values.split_at_mut(i);
+        let out = &mut out[0];
+        let mut c = 0;
+        for x in &self.lists[start..] {
+            let xv = &vals[x.idx()];
+            out.as_mut().subcols_mut(c, xv.ncols()).copy_from(xv);
+            c += xv.ncols();
+        }
+        Var(i as u32)
+    }
+
+    /// Columns `start .. start + len` of `x`.
+    #[track_caller]
+    pub fn slice_cols(&mut self, x: Var, start: usize, len: usize) -> Var {
+        let (n, d) = self.shape(x);
+        assert!(start + len <= d, "slice_cols: {start}+{len} > {d} columns");
+        let i = self.push(Op::SliceCols { a: x, start }, self.ng(x), n, len);
+        let (vals, out) = self.split(i);
+        out.copy_from(vals[x.idx()].as_ref().subcols(start, len));
+        Var(i as u32)
+    }
+
+    /// Rows `x[idx[0]], x[idx[1]], ...`: `(n, d) -> (idx.len(), d)`. Indices may repeat.
+    #[track_caller]
+    pub fn gather_rows(&mut self, x: Var, idx: &[usize]) -> Var {
+        let (n, d) = self.shape(x);
+        assert!(idx.iter().all(|&r| r < n), "gather_rows: index out of range ({n} rows)");
+        let start = self.indices.len();
+        self.indices.extend_from_slice(idx);
+        let op = Op::GatherRows { a: x, start: start as u32, len: idx.len() as u32 };
+        let i = self.push(op, self.ng(x), idx.len(), d);
+        let (vals, out) = self.values.split_at_mut(i);
+        let (xv, out) = (&vals[x.idx()], &mut out[0]);
+        let idx = &self.indices[start..];
+        for j in 0..d {
+            let src = xv.col_as_slice(j);
+            out.col_as_slice_mut(j).iter_mut().zip(idx).for_each(|(o, &r)| *o = src[r]);
+        }
+        Var(i as u32)
+    }
+
+    // ---------------------------------------------------------------- softmax family
+
+    /// Writes each row's maximum into `scratch` column 0 and `logsumexp` into column 1.
+    fn row_logsumexp(scratch: &mut Mat<T>, x: &Mat<T>) {
+        let (n, d) = (x.nrows(), x.ncols());
+        scratch.resize_with(n, 2, |_, _| T::ZERO);
+        let (mx, s) = two_cols(scratch);
+        mx.fill(-T::infinity());
+        for j in 0..d {
+            mx.iter_mut().zip(x.col_as_slice(j)).for_each(|(m, &x)| *m = m.max(x));
+        }
+        // A row of −∞ has logsumexp −∞; shifting by 0 keeps it from becoming NaN.
+        mx.iter_mut().for_each(|m| {
+            if !m.is_finite() {
+                *m = T::ZERO
+            }
+        });
+        s.fill(T::ZERO);
+        for j in 0..d {
+            s.iter_mut().zip(mx.iter()).zip(x.col_as_slice(j)).for_each(|((s, &m), &x)| *s += (x - m).exp());
+        }
+        s.iter_mut().zip(mx.iter()).for_each(|(s, &m)| *s = s.ln() + m);
+    }
+
+    /// `log Σ_j e^{x_ij}` of each row: `(n, d) -> (n, 1)`, stable for any magnitude.
+    pub fn logsumexp(&mut self, x: Var) -> Var {
+        let n = self.shape(x).0;
+        let i = self.push(Op::LogSumExp(x), self.ng(x), n, 1);
+        let (vals, out) = self.values.split_at_mut(i);
+        Self::row_logsumexp(&mut self.scratch, &vals[x.idx()]);
+        out[0].col_as_slice_mut(0).copy_from_slice(self.scratch.col_as_slice(1));
+        Var(i as u32)
+    }
+
+    fn softmax_like(&mut self, x: Var, log: bool) -> Var {
+        let (n, d) = self.shape(x);
+        let op = if log { Op::LogSoftmax(x) } else { Op::Softmax(x) };
+        let i = self.push(op, self.ng(x), n, d);
+        let (vals, out) = self.values.split_at_mut(i);
+        let (xv, out) = (&vals[x.idx()], &mut out[0]);
+        Self::row_logsumexp(&mut self.scratch, xv);
+        let lse = self.scratch.col_as_slice(1);
+        for j in 0..d {
+            let o = out.col_as_slice_mut(j);
+            o.iter_mut().zip(xv.col_as_slice(j)).zip(lse).for_each(|((o, &x), &l)| {
+                *o = if log { x - l } else { (x - l).exp() };
+            });
+        }
+        Var(i as u32)
+    }
+
+    /// `x − logsumexp(x)` over the columns of each row.
+    pub fn log_softmax(&mut self, x: Var) -> Var {
+        self.softmax_like(x, true)
+    }
+
+    /// `e^x / Σ e^x` over the columns of each row.
+    pub fn softmax(&mut self, x: Var) -> Var {
+        self.softmax_like(x, false)
+    }
+
+    // ---------------------------------------------------------------- backward
+
+    /// Computes the gradient of the scalar `loss` (shape `(1, 1)`) with respect to every node
+    /// it depends on. Read them with [`grad`](Self::grad); move the parameter gradients into
+    /// their store with [`accumulate_grads`](Self::accumulate_grads).
+    #[track_caller]
+    pub fn backward(&mut self, loss: Var) {
+        assert_eq!(self.shape(loss), (1, 1), "backward: the loss must be a (1, 1) node");
+        self.backward_from(loss, None);
+    }
+
+    /// Like [`backward`](Self::backward) for a node of any shape, seeded with `seed` (the
+    /// gradient of some scalar with respect to `out`, same shape as `out`).
+    #[track_caller]
+    pub fn backward_with(&mut self, out: Var, seed: MatRef<'_, T>) {
+        assert_eq!(self.shape(out), (seed.nrows(), seed.ncols()), "backward_with: seed shape");
+        self.backward_from(out, Some(seed));
+    }
+
+    fn backward_from(&mut self, out: Var, seed: Option<MatRef<'_, T>>) {
+        let last = out.idx();
+        for i in 0..=last {
+            if self.needs_grad[i] {
+                let (r, c) = (self.values[i].nrows(), self.values[i].ncols());
+                self.grads[i].resize_with(r, c, |_, _| T::ZERO);
+                self.grads[i].fill(T::ZERO);
+            }
+        }
+        self.backward_done = true;
+        if !self.needs_grad[last] {
+            return;
+        }
+        match seed {
+            Some(s) => self.grads[last].copy_from(s),
+            None => self.grads[last][(0, 0)] = T::ONE,
+        }
+        for i in (0..=last).rev() {
+            if self.needs_grad[i] {
+                self.backward_node(i);
+            }
+        }
+    }
+
+    /// Adds the gradient of every parameter node into `store`'s gradients (after
+    /// [`backward`](Self::backward)); parameters the loss does not depend on are left alone.
+    pub fn accumulate_grads(&self, store: &mut ParamStore<T>) {
+        assert!(self.backward_done, "accumulate_grads before backward");
+        for (k, v) in self.param_vars.iter().enumerate() {
+            if let Some(v) = v {
+                let g = store.grad_mut(ParamId(k));
+                let src = &self.grads[v.idx()];
+                if src.nrows() != g.nrows() || src.ncols() != g.ncols() {
+                    continue; // not reached by backward (created after the loss)
+                }
+                for j in 0..g.ncols() {
+                    g.col_as_slice_mut(j).iter_mut().zip(src.col_as_slice(j)).for_each(|(g, &s)| *g += s);
+                }
+            }
+        }
+    }
+
+    /// Backward of node `i`: adds its gradient's contribution into its operands' gradients.
+    fn backward_node(&mut self, i: usize) {
+        let op = self.ops[i];
+        let (gl, gr) = self.grads.split_at_mut(i);
+        let g = &gr[0];
+        let vals = &self.values;
+        let ng = &self.needs_grad;
+        let y = &vals[i];
+        match op {
+            Op::Constant | Op::Input | Op::Param | Op::StopGrad => {}
+            Op::MatMul { a, b, ta, tb } => {
+                let (av, bv) = (vals[a.idx()].as_ref(), vals[b.idx()].as_ref());
+                let g = g.as_ref();
+                let par = crate::par();
+                // C = op(A) op(B). dA = dC op(B)ᵀ (then transposed back if ta); dB likewise.
+                if ng[a.idx()] {
+                    let da = gl[a.idx()].as_mut();
+                    if ta {
+                        // A is (k, m): dA = op(B) dCᵀ.
+                        matmul(da, Accum::Add, transpose_if(bv, tb), g.transpose(), T::ONE, par);
+                    } else {
+                        matmul(da, Accum::Add, g, transpose_if(bv, !tb), T::ONE, par);
+                    }
+                }
+                if ng[b.idx()] {
+                    let db = gl[b.idx()].as_mut();
+                    if tb {
+                        // B is (n, k): dB = dCᵀ op(A).
+                        matmul(db, Accum::Add, g.transpose(), transpose_if(av, ta), T::ONE, par);
+                    } else {
+                        matmul(db, Accum::Add, transpose_if(av, !ta), g, T::ONE, par);
+                    }
+                }
+            }
+            Op::Binary(op, a, b) => {
+                let (av, bv) = (&vals[a.idx()], &vals[b.idx()]);
+                if ng[a.idx()] {
+                    binary_backward(op, true, av, bv, g, &mut gl[a.idx()]);
+                }
+                if ng[b.idx()] {
+                    binary_backward(op, false, av, bv, g, &mut gl[b.idx()]);
+                }
+            }
+            Op::Unary(op, x) => {
+                let xv = &vals[x.idx()];
+                let dx = &mut gl[x.idx()];
+                for j in 0..xv.ncols() {
+                    unary_backward(op, xv.col_as_slice(j), y.col_as_slice(j), g.col_as_slice(j), dx.col_as_slice_mut(j));
+                }
+            }
+            Op::LayerNorm { x, gain, bias } => {
+                let aux = &self.aux[i];
+                let (mean, rstd) = (aux.col_as_slice(0), aux.col_as_slice(1));
+                let (xv, gv) = (&vals[x.idx()], &vals[gain.idx()]);
+                let (n, d) = (xv.nrows(), xv.ncols());
+                if ng[gain.idx()] || ng[bias.idx()] {
+                    for j in 0..d {
+                        let (mut sg, mut sb) = (T::ZERO, T::ZERO);
+                        for r in 0..n {
+                            let xhat = (xv[(r, j)] - mean[r]) * rstd[r];
+                            sg += g[(r, j)] * xhat;
+                            sb += g[(r, j)];
+                        }
+                        if ng[gain.idx()] {
+                            gl[gain.idx()][(0, j)] += sg;
+                        }
+                        if ng[bias.idx()] {
+                            gl[bias.idx()][(0, j)] += sb;
+                        }
+                    }
+                }
+                if ng[x.idx()] {
+                    // dx = rstd · (ĝ − mean_j ĝ − x̂ · mean_j(ĝ x̂)), with ĝ = g · gain.
+                    self.scratch.resize_with(n, 2, |_, _| T::ZERO);
+                    let (s1, s2) = two_cols(&mut self.scratch);
+                    s1.fill(T::ZERO);
+                    s2.fill(T::ZERO);
+                    for j in 0..d {
+                        let w = gv[(0, j)];
+                        let (xc, gc) = (xv.col_as_slice(j), g.col_as_slice(j));
+                        for r in 0..n {
+                            let gh = gc[r] * w;
+                            s1[r] += gh;
+                            s2[r] += gh * (xc[r] - mean[r]) * rstd[r];
+                        }
+                    }
+                    let inv_d = T::ONE / T::of(d as f64);
+                    let dx = &mut gl[x.idx()];
+                    for j in 0..d {
+                        let w = gv[(0, j)];
+                        let (xc, gc) = (xv.col_as_slice(j), g.col_as_slice(j));
+                        let dc = dx.col_as_slice_mut(j);
+                        for r in 0..n {
+                            let xhat = (xc[r] - mean[r]) * rstd[r];
+                            dc[r] += rstd[r] * (gc[r] * w - (s1[r] + xhat * s2[r]) * inv_d);
+                        }
+                    }
+                }
+            }
+            Op::Sum(how, x) | Op::Mean(how, x) => {
+                let dx = &mut gl[x.idx()];
+                let (n, d) = (dx.nrows(), dx.ncols());
+                let k = if matches!(op, Op::Mean(..)) {
+                    T::ONE
+                        / T::of(match how {
+                            Reduce::All => n * d,
+                            Reduce::Rows => d,
+                            Reduce::Cols => n,
+                        } as f64)
+                } else {
+                    T::ONE
+                };
+                for j in 0..d {
+                    let dc = dx.col_as_slice_mut(j);
+                    match how {
+                        Reduce::All => {
+                            let s = g[(0, 0)] * k;
+                            dc.iter_mut().for_each(|d| *d += s);
+                        }
+                        Reduce::Rows => dc.iter_mut().zip(g.col_as_slice(0)).for_each(|(d, &g)| *d += g * k),
+                        Reduce::Cols => {
+                            let s = g[(0, j)] * k;
+                            dc.iter_mut().for_each(|d| *d += s);
+                        }
+                    }
+                }
+            }
+            Op::ConcatCols { start, len } => {
+                let mut c = 0;
+                for x in &self.lists[start as usize..(start + len) as usize] {
+                    let w = vals[x.idx()].ncols();
+                    if ng[x.idx()] {
+                        let dx = &mut gl[x.idx()];
+                        for j in 0..w {
+                            add_into(dx.col_as_slice_mut(j), g.col_as_slice(c + j));
+                        }
+                    }
+                    c += w;
+                }
+            }
+            Op::SliceCols { a, start } => {
+                let dx = &mut gl[a.idx()];
+                for j in 0..g.ncols() {
+                    add_into(dx.col_as_slice_mut(start + j), g.col_as_slice(j));
+                }
+            }
+            Op::GatherRows { a, start, len } => {
+                let idx = &self.indices[start as usize..(start + len) as usize];
+                let dx = &mut gl[a.idx()];
+                for j in 0..g.ncols() {
+                    let dc = dx.col_as_slice_mut(j);
+                    for (&r, &gv) in idx.iter().zip(g.col_as_slice(j)) {
+                        dc[r] += gv;
+                    }
+                }
+            }
+            Op::LogSoftmax(x) => {
+                // dx = g − softmax · Σ_j g.
+                let (n, d) = (y.nrows(), y.ncols());
+                let s = row_sums(&mut self.scratch, g, n, d);
+                let dx = &mut gl[x.idx()];
+                for j in 0..d {
+                    let dc = dx.col_as_slice_mut(j);
+                    let (gc, yc) = (g.col_as_slice(j), y.col_as_slice(j));
+                    for r in 0..n {
+                        dc[r] += gc[r] - yc[r].exp() * s[r];
+                    }
+                }
+            }
+            Op::Softmax(x) => {
+                // dx = y · (g − Σ_j g y).
+                let (n, d) = (y.nrows(), y.ncols());
+                self.scratch.resize_with(n, 2, |_, _| T::ZERO);
+                let s = self.scratch.col_as_slice_mut(0);
+                s.fill(T::ZERO);
+                for j in 0..d {
+                    s.iter_mut().zip(g.col_as_slice(j)).zip(y.col_as_slice(j)).for_each(|((s, &g), &y)| *s += g * y);
+                }
+                let dx = &mut gl[x.idx()];
+                for j in 0..d {
+                    let dc = dx.col_as_slice_mut(j);
+                    let (gc, yc) = (g.col_as_slice(j), y.col_as_slice(j));
+                    for r in 0..n {
+                        dc[r] += yc[r] * (gc[r] - s[r]);
+                    }
+                }
+            }
+            Op::LogSumExp(x) => {
+                // dx_ij = g_i · e^{x_ij − y_i}.
+                let xv = &vals[x.idx()];
+                let (gc, yc) = (g.col_as_slice(0), y.col_as_slice(0));
+                let dx = &mut gl[x.idx()];
+                for j in 0..xv.ncols() {
+                    let dc = dx.col_as_slice_mut(j);
+                    let xc = xv.col_as_slice(j);
+                    for r in 0..xv.nrows() {
+                        if yc[r].is_finite() {
+                            dc[r] += gc[r] * (xc[r] - yc[r]).exp();
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+// -------------------------------------------------------------------- free helpers
+
+fn transpose_if<T>(m: MatRef<'_, T>, t: bool) -> MatRef<'_, T> {
+    if t {
+        m.transpose()
+    } else {
+        m
+    }
+}
+
+#[track_caller]
+fn broadcast_dim(a: usize, b: usize, what: &str) -> usize {
+    match (a, b) {
+        _ if a == b => a,
+        (1, b) => b,
+        (a, 1) => a,
+        _ => panic!("cannot broadcast {a} and {b} {what}"),
+    }
+}
+
+/// Column `j` of `m`, or its only column when it has one (column broadcast).
+fn col_or_first<T>(m: &Mat<T>, j: usize) -> &[T] {
+    m.col_as_slice(if m.ncols() == 1 { 0 } else { j })
+}
+
+fn binary_fn<T: Float>(op: Binary) -> fn(T, T) -> T {
+    match op {
+        Binary::Add => |a, b| a + b,
+        Binary::Sub => |a, b| a - b,
+        Binary::Mul => |a, b| a * b,
+        Binary::Div => |a, b| a / b,
+        Binary::Min => |a, b| if a <= b { a } else { b },
+        Binary::Max => |a, b| if a >= b { a } else { b },
+    }
+}
+
+/// `∂f/∂a` (when `wrt_a`) or `∂f/∂b` at `(a, b)`.
+#[inline(always)]
+fn binary_partial<T: Float>(op: Binary, wrt_a: bool, a: T, b: T) -> T {
+    match (op, wrt_a) {
+        (Binary::Add, _) => T::ONE,
+        (Binary::Sub, true) => T::ONE,
+        (Binary::Sub, false) => -T::ONE,
+        (Binary::Mul, true) => b,
+        (Binary::Mul, false) => a,
+        (Binary::Div, true) => T::ONE / b,
+        (Binary::Div, false) => -a / (b * b),
+        (Binary::Min, true) => bool_to(a <= b),
+        (Binary::Min, false) => bool_to(a > b),
+        (Binary::Max, true) => bool_to(a >= b),
+        (Binary::Max, false) => bool_to(a < b),
+    }
+}
+
+fn bool_to<T: Float>(b: bool) -> T {
+    if b {
+        T::ONE
+    } else {
+        T::ZERO
+    }
+}
+
+/// Adds `g · ∂f/∂operand` into `d`, summing over the dimensions the operand was broadcast in.
+fn binary_backward<T: Float>(op: Binary, wrt_a: bool, a: &Mat<T>, b: &Mat<T>, g: &Mat<T>, d: &mut Mat<T>) {
+    let (rows, cols) = (g.nrows(), g.ncols());
+    let full_rows = d.nrows() == rows;
+    for j in 0..cols {
+        let (ac, bc, gc) = (col_or_first(a, j), col_or_first(b, j), g.col_as_slice(j));
+        let dj = if d.ncols() == 1 { 0 } else { j };
+        let dc = d.col_as_slice_mut(dj);
+        let at = |r: usize, c: &[T]| if c.len() == rows { c[r] } else { c[0] };
+        if full_rows {
+            for r in 0..rows {
+                dc[r] += gc[r] * binary_partial(op, wrt_a, at(r, ac), at(r, bc));
+            }
+        } else {
+            let mut s = T::ZERO;
+            for r in 0..rows {
+                s += gc[r] * binary_partial(op, wrt_a, at(r, ac), at(r, bc));
+            }
+            dc[0] += s;
+        }
+    }
+}
+
+fn add_into<T: Float>(d: &mut [T], s: &[T]) {
+    d.iter_mut().zip(s).for_each(|(d, &s)| *d += s);
+}
+
+/// The two columns of an `(n, 2)` scratch matrix, mutably.
+fn two_cols<T>(m: &mut Mat<T>) -> (&mut [T], &mut [T]) {
+    let (c0, c1) = m.as_mut().split_at_col_mut(1);
+    (
+        c0.col_mut(0).try_as_col_major_mut().expect("contiguous column").as_slice_mut(),
+        c1.col_mut(0).try_as_col_major_mut().expect("contiguous column").as_slice_mut(),
+    )
+}
+
+/// Row sums of `g: (n, d)` into scratch column 0, returned as a slice.
+fn row_sums<'a, T: Float>(scratch: &'a mut Mat<T>, g: &Mat<T>, n: usize, d: usize) -> &'a [T] {
+    scratch.resize_with(n, 2, |_, _| T::ZERO);
+    let s = scratch.col_as_slice_mut(0);
+    s.fill(T::ZERO);
+    for j in 0..d {
+        add_into(s, g.col_as_slice(j));
+    }
+    s
+}
