@@ -1,0 +1,511 @@
+//! The ensemble: |Z| dynamics members, the gating network `q_ψ(z|s,a)`, and the gated mixture
+//! `q_{θ,ψ}(s'|s,a) = Σ_z q_θ(s'|s,a,z) q_ψ(z|s,a)` (paper Eq. 6, 21, 25).
+
+use std::sync::{Mutex, PoisonError};
+
+use midl_core::dist::{
+    gaussian_log_prob_values, log_softmax_values, mixture_log_likelihood_values,
+};
+use midl_core::nn::{Activation, Mlp, MlpConfig, MlpWorkspace};
+use midl_core::rng::Seeds;
+use midl_core::{Float, Mat, MatRef, ParamId, ParamStore, Tape, Var};
+use serde::{Deserialize, Serialize};
+
+use crate::error::invalid;
+use crate::member::{Member, MemberConfig, MemberWorkspace};
+use crate::Result;
+
+/// Settings of the gating network `q_ψ(z|s,a)`: an MLP from `[s, a]` to `|Z|` logits.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct GateConfig {
+    /// Hidden widths; each positive, possibly none (a linear gate). Default `[64]`: the paper
+    /// gives no architecture; one hidden layer of 64 separates the toy's quadrants and keeps the
+    /// gate cheap next to the members. Use TD-MPC's `[512, 512]` on DeepMind Control.
+    pub hidden: Vec<usize>,
+    /// Non-linearity after each hidden layer. Default ELU, as every TD-MPC MLP.
+    pub activation: Activation,
+    /// A layer norm after each hidden linear layer. Default off, as TD-MPC's MLPs.
+    pub layer_norm: bool,
+}
+
+impl Default for GateConfig {
+    fn default() -> Self {
+        Self {
+            hidden: vec![64],
+            activation: Activation::Elu,
+            layer_norm: false,
+        }
+    }
+}
+
+/// Settings of an [`Ensemble`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct EnsembleConfig {
+    /// `|Z|`, the number of members (one per skill); at least 1. Default 4, the paper's
+    /// ensemble size (H.1: "The number of models in the ensemble is 4 by default") and the toy's
+    /// four winds.
+    pub num_members: usize,
+    /// The fixed standard deviation `σ` of every member's Gaussian `N(s'; f_θz(s,a), σ² I)`;
+    /// positive and finite. Default `1/√2`, for which `log q_θ(s'|s,a,z) = −‖f_θz(s,a) − s'‖²`
+    /// up to a constant, exactly the replacement paper F.2 makes (Eq. 26, 28). It sets how
+    /// sharply the posteriors (Eq. 30), the transport costs (Eq. 34) and the reward of Eq. 8
+    /// tell members apart.
+    pub sigma: f64,
+    /// The members. Default a residual MLP ([`crate::MlpMemberConfig::default`]); the toy uses
+    /// `{ kind = "wind" }`.
+    pub member: MemberConfig,
+    /// The gating network.
+    pub gate: GateConfig,
+}
+
+impl Default for EnsembleConfig {
+    fn default() -> Self {
+        Self {
+            num_members: 4,
+            sigma: std::f64::consts::FRAC_1_SQRT_2,
+            member: MemberConfig::default(),
+            gate: GateConfig::default(),
+        }
+    }
+}
+
+impl EnsembleConfig {
+    /// Checks every value against its documented range, for an environment with these
+    /// dimensions. Keys in errors start with `ensemble.`.
+    pub fn validate(&self, state_dim: usize, action_dim: usize) -> Result<()> {
+        if self.num_members == 0 {
+            return Err(invalid(
+                "ensemble.num_members",
+                0,
+                "the ensemble needs at least one member",
+            ));
+        }
+        if !(self.sigma.is_finite() && self.sigma > 0.0) {
+            return Err(invalid(
+                "ensemble.sigma",
+                self.sigma,
+                "the standard deviation must be positive and finite",
+            ));
+        }
+        if self.gate.hidden.contains(&0) {
+            let v = format!("{:?}", self.gate.hidden);
+            return Err(invalid(
+                "ensemble.gate.hidden",
+                v,
+                "hidden widths must be positive",
+            ));
+        }
+        if state_dim == 0 {
+            return Err(invalid(
+                "ensemble (state_dim)",
+                0,
+                "the state needs at least one dimension",
+            ));
+        }
+        self.member
+            .validate("ensemble.member", state_dim, action_dim)
+    }
+}
+
+/// Everything the intrinsic rewards need about a batch, from one pass over the members:
+/// filled by [`Ensemble::evaluate`], reused across steps.
+#[derive(Clone, Debug)]
+pub struct Evaluation<T> {
+    /// `log q_θ(s'|s,a,z)` for every row and member: (n, K).
+    pub member_log_probs: Mat<T>,
+    /// `log q_ψ(z|s,a)`: (n, K).
+    pub gate_log_probs: Mat<T>,
+    /// `log q_{θ,ψ}(s'|s,a)` (Eq. 25): n values.
+    pub mixture_log_probs: Vec<T>,
+    /// The members' disagreement `Dis(s,a)` (Eq. 13, 19): n values.
+    pub disagreement: Vec<T>,
+}
+
+impl<T: Float> Evaluation<T> {
+    /// Empty buffers; the first [`Ensemble::evaluate`] sizes them.
+    pub fn new() -> Self {
+        Self {
+            member_log_probs: Mat::new(),
+            gate_log_probs: Mat::new(),
+            mixture_log_probs: Vec::new(),
+            disagreement: Vec::new(),
+        }
+    }
+}
+
+impl<T: Float> Default for Evaluation<T> {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+/// Work buffers of the tape-free passes.
+#[derive(Debug)]
+struct Scratch<T> {
+    member_ws: MemberWorkspace<T>,
+    /// One `(n, state_dim)` prediction per member.
+    preds: Vec<Mat<T>>,
+    /// The gate's input `[s, a]`.
+    sa: Mat<T>,
+    gate_ws: MlpWorkspace<T>,
+    /// Member log-densities and gate log-probabilities, `(n, K)`, for `mixture_log_probs`.
+    log_q: Mat<T>,
+    log_g: Mat<T>,
+}
+
+impl<T: Float> Scratch<T> {
+    fn new() -> Self {
+        Self {
+            member_ws: MemberWorkspace::new(),
+            preds: Vec::new(),
+            sa: Mat::new(),
+            gate_ws: MlpWorkspace::new(),
+            log_q: Mat::new(),
+            log_g: Mat::new(),
+        }
+    }
+}
+
+/// `|Z|` dynamics members and the gating network `q_ψ(z|s,a)`, with their parameters in one
+/// [`ParamStore`] (`members.{k}.*`, `gate.*`).
+///
+/// Each member `z` is a fixed-variance Gaussian `q_θ(s'|s,a,z) = N(s'; f_θz(s,a), σ² I)`; the
+/// gate gives the weights of the mixture `q_{θ,ψ}(s'|s,a)` (Eq. 21), whose log-density is a
+/// logsumexp (Eq. 25). The tape-free methods (`member_log_probs`, `mixture_log_probs`,
+/// `disagreement`, ...) take `&self` and write into caller buffers; their own work buffers sit
+/// behind a mutex, so they allocate nothing after the first batch of a size, and concurrent
+/// calls take turns. Training goes through a [`crate::Matching`].
+#[derive(Debug)]
+pub struct Ensemble<T: Float = f32> {
+    members: Vec<Box<dyn Member<T>>>,
+    gate: Mlp,
+    store: ParamStore<T>,
+    sigma: T,
+    state_dim: usize,
+    action_dim: usize,
+    member_params: Vec<ParamId>,
+    gate_params: Vec<ParamId>,
+    scratch: Mutex<Scratch<T>>,
+}
+
+impl<T: Float> Ensemble<T> {
+    /// Builds the ensemble for states of `state_dim` and actions of `action_dim` features.
+    /// Member `k` is drawn from `seeds.fork("member", k)`, the gate from `seeds.fork("gate", 0)`.
+    /// The gate's last layer starts at zero, so `q_ψ(z|s,a)` starts uniform (the prior of
+    /// Eq. 20).
+    ///
+    /// # Errors
+    /// [`crate::Error::InvalidConfig`] if `cfg` fails [`EnsembleConfig::validate`].
+    pub fn new(
+        cfg: &EnsembleConfig,
+        state_dim: usize,
+        action_dim: usize,
+        seeds: &Seeds,
+    ) -> Result<Self> {
+        cfg.validate(state_dim, action_dim)?;
+        let mut store = ParamStore::new();
+        let mut members = Vec::with_capacity(cfg.num_members);
+        for k in 0..cfg.num_members {
+            let mut rng = seeds.fork("member", k as u64);
+            members.push(cfg.member.build(
+                &mut store,
+                &format!("members.{k}"),
+                state_dim,
+                action_dim,
+                &mut rng,
+            )?);
+        }
+        let mut dims = vec![state_dim + action_dim];
+        dims.extend(&cfg.gate.hidden);
+        dims.push(cfg.num_members);
+        let gate_cfg = MlpConfig {
+            activation: cfg.gate.activation,
+            layer_norm: cfg.gate.layer_norm,
+            zero_last_layer: true,
+            ..MlpConfig::new(&dims)
+        };
+        let gate = Mlp::new(&mut store, "gate", &gate_cfg, &mut seeds.fork("gate", 0));
+        let member_params = members
+            .iter()
+            .flat_map(|m| m.params().iter().copied())
+            .collect();
+        let gate_params = gate.params();
+        Ok(Self {
+            members,
+            gate,
+            store,
+            sigma: T::of(cfg.sigma),
+            state_dim,
+            action_dim,
+            member_params,
+            gate_params,
+            scratch: Mutex::new(Scratch::new()),
+        })
+    }
+
+    /// `|Z|`.
+    pub fn num_members(&self) -> usize {
+        self.members.len()
+    }
+
+    /// Width of states.
+    pub fn state_dim(&self) -> usize {
+        self.state_dim
+    }
+
+    /// Width of actions.
+    pub fn action_dim(&self) -> usize {
+        self.action_dim
+    }
+
+    /// The members' fixed standard deviation `σ`.
+    pub fn sigma(&self) -> T {
+        self.sigma
+    }
+
+    /// The members, in skill order.
+    pub fn members(&self) -> &[Box<dyn Member<T>>] {
+        &self.members
+    }
+
+    /// The gating network (input `[s, a]`, output `|Z|` logits).
+    pub fn gate(&self) -> &Mlp {
+        &self.gate
+    }
+
+    /// Every parameter (members, then gate).
+    pub fn store(&self) -> &ParamStore<T> {
+        &self.store
+    }
+
+    /// Every parameter, mutably (optimisers, checkpoint loading).
+    pub fn store_mut(&mut self) -> &mut ParamStore<T> {
+        &mut self.store
+    }
+
+    /// The parameters of all members, in member order.
+    pub fn member_params(&self) -> &[ParamId] {
+        &self.member_params
+    }
+
+    /// The parameters of the gate.
+    pub fn gate_params(&self) -> &[ParamId] {
+        &self.gate_params
+    }
+
+    /// The members' wind vectors when every member is a 2-D [`crate::WindMember`] (the toy),
+    /// in member order; `None` otherwise.
+    pub fn learned_winds(&self) -> Option<Vec<[f64; 2]>> {
+        self.members
+            .iter()
+            .map(|m| match m.wind(&self.store)?.as_slice() {
+                &[x, y] => Some([x, y]),
+                _ => None,
+            })
+            .collect()
+    }
+
+    // ------------------------------------------------------------ on the tape
+
+    /// Member `k`'s prediction on the tape: `s: (n, state_dim), a: (n, action_dim) ->
+    /// (n, state_dim)`.
+    pub fn predict(&self, tape: &mut Tape<T>, k: usize, s: Var, a: Var) -> Var {
+        self.members[k].predict(tape, &self.store, s, a)
+    }
+
+    /// The gate's logits on the tape: `[s, a]: (n, state_dim + action_dim) -> (n, K)`.
+    pub fn gate_logits(&self, tape: &mut Tape<T>, sa: Var) -> Var {
+        self.gate.forward(tape, &self.store, sa)
+    }
+
+    // ------------------------------------------------------------ tape-free
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, Scratch<T>> {
+        self.scratch.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    #[track_caller]
+    fn check_inputs(&self, s: MatRef<'_, T>, a: MatRef<'_, T>) -> usize {
+        let n = s.nrows();
+        assert_eq!(
+            s.ncols(),
+            self.state_dim,
+            "Ensemble: s must be (n, state_dim)"
+        );
+        assert_eq!(
+            (a.nrows(), a.ncols()),
+            (n, self.action_dim),
+            "Ensemble: a must be (n, action_dim)"
+        );
+        n
+    }
+
+    fn fill_predictions(&self, sc: &mut Scratch<T>, s: MatRef<'_, T>, a: MatRef<'_, T>) {
+        let Scratch {
+            member_ws, preds, ..
+        } = sc;
+        preds.resize_with(self.members.len(), Mat::new);
+        for (m, p) in self.members.iter().zip(preds.iter_mut()) {
+            m.predict_into(&self.store, s, a, member_ws, p);
+        }
+    }
+
+    fn fill_gate(&self, sc: &mut Scratch<T>, s: MatRef<'_, T>, a: MatRef<'_, T>, out: &mut Mat<T>) {
+        let (n, ds, da) = (s.nrows(), self.state_dim, self.action_dim);
+        sc.sa.resize_with(n, ds + da, |_, _| T::ZERO);
+        sc.sa.as_mut().subcols_mut(0, ds).copy_from(s);
+        sc.sa.as_mut().subcols_mut(ds, da).copy_from(a);
+        let logits = self
+            .gate
+            .forward_inference(&self.store, sc.sa.as_ref(), &mut sc.gate_ws);
+        log_softmax_values(logits, out);
+    }
+
+    fn log_probs_from(&self, preds: &[Mat<T>], s_next: MatRef<'_, T>, out: &mut Mat<T>) {
+        out.resize_with(s_next.nrows(), preds.len(), |_, _| T::ZERO);
+        for (k, p) in preds.iter().enumerate() {
+            gaussian_log_prob_values(p.as_ref(), s_next, self.sigma, out.col_as_slice_mut(k));
+        }
+    }
+
+    /// Eq. 19 with the square: `Dis = 1/(|Z| − 1) Σ_z ‖μ_z − μ̄‖²`, the unbiased variance over
+    /// members summed over state dimensions; zero for a single member.
+    fn disagreement_from(&self, preds: &[Mat<T>], out: &mut [T]) {
+        out.fill(T::ZERO);
+        let k = preds.len();
+        if k < 2 {
+            return;
+        }
+        let (inv_k, inv_k1) = (T::ONE / T::of(k as f64), T::ONE / T::of((k - 1) as f64));
+        for j in 0..self.state_dim {
+            for (i, o) in out.iter_mut().enumerate() {
+                let mean = preds.iter().map(|p| p[(i, j)]).sum::<T>() * inv_k;
+                let ss = preds
+                    .iter()
+                    .map(|p| {
+                        let d = p[(i, j)] - mean;
+                        d * d
+                    })
+                    .sum::<T>();
+                *o += ss * inv_k1;
+            }
+        }
+    }
+
+    /// Each member's predicted mean of `s'`: `s: (n, state_dim), a: (n, action_dim)`;
+    /// `out` holds `|Z|` matrices, each resized to `(n, state_dim)`.
+    #[track_caller]
+    pub fn predictions(&self, s: MatRef<'_, T>, a: MatRef<'_, T>, out: &mut [Mat<T>]) {
+        self.check_inputs(s, a);
+        assert_eq!(
+            out.len(),
+            self.members.len(),
+            "Ensemble::predictions: out needs one matrix per member"
+        );
+        let mut sc = self.lock();
+        for (m, p) in self.members.iter().zip(out.iter_mut()) {
+            m.predict_into(&self.store, s, a, &mut sc.member_ws, p);
+        }
+    }
+
+    /// `log q_θ(s'|s,a,z)` for every row and member, the full Gaussian log-density: `s, s_next:
+    /// (n, state_dim), a: (n, action_dim)`; `out` resized to `(n, K)`.
+    #[track_caller]
+    pub fn member_log_probs(
+        &self,
+        s: MatRef<'_, T>,
+        a: MatRef<'_, T>,
+        s_next: MatRef<'_, T>,
+        out: &mut Mat<T>,
+    ) {
+        self.check_inputs(s, a);
+        let mut sc = self.lock();
+        self.fill_predictions(&mut sc, s, a);
+        self.log_probs_from(&sc.preds, s_next, out);
+    }
+
+    /// `log q_ψ(z|s,a)`: `out` resized to `(n, K)`, each row's exponentials summing to one.
+    #[track_caller]
+    pub fn gate_log_probs(&self, s: MatRef<'_, T>, a: MatRef<'_, T>, out: &mut Mat<T>) {
+        self.check_inputs(s, a);
+        let mut sc = self.lock();
+        self.fill_gate(&mut sc, s, a, out);
+    }
+
+    /// `log q_{θ,ψ}(s'|s,a) = logsumexp_z(log q_θ(s'|s,a,z) + log q_ψ(z|s,a))` (Eq. 21, 25):
+    /// `out` has n entries.
+    #[track_caller]
+    pub fn mixture_log_probs(
+        &self,
+        s: MatRef<'_, T>,
+        a: MatRef<'_, T>,
+        s_next: MatRef<'_, T>,
+        out: &mut [T],
+    ) {
+        let n = self.check_inputs(s, a);
+        assert_eq!(
+            out.len(),
+            n,
+            "Ensemble::mixture_log_probs: out needs one entry per row"
+        );
+        let mut guard = self.lock();
+        let sc = &mut *guard;
+        self.fill_predictions(sc, s, a);
+        let (mut log_q, mut log_g) = (
+            std::mem::replace(&mut sc.log_q, Mat::new()),
+            std::mem::replace(&mut sc.log_g, Mat::new()),
+        );
+        self.log_probs_from(&sc.preds, s_next, &mut log_q);
+        self.fill_gate(sc, s, a, &mut log_g);
+        mixture_log_likelihood_values(log_q.as_ref(), log_g.as_ref(), out);
+        (sc.log_q, sc.log_g) = (log_q, log_g);
+    }
+
+    /// The members' disagreement `Dis(s,a) = 1/(|Z| − 1) Σ_z ‖μ_θ(s,a,z) − μ_θ(s,a)‖²`
+    /// (Eq. 13, 19, the square restored): the unbiased variance over members of the predicted
+    /// mean, summed over state dimensions. `out` has n entries; zero with one member.
+    #[track_caller]
+    pub fn disagreement(&self, s: MatRef<'_, T>, a: MatRef<'_, T>, out: &mut [T]) {
+        let n = self.check_inputs(s, a);
+        assert_eq!(
+            out.len(),
+            n,
+            "Ensemble::disagreement: out needs one entry per row"
+        );
+        let mut sc = self.lock();
+        self.fill_predictions(&mut sc, s, a);
+        self.disagreement_from(&sc.preds, out);
+    }
+
+    /// Everything at once from one pass over the members and the gate (what the intrinsic
+    /// rewards use): see [`Evaluation`]. Buffers are resized to the batch.
+    #[track_caller]
+    pub fn evaluate(
+        &self,
+        s: MatRef<'_, T>,
+        a: MatRef<'_, T>,
+        s_next: MatRef<'_, T>,
+        eval: &mut Evaluation<T>,
+    ) {
+        let n = self.check_inputs(s, a);
+        assert_eq!(
+            (s_next.nrows(), s_next.ncols()),
+            (n, self.state_dim),
+            "Ensemble: s_next must be (n, state_dim)"
+        );
+        let mut sc = self.lock();
+        self.fill_predictions(&mut sc, s, a);
+        self.log_probs_from(&sc.preds, s_next, &mut eval.member_log_probs);
+        self.fill_gate(&mut sc, s, a, &mut eval.gate_log_probs);
+        eval.mixture_log_probs.resize(n, T::ZERO);
+        mixture_log_likelihood_values(
+            eval.member_log_probs.as_ref(),
+            eval.gate_log_probs.as_ref(),
+            &mut eval.mixture_log_probs,
+        );
+        eval.disagreement.resize(n, T::ZERO);
+        self.disagreement_from(&sc.preds, &mut eval.disagreement);
+    }
+}

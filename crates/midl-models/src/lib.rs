@@ -1,0 +1,117 @@
+//! midl-models: the dynamics ensemble of MIDL, how it is matched to the data, and the intrinsic
+//! rewards computed from it.
+//!
+//! It owns the dynamics members (behind the object-safe [`Member`] trait: the toy's
+//! [`WindMember`] of fixed norm, paper H.2, and the residual [`MlpMember`]); the [`Ensemble`] of
+//! `|Z|` members with its gating network `q_ψ(z|s,a)` and the gated mixture log-likelihood
+//! (Eq. 21, 25); the dynamic-matching variants behind [`Matching`] ([`PerSkill`], F.2;
+//! [`Em`], G.1; [`Ot`], G.2; [`Shared`] for UMP); and the intrinsic rewards behind
+//! [`IntrinsicReward`] ([`MidlReward`], Eq. 8; [`Disagreement`], Eq. 13; [`EuclidReward`],
+//! Eq. 16). It knows nothing about environments, replay or policies: a batch of transitions
+//! ([`Batch`]) goes in, parameter updates and rewards come out. Training runs in `f32`; every
+//! type is generic over midl-core's [`Float`](midl_core::Float) so that the gradient checks run
+//! the same code in `f64`.
+//!
+//! Config enums become trait objects in one place each: [`MemberConfig::build`],
+//! [`MatchingConfig::build`], [`RewardConfig::build`]. Every config struct is serde with
+//! `deny_unknown_fields` and a documented default on every field. An update or a reward
+//! allocates nothing once it has seen a batch of its size: each keeps its tape and buffers.
+//!
+//! ```
+//! use midl_core::rng::Seeds;
+//! use midl_models::{
+//!     Batch, Ensemble, EnsembleConfig, IntrinsicReward, MatchingConfig, MatchingSettings,
+//!     MemberConfig, MidlReward, MidlRewardConfig, OptimConfig, WindMemberConfig,
+//! };
+//!
+//! // The toy: four wind members in 2-D, one per skill.
+//! let cfg = EnsembleConfig {
+//!     member: MemberConfig::Wind(WindMemberConfig::default()),
+//!     ..EnsembleConfig::default()
+//! };
+//! let mut ensemble = Ensemble::<f32>::new(&cfg, 2, 2, &Seeds::new(0).child("models"))?;
+//! let settings = MatchingSettings {
+//!     optim: OptimConfig { member_lr: 1e-2, gate_lr: 1e-2 },
+//!     ..MatchingSettings::default()
+//! };
+//! let mut matching = MatchingConfig::Skill.build(&settings, &ensemble)?;
+//!
+//! // Skill z collected its data in quadrant z, where the wind is 0.2 (sign x, sign y).
+//! let signs = [[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]];
+//! let mut batch = Batch::zeros(64, 2, 2);
+//! for i in 0..64 {
+//!     let z = i % 4;
+//!     for j in 0..2 {
+//!         let s = signs[z][j] * (0.1 + 0.01 * i as f32);
+//!         let a = 0.05 * ((i * 7 + j * 3) % 5) as f32 - 0.1;
+//!         batch.s[(i, j)] = s;
+//!         batch.a[(i, j)] = a;
+//!         batch.s_next[(i, j)] = s + a + 0.2 * signs[z][j];
+//!     }
+//!     batch.z[i] = z;
+//! }
+//! for _ in 0..600 {
+//!     matching.update(&mut ensemble, &batch)?;
+//! }
+//! let winds = ensemble.learned_winds().unwrap();
+//! for (z, w) in winds.iter().enumerate() {
+//!     assert!((w[0] - 0.2 * signs[z][0] as f64).abs() < 0.02 && (w[1] - 0.2 * signs[z][1] as f64).abs() < 0.02);
+//! }
+//!
+//! // Eq. 8: each transition is explained by its own skill's member at least as well as by the
+//! // gated mixture.
+//! let mut reward = MidlReward::new(&MidlRewardConfig::default())?;
+//! let mut r = vec![0.0; 64];
+//! reward.reward(&ensemble, &batch, &mut r)?;
+//! assert!(r.iter().all(|&r| r > 0.0));
+//! # Ok::<(), midl_models::Error>(())
+//! ```
+//!
+//! Features: none.
+//!
+//! # Where the paper is open, and how it is read here
+//!
+//! - **Member variance.** Members are Gaussians of one fixed `σ` ([`EnsembleConfig::sigma`]),
+//!   default `1/√2`, so that `log q_θ = −‖f − s'‖²` up to a constant, F.2's replacement.
+//! - **Losses.** Where the paper swaps `−log q_θ` for the squared error (F.2), the members'
+//!   losses of every variant do too (Eq. 26, 31, 38); `σ` enters only the posteriors (Eq. 30),
+//!   the transport cost (Eq. 34), the mixture likelihood (Eq. 25) and the rewards.
+//! - **Gate.** It reads `[s, a]` and starts uniform (last layer zero). Per-skill and OT train it
+//!   by Eq. 28 on every row, those of `z'` included (Eq. 10 is over all of `D`); EM by Eq. 29
+//!   as written (the reverse KL; [`EmConfig::reverse_kl`]); [`Shared`] with the members through
+//!   the exact mixture likelihood.
+//! - **EM and OT** are one gradient step per batch (generalised EM), not a maximisation to
+//!   convergence; both ignore the skill labels.
+//! - **OT marginals** are uniform over the batch rows and over the members (G.2); the entropic
+//!   `ε` is a config value ([`OtConfig::sinkhorn`]) in units of `‖f − s'‖²/(2σ²)`.
+//! - **Eq. 8**: the denominator is the gated mixture (Eq. 5–6), `β` is a config value (default
+//!   1); rows of `z'` get pure Disagreement (Algorithm 1, line 7).
+//! - **Eq. 19** is the unbiased variance over members with the square restored, summed over
+//!   state dimensions.
+//! - **Eq. 16**: the diversity term's ratio is read as `log π(s|z)/π̃(s)` (the printed ratio
+//!   would reward sameness), i.e. `log q_φ(z|s') − log p(z)` with a learned discriminator, as
+//!   DIAYN ([`EuclidReward`]).
+//! - **Wind members** start as a random direction with `‖v‖` equal to the fixed norm.
+
+mod adam;
+mod batch;
+mod ensemble;
+mod error;
+pub mod matching;
+pub mod member;
+pub mod reward;
+
+pub use batch::Batch;
+pub use ensemble::{Ensemble, EnsembleConfig, Evaluation, GateConfig};
+pub use error::{Error, Result};
+pub use matching::{
+    Em, EmConfig, Matching, MatchingConfig, MatchingSettings, MatchingStats, OptimConfig, Ot,
+    OtConfig, PerSkill, PerSkillConfig, Shared, SharedConfig, SharedLoss,
+};
+pub use member::{
+    Member, MemberConfig, MemberWorkspace, MlpMember, MlpMemberConfig, WindMember, WindMemberConfig,
+};
+pub use reward::{
+    Disagreement, DisagreementConfig, EuclidConfig, EuclidReward, IntrinsicReward, MidlReward,
+    MidlRewardConfig, RewardConfig, RewardSettings,
+};

@@ -1,0 +1,76 @@
+//! Disagreement (Pathak et al., 2019; paper Eq. 13): the variance of the members' predictions.
+
+use midl_core::Float;
+use serde::{Deserialize, Serialize};
+
+use super::{check_finite, check_out, IntrinsicReward};
+use crate::ensemble::Evaluation;
+use crate::{Batch, Ensemble, Result};
+
+/// Settings of [`Disagreement`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct DisagreementConfig {
+    /// A factor on the reward; finite. Default `1.0` (Eq. 13 is a proportionality; URLB uses
+    /// no factor, Plan2Explore 10000).
+    pub scale: f64,
+}
+
+impl Default for DisagreementConfig {
+    fn default() -> Self {
+        Self { scale: 1.0 }
+    }
+}
+
+/// `r = scale · Dis(s,a)` with `Dis(s,a) = 1/(|Z| − 1) Σ_z ‖μ_θ(s,a,z) − μ_θ(s,a)‖²` (Eq. 13,
+/// 19 with the square): the unbiased variance over members, summed over state dimensions
+/// (URLB averages over dimensions instead, a constant factor). The same for every skill.
+#[derive(Debug)]
+pub struct Disagreement<T: Float = f32> {
+    scale: T,
+    eval: Evaluation<T>,
+}
+
+impl<T: Float> Disagreement<T> {
+    /// The reward with `cfg`'s scale.
+    ///
+    /// # Errors
+    /// [`crate::Error::InvalidConfig`] for a non-finite scale.
+    pub fn new(cfg: &DisagreementConfig) -> Result<Self> {
+        check_finite("reward_settings.disagreement.scale", cfg.scale)?;
+        Ok(Self {
+            scale: T::of(cfg.scale),
+            eval: Evaluation::default(),
+        })
+    }
+}
+
+impl<T: Float> IntrinsicReward<T> for Disagreement<T> {
+    #[track_caller]
+    fn reward(&mut self, ensemble: &Ensemble<T>, batch: &Batch<T>, out: &mut [T]) -> Result<()> {
+        batch.check(
+            ensemble.state_dim(),
+            ensemble.action_dim(),
+            ensemble.num_members(),
+        )?;
+        assert_eq!(
+            out.len(),
+            batch.len(),
+            "Disagreement: out needs one entry per row"
+        );
+        self.eval.disagreement.resize(batch.len(), T::ZERO);
+        ensemble.disagreement(
+            batch.s.as_ref(),
+            batch.a.as_ref(),
+            &mut self.eval.disagreement,
+        );
+        out.iter_mut()
+            .zip(&self.eval.disagreement)
+            .for_each(|(o, &d)| *o = self.scale * d);
+        check_out(out, "disagreement")
+    }
+
+    fn name(&self) -> &'static str {
+        "disagreement"
+    }
+}

@@ -1,0 +1,104 @@
+//! MIDL's intrinsic reward (paper Eq. 8): dynamic matching plus an exploration bonus.
+
+use midl_core::Float;
+use serde::{Deserialize, Serialize};
+
+use super::{check_finite, check_out, IntrinsicReward};
+use crate::ensemble::Evaluation;
+use crate::{Batch, Ensemble, Result};
+
+/// Settings of [`MidlReward`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct MidlRewardConfig {
+    /// `β`, the weight of the disagreement term of Eq. 8; finite. Default `1.0`: the paper gives
+    /// no value ("β denotes a coefficient to balance exploration and dynamic matching"), and 1
+    /// weighs the two terms of Eq. 7 equally.
+    pub beta: f64,
+    /// A factor on the pure Disagreement reward of the exploration skill `z'`; finite. Default
+    /// `1.0` (Algorithm 1, line 7 gives `z'` the pure exploration reward, unscaled).
+    pub exploration_scale: f64,
+}
+
+impl Default for MidlRewardConfig {
+    fn default() -> Self {
+        Self {
+            beta: 1.0,
+            exploration_scale: 1.0,
+        }
+    }
+}
+
+/// Eq. 8 for a transition `(s, a, s')` of skill `z`:
+///
+/// `r = log q_θ(s'|s,a,z) − log q_{θ,ψ}(s'|s,a) + β Dis(s,a)`,
+///
+/// where the denominator is the gated mixture `Σ_z q_θ(s'|s,a,z) q_ψ(z|s,a)` of Eq. 5–6
+/// (computed by Eq. 25), not the uniform average, and `Dis` is the disagreement of Eq. 19 (see
+/// [`crate::Disagreement`]). The first two terms are positive where member `z` explains the
+/// transition better than the mixture does, which draws skill `z` to the dynamics its member
+/// models. Rows of the exploration skill `z'` get `exploration_scale · Dis(s,a)` (Algorithm 1,
+/// line 7).
+#[derive(Debug)]
+pub struct MidlReward<T: Float = f32> {
+    beta: T,
+    exploration_scale: T,
+    eval: Evaluation<T>,
+}
+
+impl<T: Float> MidlReward<T> {
+    /// The reward with `cfg`'s weights.
+    ///
+    /// # Errors
+    /// [`crate::Error::InvalidConfig`] for a non-finite weight.
+    pub fn new(cfg: &MidlRewardConfig) -> Result<Self> {
+        check_finite("reward_settings.midl.beta", cfg.beta)?;
+        check_finite(
+            "reward_settings.midl.exploration_scale",
+            cfg.exploration_scale,
+        )?;
+        Ok(Self {
+            beta: T::of(cfg.beta),
+            exploration_scale: T::of(cfg.exploration_scale),
+            eval: Evaluation::default(),
+        })
+    }
+
+    /// The per-row quantities of the last [`reward`](IntrinsicReward::reward) call.
+    pub fn evaluation(&self) -> &Evaluation<T> {
+        &self.eval
+    }
+}
+
+impl<T: Float> IntrinsicReward<T> for MidlReward<T> {
+    #[track_caller]
+    fn reward(&mut self, ensemble: &Ensemble<T>, batch: &Batch<T>, out: &mut [T]) -> Result<()> {
+        let k = ensemble.num_members();
+        batch.check(ensemble.state_dim(), ensemble.action_dim(), k)?;
+        assert_eq!(
+            out.len(),
+            batch.len(),
+            "MidlReward: out needs one entry per row"
+        );
+        ensemble.evaluate(
+            batch.s.as_ref(),
+            batch.a.as_ref(),
+            batch.s_next.as_ref(),
+            &mut self.eval,
+        );
+        let e = &self.eval;
+        for (i, (o, &z)) in out.iter_mut().zip(&batch.z).enumerate() {
+            let dis = e.disagreement[i];
+            *o = if z < k {
+                e.member_log_probs[(i, z)] - e.mixture_log_probs[i] + self.beta * dis
+            } else {
+                self.exploration_scale * dis
+            };
+        }
+        check_out(out, "MIDL")
+    }
+
+    fn name(&self) -> &'static str {
+        "midl"
+    }
+}

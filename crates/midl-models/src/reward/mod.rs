@@ -1,0 +1,110 @@
+//! Intrinsic rewards computed from the ensemble, behind the object-safe [`IntrinsicReward`]
+//! trait: MIDL's (Eq. 8), Disagreement (Eq. 13, UMP's Eq. 15) and EUCLID's (Eq. 16).
+//!
+//! A reward is computed for a whole batch at update time (as URLB does), with no gradient, and
+//! allocates nothing after the first batch of a size. Rows of the exploration skill `z'`
+//! (`z == num_members`) get the pure exploration reward, Disagreement (Algorithm 1, line 7).
+//! [`RewardConfig::build`] is the one place where the config's name becomes an implementation.
+
+mod disagreement;
+mod euclid;
+mod midl;
+
+use std::fmt;
+
+use midl_core::rng::Seeds;
+use midl_core::Float;
+use serde::{Deserialize, Serialize};
+
+pub use disagreement::{Disagreement, DisagreementConfig};
+pub use euclid::{EuclidConfig, EuclidReward};
+pub use midl::{MidlReward, MidlRewardConfig};
+
+use crate::{Batch, Ensemble, Result};
+
+/// An intrinsic reward for every transition of a batch.
+pub trait IntrinsicReward<T: Float = f32>: fmt::Debug + Send {
+    /// Writes the reward of each row of `batch` into `out` (one entry per row).
+    ///
+    /// # Errors
+    /// [`crate::Error::SkillOutOfRange`] for a bad skill label; [`crate::Error::NonFinite`]
+    /// if a reward is not finite.
+    fn reward(&mut self, ensemble: &Ensemble<T>, batch: &Batch<T>, out: &mut [T]) -> Result<()>;
+
+    /// Trains whatever the reward learns itself (EUCLID's skill discriminator) on `batch`;
+    /// returns its loss, or `None` for rewards with nothing to learn (the default).
+    ///
+    /// # Errors
+    /// [`crate::Error::NonFinite`] if the loss is not finite.
+    fn update(&mut self, batch: &Batch<T>) -> Result<Option<f64>> {
+        let _ = batch;
+        Ok(None)
+    }
+
+    /// The config name of the reward (`midl`, `disagreement`, `euclid`).
+    fn name(&self) -> &'static str;
+}
+
+/// The reward, by name: `reward = "midl"`, `"disagreement"` or `"euclid"`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RewardConfig {
+    /// [`MidlReward`], Eq. 8. The default.
+    #[default]
+    Midl,
+    /// [`Disagreement`], Eq. 13 (UMP's reward, Eq. 15).
+    Disagreement,
+    /// [`EuclidReward`], Eq. 16.
+    Euclid,
+}
+
+/// The settings of every reward (only the chosen reward's table is read).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RewardSettings {
+    /// [`MidlReward`]'s settings.
+    pub midl: MidlRewardConfig,
+    /// [`Disagreement`]'s settings.
+    pub disagreement: DisagreementConfig,
+    /// [`EuclidReward`]'s settings.
+    pub euclid: EuclidConfig,
+}
+
+impl RewardConfig {
+    /// The reward as a trait object for `ensemble`. EUCLID's discriminator is drawn from
+    /// `seeds.fork("discriminator", 0)`.
+    ///
+    /// # Errors
+    /// [`crate::Error::InvalidConfig`] for a setting out of its documented range.
+    pub fn build<T: Float>(
+        self,
+        settings: &RewardSettings,
+        ensemble: &Ensemble<T>,
+        seeds: &Seeds,
+    ) -> Result<Box<dyn IntrinsicReward<T>>> {
+        Ok(match self {
+            RewardConfig::Midl => Box::new(MidlReward::new(&settings.midl)?),
+            RewardConfig::Disagreement => Box::new(Disagreement::new(&settings.disagreement)?),
+            RewardConfig::Euclid => Box::new(EuclidReward::new(&settings.euclid, ensemble, seeds)?),
+        })
+    }
+}
+
+/// Checks that a reward weight is finite.
+pub(crate) fn check_finite(key: &str, x: f64) -> Result<()> {
+    if x.is_finite() {
+        Ok(())
+    } else {
+        Err(crate::error::invalid(key, x, "must be finite"))
+    }
+}
+
+/// Checks every reward against the batch's row count and the finiteness of the result.
+pub(crate) fn check_out<T: Float>(out: &[T], what: &str) -> Result<()> {
+    match out.iter().position(|r| !r.is_finite()) {
+        Some(i) => Err(crate::Error::NonFinite {
+            what: format!("the {what} reward of row {i} ({})", out[i]),
+        }),
+        None => Ok(()),
+    }
+}
