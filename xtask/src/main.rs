@@ -1,1 +1,745 @@
-fn main() {}
+//! `cargo xtask`: the workspace's own tasks (benchmarks, CI), run with `cargo xtask <command>`.
+//!
+//! `main` parses the arguments and dispatches; each command is a function that tests can call.
+//! The xtask has no path dependencies: it drives cargo and the toolchain as a user would.
+
+use std::ffi::OsString;
+use std::fmt::Write as _;
+use std::fs;
+use std::path::{Path, PathBuf};
+use std::process::{self, Command};
+use std::time::{Duration, SystemTime};
+
+use anyhow::{bail, ensure, Context, Result};
+use serde_json::Value;
+
+const USAGE: &str = "\
+usage: cargo xtask <command> [options]
+
+commands:
+  bench [NAME...] [--threads N] [--quick] [--torch PYTHON]
+      Runs midl's criterion benchmarks (all of them, or the named ones: core), prints the
+      median of every case in milliseconds and writes target/bench/<NAME>.json.
+        --threads N      threads for midl (MIDL_THREADS) and for PyTorch (default 1)
+        --quick          criterion's quick mode: few samples, for a smoke run
+        --torch PYTHON   also runs the PyTorch reference (shared/bench/torch_<NAME>.py beside
+                         the repository) with this interpreter, prints both side by side and
+                         writes target/bench/torch_<NAME>.json
+  ci
+      Runs .ci/run: format check, clippy, tests (the same as CI).
+  help
+      Prints this message.
+";
+
+/// One criterion benchmark target and what the xtask reads from it.
+///
+/// Adding a benchmark means adding a row to [`BENCHES`]; nothing else in the xtask changes.
+#[derive(Debug)]
+struct BenchSpec {
+    /// The name on the command line and of the output file (`target/bench/<name>.json`).
+    name: &'static str,
+    /// The package that owns the bench target (`cargo bench -p <package>`).
+    package: &'static str,
+    /// The bench target (`--bench <target>`, the file `benches/<target>.rs`).
+    target: &'static str,
+    /// The criterion group (`c.benchmark_group(..)`) the cases live in: results are read from
+    /// `<criterion dir>/<group>/<case>/new/estimates.json`.
+    group: &'static str,
+    /// The cases that must be present after a run, in the order they are printed. Any other case
+    /// found under the group is reported after them.
+    cases: &'static [&'static str],
+    /// The PyTorch script in `shared/bench/` that measures the same cases, if there is one.
+    torch_script: Option<&'static str>,
+}
+
+/// Every benchmark the xtask knows.
+const BENCHES: &[BenchSpec] = &[BenchSpec {
+    name: "core",
+    package: "midl-core",
+    target: "core",
+    group: "core",
+    cases: &[
+        "mlp_step_b512",
+        "ensemble4_step_b512",
+        "mlp_forward_b537",
+        "matmul_512x1056x1024",
+        "matmul_512x1024x1024",
+    ],
+    torch_script: Some("torch_core.py"),
+}];
+
+/// A parsed command line.
+#[derive(Debug, PartialEq)]
+enum Cmd {
+    Bench(BenchArgs),
+    Ci,
+    Help,
+}
+
+/// The options of `cargo xtask bench`.
+#[derive(Debug, PartialEq)]
+struct BenchArgs {
+    /// The benchmarks to run by name; empty means all of [`BENCHES`].
+    names: Vec<String>,
+    /// Threads for midl and for the PyTorch reference.
+    threads: usize,
+    /// Criterion's `--quick` mode.
+    quick: bool,
+    /// The Python interpreter for the PyTorch reference, if it should run.
+    torch: Option<String>,
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let cmd = match parse_args(&args) {
+        Ok(cmd) => cmd,
+        Err(err) => {
+            eprintln!("error: {err}\n\n{USAGE}");
+            process::exit(2);
+        }
+    };
+    let result = match cmd {
+        Cmd::Help => {
+            print!("{USAGE}");
+            Ok(())
+        }
+        Cmd::Bench(args) => bench(&args),
+        Cmd::Ci => ci(),
+    };
+    if let Err(err) = result {
+        eprintln!("error: {err:#}");
+        process::exit(1);
+    }
+}
+
+/// Turns the arguments after `cargo xtask` into a command; the error is a sentence for the user.
+fn parse_args(args: &[String]) -> Result<Cmd> {
+    let Some((cmd, rest)) = args.split_first() else {
+        bail!("no command given");
+    };
+    match cmd.as_str() {
+        "help" | "-h" | "--help" => Ok(Cmd::Help),
+        "ci" => {
+            ensure!(rest.is_empty(), "`ci` takes no arguments, got {:?}", rest);
+            Ok(Cmd::Ci)
+        }
+        "bench" => parse_bench_args(rest),
+        other => bail!("unknown command `{other}`"),
+    }
+}
+
+fn parse_bench_args(args: &[String]) -> Result<Cmd> {
+    let mut parsed = BenchArgs {
+        names: Vec::new(),
+        threads: 1,
+        quick: false,
+        torch: None,
+    };
+    let mut args = args.iter();
+    while let Some(arg) = args.next() {
+        // Both `--flag value` and `--flag=value` are accepted.
+        let (flag, inline) = match arg.split_once('=') {
+            Some((flag, value)) if flag.starts_with("--") => (flag, Some(value.to_owned())),
+            _ => (arg.as_str(), None),
+        };
+        let mut value = |flag: &str| -> Result<String> {
+            match inline.clone().or_else(|| args.next().cloned()) {
+                Some(value) => Ok(value),
+                None => bail!("`{flag}` needs a value"),
+            }
+        };
+        match flag {
+            "-h" | "--help" => return Ok(Cmd::Help),
+            "--threads" => {
+                let raw = value(flag)?;
+                parsed.threads = match raw.parse::<usize>() {
+                    Ok(n) if n >= 1 => n,
+                    _ => bail!("`--threads` must be a whole number of at least 1, got `{raw}`"),
+                };
+            }
+            "--quick" => {
+                ensure!(inline.is_none(), "`--quick` takes no value");
+                parsed.quick = true;
+            }
+            "--torch" => parsed.torch = Some(value(flag)?),
+            _ if flag.starts_with('-') => bail!("unknown option `{arg}` for `bench`"),
+            name => {
+                ensure!(
+                    BENCHES.iter().any(|spec| spec.name == name),
+                    "unknown benchmark `{name}` (known: {})",
+                    BENCHES
+                        .iter()
+                        .map(|s| s.name)
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                );
+                parsed.names.push(name.to_owned());
+            }
+        }
+    }
+    Ok(Cmd::Bench(parsed))
+}
+
+/// The workspace root: the folder above this crate's manifest.
+fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("xtask lives one folder below the workspace root")
+        .to_path_buf()
+}
+
+/// The cargo that runs the xtask (cargo sets `CARGO` for `cargo run`), else the one on `PATH`.
+fn cargo() -> Command {
+    Command::new(std::env::var_os("CARGO").unwrap_or_else(|| OsString::from("cargo")))
+}
+
+/// Runs a command to its end and fails with the command line if it does not succeed.
+fn run(cmd: &mut Command) -> Result<()> {
+    let line = format!("{cmd:?}");
+    let status = cmd.status().with_context(|| format!("starting {line}"))?;
+    ensure!(status.success(), "{line} failed ({status})");
+    Ok(())
+}
+
+/// The cargo target directory as cargo itself resolves it (`CARGO_TARGET_DIR`, config files,
+/// default `target/`), so the xtask reads the results where the bench wrote them.
+fn target_dir(root: &Path) -> Result<PathBuf> {
+    let output = cargo()
+        .args(["metadata", "--format-version", "1", "--no-deps"])
+        .current_dir(root)
+        .output()
+        .context("running cargo metadata")?;
+    ensure!(
+        output.status.success(),
+        "cargo metadata failed: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let metadata: Value =
+        serde_json::from_slice(&output.stdout).context("reading cargo metadata's output")?;
+    let dir = metadata["target_directory"]
+        .as_str()
+        .context("cargo metadata gave no target_directory")?;
+    Ok(PathBuf::from(dir))
+}
+
+fn bench(args: &BenchArgs) -> Result<()> {
+    let root = repo_root();
+    let target = target_dir(&root)?;
+    // Criterion is told where to write through CRITERION_HOME, as an absolute path: left to
+    // itself, it would resolve a relative CARGO_TARGET_DIR from the bench's working directory
+    // (the package folder) instead of the root.
+    let criterion_dir = match std::env::var_os("CRITERION_HOME") {
+        Some(dir) => std::path::absolute(&dir)
+            .with_context(|| format!("resolving CRITERION_HOME {}", Path::new(&dir).display()))?,
+        None => target.join("criterion"),
+    };
+    let out_dir = target.join("bench");
+    let specs: Vec<&BenchSpec> = BENCHES
+        .iter()
+        .filter(|spec| args.names.is_empty() || args.names.iter().any(|n| n == spec.name))
+        .collect();
+
+    for spec in specs {
+        let started = SystemTime::now();
+        let mut cmd = cargo();
+        cmd.current_dir(&root)
+            .args(["bench", "-p", spec.package, "--bench", spec.target])
+            .env("MIDL_THREADS", args.threads.to_string())
+            .env("CRITERION_HOME", &criterion_dir);
+        if args.quick {
+            cmd.args(["--", "--quick"]);
+        }
+        run(&mut cmd)?;
+
+        let medians = collect_medians(&criterion_dir, spec, Some(started))?;
+        println!("\n{} ({} thread(s)), median ms:", spec.name, args.threads);
+        print!("{}", median_table(&medians));
+        let path = out_dir.join(format!("{}.json", spec.name));
+        write_atomic(&path, &results_json(args.threads, &medians))?;
+        println!("wrote {}", path.display());
+
+        if let Some(python) = &args.torch {
+            let Some(script) = spec.torch_script else {
+                println!("no PyTorch reference for `{}`; skipped", spec.name);
+                continue;
+            };
+            let torch = run_torch(&root, python, script, args.threads)?;
+            println!(
+                "\n{} ({} thread(s)), midl vs PyTorch:",
+                spec.name, args.threads
+            );
+            print!("{}", comparison_table(&medians, &torch));
+            let path = out_dir.join(format!("torch_{}.json", spec.name));
+            let text = serde_json::to_string_pretty(&Value::Object(torch))? + "\n";
+            write_atomic(&path, &text)?;
+            println!("wrote {}", path.display());
+        }
+    }
+    Ok(())
+}
+
+/// Reads the median of every case of `spec` from criterion's results under `criterion_dir`, in
+/// milliseconds: first the listed cases in their order, then any other case under the group,
+/// sorted by name.
+///
+/// With `since`, a result written before that time is stale (left by an earlier run): a listed
+/// case with a stale result is an error, another case with one is left out. A listed case that the
+/// bench put outside any group (`<criterion dir>/<case>`) is read from there.
+fn collect_medians(
+    criterion_dir: &Path,
+    spec: &BenchSpec,
+    since: Option<SystemTime>,
+) -> Result<Vec<(String, f64)>> {
+    let group_dir = criterion_dir.join(spec.group);
+    let mut medians = Vec::new();
+    for &case in spec.cases {
+        let candidates = [group_dir.join(case), criterion_dir.join(case)];
+        let Some(dir) = candidates.iter().find(|d| estimates_path(d).is_file()) else {
+            bail!(
+                "no criterion result for `{case}` in {} (the bench `{}` must define it in \
+                 `benchmark_group(\"{}\")`)",
+                group_dir.display(),
+                spec.target,
+                spec.group
+            );
+        };
+        ensure!(
+            is_fresh(&estimates_path(dir), since)?,
+            "the result for `{case}` in {} is older than this run: did the bench skip it?",
+            dir.display()
+        );
+        medians.push((case.to_owned(), read_median_ms(&estimates_path(dir))?));
+    }
+
+    let mut extra = Vec::new();
+    if group_dir.is_dir() {
+        find_cases(&group_dir, &group_dir, 0, &mut extra)?;
+    }
+    extra.sort();
+    for (case, dir) in extra {
+        if spec.cases.contains(&case.as_str()) || !is_fresh(&estimates_path(&dir), since)? {
+            continue;
+        }
+        let median = read_median_ms(&estimates_path(&dir))?;
+        medians.push((case, median));
+    }
+    Ok(medians)
+}
+
+/// Where criterion keeps the latest estimates of the case whose folder is `case_dir`.
+fn estimates_path(case_dir: &Path) -> PathBuf {
+    case_dir.join("new").join("estimates.json")
+}
+
+/// Collects every case folder below `dir` (a folder with `new/estimates.json`) as its path
+/// relative to `group_dir`, `/`-separated; a parameterised case (`group/function/value`) thus
+/// becomes `function/value`. Criterion's `report` folders are not cases.
+fn find_cases(
+    group_dir: &Path,
+    dir: &Path,
+    depth: usize,
+    out: &mut Vec<(String, PathBuf)>,
+) -> Result<()> {
+    const MAX_DEPTH: usize = 4;
+    let entries = fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))?;
+    for entry in entries {
+        let path = entry?.path();
+        if !path.is_dir() || path.file_name().is_some_and(|n| n == "report") {
+            continue;
+        }
+        if estimates_path(&path).is_file() {
+            let rel = path
+                .strip_prefix(group_dir)
+                .expect("path lies below group_dir");
+            let name: Vec<String> = rel
+                .components()
+                .map(|c| c.as_os_str().to_string_lossy().into_owned())
+                .collect();
+            out.push((name.join("/"), path));
+        } else if depth < MAX_DEPTH {
+            find_cases(group_dir, &path, depth + 1, out)?;
+        }
+    }
+    Ok(())
+}
+
+/// Whether `path` was written at or after `since` (always true without `since`). Two seconds of
+/// slack cover file systems with coarse timestamps.
+fn is_fresh(path: &Path, since: Option<SystemTime>) -> Result<bool> {
+    let Some(since) = since else {
+        return Ok(true);
+    };
+    let modified = fs::metadata(path)
+        .and_then(|m| m.modified())
+        .with_context(|| format!("reading the time of {}", path.display()))?;
+    Ok(modified + Duration::from_secs(2) >= since)
+}
+
+/// Criterion's median point estimate (nanoseconds) of one case, in milliseconds.
+fn read_median_ms(path: &Path) -> Result<f64> {
+    let text = fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let estimates: Value =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let ns = estimates["median"]["point_estimate"]
+        .as_f64()
+        .with_context(|| format!("{} has no median.point_estimate", path.display()))?;
+    ensure!(
+        ns.is_finite() && ns >= 0.0,
+        "{} has median {ns} ns",
+        path.display()
+    );
+    Ok(ns / 1e6)
+}
+
+/// The flat JSON object `{"threads": N, "<case>": median_ms, ...}`, cases in `medians` order.
+fn results_json(threads: usize, medians: &[(String, f64)]) -> String {
+    let mut text = format!("{{\n  \"threads\": {threads}");
+    for (case, ms) in medians {
+        let key = Value::String(case.clone());
+        write!(text, ",\n  {key}: {}", Value::from(*ms)).expect("writing to a String");
+    }
+    text.push_str("\n}\n");
+    text
+}
+
+fn median_table(medians: &[(String, f64)]) -> String {
+    let width = case_width(medians.iter().map(|(case, _)| case.as_str()));
+    let mut text = format!("{:<width$}  {:>12}\n", "case", "median ms");
+    for (case, ms) in medians {
+        writeln!(text, "{case:<width$}  {:>12}", fmt_ms(*ms)).expect("writing to a String");
+    }
+    text
+}
+
+/// midl's and PyTorch's medians side by side, with midl/PyTorch (below 1: midl is faster).
+fn comparison_table(midl: &[(String, f64)], torch: &serde_json::Map<String, Value>) -> String {
+    let width = case_width(midl.iter().map(|(case, _)| case.as_str()));
+    let mut text = format!(
+        "{:<width$}  {:>12}  {:>12}  {:>11}\n",
+        "case", "midl ms", "torch ms", "midl/torch"
+    );
+    for (case, ms) in midl {
+        match torch.get(case).and_then(Value::as_f64) {
+            Some(t) => writeln!(
+                text,
+                "{case:<width$}  {:>12}  {:>12}  {:>11.2}",
+                fmt_ms(*ms),
+                fmt_ms(t),
+                ms / t
+            ),
+            None => writeln!(
+                text,
+                "{case:<width$}  {:>12}  {:>12}  {:>11}",
+                fmt_ms(*ms),
+                "-",
+                "-"
+            ),
+        }
+        .expect("writing to a String");
+    }
+    text
+}
+
+/// A time in milliseconds with three decimals, or four significant digits below 0.1 ms.
+fn fmt_ms(ms: f64) -> String {
+    if ms >= 0.1 {
+        format!("{ms:.3}")
+    } else {
+        format!("{ms:.3e}")
+    }
+}
+
+fn case_width<'a>(cases: impl Iterator<Item = &'a str>) -> usize {
+    cases.map(str::len).max().unwrap_or(0).max("case".len())
+}
+
+/// Runs `shared/bench/<script>` (the `shared` folder lies beside the repository) and returns the
+/// JSON object it prints last.
+fn run_torch(
+    root: &Path,
+    python: &str,
+    script: &str,
+    threads: usize,
+) -> Result<serde_json::Map<String, Value>> {
+    let path = root.join("..").join("shared").join("bench").join(script);
+    ensure!(
+        path.is_file(),
+        "the PyTorch reference {} is missing (shared/ must lie beside the repository)",
+        path.display()
+    );
+    let mut cmd = Command::new(python);
+    cmd.arg(&path).args(["--threads", &threads.to_string()]);
+    let line = format!("{cmd:?}");
+    let output = cmd
+        .stderr(process::Stdio::inherit())
+        .output()
+        .with_context(|| format!("starting {line}"))?;
+    ensure!(output.status.success(), "{line} failed ({})", output.status);
+    parse_torch_output(&String::from_utf8_lossy(&output.stdout))
+        .with_context(|| format!("reading the output of {line}"))
+}
+
+/// The last non-empty line of the script's output, which must be a JSON object.
+fn parse_torch_output(stdout: &str) -> Result<serde_json::Map<String, Value>> {
+    let last = stdout
+        .lines()
+        .rev()
+        .find(|line| !line.trim().is_empty())
+        .context("it printed nothing")?;
+    match serde_json::from_str(last).context("its last line is not JSON")? {
+        Value::Object(map) => Ok(map),
+        other => bail!("its last line is not a JSON object: {other}"),
+    }
+}
+
+/// Writes `text` to a temporary file beside `path`, then renames it over `path`, so a reader
+/// never sees half a file.
+fn write_atomic(path: &Path, text: &str) -> Result<()> {
+    let dir = path.parent().context("output path has no folder")?;
+    fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = PathBuf::from(tmp);
+    fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+    fs::rename(&tmp, path)
+        .with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+}
+
+/// Runs `.ci/run`, the one definition of what CI checks.
+fn ci() -> Result<()> {
+    let root = repo_root();
+    run(Command::new("bash")
+        .arg(root.join(".ci").join("run"))
+        .current_dir(&root))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    fn args(line: &str) -> Vec<String> {
+        line.split_whitespace().map(str::to_owned).collect()
+    }
+
+    /// A new empty folder under the system's temporary folder, removed when dropped.
+    struct TempDir(PathBuf);
+
+    impl TempDir {
+        fn new() -> TempDir {
+            static COUNTER: AtomicUsize = AtomicUsize::new(0);
+            let n = COUNTER.fetch_add(1, Ordering::Relaxed);
+            let dir = std::env::temp_dir().join(format!("xtask-test-{}-{n}", std::process::id()));
+            let _ = fs::remove_dir_all(&dir);
+            fs::create_dir_all(&dir).unwrap();
+            TempDir(dir)
+        }
+    }
+
+    impl Drop for TempDir {
+        fn drop(&mut self) {
+            let _ = fs::remove_dir_all(&self.0);
+        }
+    }
+
+    /// Lays out one case as criterion 0.8 does: `<dir>/new/estimates.json` with a median in ns.
+    fn fake_case(dir: &Path, median_ns: f64) {
+        fs::create_dir_all(dir.join("new")).unwrap();
+        let estimates = serde_json::json!({
+            "mean": {"point_estimate": median_ns * 1.1, "standard_error": 1.0},
+            "median": {"point_estimate": median_ns, "standard_error": 1.0},
+        });
+        fs::write(estimates_path(dir), estimates.to_string()).unwrap();
+    }
+
+    const SPEC: BenchSpec = BenchSpec {
+        name: "demo",
+        package: "demo",
+        target: "demo",
+        group: "core",
+        cases: &["b_case", "a_case"],
+        torch_script: None,
+    };
+
+    #[test]
+    fn parses_bench_options_in_both_spellings() {
+        let expected = Cmd::Bench(BenchArgs {
+            names: vec!["core".to_owned()],
+            threads: 2,
+            quick: true,
+            torch: Some("python3".to_owned()),
+        });
+        assert_eq!(
+            parse_args(&args("bench core --threads 2 --quick --torch python3")).unwrap(),
+            expected
+        );
+        assert_eq!(
+            parse_args(&args("bench --threads=2 --torch=python3 core --quick")).unwrap(),
+            expected
+        );
+        let Cmd::Bench(defaults) = parse_args(&args("bench")).unwrap() else {
+            panic!("bench parses as Cmd::Bench");
+        };
+        assert_eq!(
+            (defaults.threads, defaults.quick, defaults.torch),
+            (1, false, None)
+        );
+    }
+
+    #[test]
+    fn rejects_bad_command_lines_with_a_reason() {
+        for (line, reason) in [
+            ("", "no command"),
+            ("frobnicate", "unknown command `frobnicate`"),
+            ("bench --threads 0", "at least 1"),
+            ("bench --threads two", "got `two`"),
+            ("bench --threads", "needs a value"),
+            ("bench --fast", "unknown option `--fast`"),
+            ("bench nosuch", "unknown benchmark `nosuch`"),
+            ("bench --quick=yes", "takes no value"),
+            ("ci --all", "takes no arguments"),
+        ] {
+            let err = parse_args(&args(line)).unwrap_err().to_string();
+            assert!(err.contains(reason), "`{line}` gave `{err}`");
+        }
+        assert_eq!(parse_args(&args("help")).unwrap(), Cmd::Help);
+        assert_eq!(parse_args(&args("bench -h")).unwrap(), Cmd::Help);
+    }
+
+    #[test]
+    fn reads_listed_cases_in_order_then_extra_cases_sorted() {
+        let tmp = TempDir::new();
+        let group = tmp.0.join("core");
+        fake_case(&group.join("a_case"), 2.5e6);
+        fake_case(&group.join("b_case"), 1.0e6);
+        fake_case(&group.join("z_extra"), 3.0e6);
+        fake_case(&group.join("matmul").join("512"), 4.0e6);
+        // Criterion's html report folders are not cases, even with files that look alike.
+        fake_case(&group.join("report"), 9.0e6);
+        fake_case(&group.join("a_case").join("report"), 9.0e6);
+
+        let medians = collect_medians(&tmp.0, &SPEC, None).unwrap();
+        assert_eq!(
+            medians,
+            vec![
+                ("b_case".to_owned(), 1.0),
+                ("a_case".to_owned(), 2.5),
+                ("matmul/512".to_owned(), 4.0),
+                ("z_extra".to_owned(), 3.0),
+            ]
+        );
+    }
+
+    #[test]
+    fn reads_an_ungrouped_listed_case_from_the_top_folder() {
+        let tmp = TempDir::new();
+        fake_case(&tmp.0.join("core").join("a_case"), 1e6);
+        fake_case(&tmp.0.join("b_case"), 7e6);
+        let medians = collect_medians(&tmp.0, &SPEC, None).unwrap();
+        assert_eq!(medians[0], ("b_case".to_owned(), 7.0));
+    }
+
+    #[test]
+    fn a_missing_or_stale_listed_case_is_an_error_naming_it() {
+        let tmp = TempDir::new();
+        fake_case(&tmp.0.join("core").join("b_case"), 1e6);
+        let err = collect_medians(&tmp.0, &SPEC, None)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("`a_case`"), "{err}");
+
+        fake_case(&tmp.0.join("core").join("a_case"), 1e6);
+        let later = SystemTime::now() + Duration::from_secs(60);
+        let err = collect_medians(&tmp.0, &SPEC, Some(later))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("older than this run"), "{err}");
+    }
+
+    #[test]
+    fn a_stale_extra_case_is_left_out() {
+        let tmp = TempDir::new();
+        let group = tmp.0.join("core");
+        fake_case(&group.join("a_case"), 1e6);
+        fake_case(&group.join("b_case"), 1e6);
+        fake_case(&group.join("old_case"), 1e6);
+        let old = fs::File::options()
+            .write(true)
+            .open(estimates_path(&group.join("old_case")))
+            .unwrap();
+        old.set_modified(SystemTime::now() - Duration::from_secs(3600))
+            .unwrap();
+        let since = SystemTime::now() - Duration::from_secs(60);
+        let medians = collect_medians(&tmp.0, &SPEC, Some(since)).unwrap();
+        let names: Vec<&str> = medians.iter().map(|(c, _)| c.as_str()).collect();
+        assert_eq!(names, ["b_case", "a_case"]);
+    }
+
+    #[test]
+    fn a_malformed_estimate_is_an_error_naming_the_file() {
+        let tmp = TempDir::new();
+        let dir = tmp.0.join("core").join("b_case");
+        fake_case(&dir, 1e6);
+        fs::write(estimates_path(&dir), r#"{"mean": {}}"#).unwrap();
+        let err = collect_medians(&tmp.0, &SPEC, None)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("median.point_estimate"), "{err}");
+    }
+
+    #[test]
+    fn results_json_is_one_flat_object() {
+        let medians = vec![("b_case".to_owned(), 1.5), ("m/512".to_owned(), 0.25)];
+        let value: Value = serde_json::from_str(&results_json(2, &medians)).unwrap();
+        assert_eq!(
+            value,
+            serde_json::json!({"threads": 2, "b_case": 1.5, "m/512": 0.25})
+        );
+    }
+
+    #[test]
+    fn write_atomic_replaces_the_file_and_leaves_no_temporary() {
+        let tmp = TempDir::new();
+        let path = tmp.0.join("bench").join("core.json");
+        write_atomic(&path, "old").unwrap();
+        write_atomic(&path, "new").unwrap();
+        assert_eq!(fs::read_to_string(&path).unwrap(), "new");
+        let names: Vec<_> = fs::read_dir(path.parent().unwrap()).unwrap().collect();
+        assert_eq!(names.len(), 1);
+    }
+
+    #[test]
+    fn torch_output_is_its_last_json_line() {
+        let out = "warming up\n{\"threads\": 1, \"b_case\": 2.0}\n\n";
+        let map = parse_torch_output(out).unwrap();
+        assert_eq!(map["b_case"], 2.0);
+        assert!(parse_torch_output("").is_err());
+        assert!(parse_torch_output("[1, 2]\n").is_err());
+    }
+
+    #[test]
+    fn comparison_shows_the_ratio_and_marks_missing_cases() {
+        let midl = vec![("b_case".to_owned(), 1.0), ("only_midl".to_owned(), 3.0)];
+        let Value::Object(torch) = serde_json::json!({"threads": 1, "b_case": 4.0}) else {
+            unreachable!()
+        };
+        let table = comparison_table(&midl, &torch);
+        let lines: Vec<&str> = table.lines().collect();
+        assert!(
+            lines[1].starts_with("b_case") && lines[1].ends_with("0.25"),
+            "{table}"
+        );
+        assert!(lines[2].trim_end().ends_with('-'), "{table}");
+    }
+
+    #[test]
+    fn every_listed_benchmark_has_distinct_names_and_cases() {
+        for (i, spec) in BENCHES.iter().enumerate() {
+            assert!(BENCHES[..i].iter().all(|other| other.name != spec.name));
+            for (j, case) in spec.cases.iter().enumerate() {
+                assert!(!spec.cases[..j].contains(case), "{case} listed twice");
+            }
+        }
+    }
+}
