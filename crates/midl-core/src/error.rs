@@ -12,6 +12,9 @@ pub enum Error {
          iterations (tolerance {tolerance:.1e})"
     )]
     SinkhornNotConverged { iterations: usize, marginal_error: f64, tolerance: f64 },
+    /// An input is outside the values an operation accepts (a negative probability mass, ...).
+    #[error("{what}")]
+    InvalidInput { what: String },
     /// A value that must be finite is not.
     #[error("{what} is not finite")]
     NonFinite { what: String },

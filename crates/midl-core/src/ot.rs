@@ -442,7 +442,6 @@ impl Sinkhorn {
 }
 
 /// Checks a marginal and copies it and its logarithm into `values` and `logs`; returns its total.
-#[track_caller]
 fn read_marginal<T: Float>(
     marginal: &[T],
     name: &str,
@@ -462,12 +461,20 @@ fn read_marginal<T: Float>(
                 what: format!("Sinkhorn {name}[{k}] = {w}"),
             });
         }
-        assert!(w >= 0.0, "Sinkhorn: {name}[{k}] = {w} is negative");
+        if w < 0.0 {
+            return Err(Error::InvalidInput {
+                what: format!("Sinkhorn {name}[{k}] = {w} is negative"),
+            });
+        }
         *v = w;
         *l = w.ln();
         total += w;
     }
-    assert!(total > 0.0, "Sinkhorn: the {name} has zero total mass");
+    if total <= 0.0 {
+        return Err(Error::InvalidInput {
+            what: format!("Sinkhorn: the {name} has zero total mass"),
+        });
+    }
     Ok(total)
 }
 
