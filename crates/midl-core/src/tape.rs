@@ -24,9 +24,9 @@
 //! ```
 
 use faer::linalg::matmul::matmul;
-use faer::{Accum, Mat, MatRef};
+use faer::{Accum, Mat, MatMut, MatRef};
 
-use crate::kernels::{unary_backward, unary_forward, Unary};
+use crate::kernels::{self, unary_backward_into, unary_forward, vectorized, Unary};
 use crate::{Float, ParamId, ParamStore};
 
 /// A node of a [`Tape`]: cheap to copy, valid until the tape is cleared.
@@ -124,6 +124,11 @@ pub struct Tape<T> {
     param_vars: Vec<Option<Var>>,
     /// Per-row scratch for reductions, `(n, 2)` at most.
     scratch: Mat<T>,
+    /// During backward: whether node `i`'s gradient buffer holds a gradient yet. The first
+    /// contribution writes it, later ones add, so no buffer is zero-filled first.
+    has_grad: Vec<bool>,
+    /// Scratch for [`product`]'s transposed copies.
+    prod: ProductScratch<T>,
     backward_done: bool,
 }
 
@@ -146,6 +151,8 @@ impl<T: Float> Tape<T> {
             indices: Vec::new(),
             param_vars: Vec::new(),
             scratch: Mat::new(),
+            has_grad: Vec::new(),
+            prod: ProductScratch::default(),
             backward_done: false,
         }
     }
@@ -179,7 +186,11 @@ impl<T: Float> Tape<T> {
     #[track_caller]
     pub fn scalar(&self, v: Var) -> T {
         let m = self.value(v);
-        assert_eq!((m.nrows(), m.ncols()), (1, 1), "scalar() of a non-scalar node");
+        assert_eq!(
+            (m.nrows(), m.ncols()),
+            (1, 1),
+            "scalar() of a non-scalar node"
+        );
         m[(0, 0)]
     }
 
@@ -281,13 +292,16 @@ impl<T: Float> Tape<T> {
         let (br, bc) = self.shape(b);
         let (m, k) = if ta { (ac, ar) } else { (ar, ac) };
         let (k2, n) = if tb { (bc, br) } else { (br, bc) };
-        assert_eq!(k, k2, "matmul: inner dimensions differ ({ar}x{ac} and {br}x{bc}, ta={ta}, tb={tb})");
+        assert_eq!(
+            k, k2,
+            "matmul: inner dimensions differ ({ar}x{ac} and {br}x{bc}, ta={ta}, tb={tb})"
+        );
         let ng = self.ng(a) || self.ng(b);
         let i = self.push(Op::MatMul { a, b, ta, tb }, ng, m, n);
-        let (vals, out) = self.split(i);
-        let av = transpose_if(vals[a.idx()].as_ref(), ta);
-        let bv = transpose_if(vals[b.idx()].as_ref(), tb);
-        matmul(out.as_mut(), Accum::Replace, av, bv, T::ONE, crate::par());
+        let (before, rest) = self.values.split_at_mut(i);
+        let av = transpose_if(before[a.idx()].as_ref(), ta);
+        let bv = transpose_if(before[b.idx()].as_ref(), tb);
+        product(rest[0].as_mut(), Accum::Replace, av, bv, &mut self.prod);
         Var(i as u32)
     }
 
@@ -303,24 +317,17 @@ impl<T: Float> Tape<T> {
         let i = self.push(Op::Binary(op, a, b), ng, rows, cols);
         let (vals, out) = self.split(i);
         let (av, bv) = (&vals[a.idx()], &vals[b.idx()]);
-        for j in 0..cols {
-            let ay = col_or_first(av, j);
-            let by = col_or_first(bv, j);
-            let o = out.col_as_slice_mut(j);
-            let f = binary_fn::<T>(op);
-            match (ay.len() == rows, by.len() == rows) {
-                (true, true) => o.iter_mut().zip(ay).zip(by).for_each(|((o, &x), &y)| *o = f(x, y)),
-                (true, false) => {
-                    let y = by[0];
-                    o.iter_mut().zip(ay).for_each(|(o, &x)| *o = f(x, y))
-                }
-                (false, true) => {
-                    let x = ay[0];
-                    o.iter_mut().zip(by).for_each(|(o, &y)| *o = f(x, y))
-                }
-                (false, false) => o.iter_mut().for_each(|o| *o = f(ay[0], by[0])),
-            }
-        }
+        vectorized(
+            #[inline(always)]
+            || match op {
+                Binary::Add => binary_cols(|x, y| x + y, av, bv, out),
+                Binary::Sub => binary_cols(|x, y| x - y, av, bv, out),
+                Binary::Mul => binary_cols(|x, y| x * y, av, bv, out),
+                Binary::Div => binary_cols(|x, y| x / y, av, bv, out),
+                Binary::Min => binary_cols(|x, y| if x <= y { x } else { y }, av, bv, out),
+                Binary::Max => binary_cols(|x, y| if x >= y { x } else { y }, av, bv, out),
+            },
+        );
         Var(i as u32)
     }
 
@@ -333,8 +340,16 @@ impl<T: Float> Tape<T> {
     /// `x + bias` with `bias` of shape `(1, d)` added to every row of `x: (n, d)`.
     #[track_caller]
     pub fn add_bias(&mut self, x: Var, bias: Var) -> Var {
-        assert_eq!(self.shape(bias).0, 1, "add_bias: the bias must have one row");
-        assert_eq!(self.shape(bias).1, self.shape(x).1, "add_bias: bias width differs");
+        assert_eq!(
+            self.shape(bias).0,
+            1,
+            "add_bias: the bias must have one row"
+        );
+        assert_eq!(
+            self.shape(bias).1,
+            self.shape(x).1,
+            "add_bias: bias width differs"
+        );
         self.binary(Binary::Add, x, bias)
     }
 
@@ -477,17 +492,24 @@ impl<T: Float> Tape<T> {
         aux.col_as_slice_mut(1).fill(T::ZERO);
         for j in 0..d {
             let mean = aux.col_as_slice_mut(0);
-            mean.iter_mut().zip(xv.col_as_slice(j)).for_each(|(m, &x)| *m += x);
+            mean.iter_mut()
+                .zip(xv.col_as_slice(j))
+                .for_each(|(m, &x)| *m += x);
         }
         aux.col_as_slice_mut(0).iter_mut().for_each(|m| *m *= inv_d);
         for j in 0..d {
             let (mean, var) = two_cols(aux);
-            var.iter_mut().zip(mean.iter()).zip(xv.col_as_slice(j)).for_each(|((v, &m), &x)| {
-                let c = x - m;
-                *v += c * c;
-            });
+            var.iter_mut()
+                .zip(mean.iter())
+                .zip(xv.col_as_slice(j))
+                .for_each(|((v, &m), &x)| {
+                    let c = x - m;
+                    *v += c * c;
+                });
         }
-        aux.col_as_slice_mut(1).iter_mut().for_each(|v| *v = T::ONE / (*v * inv_d + eps).sqrt());
+        aux.col_as_slice_mut(1)
+            .iter_mut()
+            .for_each(|v| *v = T::ONE / (*v * inv_d + eps).sqrt());
         let (gv, bv) = (&vals[gain.idx()], &vals[bias.idx()]);
         for j in 0..d {
             let (g, b) = (gv[(0, j)], bv[(0, j)]);
@@ -510,7 +532,11 @@ impl<T: Float> Tape<T> {
             Reduce::Rows => (n, 1),
             Reduce::Cols => (1, d),
         };
-        let op = if mean { Op::Mean(how, x) } else { Op::Sum(how, x) };
+        let op = if mean {
+            Op::Mean(how, x)
+        } else {
+            Op::Sum(how, x)
+        };
         let i = self.push(op, self.ng(x), r, c);
         let (vals, out) = self.split(i);
         let xv = &vals[x.idx()];
@@ -519,26 +545,33 @@ impl<T: Float> Tape<T> {
             Reduce::Rows => d,
             Reduce::Cols => n,
         };
-        let k = if mean { T::ONE / T::of(count as f64) } else { T::ONE };
-        match how {
-            Reduce::All => {
-                let s: T = (0..d).map(|j| xv.col_as_slice(j).iter().copied().sum::<T>()).sum();
-                out[(0, 0)] = s * k;
-            }
-            Reduce::Rows => {
-                let o = out.col_as_slice_mut(0);
-                o.fill(T::ZERO);
-                for j in 0..d {
-                    o.iter_mut().zip(xv.col_as_slice(j)).for_each(|(o, &x)| *o += x);
+        let k = if mean {
+            T::ONE / T::of(count as f64)
+        } else {
+            T::ONE
+        };
+        vectorized(
+            #[inline(always)]
+            || match how {
+                Reduce::All => {
+                    let s: T = (0..d).map(|j| kernels::sum(xv.col_as_slice(j))).sum();
+                    out[(0, 0)] = s * k;
                 }
-                o.iter_mut().for_each(|o| *o *= k);
-            }
-            Reduce::Cols => {
-                for j in 0..d {
-                    out[(0, j)] = xv.col_as_slice(j).iter().copied().sum::<T>() * k;
+                Reduce::Rows => {
+                    let o = out.col_as_slice_mut(0);
+                    o.fill(T::ZERO);
+                    for j in 0..d {
+                        add_into(o, xv.col_as_slice(j));
+                    }
+                    o.iter_mut().for_each(|o| *o *= k);
                 }
-            }
-        }
+                Reduce::Cols => {
+                    for j in 0..d {
+                        out[(0, j)] = kernels::sum(xv.col_as_slice(j)) * k;
+                    }
+                }
+            },
+        );
         Var(i as u32)
     }
 
@@ -583,7 +616,10 @@ impl<T: Float> Tape<T> {
         }
         let start = self.lists.len();
         self.lists.extend_from_slice(xs);
-        let op = Op::ConcatCols { start: start as u32, len: xs.len() as u32 };
+        let op = Op::ConcatCols {
+            start: start as u32,
+            len: xs.len() as u32,
+        };
         let i = self.push(op, ng, n, d);
         let (vals, out) = self.values.split_at_mut(i);
         let out = &mut out[0];
@@ -611,17 +647,27 @@ impl<T: Float> Tape<T> {
     #[track_caller]
     pub fn gather_rows(&mut self, x: Var, idx: &[usize]) -> Var {
         let (n, d) = self.shape(x);
-        assert!(idx.iter().all(|&r| r < n), "gather_rows: index out of range ({n} rows)");
+        assert!(
+            idx.iter().all(|&r| r < n),
+            "gather_rows: index out of range ({n} rows)"
+        );
         let start = self.indices.len();
         self.indices.extend_from_slice(idx);
-        let op = Op::GatherRows { a: x, start: start as u32, len: idx.len() as u32 };
+        let op = Op::GatherRows {
+            a: x,
+            start: start as u32,
+            len: idx.len() as u32,
+        };
         let i = self.push(op, self.ng(x), idx.len(), d);
         let (vals, out) = self.values.split_at_mut(i);
         let (xv, out) = (&vals[x.idx()], &mut out[0]);
         let idx = &self.indices[start..];
         for j in 0..d {
             let src = xv.col_as_slice(j);
-            out.col_as_slice_mut(j).iter_mut().zip(idx).for_each(|(o, &r)| *o = src[r]);
+            out.col_as_slice_mut(j)
+                .iter_mut()
+                .zip(idx)
+                .for_each(|(o, &r)| *o = src[r]);
         }
         Var(i as u32)
     }
@@ -635,7 +681,9 @@ impl<T: Float> Tape<T> {
         let (mx, s) = two_cols(scratch);
         mx.fill(-T::infinity());
         for j in 0..d {
-            mx.iter_mut().zip(x.col_as_slice(j)).for_each(|(m, &x)| *m = m.max(x));
+            mx.iter_mut()
+                .zip(x.col_as_slice(j))
+                .for_each(|(m, &x)| *m = m.max(x));
         }
         // A row of −∞ has logsumexp −∞; shifting by 0 keeps it from becoming NaN.
         mx.iter_mut().for_each(|m| {
@@ -645,9 +693,14 @@ impl<T: Float> Tape<T> {
         });
         s.fill(T::ZERO);
         for j in 0..d {
-            s.iter_mut().zip(mx.iter()).zip(x.col_as_slice(j)).for_each(|((s, &m), &x)| *s += (x - m).exp());
+            s.iter_mut()
+                .zip(mx.iter())
+                .zip(x.col_as_slice(j))
+                .for_each(|((s, &m), &x)| *s += (x - m).exp());
         }
-        s.iter_mut().zip(mx.iter()).for_each(|(s, &m)| *s = s.ln() + m);
+        s.iter_mut()
+            .zip(mx.iter())
+            .for_each(|(s, &m)| *s = s.ln() + m);
     }
 
     /// `log Σ_j e^{x_ij}` of each row: `(n, d) -> (n, 1)`, stable for any magnitude.
@@ -656,13 +709,19 @@ impl<T: Float> Tape<T> {
         let i = self.push(Op::LogSumExp(x), self.ng(x), n, 1);
         let (vals, out) = self.values.split_at_mut(i);
         Self::row_logsumexp(&mut self.scratch, &vals[x.idx()]);
-        out[0].col_as_slice_mut(0).copy_from_slice(self.scratch.col_as_slice(1));
+        out[0]
+            .col_as_slice_mut(0)
+            .copy_from_slice(self.scratch.col_as_slice(1));
         Var(i as u32)
     }
 
     fn softmax_like(&mut self, x: Var, log: bool) -> Var {
         let (n, d) = self.shape(x);
-        let op = if log { Op::LogSoftmax(x) } else { Op::Softmax(x) };
+        let op = if log {
+            Op::LogSoftmax(x)
+        } else {
+            Op::Softmax(x)
+        };
         let i = self.push(op, self.ng(x), n, d);
         let (vals, out) = self.values.split_at_mut(i);
         let (xv, out) = (&vals[x.idx()], &mut out[0]);
@@ -670,9 +729,12 @@ impl<T: Float> Tape<T> {
         let lse = self.scratch.col_as_slice(1);
         for j in 0..d {
             let o = out.col_as_slice_mut(j);
-            o.iter_mut().zip(xv.col_as_slice(j)).zip(lse).for_each(|((o, &x), &l)| {
-                *o = if log { x - l } else { (x - l).exp() };
-            });
+            o.iter_mut()
+                .zip(xv.col_as_slice(j))
+                .zip(lse)
+                .for_each(|((o, &x), &l)| {
+                    *o = if log { x - l } else { (x - l).exp() };
+                });
         }
         Var(i as u32)
     }
@@ -694,7 +756,11 @@ impl<T: Float> Tape<T> {
     /// their store with [`accumulate_grads`](Self::accumulate_grads).
     #[track_caller]
     pub fn backward(&mut self, loss: Var) {
-        assert_eq!(self.shape(loss), (1, 1), "backward: the loss must be a (1, 1) node");
+        assert_eq!(
+            self.shape(loss),
+            (1, 1),
+            "backward: the loss must be a (1, 1) node"
+        );
         self.backward_from(loss, None);
     }
 
@@ -702,30 +768,43 @@ impl<T: Float> Tape<T> {
     /// gradient of some scalar with respect to `out`, same shape as `out`).
     #[track_caller]
     pub fn backward_with(&mut self, out: Var, seed: MatRef<'_, T>) {
-        assert_eq!(self.shape(out), (seed.nrows(), seed.ncols()), "backward_with: seed shape");
+        assert_eq!(
+            self.shape(out),
+            (seed.nrows(), seed.ncols()),
+            "backward_with: seed shape"
+        );
         self.backward_from(out, Some(seed));
     }
 
     fn backward_from(&mut self, out: Var, seed: Option<MatRef<'_, T>>) {
         let last = out.idx();
+        // Shapes only: a buffer is written by the first gradient that reaches it.
         for i in 0..=last {
             if self.needs_grad[i] {
                 let (r, c) = (self.values[i].nrows(), self.values[i].ncols());
                 self.grads[i].resize_with(r, c, |_, _| T::ZERO);
-                self.grads[i].fill(T::ZERO);
             }
         }
+        self.has_grad.clear();
+        self.has_grad.resize(last + 1, false);
         self.backward_done = true;
-        if !self.needs_grad[last] {
-            return;
+        if self.needs_grad[last] {
+            match seed {
+                Some(s) => self.grads[last].copy_from(s),
+                None => self.grads[last][(0, 0)] = T::ONE,
+            }
+            self.has_grad[last] = true;
+            // A node no gradient reached contributes nothing: it is skipped.
+            for i in (0..=last).rev() {
+                if self.has_grad[i] {
+                    self.backward_node(i);
+                }
+            }
         }
-        match seed {
-            Some(s) => self.grads[last].copy_from(s),
-            None => self.grads[last][(0, 0)] = T::ONE,
-        }
-        for i in (0..=last).rev() {
-            if self.needs_grad[i] {
-                self.backward_node(i);
+        // What the loss does not depend on has gradient zero.
+        for i in 0..=last {
+            if self.needs_grad[i] && !self.has_grad[i] {
+                self.grads[i].fill(T::ZERO);
             }
         }
     }
@@ -741,61 +820,82 @@ impl<T: Float> Tape<T> {
                 if src.nrows() != g.nrows() || src.ncols() != g.ncols() {
                     continue; // not reached by backward (created after the loss)
                 }
-                for j in 0..g.ncols() {
-                    g.col_as_slice_mut(j).iter_mut().zip(src.col_as_slice(j)).for_each(|(g, &s)| *g += s);
-                }
+                vectorized(
+                    #[inline(always)]
+                    || {
+                        for j in 0..g.ncols() {
+                            add_into(g.col_as_slice_mut(j), src.col_as_slice(j));
+                        }
+                    },
+                );
             }
         }
     }
 
-    /// Backward of node `i`: adds its gradient's contribution into its operands' gradients.
+    /// Backward of node `i`: adds its gradient's contribution into its operands' gradients
+    /// (writes it, for an operand that holds no gradient yet).
     fn backward_node(&mut self, i: usize) {
         let op = self.ops[i];
         let (gl, gr) = self.grads.split_at_mut(i);
         let g = &gr[0];
         let vals = &self.values;
         let ng = &self.needs_grad;
+        let has = &mut self.has_grad;
         let y = &vals[i];
         match op {
             Op::Constant | Op::Input | Op::Param | Op::StopGrad => {}
             Op::MatMul { a, b, ta, tb } => {
                 let (av, bv) = (vals[a.idx()].as_ref(), vals[b.idx()].as_ref());
                 let g = g.as_ref();
-                let par = crate::par();
+                let prod = &mut self.prod;
                 // C = op(A) op(B). dA = dC op(B)ᵀ (then transposed back if ta); dB likewise.
                 if ng[a.idx()] {
+                    let accum = if claim(has, a) {
+                        Accum::Add
+                    } else {
+                        Accum::Replace
+                    };
                     let da = gl[a.idx()].as_mut();
                     if ta {
                         // A is (k, m): dA = op(B) dCᵀ.
-                        matmul(da, Accum::Add, transpose_if(bv, tb), g.transpose(), T::ONE, par);
+                        product(da, accum, transpose_if(bv, tb), g.transpose(), prod);
                     } else {
-                        matmul(da, Accum::Add, g, transpose_if(bv, !tb), T::ONE, par);
+                        product(da, accum, g, transpose_if(bv, !tb), prod);
                     }
                 }
                 if ng[b.idx()] {
+                    let accum = if claim(has, b) {
+                        Accum::Add
+                    } else {
+                        Accum::Replace
+                    };
                     let db = gl[b.idx()].as_mut();
                     if tb {
                         // B is (n, k): dB = dCᵀ op(A).
-                        matmul(db, Accum::Add, g.transpose(), transpose_if(av, ta), T::ONE, par);
+                        product(db, accum, g.transpose(), transpose_if(av, ta), prod);
                     } else {
-                        matmul(db, Accum::Add, transpose_if(av, !ta), g, T::ONE, par);
+                        product(db, accum, transpose_if(av, !ta), g, prod);
                     }
                 }
             }
             Op::Binary(op, a, b) => {
                 let (av, bv) = (&vals[a.idx()], &vals[b.idx()]);
                 if ng[a.idx()] {
-                    binary_backward(op, true, av, bv, g, &mut gl[a.idx()]);
+                    let acc = claim(has, a);
+                    binary_backward(op, true, av, bv, g, &mut gl[a.idx()], acc);
                 }
                 if ng[b.idx()] {
-                    binary_backward(op, false, av, bv, g, &mut gl[b.idx()]);
+                    let acc = claim(has, b);
+                    binary_backward(op, false, av, bv, g, &mut gl[b.idx()], acc);
                 }
             }
             Op::Unary(op, x) => {
                 let xv = &vals[x.idx()];
+                let acc = claim(has, x);
                 let dx = &mut gl[x.idx()];
                 for j in 0..xv.ncols() {
-                    unary_backward(op, xv.col_as_slice(j), y.col_as_slice(j), g.col_as_slice(j), dx.col_as_slice_mut(j));
+                    let (xc, yc, gc) = (xv.col_as_slice(j), y.col_as_slice(j), g.col_as_slice(j));
+                    unary_backward_into(op, xc, yc, gc, dx.col_as_slice_mut(j), acc);
                 }
             }
             Op::LayerNorm { x, gain, bias } => {
@@ -803,6 +903,11 @@ impl<T: Float> Tape<T> {
                 let (mean, rstd) = (aux.col_as_slice(0), aux.col_as_slice(1));
                 let (xv, gv) = (&vals[x.idx()], &vals[gain.idx()]);
                 let (n, d) = (xv.nrows(), xv.ncols());
+                for v in [gain, bias] {
+                    if ng[v.idx()] {
+                        zero_unless_claimed(has, v, &mut gl[v.idx()]);
+                    }
+                }
                 if ng[gain.idx()] || ng[bias.idx()] {
                     for j in 0..d {
                         let (mut sg, mut sb) = (T::ZERO, T::ZERO);
@@ -835,6 +940,7 @@ impl<T: Float> Tape<T> {
                         }
                     }
                     let inv_d = T::ONE / T::of(d as f64);
+                    zero_unless_claimed(has, x, &mut gl[x.idx()]);
                     let dx = &mut gl[x.idx()];
                     for j in 0..d {
                         let w = gv[(0, j)];
@@ -848,6 +954,7 @@ impl<T: Float> Tape<T> {
                 }
             }
             Op::Sum(how, x) | Op::Mean(how, x) => {
+                let acc = claim(has, x);
                 let dx = &mut gl[x.idx()];
                 let (n, d) = (dx.nrows(), dx.ncols());
                 let k = if matches!(op, Op::Mean(..)) {
@@ -860,35 +967,48 @@ impl<T: Float> Tape<T> {
                 } else {
                     T::ONE
                 };
-                for j in 0..d {
-                    let dc = dx.col_as_slice_mut(j);
-                    match how {
-                        Reduce::All => {
-                            let s = g[(0, 0)] * k;
-                            dc.iter_mut().for_each(|d| *d += s);
+                vectorized(
+                    #[inline(always)]
+                    || {
+                        for j in 0..d {
+                            let dc = dx.col_as_slice_mut(j);
+                            match how {
+                                Reduce::All => fill_or_add(acc, dc, g[(0, 0)] * k),
+                                Reduce::Rows => {
+                                    let gc = &g.col_as_slice(0)[..dc.len()];
+                                    if acc {
+                                        dc.iter_mut().zip(gc).for_each(|(d, &g)| *d += g * k);
+                                    } else {
+                                        dc.iter_mut().zip(gc).for_each(|(d, &g)| *d = g * k);
+                                    }
+                                }
+                                Reduce::Cols => fill_or_add(acc, dc, g[(0, j)] * k),
+                            }
                         }
-                        Reduce::Rows => dc.iter_mut().zip(g.col_as_slice(0)).for_each(|(d, &g)| *d += g * k),
-                        Reduce::Cols => {
-                            let s = g[(0, j)] * k;
-                            dc.iter_mut().for_each(|d| *d += s);
-                        }
-                    }
-                }
+                    },
+                );
             }
             Op::ConcatCols { start, len } => {
                 let mut c = 0;
                 for x in &self.lists[start as usize..(start + len) as usize] {
                     let w = vals[x.idx()].ncols();
                     if ng[x.idx()] {
+                        let acc = claim(has, *x);
                         let dx = &mut gl[x.idx()];
                         for j in 0..w {
-                            add_into(dx.col_as_slice_mut(j), g.col_as_slice(c + j));
+                            let (dc, gc) = (dx.col_as_slice_mut(j), g.col_as_slice(c + j));
+                            if acc {
+                                add_into(dc, gc);
+                            } else {
+                                dc.copy_from_slice(gc);
+                            }
                         }
                     }
                     c += w;
                 }
             }
             Op::SliceCols { a, start } => {
+                zero_unless_claimed(has, a, &mut gl[a.idx()]);
                 let dx = &mut gl[a.idx()];
                 for j in 0..g.ncols() {
                     add_into(dx.col_as_slice_mut(start + j), g.col_as_slice(j));
@@ -896,6 +1016,7 @@ impl<T: Float> Tape<T> {
             }
             Op::GatherRows { a, start, len } => {
                 let idx = &self.indices[start as usize..(start + len) as usize];
+                zero_unless_claimed(has, a, &mut gl[a.idx()]);
                 let dx = &mut gl[a.idx()];
                 for j in 0..g.ncols() {
                     let dc = dx.col_as_slice_mut(j);
@@ -908,6 +1029,7 @@ impl<T: Float> Tape<T> {
                 // dx = g − softmax · Σ_j g.
                 let (n, d) = (y.nrows(), y.ncols());
                 let s = row_sums(&mut self.scratch, g, n, d);
+                zero_unless_claimed(has, x, &mut gl[x.idx()]);
                 let dx = &mut gl[x.idx()];
                 for j in 0..d {
                     let dc = dx.col_as_slice_mut(j);
@@ -924,8 +1046,12 @@ impl<T: Float> Tape<T> {
                 let s = self.scratch.col_as_slice_mut(0);
                 s.fill(T::ZERO);
                 for j in 0..d {
-                    s.iter_mut().zip(g.col_as_slice(j)).zip(y.col_as_slice(j)).for_each(|((s, &g), &y)| *s += g * y);
+                    s.iter_mut()
+                        .zip(g.col_as_slice(j))
+                        .zip(y.col_as_slice(j))
+                        .for_each(|((s, &g), &y)| *s += g * y);
                 }
+                zero_unless_claimed(has, x, &mut gl[x.idx()]);
                 let dx = &mut gl[x.idx()];
                 for j in 0..d {
                     let dc = dx.col_as_slice_mut(j);
@@ -939,6 +1065,7 @@ impl<T: Float> Tape<T> {
                 // dx_ij = g_i · e^{x_ij − y_i}.
                 let xv = &vals[x.idx()];
                 let (gc, yc) = (g.col_as_slice(0), y.col_as_slice(0));
+                zero_unless_claimed(has, x, &mut gl[x.idx()]);
                 let dx = &mut gl[x.idx()];
                 for j in 0..xv.ncols() {
                     let dc = dx.col_as_slice_mut(j);
@@ -979,35 +1106,194 @@ fn col_or_first<T>(m: &Mat<T>, j: usize) -> &[T] {
     m.col_as_slice(if m.ncols() == 1 { 0 } else { j })
 }
 
-fn binary_fn<T: Float>(op: Binary) -> fn(T, T) -> T {
-    match op {
-        Binary::Add => |a, b| a + b,
-        Binary::Sub => |a, b| a - b,
-        Binary::Mul => |a, b| a * b,
-        Binary::Div => |a, b| a / b,
-        Binary::Min => |a, b| if a <= b { a } else { b },
-        Binary::Max => |a, b| if a >= b { a } else { b },
+/// Buffers for the transposed copies [`product`] makes; kept across steps.
+#[derive(Debug)]
+struct ProductScratch<T> {
+    a: Mat<T>,
+    b: Mat<T>,
+}
+
+impl<T: Float> Default for ProductScratch<T> {
+    fn default() -> Self {
+        Self {
+            a: Mat::new(),
+            b: Mat::new(),
+        }
     }
 }
 
-/// `∂f/∂a` (when `wrt_a`) or `∂f/∂b` at `(a, b)`.
+/// `dst = lhs · rhs` (or `dst += ..` with `Accum::Add`), with faer.
+///
+/// faer's kernel reads the right operand in place, column by column; stored row by row (a
+/// transposed view, as `x·Wᵀ` has), each step down a column jumps a whole row, and with rows
+/// of 2ᵏ floats those loads fall into one L1 cache set: the product runs 2–4× slower (measured
+/// at 128–512 × 1024 × 1024). Where that layout comes in at a size where it matters, one
+/// operand is copied into column-major order first, whichever copy moves fewer elements:
+/// the right operand (`k·n`), or the left operand with the result (`m·k + m·n`, computing
+/// `(rhsᵀ · lhsᵀ)ᵀ`).
+fn product<T: Float>(
+    dst: MatMut<'_, T>,
+    accum: Accum,
+    lhs: MatRef<'_, T>,
+    rhs: MatRef<'_, T>,
+    s: &mut ProductScratch<T>,
+) {
+    let par = crate::par();
+    let (m, k, n) = (lhs.nrows(), lhs.ncols(), rhs.ncols());
+    let row_major = |x: MatRef<'_, T>| x.col_stride() == 1 && x.row_stride() != 1;
+    let col_major = |x: MatRef<'_, T>| x.row_stride() == 1;
+    if !row_major(rhs) || !col_major(dst.as_ref()) || m < 16 || k < 128 || n < 128 {
+        matmul(dst, accum, lhs, rhs, T::ONE, par);
+        return;
+    }
+    let lhs_copy = if col_major(lhs) { m * k } else { 0 };
+    if k * n <= lhs_copy + m * n {
+        s.b.resize_with(k, n, |_, _| T::ZERO);
+        transpose_into(rhs.transpose(), s.b.as_mut(), Accum::Replace);
+        matmul(dst, accum, lhs, s.b.as_ref(), T::ONE, par);
+    } else {
+        let lhs_t = if col_major(lhs) {
+            s.a.resize_with(k, m, |_, _| T::ZERO);
+            transpose_into(lhs, s.a.as_mut(), Accum::Replace);
+            s.a.as_ref()
+        } else {
+            lhs.transpose()
+        };
+        s.b.resize_with(n, m, |_, _| T::ZERO);
+        matmul(
+            s.b.as_mut(),
+            Accum::Replace,
+            rhs.transpose(),
+            lhs_t,
+            T::ONE,
+            par,
+        );
+        transpose_into(s.b.as_ref(), dst, accum);
+    }
+}
+
+/// `dst = srcᵀ` (or `dst += srcᵀ`), both column-major: `src (r, c) -> dst (c, r)`, in 16 × 16
+/// tiles so that the strided side of each tile stays in L1.
+fn transpose_into<T: Float>(src: MatRef<'_, T>, mut dst: MatMut<'_, T>, accum: Accum) {
+    const TILE: usize = 16;
+    let (r, c) = (src.nrows(), src.ncols());
+    assert_eq!((dst.nrows(), dst.ncols()), (c, r));
+    let add = matches!(accum, Accum::Add);
+    for j0 in (0..r).step_by(TILE) {
+        let jn = TILE.min(r - j0);
+        for i0 in (0..c).step_by(TILE) {
+            let i_n = TILE.min(c - i0);
+            let mut t = [[T::ZERO; TILE]; TILE];
+            for ii in 0..i_n {
+                let sc = src
+                    .col(i0 + ii)
+                    .try_as_col_major()
+                    .expect("column-major operand")
+                    .as_slice();
+                for (row, &v) in t.iter_mut().zip(&sc[j0..j0 + jn]) {
+                    row[ii] = v;
+                }
+            }
+            for (jj, row) in t.iter().enumerate().take(jn) {
+                let dc = dst
+                    .as_mut()
+                    .col_mut(j0 + jj)
+                    .try_as_col_major_mut()
+                    .expect("column-major output")
+                    .as_slice_mut();
+                let dc = &mut dc[i0..i0 + i_n];
+                if add {
+                    dc.iter_mut().zip(row).for_each(|(d, &v)| *d += v);
+                } else {
+                    dc.copy_from_slice(&row[..i_n]);
+                }
+            }
+        }
+    }
+}
+
+/// `out = f(a, b)` column by column, `a` and `b` broadcast to `out`'s shape.
 #[inline(always)]
-fn binary_partial<T: Float>(op: Binary, wrt_a: bool, a: T, b: T) -> T {
-    match (op, wrt_a) {
-        (Binary::Add, _) => T::ONE,
-        (Binary::Sub, true) => T::ONE,
-        (Binary::Sub, false) => -T::ONE,
-        (Binary::Mul, true) => b,
-        (Binary::Mul, false) => a,
-        (Binary::Div, true) => T::ONE / b,
-        (Binary::Div, false) => -a / (b * b),
-        (Binary::Min, true) => bool_to(a <= b),
-        (Binary::Min, false) => bool_to(a > b),
-        (Binary::Max, true) => bool_to(a >= b),
-        (Binary::Max, false) => bool_to(a < b),
+fn binary_cols<T: Float>(f: impl Fn(T, T) -> T, a: &Mat<T>, b: &Mat<T>, out: &mut Mat<T>) {
+    let rows = out.nrows();
+    for j in 0..out.ncols() {
+        let (ac, bc) = (col_or_first(a, j), col_or_first(b, j));
+        let o = &mut out.col_as_slice_mut(j)[..rows];
+        match (ac.len() == rows, bc.len() == rows) {
+            (true, true) => o
+                .iter_mut()
+                .zip(ac)
+                .zip(bc)
+                .for_each(|((o, &x), &y)| *o = f(x, y)),
+            (true, false) => {
+                let y = bc[0];
+                o.iter_mut().zip(ac).for_each(|(o, &x)| *o = f(x, y))
+            }
+            (false, true) => {
+                let x = ac[0];
+                o.iter_mut().zip(bc).for_each(|(o, &y)| *o = f(x, y))
+            }
+            (false, false) => {
+                let v = f(ac[0], bc[0]);
+                o.fill(v)
+            }
+        }
     }
 }
 
+/// Marks `v`'s gradient as written and says whether it held one already (so the caller adds
+/// to it rather than overwriting it).
+fn claim(has: &mut [bool], v: Var) -> bool {
+    std::mem::replace(&mut has[v.idx()], true)
+}
+
+/// Claims `v`'s gradient, zero-filling it if it held none (for ops that only add).
+fn zero_unless_claimed<T: Float>(has: &mut [bool], v: Var, d: &mut Mat<T>) {
+    if !claim(has, v) {
+        d.fill(T::ZERO);
+    }
+}
+
+/// `d = v` everywhere, or `d += v` when `acc`.
+#[inline(always)]
+fn fill_or_add<T: Float>(acc: bool, d: &mut [T], v: T) {
+    if acc {
+        d.iter_mut().for_each(|d| *d += v);
+    } else {
+        d.fill(v);
+    }
+}
+
+/// `d (+)= g · ∂f/∂operand` (added when `acc`, else written), summing over the dimensions the
+/// operand was broadcast in.
+fn binary_backward<T: Float>(
+    op: Binary,
+    wrt_a: bool,
+    a: &Mat<T>,
+    b: &Mat<T>,
+    g: &Mat<T>,
+    d: &mut Mat<T>,
+    acc: bool,
+) {
+    let one = T::ONE;
+    vectorized(
+        #[inline(always)]
+        || match (op, wrt_a) {
+            (Binary::Add, _) | (Binary::Sub, true) => reduce_grad(one, g, d, acc),
+            (Binary::Sub, false) => reduce_grad(-one, g, d, acc),
+            (Binary::Mul, true) => partial_grad(|_, b| b, a, b, g, d, acc),
+            (Binary::Mul, false) => partial_grad(|a, _| a, a, b, g, d, acc),
+            (Binary::Div, true) => partial_grad(|_, b| T::ONE / b, a, b, g, d, acc),
+            (Binary::Div, false) => partial_grad(|a, b| -a / (b * b), a, b, g, d, acc),
+            (Binary::Min, true) => partial_grad(|a, b| bool_to(a <= b), a, b, g, d, acc),
+            (Binary::Min, false) => partial_grad(|a, b| bool_to(a > b), a, b, g, d, acc),
+            (Binary::Max, true) => partial_grad(|a, b| bool_to(a >= b), a, b, g, d, acc),
+            (Binary::Max, false) => partial_grad(|a, b| bool_to(a < b), a, b, g, d, acc),
+        },
+    );
+}
+
+#[inline(always)]
 fn bool_to<T: Float>(b: bool) -> T {
     if b {
         T::ONE
@@ -1016,29 +1302,87 @@ fn bool_to<T: Float>(b: bool) -> T {
     }
 }
 
-/// Adds `g · ∂f/∂operand` into `d`, summing over the dimensions the operand was broadcast in.
-fn binary_backward<T: Float>(op: Binary, wrt_a: bool, a: &Mat<T>, b: &Mat<T>, g: &Mat<T>, d: &mut Mat<T>) {
-    let (rows, cols) = (g.nrows(), g.ncols());
-    let full_rows = d.nrows() == rows;
-    for j in 0..cols {
-        let (ac, bc, gc) = (col_or_first(a, j), col_or_first(b, j), g.col_as_slice(j));
-        let dj = if d.ncols() == 1 { 0 } else { j };
-        let dc = d.col_as_slice_mut(dj);
-        let at = |r: usize, c: &[T]| if c.len() == rows { c[r] } else { c[0] };
-        if full_rows {
-            for r in 0..rows {
-                dc[r] += gc[r] * binary_partial(op, wrt_a, at(r, ac), at(r, bc));
+/// `d (+)= sign · g`, summed over what `d` was broadcast in (a bias gradient is a column sum).
+#[inline(always)]
+fn reduce_grad<T: Float>(sign: T, g: &Mat<T>, d: &mut Mat<T>, acc: bool) {
+    let rows = g.nrows();
+    let one_col = d.ncols() == 1;
+    for j in 0..g.ncols() {
+        let gc = g.col_as_slice(j);
+        // Several columns of g land in one column of d: all but the first add.
+        let acc = acc || (one_col && j > 0);
+        let dc = d.col_as_slice_mut(if one_col { 0 } else { j });
+        if dc.len() == rows {
+            let dc = &mut dc[..rows];
+            match (acc, sign == T::ONE) {
+                (true, true) => add_into(dc, gc),
+                (true, false) => dc.iter_mut().zip(gc).for_each(|(d, &g)| *d += g * sign),
+                (false, true) => dc.copy_from_slice(gc),
+                (false, false) => dc.iter_mut().zip(gc).for_each(|(d, &g)| *d = g * sign),
             }
         } else {
-            let mut s = T::ZERO;
-            for r in 0..rows {
-                s += gc[r] * binary_partial(op, wrt_a, at(r, ac), at(r, bc));
-            }
-            dc[0] += s;
+            let s = kernels::sum(gc) * sign;
+            dc[0] = if acc { dc[0] + s } else { s };
         }
     }
 }
 
+/// `d (+)= g · p(a, b)`, summed over what `d` was broadcast in.
+#[inline(always)]
+fn partial_grad<T: Float>(
+    p: impl Fn(T, T) -> T,
+    a: &Mat<T>,
+    b: &Mat<T>,
+    g: &Mat<T>,
+    d: &mut Mat<T>,
+    acc: bool,
+) {
+    let rows = g.nrows();
+    let one_col = d.ncols() == 1;
+    for j in 0..g.ncols() {
+        let (ac, bc, gc) = (
+            col_or_first(a, j),
+            col_or_first(b, j),
+            &g.col_as_slice(j)[..rows],
+        );
+        let acc = acc || (one_col && j > 0);
+        let dc = d.col_as_slice_mut(if one_col { 0 } else { j });
+        let full = dc.len() == rows;
+        // The operands as functions of the row, each either a column or one broadcast value.
+        let term = |r: usize, x: T, y: T| gc[r] * p(x, y);
+        if full {
+            let dc = &mut dc[..rows];
+            macro_rules! write_rows {
+                ($x:expr, $y:expr) => {
+                    if acc {
+                        for r in 0..rows {
+                            dc[r] += term(r, $x(r), $y(r));
+                        }
+                    } else {
+                        for r in 0..rows {
+                            dc[r] = term(r, $x(r), $y(r));
+                        }
+                    }
+                };
+            }
+            match (ac.len() == rows, bc.len() == rows) {
+                (true, true) => write_rows!(|r| ac[r], |r| bc[r]),
+                (true, false) => write_rows!(|r| ac[r], |_| bc[0]),
+                (false, true) => write_rows!(|_| ac[0], |r| bc[r]),
+                (false, false) => write_rows!(|_| ac[0], |_| bc[0]),
+            }
+        } else {
+            let at = |c: &[T], r: usize| if c.len() == rows { c[r] } else { c[0] };
+            let mut s = T::ZERO;
+            for r in 0..rows {
+                s += term(r, at(ac, r), at(bc, r));
+            }
+            dc[0] = if acc { dc[0] + s } else { s };
+        }
+    }
+}
+
+#[inline(always)]
 fn add_into<T: Float>(d: &mut [T], s: &[T]) {
     d.iter_mut().zip(s).for_each(|(d, &s)| *d += s);
 }
@@ -1047,8 +1391,14 @@ fn add_into<T: Float>(d: &mut [T], s: &[T]) {
 fn two_cols<T>(m: &mut Mat<T>) -> (&mut [T], &mut [T]) {
     let (c0, c1) = m.as_mut().split_at_col_mut(1);
     (
-        c0.col_mut(0).try_as_col_major_mut().expect("contiguous column").as_slice_mut(),
-        c1.col_mut(0).try_as_col_major_mut().expect("contiguous column").as_slice_mut(),
+        c0.col_mut(0)
+            .try_as_col_major_mut()
+            .expect("contiguous column")
+            .as_slice_mut(),
+        c1.col_mut(0)
+            .try_as_col_major_mut()
+            .expect("contiguous column")
+            .as_slice_mut(),
     )
 }
 
@@ -1061,4 +1411,54 @@ fn row_sums<'a, T: Float>(scratch: &'a mut Mat<T>, g: &Mat<T>, n: usize, d: usiz
         add_into(s, g.col_as_slice(j));
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn mat(r: usize, c: usize, seed: usize) -> Mat<f64> {
+        Mat::from_fn(r, c, |i, j| {
+            (((i * 31 + j * 17 + seed * 7) % 23) as f64 - 11.0) / 8.0
+        })
+    }
+
+    #[test]
+    fn transpose_into_writes_and_adds_across_tile_edges() {
+        let src = mat(37, 21, 1);
+        let mut dst = mat(21, 37, 2);
+        let before = dst.clone();
+        transpose_into(src.as_ref(), dst.as_mut(), Accum::Add);
+        assert_eq!(dst, &before + src.transpose());
+        transpose_into(src.as_ref(), dst.as_mut(), Accum::Replace);
+        assert_eq!(dst, src.transpose().to_owned());
+    }
+
+    #[test]
+    fn product_matches_faer_on_every_route() {
+        // (m, k, n) taking the direct route, the copied right operand, and the transposed
+        // result; the operands' values are small integers over 8, so every sum is exact.
+        for (m, k, n) in [(8, 200, 200), (300, 140, 150), (40, 160, 600)] {
+            for lhs_t in [false, true] {
+                let a = mat(m, k, 3);
+                let at = a.transpose().to_owned();
+                let lhs = if lhs_t { at.transpose() } else { a.as_ref() };
+                let bt = mat(n, k, 4);
+                let rhs = bt.transpose();
+                for accum in [Accum::Replace, Accum::Add] {
+                    let mut want = mat(m, n, 5);
+                    matmul(want.as_mut(), accum, lhs, rhs, 1.0, faer::Par::Seq);
+                    let mut got = mat(m, n, 5);
+                    product(
+                        got.as_mut(),
+                        accum,
+                        lhs,
+                        rhs,
+                        &mut ProductScratch::default(),
+                    );
+                    assert_eq!(got, want, "{m}x{k}x{n}, lhs transposed {lhs_t}, {accum:?}");
+                }
+            }
+        }
+    }
 }
