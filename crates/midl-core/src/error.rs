@@ -11,7 +11,11 @@ pub enum Error {
         "Sinkhorn did not converge: marginal error {marginal_error:.3e} after {iterations} \
          iterations (tolerance {tolerance:.1e})"
     )]
-    SinkhornNotConverged { iterations: usize, marginal_error: f64, tolerance: f64 },
+    SinkhornNotConverged {
+        iterations: usize,
+        marginal_error: f64,
+        tolerance: f64,
+    },
     /// An input is outside the values an operation accepts (a negative probability mass, ...).
     #[error("{what}")]
     InvalidInput { what: String },
@@ -35,11 +39,23 @@ pub enum Error {
     #[error("checkpoint {path} has a tensor `{name}` that the model does not have")]
     UnexpectedTensor { path: PathBuf, name: String },
     /// A tensor has another shape than the parameter it is loaded into.
-    #[error("checkpoint {path}: tensor `{name}` has shape {found:?}, the model expects {expected:?}")]
-    ShapeMismatch { path: PathBuf, name: String, expected: Vec<usize>, found: Vec<usize> },
+    #[error(
+        "checkpoint {path}: tensor `{name}` has shape {found:?}, the model expects {expected:?}"
+    )]
+    ShapeMismatch {
+        path: PathBuf,
+        name: String,
+        expected: Vec<usize>,
+        found: Vec<usize>,
+    },
     /// A tensor has another dtype than the store's scalar.
     #[error("checkpoint {path}: tensor `{name}` has dtype {found}, the model expects {expected}")]
-    DtypeMismatch { path: PathBuf, name: String, expected: String, found: String },
+    DtypeMismatch {
+        path: PathBuf,
+        name: String,
+        expected: String,
+        found: String,
+    },
 }
 
 /// Result with midl-core's [`Error`].

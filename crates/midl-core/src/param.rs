@@ -35,7 +35,12 @@ pub struct ParamStore<T> {
 impl<T: Float> ParamStore<T> {
     /// An empty store.
     pub fn new() -> Self {
-        Self { names: Vec::new(), values: Vec::new(), grads: Vec::new(), index: HashMap::new() }
+        Self {
+            names: Vec::new(),
+            values: Vec::new(),
+            grads: Vec::new(),
+            index: HashMap::new(),
+        }
     }
 
     /// Adds a parameter under `name` with its initial value; its gradient starts at zero.
@@ -44,7 +49,10 @@ impl<T: Float> ParamStore<T> {
     #[track_caller]
     pub fn add(&mut self, name: impl Into<String>, value: Mat<T>) -> ParamId {
         let name = name.into();
-        assert!(!self.index.contains_key(&name), "parameter name `{name}` is used twice");
+        assert!(
+            !self.index.contains_key(&name),
+            "parameter name `{name}` is used twice"
+        );
         let id = self.values.len();
         self.grads.push(Mat::zeros(value.nrows(), value.ncols()));
         self.values.push(value);

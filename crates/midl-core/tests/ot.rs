@@ -376,7 +376,10 @@ fn a_negative_or_massless_marginal_is_an_error_naming_it() {
     let cost = Mat::<f64>::zeros(2, 2);
     let cfg = SinkhornConfig::default();
     let err = sinkhorn(cost.as_ref(), &[1.5, -0.5], &[0.5, 0.5], &cfg).unwrap_err();
-    assert!(matches!(err, midl_core::Error::InvalidInput { .. }), "{err:?}");
+    assert!(
+        matches!(err, midl_core::Error::InvalidInput { .. }),
+        "{err:?}"
+    );
     assert!(err.to_string().contains("[1] = -0.5 is negative"), "{err}");
     let err = sinkhorn(cost.as_ref(), &[0.5, 0.5], &[0.0, 0.0], &cfg).unwrap_err();
     assert!(err.to_string().contains("zero total mass"), "{err}");
