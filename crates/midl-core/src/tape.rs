@@ -130,6 +130,8 @@ pub struct Tape<T> {
     /// Scratch for [`product`]'s transposed copies.
     prod: ProductScratch<T>,
     backward_done: bool,
+    /// The node the last backward pass started from; later nodes have no gradient.
+    backward_target: usize,
 }
 
 impl<T: Float> Default for Tape<T> {
@@ -154,6 +156,7 @@ impl<T: Float> Tape<T> {
             has_grad: Vec::new(),
             prod: ProductScratch::default(),
             backward_done: false,
+            backward_target: 0,
         }
     }
 
@@ -203,7 +206,8 @@ impl<T: Float> Tape<T> {
     /// The gradient of the last [`backward`](Self::backward) target with respect to `v`, or
     /// `None` when `v` does not depend on an input or parameter (or backward has not run).
     pub fn grad(&self, v: Var) -> Option<&Mat<T>> {
-        (self.backward_done && self.needs_grad[v.idx()]).then(|| &self.grads[v.idx()])
+        let reached = self.backward_done && v.idx() <= self.backward_target;
+        (reached && self.needs_grad[v.idx()]).then(|| &self.grads[v.idx()])
     }
 
     // ---------------------------------------------------------------- recording helpers
@@ -698,9 +702,9 @@ impl<T: Float> Tape<T> {
                 .zip(x.col_as_slice(j))
                 .for_each(|((s, &m), &x)| *s += (x - m).exp());
         }
-        s.iter_mut()
-            .zip(mx.iter())
-            .for_each(|(s, &m)| *s = s.ln() + m);
+        // The shift and ln Σ stay apart: at |m| ≳ 1e7 (f32) `m + ln s` rounds to `m`, and
+        // `x − (m + ln s)` would lose the ln s that tied maxima need.
+        s.iter_mut().for_each(|s| *s = s.ln());
     }
 
     /// `log Σ_j e^{x_ij}` of each row: `(n, d) -> (n, 1)`, stable for any magnitude.
@@ -709,9 +713,15 @@ impl<T: Float> Tape<T> {
         let i = self.push(Op::LogSumExp(x), self.ng(x), n, 1);
         let (vals, out) = self.values.split_at_mut(i);
         Self::row_logsumexp(&mut self.scratch, &vals[x.idx()]);
+        let (m, l) = (self.scratch.col_as_slice(0), self.scratch.col_as_slice(1));
         out[0]
             .col_as_slice_mut(0)
-            .copy_from_slice(self.scratch.col_as_slice(1));
+            .iter_mut()
+            .zip(m.iter().zip(l))
+            .for_each(|(o, (&m, &l))| *o = m + l);
+        // The backward pass needs the shift and ln Σ apart (see `row_logsumexp`).
+        self.aux[i].resize_with(n, 2, |_, _| T::ZERO);
+        self.aux[i].copy_from(&self.scratch);
         Var(i as u32)
     }
 
@@ -726,14 +736,15 @@ impl<T: Float> Tape<T> {
         let (vals, out) = self.values.split_at_mut(i);
         let (xv, out) = (&vals[x.idx()], &mut out[0]);
         Self::row_logsumexp(&mut self.scratch, xv);
-        let lse = self.scratch.col_as_slice(1);
+        let (mx, lns) = (self.scratch.col_as_slice(0), self.scratch.col_as_slice(1));
         for j in 0..d {
             let o = out.col_as_slice_mut(j);
             o.iter_mut()
                 .zip(xv.col_as_slice(j))
-                .zip(lse)
-                .for_each(|((o, &x), &l)| {
-                    *o = if log { x - l } else { (x - l).exp() };
+                .zip(mx.iter().zip(lns))
+                .for_each(|((o, &x), (&m, &l))| {
+                    let y = (x - m) - l;
+                    *o = if log { y } else { y.exp() };
                 });
         }
         Var(i as u32)
@@ -788,6 +799,7 @@ impl<T: Float> Tape<T> {
         self.has_grad.clear();
         self.has_grad.resize(last + 1, false);
         self.backward_done = true;
+        self.backward_target = last;
         if self.needs_grad[last] {
             match seed {
                 Some(s) => self.grads[last].copy_from(s),
@@ -815,6 +827,9 @@ impl<T: Float> Tape<T> {
         assert!(self.backward_done, "accumulate_grads before backward");
         for (k, v) in self.param_vars.iter().enumerate() {
             if let Some(v) = v {
+                if v.idx() > self.backward_target {
+                    continue; // recorded after the loss: backward did not reach it
+                }
                 let g = store.grad_mut(ParamId(k));
                 let src = &self.grads[v.idx()];
                 if src.nrows() != g.nrows() || src.ncols() != g.ncols() {
@@ -1062,9 +1077,12 @@ impl<T: Float> Tape<T> {
                 }
             }
             Op::LogSumExp(x) => {
-                // dx_ij = g_i · e^{x_ij − y_i}.
+                // dx_ij = g_i · e^{(x_ij − m_i) − ln Σ_i}, with the shift m and ln Σ kept apart
+                // (`y_i = m_i + ln Σ_i` rounds to `m_i` at large magnitudes).
                 let xv = &vals[x.idx()];
+                let aux = &self.aux[i];
                 let (gc, yc) = (g.col_as_slice(0), y.col_as_slice(0));
+                let (mc, lc) = (aux.col_as_slice(0), aux.col_as_slice(1));
                 zero_unless_claimed(has, x, &mut gl[x.idx()]);
                 let dx = &mut gl[x.idx()];
                 for j in 0..xv.ncols() {
@@ -1072,7 +1090,7 @@ impl<T: Float> Tape<T> {
                     let xc = xv.col_as_slice(j);
                     for r in 0..xv.nrows() {
                         if yc[r].is_finite() {
-                            dc[r] += gc[r] * (xc[r] - yc[r]).exp();
+                            dc[r] += gc[r] * ((xc[r] - mc[r]) - lc[r]).exp();
                         }
                     }
                 }
@@ -1173,39 +1191,44 @@ fn product<T: Float>(
 }
 
 /// `dst = srcᵀ` (or `dst += srcᵀ`), both column-major: `src (r, c) -> dst (c, r)`, in 16 × 16
-/// tiles so that the strided side of each tile stays in L1.
-fn transpose_into<T: Float>(src: MatRef<'_, T>, mut dst: MatMut<'_, T>, accum: Accum) {
+/// tiles staged on the stack, so that both the strided reads and the strided writes of a tile
+/// touch each cache line once.
+fn transpose_into<T: Float>(src: MatRef<'_, T>, dst: MatMut<'_, T>, accum: Accum) {
     const TILE: usize = 16;
     let (r, c) = (src.nrows(), src.ncols());
     assert_eq!((dst.nrows(), dst.ncols()), (c, r));
+    assert!(
+        src.row_stride() == 1 && dst.row_stride() == 1,
+        "transpose_into: column-major only"
+    );
     let add = matches!(accum, Accum::Add);
+    let (sp, scs) = (src.as_ptr(), src.col_stride());
+    let (dp, dcs) = (dst.as_ptr_mut(), dst.col_stride());
+    let mut t = [[T::ZERO; TILE]; TILE];
     for j0 in (0..r).step_by(TILE) {
         let jn = TILE.min(r - j0);
         for i0 in (0..c).step_by(TILE) {
             let i_n = TILE.min(c - i0);
-            let mut t = [[T::ZERO; TILE]; TILE];
-            for ii in 0..i_n {
-                let sc = src
-                    .col(i0 + ii)
-                    .try_as_col_major()
-                    .expect("column-major operand")
-                    .as_slice();
-                for (row, &v) in t.iter_mut().zip(&sc[j0..j0 + jn]) {
-                    row[ii] = v;
-                }
+            for (ii, row) in t.iter_mut().enumerate().take(i_n) {
+                // SAFETY: column i0 + ii < c of `src` holds r ≥ j0 + jn elements from its start.
+                let sc = unsafe {
+                    core::slice::from_raw_parts(sp.offset((i0 + ii) as isize * scs).add(j0), jn)
+                };
+                row[..jn].copy_from_slice(sc);
             }
-            for (jj, row) in t.iter().enumerate().take(jn) {
-                let dc = dst
-                    .as_mut()
-                    .col_mut(j0 + jj)
-                    .try_as_col_major_mut()
-                    .expect("column-major output")
-                    .as_slice_mut();
-                let dc = &mut dc[i0..i0 + i_n];
+            for jj in 0..jn {
+                // SAFETY: column j0 + jj < r of `dst` holds c ≥ i0 + i_n elements; `dst` is
+                // borrowed mutably and `src` is a different matrix.
+                let dc = unsafe {
+                    core::slice::from_raw_parts_mut(
+                        dp.offset((j0 + jj) as isize * dcs).add(i0),
+                        i_n,
+                    )
+                };
                 if add {
-                    dc.iter_mut().zip(row).for_each(|(d, &v)| *d += v);
+                    dc.iter_mut().zip(&t).for_each(|(d, row)| *d += row[jj]);
                 } else {
-                    dc.copy_from_slice(&row[..i_n]);
+                    dc.iter_mut().zip(&t).for_each(|(d, row)| *d = row[jj]);
                 }
             }
         }
