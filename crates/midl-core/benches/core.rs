@@ -6,7 +6,14 @@
 //! the number of matmul FLOPs per call, so criterion's "elem/s" reads as FLOP/s.
 //!
 //! `MIDL_THREADS` (default 1) sets the threads faer may use.
+//!
+//! Before a case is timed, the bench checks that its second call allocates nothing on the
+//! calling thread (what the tape, `Mlp` and `Adam` promise) and stops with an error otherwise.
+//! With more than one thread it only reports the count: faer's parallel products allocate a few
+//! job records per call in its thread pool (about five per product, measured).
 
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
 use std::hint::black_box;
 use std::time::Duration;
 
@@ -24,6 +31,73 @@ const IN: usize = 56;
 const HID: usize = 1024;
 /// Output width: the next latent.
 const OUT: usize = 50;
+
+/// The system allocator, counting the calling thread's allocations while its `COUNTING` is set.
+struct Counting;
+
+thread_local! {
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
+}
+
+fn count() {
+    // `try_with`: the allocator also runs while a thread's locals are torn down.
+    let _ = COUNTING.try_with(|on| {
+        if on.get() {
+            let _ = ALLOCATIONS.try_with(|n| n.set(n.get() + 1));
+        }
+    });
+}
+
+// SAFETY: every call goes unchanged to the system allocator; counting touches only
+// constant-initialised thread locals without destructors, which do not allocate.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        count();
+        // SAFETY: the caller's guarantees on `layout` are passed on.
+        unsafe { System.alloc(layout) }
+    }
+
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        count();
+        // SAFETY: as for `alloc`.
+        unsafe { System.alloc_zeroed(layout) }
+    }
+
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        count();
+        // SAFETY: `ptr` came from `System` through this wrapper with `layout`.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: as for `realloc`.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// Calls `f` twice and panics if the second call allocates on this thread (with one thread;
+/// with more, prints the count).
+#[track_caller]
+fn assert_steady<R>(case: &str, mut f: impl FnMut() -> R) {
+    black_box(f());
+    ALLOCATIONS.with(|n| n.set(0));
+    COUNTING.with(|on| on.set(true));
+    black_box(f());
+    COUNTING.with(|on| on.set(false));
+    let n = ALLOCATIONS.with(|n| n.get());
+    if midl_core::threads() == 1 {
+        assert_eq!(n, 0, "{case}: the second call allocated {n} times");
+    } else if n > 0 {
+        eprintln!(
+            "{case}: {n} allocations per call with {} threads",
+            midl_core::threads()
+        );
+    }
+}
 
 /// Threads from `MIDL_THREADS`, 1 when unset.
 fn threads() -> usize {
@@ -87,20 +161,20 @@ fn bench_core(c: &mut Criterion) {
         let (x, y) = (randn(512, IN, &mut rng), randn(512, OUT, &mut rng));
         let mut tape = Tape::new();
         group.throughput(Throughput::Elements(step_flops(512)));
-        group.bench_function("mlp_step_b512", |b| {
-            b.iter(|| {
-                tape.clear();
-                let xv = tape.constant(x.as_ref());
-                let yv = tape.constant(y.as_ref());
-                let out = net.forward(&mut tape, &store, xv);
-                let loss = mse(&mut tape, out, yv);
-                tape.backward(loss);
-                tape.accumulate_grads(&mut store);
-                adam.step(&mut store);
-                store.zero_grads();
-                black_box(tape.scalar(loss))
-            })
-        });
+        let mut step = || {
+            tape.clear();
+            let xv = tape.constant(x.as_ref());
+            let yv = tape.constant(y.as_ref());
+            let out = net.forward(&mut tape, &store, xv);
+            let loss = mse(&mut tape, out, yv);
+            tape.backward(loss);
+            tape.accumulate_grads(&mut store);
+            adam.step(&mut store);
+            store.zero_grads();
+            tape.scalar(loss)
+        };
+        assert_steady("mlp_step_b512", &mut step);
+        group.bench_function("mlp_step_b512", |b| b.iter(&mut step));
     }
 
     // Four MLPs, each on its own 128 rows, one Adam step over all of them.
@@ -120,28 +194,28 @@ fn bench_core(c: &mut Criterion) {
         let (x, y) = (randn(512, IN, &mut rng), randn(512, OUT, &mut rng));
         let mut tape = Tape::new();
         group.throughput(Throughput::Elements(step_flops(512)));
-        group.bench_function("ensemble4_step_b512", |b| {
-            b.iter(|| {
-                tape.clear();
-                let mut total = None;
-                for (k, net) in nets.iter().enumerate() {
-                    let xv = tape.constant(x.as_ref().subrows(128 * k, 128));
-                    let yv = tape.constant(y.as_ref().subrows(128 * k, 128));
-                    let out = net.forward(&mut tape, &store, xv);
-                    let l = mse(&mut tape, out, yv);
-                    total = Some(match total {
-                        None => l,
-                        Some(t) => tape.add(t, l),
-                    });
-                }
-                let loss = total.expect("four members");
-                tape.backward(loss);
-                tape.accumulate_grads(&mut store);
-                adam.step(&mut store);
-                store.zero_grads();
-                black_box(tape.scalar(loss))
-            })
-        });
+        let mut step = || {
+            tape.clear();
+            let mut total = None;
+            for (k, net) in nets.iter().enumerate() {
+                let xv = tape.constant(x.as_ref().subrows(128 * k, 128));
+                let yv = tape.constant(y.as_ref().subrows(128 * k, 128));
+                let out = net.forward(&mut tape, &store, xv);
+                let l = mse(&mut tape, out, yv);
+                total = Some(match total {
+                    None => l,
+                    Some(t) => tape.add(t, l),
+                });
+            }
+            let loss = total.expect("four members");
+            tape.backward(loss);
+            tape.accumulate_grads(&mut store);
+            adam.step(&mut store);
+            store.zero_grads();
+            tape.scalar(loss)
+        };
+        assert_steady("ensemble4_step_b512", &mut step);
+        group.bench_function("ensemble4_step_b512", |b| b.iter(&mut step));
     }
 
     // The forward pass alone at a planning batch, no tape.
@@ -151,12 +225,9 @@ fn bench_core(c: &mut Criterion) {
         let x = randn(537, IN, &mut rng);
         let mut ws = MlpWorkspace::new();
         group.throughput(Throughput::Elements(forward_flops(537)));
-        group.bench_function("mlp_forward_b537", |b| {
-            b.iter(|| {
-                let out = net.forward_inference(&store, x.as_ref(), &mut ws);
-                black_box(out[(0, 0)])
-            })
-        });
+        let mut forward = || net.forward_inference(&store, x.as_ref(), &mut ws)[(0, 0)];
+        assert_steady("mlp_forward_b537", &mut forward);
+        group.bench_function("mlp_forward_b537", |b| b.iter(&mut forward));
     }
 
     // Plain products.
@@ -164,19 +235,21 @@ fn bench_core(c: &mut Criterion) {
         let (a, bm) = (randn(m, k, &mut rng), randn(k, n, &mut rng));
         let mut out = Mat::<f32>::zeros(m, n);
         group.throughput(Throughput::Elements(2 * (m * k * n) as u64));
-        group.bench_function(format!("matmul_{m}x{k}x{n}"), |b| {
-            b.iter(|| {
-                matmul(
-                    out.as_mut(),
-                    Accum::Replace,
-                    a.as_ref(),
-                    bm.as_ref(),
-                    1.0,
-                    midl_core::par(),
-                );
-                black_box(out[(0, 0)])
-            })
-        });
+        let mut product = || {
+            let par = midl_core::par();
+            matmul(
+                out.as_mut(),
+                Accum::Replace,
+                a.as_ref(),
+                bm.as_ref(),
+                1.0,
+                par,
+            );
+            out[(0, 0)]
+        };
+        let case = format!("matmul_{m}x{k}x{n}");
+        assert_steady(&case, &mut product);
+        group.bench_function(case, |b| b.iter(&mut product));
     }
     group.finish();
 }
