@@ -491,39 +491,44 @@ impl<T: Float> Tape<T> {
         let (vals, out) = self.values.split_at_mut(i);
         let (out, aux) = (&mut out[0], &mut self.aux[i]);
         let xv = &vals[x.idx()];
-        // Mean, then variance about it (two passes: stable for large offsets).
-        aux.col_as_slice_mut(0).fill(T::ZERO);
-        aux.col_as_slice_mut(1).fill(T::ZERO);
-        for j in 0..d {
-            let mean = aux.col_as_slice_mut(0);
-            mean.iter_mut()
-                .zip(xv.col_as_slice(j))
-                .for_each(|(m, &x)| *m += x);
-        }
-        aux.col_as_slice_mut(0).iter_mut().for_each(|m| *m *= inv_d);
-        for j in 0..d {
-            let (mean, var) = two_cols(aux);
-            var.iter_mut()
-                .zip(mean.iter())
-                .zip(xv.col_as_slice(j))
-                .for_each(|((v, &m), &x)| {
-                    let c = x - m;
-                    *v += c * c;
-                });
-        }
-        aux.col_as_slice_mut(1)
-            .iter_mut()
-            .for_each(|v| *v = T::ONE / (*v * inv_d + eps).sqrt());
         let (gv, bv) = (&vals[gain.idx()], &vals[bias.idx()]);
-        for j in 0..d {
-            let (g, b) = (gv[(0, j)], bv[(0, j)]);
-            let (mean, rstd) = (aux.col_as_slice(0), aux.col_as_slice(1));
-            out.col_as_slice_mut(j)
-                .iter_mut()
-                .zip(xv.col_as_slice(j))
-                .zip(mean.iter().zip(rstd))
-                .for_each(|((o, &x), (&m, &r))| *o = (x - m) * r * g + b);
-        }
+        vectorized(
+            #[inline(always)]
+            || {
+                // Mean, then variance about it (two passes: stable for large offsets).
+                aux.col_as_slice_mut(0).fill(T::ZERO);
+                aux.col_as_slice_mut(1).fill(T::ZERO);
+                for j in 0..d {
+                    let mean = aux.col_as_slice_mut(0);
+                    mean.iter_mut()
+                        .zip(xv.col_as_slice(j))
+                        .for_each(|(m, &x)| *m += x);
+                }
+                aux.col_as_slice_mut(0).iter_mut().for_each(|m| *m *= inv_d);
+                for j in 0..d {
+                    let (mean, var) = two_cols(aux);
+                    var.iter_mut()
+                        .zip(mean.iter())
+                        .zip(xv.col_as_slice(j))
+                        .for_each(|((v, &m), &x)| {
+                            let c = x - m;
+                            *v += c * c;
+                        });
+                }
+                aux.col_as_slice_mut(1)
+                    .iter_mut()
+                    .for_each(|v| *v = T::ONE / (*v * inv_d + eps).sqrt());
+                for j in 0..d {
+                    let (g, b) = (gv[(0, j)], bv[(0, j)]);
+                    let (mean, rstd) = (aux.col_as_slice(0), aux.col_as_slice(1));
+                    out.col_as_slice_mut(j)
+                        .iter_mut()
+                        .zip(xv.col_as_slice(j))
+                        .zip(mean.iter().zip(rstd))
+                        .for_each(|((o, &x), (&m, &r))| *o = (x - m) * r * g + b);
+                }
+            },
+        );
         Var(i as u32)
     }
 
@@ -914,59 +919,66 @@ impl<T: Float> Tape<T> {
                 }
             }
             Op::LayerNorm { x, gain, bias } => {
+                let scratch = &mut self.scratch;
                 let aux = &self.aux[i];
-                let (mean, rstd) = (aux.col_as_slice(0), aux.col_as_slice(1));
-                let (xv, gv) = (&vals[x.idx()], &vals[gain.idx()]);
-                let (n, d) = (xv.nrows(), xv.ncols());
-                for v in [gain, bias] {
-                    if ng[v.idx()] {
-                        zero_unless_claimed(has, v, &mut gl[v.idx()]);
-                    }
-                }
-                if ng[gain.idx()] || ng[bias.idx()] {
-                    for j in 0..d {
-                        let (mut sg, mut sb) = (T::ZERO, T::ZERO);
-                        for r in 0..n {
-                            let xhat = (xv[(r, j)] - mean[r]) * rstd[r];
-                            sg += g[(r, j)] * xhat;
-                            sb += g[(r, j)];
+                vectorized(
+                    #[inline(always)]
+                    || {
+                        let (mean, rstd) = (aux.col_as_slice(0), aux.col_as_slice(1));
+                        let (xv, gv) = (&vals[x.idx()], &vals[gain.idx()]);
+                        let (n, d) = (xv.nrows(), xv.ncols());
+                        for v in [gain, bias] {
+                            if ng[v.idx()] {
+                                zero_unless_claimed(has, v, &mut gl[v.idx()]);
+                            }
                         }
-                        if ng[gain.idx()] {
-                            gl[gain.idx()][(0, j)] += sg;
+                        if ng[gain.idx()] || ng[bias.idx()] {
+                            for j in 0..d {
+                                let (xc, gc) = (&xv.col_as_slice(j)[..n], &g.col_as_slice(j)[..n]);
+                                let (mut sg, mut sb) = (T::ZERO, T::ZERO);
+                                for r in 0..n {
+                                    let xhat = (xc[r] - mean[r]) * rstd[r];
+                                    sg += gc[r] * xhat;
+                                    sb += gc[r];
+                                }
+                                if ng[gain.idx()] {
+                                    gl[gain.idx()][(0, j)] += sg;
+                                }
+                                if ng[bias.idx()] {
+                                    gl[bias.idx()][(0, j)] += sb;
+                                }
+                            }
                         }
-                        if ng[bias.idx()] {
-                            gl[bias.idx()][(0, j)] += sb;
+                        if ng[x.idx()] {
+                            // dx = rstd · (ĝ − mean_j ĝ − x̂ · mean_j(ĝ x̂)), with ĝ = g · gain.
+                            scratch.resize_with(n, 2, |_, _| T::ZERO);
+                            let (s1, s2) = two_cols(scratch);
+                            s1.fill(T::ZERO);
+                            s2.fill(T::ZERO);
+                            for j in 0..d {
+                                let w = gv[(0, j)];
+                                let (xc, gc) = (xv.col_as_slice(j), g.col_as_slice(j));
+                                for r in 0..n {
+                                    let gh = gc[r] * w;
+                                    s1[r] += gh;
+                                    s2[r] += gh * (xc[r] - mean[r]) * rstd[r];
+                                }
+                            }
+                            let inv_d = T::ONE / T::of(d as f64);
+                            zero_unless_claimed(has, x, &mut gl[x.idx()]);
+                            let dx = &mut gl[x.idx()];
+                            for j in 0..d {
+                                let w = gv[(0, j)];
+                                let (xc, gc) = (xv.col_as_slice(j), g.col_as_slice(j));
+                                let dc = dx.col_as_slice_mut(j);
+                                for r in 0..n {
+                                    let xhat = (xc[r] - mean[r]) * rstd[r];
+                                    dc[r] += rstd[r] * (gc[r] * w - (s1[r] + xhat * s2[r]) * inv_d);
+                                }
+                            }
                         }
-                    }
-                }
-                if ng[x.idx()] {
-                    // dx = rstd · (ĝ − mean_j ĝ − x̂ · mean_j(ĝ x̂)), with ĝ = g · gain.
-                    self.scratch.resize_with(n, 2, |_, _| T::ZERO);
-                    let (s1, s2) = two_cols(&mut self.scratch);
-                    s1.fill(T::ZERO);
-                    s2.fill(T::ZERO);
-                    for j in 0..d {
-                        let w = gv[(0, j)];
-                        let (xc, gc) = (xv.col_as_slice(j), g.col_as_slice(j));
-                        for r in 0..n {
-                            let gh = gc[r] * w;
-                            s1[r] += gh;
-                            s2[r] += gh * (xc[r] - mean[r]) * rstd[r];
-                        }
-                    }
-                    let inv_d = T::ONE / T::of(d as f64);
-                    zero_unless_claimed(has, x, &mut gl[x.idx()]);
-                    let dx = &mut gl[x.idx()];
-                    for j in 0..d {
-                        let w = gv[(0, j)];
-                        let (xc, gc) = (xv.col_as_slice(j), g.col_as_slice(j));
-                        let dc = dx.col_as_slice_mut(j);
-                        for r in 0..n {
-                            let xhat = (xc[r] - mean[r]) * rstd[r];
-                            dc[r] += rstd[r] * (gc[r] * w - (s1[r] + xhat * s2[r]) * inv_d);
-                        }
-                    }
-                }
+                    },
+                );
             }
             Op::Sum(how, x) | Op::Mean(how, x) => {
                 let acc = claim(has, x);

@@ -814,13 +814,12 @@ fn logsumexp_is_finite_and_exact_at_1e30() {
 /// A row whose largest value appears twice at magnitude 1e30: the softmax is one half on each
 /// copy, log_softmax is −ln 2 there, and logsumexp's gradient is that softmax.
 ///
-/// Ignored because it fails: the tape computes `x − (m + ln Σ e^{x−m})` with `m` the row max,
-/// and at this magnitude `m + ln 2` rounds to `m`, so softmax comes out as `[1, 1]`,
+/// This failed before the tape kept the shift apart: it computed `x − (m + ln Σ e^{x−m})` with `m` the row max,
+/// and at this magnitude `m + ln 2` rounds to `m`, so softmax came out as `[1, 1]`,
 /// log_softmax as `[0, 0]` and logsumexp's gradient as `[1, 1]`. Keeping `x − m` and
 /// `ln Σ e^{x−m}` apart (softmax `e^{x−m} / s`, log_softmax `(x − m) − ln s`, logsumexp
 /// gradient `e^{x−m} / s`) fixes it.
 #[test]
-#[ignore = "softmax family loses ln Σ at large magnitudes; see the doc comment"]
 fn softmax_family_is_right_for_tied_maxima_at_1e30() {
     let x = mat_from(2, 3, &[1e30, 1e30, -1e30, -1e30, -1e30, -1e30]);
     let mut tape = Tape::<f64>::new();
@@ -951,12 +950,11 @@ proptest! {
 /// A parameter the loss does not depend on keeps its gradient, even when it is recorded after
 /// the loss on a tape whose buffers hold an earlier step's gradients.
 ///
-/// Ignored because it fails: `accumulate_grads` tells a parameter node that backward did not
-/// reach by its gradient buffer having the wrong shape, but a cleared tape reuses buffers, so a
+/// This failed while `accumulate_grads` told a parameter node that backward did not reach by
+/// its gradient buffer having the wrong shape: a cleared tape reuses buffers, so a
 /// node recorded after the loss can find a stale gradient of the right shape from an earlier
 /// step and add it into the store.
 #[test]
-#[ignore = "accumulate_grads adds stale gradients of params recorded after the loss; see above"]
 fn param_recorded_after_the_loss_gets_no_gradient() {
     let mut store = ParamStore::new();
     let p = store.add("p", mat_from(2, 2, &[1.0, 2.0, 3.0, 4.0]));
