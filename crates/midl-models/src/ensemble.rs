@@ -19,9 +19,10 @@ use crate::Result;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct GateConfig {
-    /// Hidden widths; each positive, possibly none (a linear gate). Default `[64]`: the paper
-    /// gives no architecture; one hidden layer of 64 separates the toy's quadrants and keeps the
-    /// gate cheap next to the members. Use TD-MPC's `[512, 512]` on DeepMind Control.
+    /// Hidden widths; each positive, possibly none (a linear gate). Default `[32]`: the paper
+    /// gives no architecture; one hidden layer of 32 separates the toy's quadrants, and the
+    /// gate's products are most of a toy update's cost (64 units cost about a quarter more per
+    /// step). Use TD-MPC's `[512, 512]` on DeepMind Control.
     pub hidden: Vec<usize>,
     /// Non-linearity after each hidden layer. Default ELU, as every TD-MPC MLP.
     pub activation: Activation,
@@ -32,7 +33,7 @@ pub struct GateConfig {
 impl Default for GateConfig {
     fn default() -> Self {
         Self {
-            hidden: vec![64],
+            hidden: vec![32],
             activation: Activation::Elu,
             layer_norm: false,
         }
@@ -50,8 +51,8 @@ pub struct EnsembleConfig {
     /// The fixed standard deviation `σ` of every member's Gaussian `N(s'; f_θz(s,a), σ² I)`;
     /// positive and finite. Default `1/√2`, for which `log q_θ(s'|s,a,z) = −‖f_θz(s,a) − s'‖²`
     /// up to a constant, exactly the replacement paper F.2 makes (Eq. 26, 28). It sets how
-    /// sharply the posteriors (Eq. 30), the transport costs (Eq. 34) and the reward of Eq. 8
-    /// tell members apart.
+    /// sharply the posteriors of EM (Eq. 30), the gated mixture (Eq. 25) and the reward of
+    /// Eq. 8 tell members apart.
     pub sigma: f64,
     /// The members. Default a residual MLP ([`crate::MlpMemberConfig::default`]); the toy uses
     /// `{ kind = "wind" }`.
@@ -350,6 +351,7 @@ impl<T: Float> Ensemble<T> {
         for (m, p) in self.members.iter().zip(preds.iter_mut()) {
             m.predict_into(&self.store, s, a, member_ws, p);
         }
+        crate::simd::end_wide_vector_state();
     }
 
     fn fill_gate(&self, sc: &mut Scratch<T>, s: MatRef<'_, T>, a: MatRef<'_, T>, out: &mut Mat<T>) {
@@ -360,6 +362,7 @@ impl<T: Float> Ensemble<T> {
         let logits = self
             .gate
             .forward_inference(&self.store, sc.sa.as_ref(), &mut sc.gate_ws);
+        crate::simd::end_wide_vector_state();
         log_softmax_values(logits, out);
     }
 
@@ -507,5 +510,168 @@ impl<T: Float> Ensemble<T> {
         );
         eval.disagreement.resize(n, T::ZERO);
         self.disagreement_from(&sc.preds, &mut eval.disagreement);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use midl_core::rng::Seeds;
+
+    use super::*;
+    use crate::testing::{fill_quadrant_batch, set_winds, wind_ensemble};
+    use crate::{Batch, MlpMemberConfig, WindMemberConfig};
+
+    #[test]
+    fn the_disagreement_matches_a_hand_computation() {
+        // Three members blow (0.2, 0.2), one (-0.2, 0.2): in x the predictions differ by the
+        // winds 0.2, 0.2, 0.2, -0.2, with mean 0.1 and squared deviations 0.01 · 3 + 0.09 =
+        // 0.12, so the unbiased variance is 0.12 / 3 = 0.04; in y they agree. Dis = 0.04.
+        let mut ens = wind_ensemble::<f64>(0, 0.5);
+        set_winds(&mut ens, &[[0.2, 0.2], [0.2, 0.2], [0.2, 0.2], [-0.2, 0.2]]);
+        let s = Mat::from_fn(5, 2, |i, j| i as f64 * 0.3 - j as f64);
+        let a = Mat::from_fn(5, 2, |i, j| (i + j) as f64 * 0.05);
+        let mut dis = vec![0.0; 5];
+        ens.disagreement(s.as_ref(), a.as_ref(), &mut dis);
+        for d in dis {
+            assert!((d - 0.04).abs() < 1e-12, "{d}");
+        }
+    }
+
+    #[test]
+    fn the_mixture_is_the_logsumexp_of_members_and_gate_and_evaluate_agrees() {
+        let cfg = EnsembleConfig {
+            member: MemberConfig::Mlp(MlpMemberConfig {
+                hidden: vec![16],
+                ..MlpMemberConfig::default()
+            }),
+            gate: GateConfig {
+                hidden: vec![8],
+                ..GateConfig::default()
+            },
+            num_members: 3,
+            sigma: 0.3,
+        };
+        let mut ens = Ensemble::<f64>::new(&cfg, 3, 2, &Seeds::new(1)).unwrap();
+        // Give the gate non-uniform weights so that the mixture is not the plain average.
+        let last = *ens.gate_params().last().unwrap();
+        let b = ens.store_mut().value_mut(last);
+        (b[(0, 0)], b[(0, 1)], b[(0, 2)]) = (0.5, -1.0, 0.2);
+        let s = Mat::from_fn(6, 3, |i, j| ((i * 3 + j) as f64 * 0.7).sin());
+        let a = Mat::from_fn(6, 2, |i, j| ((i + 2 * j) as f64).cos() * 0.3);
+        let s_next = Mat::from_fn(6, 3, |i, j| s[(i, j)] + 0.1 * ((i + j) as f64).sin());
+        let (mut lq, mut lg, mut mix) = (Mat::new(), Mat::new(), vec![0.0; 6]);
+        ens.member_log_probs(s.as_ref(), a.as_ref(), s_next.as_ref(), &mut lq);
+        ens.gate_log_probs(s.as_ref(), a.as_ref(), &mut lg);
+        ens.mixture_log_probs(s.as_ref(), a.as_ref(), s_next.as_ref(), &mut mix);
+        let mut preds = vec![Mat::new(), Mat::new(), Mat::new()];
+        ens.predictions(s.as_ref(), a.as_ref(), &mut preds);
+        for i in 0..6 {
+            let by_hand: f64 = (0..3)
+                .map(|k| (lq[(i, k)] + lg[(i, k)]).exp())
+                .sum::<f64>()
+                .ln();
+            assert!((mix[i] - by_hand).abs() < 1e-12);
+            assert!(((0..3).map(|k| lg[(i, k)].exp()).sum::<f64>() - 1.0).abs() < 1e-12);
+            for k in 0..3 {
+                let sq: f64 = (0..3)
+                    .map(|j| (preds[k][(i, j)] - s_next[(i, j)]).powi(2))
+                    .sum();
+                let gauss = -sq / (2.0 * 0.09)
+                    - 3.0 * (0.3f64.ln() + 0.5 * (2.0 * std::f64::consts::PI).ln());
+                assert!((lq[(i, k)] - gauss).abs() < 1e-12);
+            }
+        }
+        let mut eval = Evaluation::new();
+        ens.evaluate(s.as_ref(), a.as_ref(), s_next.as_ref(), &mut eval);
+        assert_eq!(eval.member_log_probs, lq);
+        assert_eq!(eval.gate_log_probs, lg);
+        assert_eq!(eval.mixture_log_probs, mix);
+        assert!(ens.learned_winds().is_none());
+    }
+
+    #[test]
+    fn the_gate_starts_uniform_and_parameters_are_named_by_member() {
+        let ens = wind_ensemble::<f32>(3, 0.7);
+        let mut batch = Batch::zeros(10, 2, 2);
+        fill_quadrant_batch(&mut batch, false, &mut Seeds::new(0).fork("d", 0));
+        let mut lg = Mat::new();
+        ens.gate_log_probs(batch.s.as_ref(), batch.a.as_ref(), &mut lg);
+        assert!((0..10).all(|i| (0..4).all(|k| (lg[(i, k)] + 4f32.ln()).abs() < 1e-6)));
+        let names: Vec<_> = ens
+            .store()
+            .ids()
+            .map(|id| ens.store().name(id).to_string())
+            .collect();
+        assert_eq!(
+            &names[..5],
+            [
+                "members.0.v",
+                "members.1.v",
+                "members.2.v",
+                "members.3.v",
+                "gate.0.weight"
+            ]
+        );
+        let winds = ens.learned_winds().unwrap();
+        assert!(winds
+            .iter()
+            .all(|w| ((w[0] * w[0] + w[1] * w[1]).sqrt() - 0.2 * 2f64.sqrt()).abs() < 1e-6));
+    }
+
+    #[test]
+    fn config_values_out_of_range_are_errors_that_name_the_key() {
+        let bad = |cfg: EnsembleConfig| {
+            Ensemble::<f32>::new(&cfg, 2, 2, &Seeds::new(0))
+                .unwrap_err()
+                .to_string()
+        };
+        let msg = bad(EnsembleConfig {
+            sigma: 0.0,
+            ..EnsembleConfig::default()
+        });
+        assert!(
+            msg.starts_with("invalid config value `ensemble.sigma` = 0"),
+            "{msg}"
+        );
+        let msg = bad(EnsembleConfig {
+            num_members: 0,
+            ..EnsembleConfig::default()
+        });
+        assert!(
+            msg.starts_with("invalid config value `ensemble.num_members` = 0"),
+            "{msg}"
+        );
+        let wind = MemberConfig::Wind(WindMemberConfig { norm: -1.0 });
+        let msg = bad(EnsembleConfig {
+            member: wind,
+            ..EnsembleConfig::default()
+        });
+        assert!(
+            msg.starts_with("invalid config value `ensemble.member.norm` = -1"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn configs_read_from_toml_with_defaults_and_reject_unknown_keys() {
+        let cfg: EnsembleConfig =
+            toml::from_str("member = { kind = \"wind\" }\n[gate]\nhidden = [32]\n").unwrap();
+        assert_eq!(cfg.member, MemberConfig::Wind(WindMemberConfig::default()));
+        assert_eq!(cfg.gate.hidden, [32]);
+        assert_eq!(cfg.num_members, 4);
+        let back: EnsembleConfig = toml::from_str(&toml::to_string(&cfg).unwrap()).unwrap();
+        assert_eq!(back, cfg);
+        let err = toml::from_str::<EnsembleConfig>("sigmaa = 0.5\n")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("unknown field `sigmaa`"), "{err}");
+        let err = toml::from_str::<EnsembleConfig>("member = { kind = \"wind\", nrom = 0.3 }\n")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("unknown field `nrom`"), "{err}");
+        let err = toml::from_str::<EnsembleConfig>("member = { kind = \"lstm\" }\n")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("unknown variant `lstm`"), "{err}");
     }
 }

@@ -31,7 +31,7 @@
 //! };
 //! let mut ensemble = Ensemble::<f32>::new(&cfg, 2, 2, &Seeds::new(0).child("models"))?;
 //! let settings = MatchingSettings {
-//!     optim: OptimConfig { member_lr: 1e-2, gate_lr: 1e-2 },
+//!     optim: OptimConfig { member_lr: 1e-2, gate_lr: 1e-2, ..OptimConfig::default() },
 //!     ..MatchingSettings::default()
 //! };
 //! let mut matching = MatchingConfig::Skill.build(&settings, &ensemble)?;
@@ -74,16 +74,20 @@
 //! - **Member variance.** Members are Gaussians of one fixed `σ` ([`EnsembleConfig::sigma`]),
 //!   default `1/√2`, so that `log q_θ = −‖f − s'‖²` up to a constant, F.2's replacement.
 //! - **Losses.** Where the paper swaps `−log q_θ` for the squared error (F.2), the members'
-//!   losses of every variant do too (Eq. 26, 31, 38); `σ` enters only the posteriors (Eq. 30),
-//!   the transport cost (Eq. 34), the mixture likelihood (Eq. 25) and the rewards.
+//!   losses of every variant do too (Eq. 26, 31, 38), and so does the transport cost (Eq. 34);
+//!   `σ` enters only the posteriors (Eq. 30), the mixture likelihood (Eq. 25) and the rewards.
 //! - **Gate.** It reads `[s, a]` and starts uniform (last layer zero). Per-skill and OT train it
 //!   by Eq. 28 on every row, those of `z'` included (Eq. 10 is over all of `D`); EM by Eq. 29
 //!   as written (the reverse KL; [`EmConfig::reverse_kl`]); [`Shared`] with the members through
-//!   the exact mixture likelihood.
+//!   the exact mixture likelihood. Every gate loss carries a small penalty on the squared
+//!   logits ([`OptimConfig::gate_logit_penalty`], not in the paper): without it the logits grow
+//!   without bound, and the gate's probabilities sink into `f32` subnormals, which made a toy
+//!   update four times slower.
 //! - **EM and OT** are one gradient step per batch (generalised EM), not a maximisation to
 //!   convergence; both ignore the skill labels.
 //! - **OT marginals** are uniform over the batch rows and over the members (G.2); the entropic
-//!   `ε` is a config value ([`OtConfig::sinkhorn`]) in units of `‖f − s'‖²/(2σ²)`.
+//!   `ε` is a config value ([`OtConfig::epsilon`]) in units of the cost `‖f − s'‖²` (F.2's
+//!   replacement for `−log q_θ`, so `σ` does not enter).
 //! - **Eq. 8**: the denominator is the gated mixture (Eq. 5–6), `β` is a config value (default
 //!   1); rows of `z'` get pure Disagreement (Algorithm 1, line 7).
 //! - **Eq. 19** is the unbiased variance over members with the square restored, summed over
@@ -91,15 +95,22 @@
 //! - **Eq. 16**: the diversity term's ratio is read as `log π(s|z)/π̃(s)` (the printed ratio
 //!   would reward sameness), i.e. `log q_φ(z|s') − log p(z)` with a learned discriminator, as
 //!   DIAYN ([`EuclidReward`]).
-//! - **Wind members** start as a random direction with `‖v‖` equal to the fixed norm.
+//! - **Wind members** start as a random direction with `‖v‖` equal to the fixed norm. They
+//!   learn well with `member_lr = 1e-2` (the default `1e-3` is TD-MPC's rate for MLPs): on
+//!   unlabelled toy data EM and the shared mixture then recover all four winds in 10 of 10
+//!   seeds within 1500 updates, against 6 of 10 with `1e-3`; OT does in 10 of 10 with either.
+//! - **Member architecture** ([`MlpMemberConfig`]) and **gate architecture** ([`GateConfig`])
+//!   are not given for the toy; the defaults say where theirs come from.
 
-mod adam;
 mod batch;
 mod ensemble;
 mod error;
 pub mod matching;
 pub mod member;
 pub mod reward;
+mod simd;
+#[cfg(test)]
+mod testing;
 
 pub use batch::Batch;
 pub use ensemble::{Ensemble, EnsembleConfig, Evaluation, GateConfig};

@@ -84,20 +84,22 @@ impl<T: Float> Matching<T> for Em<T> {
 
         // The gate toward the posterior (Eq. 29).
         let tape = &mut self.trainer.tape;
-        let log_post = tape.constant(self.trainer.aux.as_ref());
-        let per_entry = if self.cfg.reverse_kl {
-            let q = tape.softmax(f.logits);
+        let gate_loss = if self.cfg.reverse_kl {
+            let log_post = tape.constant(self.trainer.aux.as_ref());
+            let q = tape.exp(f.log_gate);
             let log_ratio = tape.sub(f.log_gate, log_post);
-            tape.mul(q, log_ratio)
+            let kl = tape.mul(q, log_ratio);
+            let total = tape.sum(kl);
+            tape.scale(total, inv_n)
         } else {
-            let post = tape.exp(log_post);
+            // The weights already hold p / n, flushed of subnormals.
+            let post = tape.constant(self.trainer.weights.as_ref());
             let ce = tape.mul(post, f.log_gate);
-            tape.neg(ce)
+            let total = tape.sum(ce);
+            tape.neg(total)
         };
-        let total = tape.sum(per_entry);
-        let gate_loss = tape.scale(total, inv_n);
 
-        let (member_loss, gate_loss) = self.trainer.step(ensemble, member_loss, gate_loss)?;
+        let (member_loss, gate_loss) = self.trainer.step(ensemble, &f, member_loss, gate_loss)?;
         Ok(MatchingStats {
             member_loss,
             gate_loss,
@@ -108,5 +110,54 @@ impl<T: Float> Matching<T> for Em<T> {
 
     fn name(&self) -> &'static str {
         "em"
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use midl_core::rng::Seeds;
+
+    use super::*;
+    use crate::testing::{fill_quadrant_batch, train_on_quadrants, wind_ensemble};
+
+    const SIGMA: f64 = std::f64::consts::FRAC_1_SQRT_2;
+
+    #[test]
+    fn assigns_the_members_one_to_one_to_the_winds_without_skill_labels() {
+        // Rows come from the four quadrants at random and all carry skill 0.
+        // The winds take a learning rate of 1e-2: with 1e-3, EM needs more steps and can sit
+        // longer with two members on one wind.
+        let mut ens = wind_ensemble::<f32>(0, SIGMA);
+        let optim = OptimConfig {
+            member_lr: 1e-2,
+            gate_lr: 1e-2,
+            ..OptimConfig::default()
+        };
+        let mut matching = Em::new(&ens, &optim, &EmConfig::default());
+        let (err, _) = train_on_quadrants(&mut matching, &mut ens, false, 256, 1500, 0);
+        assert!(
+            err < 0.02,
+            "largest wind error {err}, winds {:?}",
+            ens.learned_winds()
+        );
+    }
+
+    #[test]
+    fn never_decreases_the_mixture_likelihood_on_a_fixed_batch() {
+        for (seed, reverse_kl) in [(3, true), (4, true), (5, false)] {
+            let mut ens = wind_ensemble::<f64>(seed, SIGMA);
+            let mut matching = Em::new(&ens, &OptimConfig::default(), &EmConfig { reverse_kl });
+            let mut batch = Batch::zeros(256, 2, 2);
+            fill_quadrant_batch(&mut batch, false, &mut Seeds::new(seed).fork("data", 0));
+            let mut last = f64::NEG_INFINITY;
+            for it in 0..400 {
+                let ll = matching.update(&mut ens, &batch).unwrap().log_likelihood;
+                assert!(
+                    ll >= last - 1e-12 * last.abs(),
+                    "seed {seed}: iteration {it} lowered it from {last} to {ll}"
+                );
+                last = ll;
+            }
+        }
     }
 }

@@ -16,10 +16,9 @@
 //! [`Tape`], the two optimisers and the constant buffers, so that an update allocates nothing
 //! after the first batch of a size.
 //!
-//! Losses use the squared error `‖f_θz(s,a) − s'‖²` wherever the paper replaces
-//! `−log q_θ(s'|s,a,z)` by it (F.2); the standard deviation `σ` enters where the Gaussian's
-//! scale matters: the posterior of Eq. 30, the transport cost of Eq. 34, and the mixture
-//! likelihood of Eq. 25.
+//! Losses and the transport cost use the squared error `‖f_θz(s,a) − s'‖²` wherever the paper
+//! replaces `−log q_θ(s'|s,a,z)` by it (F.2); the standard deviation `σ` enters where the
+//! Gaussian's scale matters: the posterior of Eq. 30 and the mixture likelihood of Eq. 25.
 
 mod em;
 mod ot;
@@ -28,6 +27,7 @@ mod shared;
 
 use std::fmt;
 
+use midl_core::optim::{Adam, AdamConfig};
 use midl_core::ot::SinkhornStats;
 use midl_core::{Float, Mat, Tape, Var};
 use serde::{Deserialize, Serialize};
@@ -37,7 +37,6 @@ pub use ot::{Ot, OtConfig};
 pub use per_skill::{PerSkill, PerSkillConfig};
 pub use shared::{Shared, SharedConfig, SharedLoss};
 
-use crate::adam::Adam;
 use crate::error::invalid;
 use crate::{Batch, Ensemble, Error, Result};
 
@@ -95,6 +94,17 @@ pub struct OptimConfig {
     pub member_lr: f64,
     /// Adam's learning rate for the gate; positive. Default `1e-3`, as the members.
     pub gate_lr: f64,
+    /// `λ` of a penalty `λ · mean_i Σ_z l_iz²` on the gate's logits `l`, added to the gate's
+    /// loss in every variant; non-negative and finite. Default `1e-4`.
+    ///
+    /// The paper has none. Without it, every gate objective here (Eq. 28, 29, 10) is minimised
+    /// only by infinite logits when one member explains a region best, so Adam drives the gate
+    /// toward probabilities below `1e-38`: the backward pass then multiplies subnormal `f32`
+    /// numbers, which x86 CPUs process several times slower (measured: a toy update took 4×
+    /// as long), and probabilities underflow to exact zeros. With the penalty the logits settle
+    /// at a finite gap: a member that loses a region keeps a gate probability of roughly
+    /// `1e-4`–`1e-6`, and the mixture of Eq. 21 is unchanged to that precision.
+    pub gate_logit_penalty: f64,
 }
 
 impl Default for OptimConfig {
@@ -102,6 +112,7 @@ impl Default for OptimConfig {
         Self {
             member_lr: 1e-3,
             gate_lr: 1e-3,
+            gate_logit_penalty: 1e-4,
         }
     }
 }
@@ -138,6 +149,11 @@ impl MatchingSettings {
                     "a learning rate must be positive and finite",
                 ));
             }
+        }
+        let p = self.optim.gate_logit_penalty;
+        if !(p.is_finite() && p >= 0.0) {
+            let key = format!("{prefix}.optim.gate_logit_penalty");
+            return Err(invalid(&key, p, "must be non-negative and finite"));
         }
         self.ot.validate(&format!("{prefix}.ot"))
     }
@@ -195,6 +211,7 @@ pub(crate) struct Trainer<T: Float> {
     pub aux: Mat<T>,
     /// n values: per-row mixture log-likelihoods.
     rows: Vec<T>,
+    logit_penalty: f64,
 }
 
 impl<T: Float> Trainer<T> {
@@ -202,12 +219,21 @@ impl<T: Float> Trainer<T> {
         let store = ensemble.store();
         Self {
             tape: Tape::new(),
-            member_opt: Adam::for_params(store, ensemble.member_params(), optim.member_lr),
-            gate_opt: Adam::for_params(store, ensemble.gate_params(), optim.gate_lr),
+            member_opt: Adam::for_params(
+                store,
+                ensemble.member_params().iter().copied(),
+                adam(optim.member_lr),
+            ),
+            gate_opt: Adam::for_params(
+                store,
+                ensemble.gate_params().iter().copied(),
+                adam(optim.gate_lr),
+            ),
             vars: Vec::new(),
             weights: Mat::new(),
             aux: Mat::new(),
             rows: Vec::new(),
+            logit_penalty: optim.gate_logit_penalty,
         }
     }
 
@@ -236,6 +262,8 @@ impl<T: Float> Trainer<T> {
         let sa = tape.concat_cols(&[s, a]);
         let logits = ens.gate_logits(tape, sa);
         let log_gate = tape.log_softmax(logits);
+        // The variants read these values in scalar loops (see `crate::simd`).
+        crate::simd::end_wide_vector_state();
         Ok(Forward {
             sq_err,
             log_q,
@@ -257,29 +285,44 @@ impl<T: Float> Trainer<T> {
     pub fn gate_bound_loss(&mut self, f: &Forward) -> Var {
         let tape = &mut self.tape;
         let n = tape.shape(f.sq_err).0;
-        let q = tape.softmax(f.logits);
+        let q = tape.exp(f.log_gate);
         let err = tape.stop_grad(f.sq_err);
         let weighted = tape.mul(q, err);
         let total = tape.sum(weighted);
         tape.scale(total, T::of(1.0 / n.max(1) as f64))
     }
 
-    /// `Σ_iz weights_iz · sq_err_iz`, with `weights` as a constant.
+    /// `Σ_iz weights_iz · sq_err_iz`, with `weights` as a constant. Weights below `1e-30` are
+    /// set to zero first: their terms are negligible, and as `f32` subnormals they would slow
+    /// the backward pass several times over.
     pub fn weighted_member_loss(&mut self, f: &Forward) -> Var {
+        flush_tiny(&mut self.weights);
         let tape = &mut self.tape;
         let w = tape.constant(self.weights.as_ref());
         let weighted = tape.mul(f.sq_err, w);
         tape.sum(weighted)
     }
 
-    /// Backpropagates `member_loss + gate_loss`, steps both optimisers and zeroes the
+    /// Adds the logit penalty ([`OptimConfig::gate_logit_penalty`]) to `gate_loss`,
+    /// backpropagates `member_loss + gate_loss`, steps both optimisers and zeroes the
     /// gradients; returns the two losses. Nothing changes if either loss is not finite.
     pub fn step(
         &mut self,
         ens: &mut Ensemble<T>,
+        f: &Forward,
         member_loss: Var,
         gate_loss: Var,
     ) -> Result<(f64, f64)> {
+        let gate_loss = if self.logit_penalty > 0.0 {
+            let tape = &mut self.tape;
+            let n = tape.shape(f.logits).0.max(1);
+            let sq = tape.square(f.logits);
+            let total = tape.sum(sq);
+            let penalty = tape.scale(total, T::of(self.logit_penalty / n as f64));
+            tape.add(gate_loss, penalty)
+        } else {
+            gate_loss
+        };
         let (ml, gl) = (
             self.tape.scalar(member_loss).to_f64(),
             self.tape.scalar(gate_loss).to_f64(),
@@ -296,11 +339,121 @@ impl<T: Float> Trainer<T> {
         }
         let total = self.tape.add(member_loss, gate_loss);
         self.tape.backward(total);
+        crate::simd::end_wide_vector_state();
         let store = ens.store_mut();
         self.tape.accumulate_grads(store);
         self.member_opt.step(store);
         self.gate_opt.step(store);
         store.zero_grads();
         Ok((ml, gl))
+    }
+}
+
+/// PyTorch's Adam with learning rate `lr`.
+fn adam(lr: f64) -> AdamConfig {
+    AdamConfig {
+        lr,
+        ..AdamConfig::default()
+    }
+}
+
+/// Sets the entries of `m` below `1e-30` in magnitude to zero (see
+/// [`Trainer::weighted_member_loss`]).
+pub(crate) fn flush_tiny<T: Float>(m: &mut Mat<T>) {
+    let tiny = T::of(1e-30);
+    for j in 0..m.ncols() {
+        m.col_as_slice_mut(j).iter_mut().for_each(|x| {
+            if x.abs() < tiny {
+                *x = T::ZERO;
+            }
+        });
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use midl_core::rng::Seeds;
+
+    use super::*;
+    use crate::testing::{fill_quadrant_batch, wind_ensemble};
+
+    const ALL: [MatchingConfig; 4] = [
+        MatchingConfig::Skill,
+        MatchingConfig::Em,
+        MatchingConfig::Ot,
+        MatchingConfig::Shared,
+    ];
+
+    #[test]
+    fn every_variant_raises_the_likelihood_of_data_it_can_fit() {
+        for kind in ALL {
+            let mut ens = wind_ensemble::<f32>(11, std::f64::consts::FRAC_1_SQRT_2);
+            let mut matching = kind.build(&MatchingSettings::default(), &ens).unwrap();
+            assert_eq!(
+                toml::Value::try_from(kind).unwrap().as_str(),
+                Some(matching.name())
+            );
+            let mut batch = Batch::zeros(128, 2, 2);
+            let mut rng = Seeds::new(11).fork("data", 0);
+            let mut lls = Vec::new();
+            for _ in 0..400 {
+                fill_quadrant_batch(&mut batch, true, &mut rng);
+                let stats = matching.update(&mut ens, &batch).unwrap();
+                assert!(stats.member_loss.is_finite() && stats.gate_loss.is_finite());
+                assert_eq!(stats.sinkhorn.is_some(), kind == MatchingConfig::Ot);
+                lls.push(stats.log_likelihood);
+            }
+            let mean = |xs: &[f64]| xs.iter().sum::<f64>() / xs.len() as f64;
+            let (first, last) = (mean(&lls[..20]), mean(&lls[lls.len() - 20..]));
+            assert!(
+                last > first,
+                "{kind:?}: mean log-likelihood {first} -> {last}"
+            );
+        }
+    }
+
+    #[test]
+    fn settings_read_from_toml_and_reject_unknown_keys() {
+        #[derive(Deserialize)]
+        #[serde(deny_unknown_fields)]
+        struct Run {
+            matching: MatchingConfig,
+            #[serde(default)]
+            settings: MatchingSettings,
+        }
+        let run: Run = toml::from_str(
+            "matching = \"ot\"\n[settings.optim]\nmember_lr = 0.01\n[settings.ot]\nepsilon = 0.1\n",
+        )
+        .unwrap();
+        assert_eq!(run.matching, MatchingConfig::Ot);
+        assert_eq!(run.settings.optim.member_lr, 0.01);
+        assert_eq!(run.settings.optim.gate_lr, OptimConfig::default().gate_lr);
+        assert_eq!(run.settings.ot.epsilon, 0.1);
+        assert_eq!(run.settings.ot.tolerance, 1e-3);
+        let err = toml::from_str::<Run>("matching = \"emm\"\n")
+            .err()
+            .unwrap()
+            .to_string();
+        assert!(err.contains("unknown variant `emm`"), "{err}");
+        let err = toml::from_str::<MatchingSettings>("[optim]\nlr = 1.0\n")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("unknown field `lr`"), "{err}");
+        let bad = MatchingSettings {
+            optim: OptimConfig {
+                gate_lr: 0.0,
+                ..OptimConfig::default()
+            },
+            ..Default::default()
+        };
+        let ens = wind_ensemble::<f32>(0, 0.5);
+        let err = MatchingConfig::Em
+            .build(&bad, &ens)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.starts_with("invalid config value `matching_settings.optim.gate_lr` = 0"),
+            "{err}"
+        );
     }
 }

@@ -9,32 +9,71 @@ use super::{Matching, MatchingStats, OptimConfig, Trainer};
 use crate::error::invalid;
 use crate::{Batch, Ensemble, Result};
 
-/// Settings of [`Ot`].
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+/// Settings of [`Ot`]: the Sinkhorn solve of the transport plan (midl-core's
+/// [`SinkhornConfig`], with a looser default tolerance).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct OtConfig {
-    /// The Sinkhorn solve; its `epsilon` is in the units of the cost
-    /// `‖f_θz(s,a) − s'‖² / (2σ²)`. Default midl-core's [`SinkhornConfig::default`]
-    /// (`epsilon = 0.05`, 1000 iterations, tolerance `1e-6`).
-    pub sinkhorn: SinkhornConfig,
+    /// Entropic regularisation `ε`, in the units of the cost, the squared error
+    /// `‖f_θz(s,a) − s'‖²`; positive and finite. Default `0.05` (midl-core's default); on the toy
+    /// it leaves about 4% of a row on a member whose wind differs in one coordinate. Sinkhorn
+    /// needs more iterations as `ε` shrinks relative to the spread of the costs, so scale it
+    /// with the squared errors of the data at hand.
+    pub epsilon: f64,
+    /// The most Sinkhorn iterations per update. Default `1000` (POT's `numItermax`).
+    pub max_iterations: usize,
+    /// The largest acceptable marginal error (relative L1); non-negative. Default `1e-3`: every
+    /// member's share of the batch is `1/|Z|` and every row's weight `1/|B|` to within 0.1%,
+    /// plenty for loss weights, in a third fewer iterations than `1e-4` (measured on the toy:
+    /// 21 against 34) and far fewer than midl-core's `1e-6`.
+    pub tolerance: f64,
+    /// Factor of ε-scaling in `(0, 1]` (`1` turns it off). Default `0.5`, midl-core's.
+    pub epsilon_scaling: f64,
+}
+
+impl Default for OtConfig {
+    fn default() -> Self {
+        Self {
+            epsilon: 0.05,
+            max_iterations: 1000,
+            tolerance: 1e-3,
+            epsilon_scaling: 0.5,
+        }
+    }
 }
 
 impl OtConfig {
-    /// Checks the Sinkhorn settings.
+    /// The solver settings.
+    pub fn sinkhorn(&self) -> SinkhornConfig {
+        SinkhornConfig {
+            epsilon: self.epsilon,
+            max_iterations: self.max_iterations,
+            tolerance: self.tolerance,
+            epsilon_scaling: self.epsilon_scaling,
+        }
+    }
+
+    /// Checks the Sinkhorn settings; `key` is the table's key (`matching_settings.ot`).
     pub fn validate(&self, key: &str) -> Result<()> {
-        let s = &self.sinkhorn;
-        if !(s.epsilon.is_finite() && s.epsilon > 0.0) {
+        if !(self.epsilon.is_finite() && self.epsilon > 0.0) {
             return Err(invalid(
-                &format!("{key}.sinkhorn.epsilon"),
-                s.epsilon,
+                &format!("{key}.epsilon"),
+                self.epsilon,
                 "must be positive and finite",
             ));
         }
-        if s.tolerance.is_nan() || s.tolerance < 0.0 {
+        if self.tolerance.is_nan() || self.tolerance < 0.0 {
             return Err(invalid(
-                &format!("{key}.sinkhorn.tolerance"),
-                s.tolerance,
+                &format!("{key}.tolerance"),
+                self.tolerance,
                 "must be non-negative",
+            ));
+        }
+        if !(self.epsilon_scaling > 0.0 && self.epsilon_scaling <= 1.0) {
+            return Err(invalid(
+                &format!("{key}.epsilon_scaling"),
+                self.epsilon_scaling,
+                "must be in (0, 1]",
             ));
         }
         Ok(())
@@ -42,8 +81,9 @@ impl OtConfig {
 }
 
 /// Each update solves the entropic transport problem of Eq. 34/38,
-/// `min_γ Σ_iz γ_iz C_iz − ε H(γ)` with `C_iz = −log q_θ(s'_i|s_i,a_i,z)` (the constant of the
-/// Gaussian dropped) over plans whose rows sum to `B(s,a) = 1/|B|` and whose columns sum to
+/// `min_γ Σ_iz γ_iz C_iz − ε H(γ)` with `C_iz = ‖f_θz(s_i,a_i) − s'_i‖²`, which is
+/// `−log q_θ(s'_i|s_i,a_i,z)` up to its constant and the factor `1/(2σ²)` (F.2's replacement;
+/// the factor would only rescale `ε`, so `σ` plays no part here), over plans whose rows sum to `B(s,a) = 1/|B|` and whose columns sum to
 /// `p(z) = 1/|Z|`, by midl-core's log-domain Sinkhorn. Then:
 ///
 /// - members: one step on `Σ_iz γ_iz ‖f_θz(s_i,a_i) − s'_i‖²` (Eq. 38 with F.2's squared
@@ -71,7 +111,7 @@ impl<T: Float> Ot<T> {
     /// # Errors
     /// [`crate::Error::InvalidConfig`] for Sinkhorn settings out of range.
     pub fn new(ensemble: &Ensemble<T>, optim: &OptimConfig, cfg: &OtConfig) -> Result<Self> {
-        cfg.validate("ot")?;
+        cfg.validate("matching_settings.ot")?;
         Ok(Self {
             cfg: cfg.clone(),
             trainer: Trainer::new(ensemble, optim),
@@ -98,18 +138,13 @@ impl<T: Float> Matching<T> for Ot<T> {
 
         // A solver sized for this batch; sized once unless the batch size changes.
         if self.solver.as_ref().is_none_or(|s| s.shape() != (n, k)) {
-            self.solver = Some(Sinkhorn::new(n, k, self.cfg.sinkhorn));
+            self.solver = Some(Sinkhorn::new(n, k, self.cfg.sinkhorn()));
             self.row_marginal = vec![T::of(1.0 / n as f64); n];
             self.col_marginal = vec![T::of(1.0 / k as f64); k];
         }
-        let sigma = ensemble.sigma().to_f64();
-        let scale = T::of(0.5 / (sigma * sigma));
         let sq = self.trainer.tape.value(f.sq_err);
         self.cost.resize_with(n, k, |_, _| T::ZERO);
-        for z in 0..k {
-            let (c, e) = (self.cost.col_as_slice_mut(z), sq.col_as_slice(z));
-            c.iter_mut().zip(e).for_each(|(c, &e)| *c = e * scale);
-        }
+        self.cost.copy_from(sq);
         self.plan.resize_with(n, k, |_, _| T::ZERO);
         let solver = self.solver.as_mut().expect("sized above");
         let stats = solver.solve(
@@ -123,7 +158,7 @@ impl<T: Float> Matching<T> for Ot<T> {
         self.trainer.weights.copy_from(&self.plan);
         let member_loss = self.trainer.weighted_member_loss(&f);
         let gate_loss = self.trainer.gate_bound_loss(&f);
-        let (member_loss, gate_loss) = self.trainer.step(ensemble, member_loss, gate_loss)?;
+        let (member_loss, gate_loss) = self.trainer.step(ensemble, &f, member_loss, gate_loss)?;
         Ok(MatchingStats {
             member_loss,
             gate_loss,
@@ -134,5 +169,59 @@ impl<T: Float> Matching<T> for Ot<T> {
 
     fn name(&self) -> &'static str {
         "ot"
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use midl_core::rng::Seeds;
+    use proptest::prelude::*;
+
+    use super::*;
+    use crate::testing::{fill_quadrant_batch, train_on_quadrants, wind_ensemble};
+
+    const SIGMA: f64 = std::f64::consts::FRAC_1_SQRT_2;
+
+    #[test]
+    fn assigns_the_members_one_to_one_to_the_winds_without_skill_labels() {
+        let mut ens = wind_ensemble::<f32>(0, SIGMA);
+        let mut matching = Ot::new(&ens, &OptimConfig::default(), &OtConfig::default()).unwrap();
+        let (err, _) = train_on_quadrants(&mut matching, &mut ens, false, 256, 1500, 0);
+        assert!(
+            err < 0.02,
+            "largest wind error {err}, winds {:?}",
+            ens.learned_winds()
+        );
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig { cases: 24, ..ProptestConfig::default() })]
+
+        #[test]
+        fn every_plan_meets_both_marginals(seed in 0u64..1000, n in 8usize..200, steps in 1usize..4) {
+            let mut ens = wind_ensemble::<f32>(seed, SIGMA);
+            let cfg = OtConfig::default();
+            let mut matching = Ot::new(&ens, &OptimConfig::default(), &cfg).unwrap();
+            let mut batch = Batch::zeros(n, 2, 2);
+            let mut rng = Seeds::new(seed).fork("data", 0);
+            for _ in 0..steps {
+                fill_quadrant_batch(&mut batch, false, &mut rng);
+                let stats = matching.update(&mut ens, &batch).unwrap().sinkhorn.unwrap();
+                prop_assert!(stats.marginal_error <= cfg.tolerance);
+                let plan = matching.plan();
+                let (mut rows, mut cols) = (0.0f64, 0.0f64);
+                for i in 0..n {
+                    let r: f64 = (0..4).map(|z| plan[(i, z)] as f64).sum();
+                    rows += (r - 1.0 / n as f64).abs();
+                }
+                for z in 0..4 {
+                    let c: f64 = (0..n).map(|i| plan[(i, z)] as f64).sum();
+                    cols += (c - 0.25).abs();
+                }
+                prop_assert!((0..n).all(|i| (0..4).all(|z| plan[(i, z)] >= 0.0)));
+                prop_assert!(rows <= cfg.tolerance + 1e-6, "row marginal off by {rows}");
+                prop_assert!(cols <= cfg.tolerance + 1e-6, "column marginal off by {cols}");
+            }
+        }
     }
 }

@@ -71,7 +71,7 @@ impl<T: Float> Matching<T> for Shared<T> {
                 (member_loss, self.trainer.gate_bound_loss(&f))
             }
         };
-        let (member_loss, gate_loss) = self.trainer.step(ensemble, member_loss, gate_loss)?;
+        let (member_loss, gate_loss) = self.trainer.step(ensemble, &f, member_loss, gate_loss)?;
         Ok(MatchingStats {
             member_loss,
             gate_loss,
@@ -82,5 +82,29 @@ impl<T: Float> Matching<T> for Shared<T> {
 
     fn name(&self) -> &'static str {
         "shared"
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use midl_core::rng::Seeds;
+
+    use super::*;
+    use crate::testing::{fill_quadrant_batch, wind_ensemble};
+
+    #[test]
+    fn both_losses_raise_the_mixture_likelihood_of_a_fixed_batch() {
+        for loss in [SharedLoss::Mixture, SharedLoss::Independent] {
+            let mut ens = wind_ensemble::<f32>(7, std::f64::consts::FRAC_1_SQRT_2);
+            let mut matching = Shared::new(&ens, &OptimConfig::default(), &SharedConfig { loss });
+            let mut batch = Batch::zeros(128, 2, 2);
+            fill_quadrant_batch(&mut batch, false, &mut Seeds::new(7).fork("data", 0));
+            let first = matching.update(&mut ens, &batch).unwrap().log_likelihood;
+            let mut last = first;
+            for _ in 0..300 {
+                last = matching.update(&mut ens, &batch).unwrap().log_likelihood;
+            }
+            assert!(last > first + 0.01, "{loss:?}: {first} -> {last}");
+        }
     }
 }

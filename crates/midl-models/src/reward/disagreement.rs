@@ -74,3 +74,21 @@ impl<T: Float> IntrinsicReward<T> for Disagreement<T> {
         "disagreement"
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::{set_winds, wind_ensemble};
+
+    #[test]
+    fn the_reward_is_the_scaled_disagreement_for_every_skill() {
+        let mut ens = wind_ensemble::<f64>(0, 0.5);
+        set_winds(&mut ens, &[[0.2, 0.2], [0.2, 0.2], [0.2, 0.2], [-0.2, 0.2]]);
+        let mut batch = Batch::zeros(5, 2, 2);
+        batch.z = vec![0, 1, 2, 3, 4];
+        let mut reward = Disagreement::new(&DisagreementConfig { scale: 10.0 }).unwrap();
+        let mut r = [0.0; 5];
+        reward.reward(&ens, &batch, &mut r).unwrap();
+        assert!(r.iter().all(|r| (r - 0.4).abs() < 1e-12), "{r:?}");
+    }
+}

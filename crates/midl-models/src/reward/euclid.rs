@@ -3,12 +3,12 @@
 
 use midl_core::dist::log_softmax_values;
 use midl_core::nn::{Activation, Mlp, MlpConfig, MlpWorkspace};
+use midl_core::optim::{Adam, AdamConfig};
 use midl_core::rng::Seeds;
 use midl_core::{Float, Mat, ParamStore, Tape};
 use serde::{Deserialize, Serialize};
 
 use super::{check_finite, check_out, IntrinsicReward};
-use crate::adam::Adam;
 use crate::error::invalid;
 use crate::{Batch, Ensemble, Error, Result};
 
@@ -114,7 +114,14 @@ impl<T: Float> EuclidReward<T> {
             &mlp_cfg,
             &mut seeds.fork("discriminator", 0),
         );
-        let adam = Adam::for_params(&store, &discriminator.params(), cfg.lr);
+        let adam = Adam::for_params(
+            &store,
+            discriminator.params(),
+            AdamConfig {
+                lr: cfg.lr,
+                ..AdamConfig::default()
+            },
+        );
         Ok(Self {
             disagreement_scale: T::of(cfg.disagreement_scale),
             diversity_scale: T::of(cfg.diversity_scale),
@@ -232,5 +239,50 @@ impl<T: Float> IntrinsicReward<T> for EuclidReward<T> {
 
     fn name(&self) -> &'static str {
         "euclid"
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use midl_core::rng::Seeds;
+
+    use super::*;
+    use crate::testing::{fill_quadrant_batch, set_winds, wind_ensemble, WINDS};
+
+    #[test]
+    fn the_diversity_term_favours_the_states_a_skill_visits() {
+        let mut ens = wind_ensemble::<f32>(0, std::f64::consts::FRAC_1_SQRT_2);
+        set_winds(&mut ens, &WINDS);
+        let cfg = EuclidConfig {
+            lr: 1e-2,
+            ..EuclidConfig::default()
+        };
+        let mut reward = EuclidReward::new(&cfg, &ens, &Seeds::new(0)).unwrap();
+        let mut batch = Batch::zeros(256, 2, 2);
+        let mut rng = Seeds::new(0).fork("data", 0);
+        for _ in 0..300 {
+            fill_quadrant_batch(&mut batch, true, &mut rng);
+            reward.update(&batch).unwrap().unwrap();
+        }
+        // Skill z collected quadrant z. The same transitions credited to skill z and to
+        // skill z + 1 differ by the discriminator alone; a few rows end across an axis, where
+        // s' does not tell the skill.
+        fill_quadrant_batch(&mut batch, true, &mut rng);
+        let mut own = vec![0.0; 256];
+        reward.reward(&ens, &batch, &mut own).unwrap();
+        let mut other = batch.clone();
+        other.z.iter_mut().for_each(|z| *z = (*z + 1) % 4);
+        let mut r_other = vec![0.0; 256];
+        reward.reward(&ens, &other, &mut r_other).unwrap();
+        let better = own.iter().zip(&r_other).filter(|(a, b)| a > b).count();
+        assert!(
+            better >= 230,
+            "own skill rewarded more on {better} of 256 rows"
+        );
+        // z' gets the disagreement term alone.
+        other.z.iter_mut().for_each(|z| *z = 4);
+        reward.reward(&ens, &other, &mut r_other).unwrap();
+        let dis = 2.0 * 0.16 / 3.0;
+        assert!(r_other.iter().all(|r| (r - dis).abs() < 1e-6));
     }
 }

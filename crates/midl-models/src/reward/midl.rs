@@ -102,3 +102,59 @@ impl<T: Float> IntrinsicReward<T> for MidlReward<T> {
         "midl"
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::{set_winds, wind_ensemble, WINDS};
+
+    /// One transition of quadrant `q` with the true wind, collected by skill `z`.
+    fn transition(batch: &mut Batch<f64>, row: usize, q: usize, z: usize) {
+        let sign = [WINDS[q][0].signum(), WINDS[q][1].signum()];
+        for j in 0..2 {
+            batch.s[(row, j)] = 0.4 * sign[j];
+            batch.a[(row, j)] = 0.1;
+            batch.s_next[(row, j)] = 0.4 * sign[j] + 0.1 + WINDS[q][j];
+        }
+        batch.z[row] = z;
+    }
+
+    #[test]
+    fn a_transition_the_skills_own_member_explains_earns_more() {
+        let mut ens = wind_ensemble::<f64>(0, std::f64::consts::FRAC_1_SQRT_2);
+        set_winds(&mut ens, &WINDS);
+        let mut batch = Batch::zeros(3, 2, 2);
+        transition(&mut batch, 0, 0, 0); // skill 0 in quadrant I, which member 0 models
+        transition(&mut batch, 1, 1, 0); // skill 0 in quadrant II, which member 1 models
+        transition(&mut batch, 2, 1, 4); // the exploration skill z'
+        let cfg = MidlRewardConfig {
+            beta: 0.5,
+            exploration_scale: 2.0,
+        };
+        let mut reward = MidlReward::new(&cfg).unwrap();
+        let mut r = [0.0; 3];
+        reward.reward(&ens, &batch, &mut r).unwrap();
+        assert!(
+            r[0] > r[1],
+            "own member {} vs another member {}",
+            r[0],
+            r[1]
+        );
+
+        // By hand: the gate starts uniform, the squared errors of row 0 are 0, 0.16, 0.32,
+        // 0.16 (σ² = 1/2, so log q = −error + const), and Dis = 2 · (4 · 0.04 / 3).
+        let dis = 2.0 * 0.16 / 3.0;
+        let lse = (0.25f64 * (1.0 + 2.0 * (-0.16f64).exp() + (-0.32f64).exp())).ln();
+        assert!(
+            (r[0] - (0.0 - lse + 0.5 * dis)).abs() < 1e-9,
+            "{} vs {}",
+            r[0],
+            -lse + 0.5 * dis
+        );
+        assert!((r[1] - (-0.16 - lse + 0.5 * dis)).abs() < 1e-9);
+        assert!(
+            (r[2] - 2.0 * dis).abs() < 1e-12,
+            "z' gets the scaled disagreement alone"
+        );
+    }
+}

@@ -108,3 +108,48 @@ pub(crate) fn check_out<T: Float>(out: &[T], what: &str) -> Result<()> {
         None => Ok(()),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::testing::wind_ensemble;
+
+    #[test]
+    fn every_reward_builds_from_its_name() {
+        let ens = wind_ensemble::<f32>(0, 0.5);
+        for (name, kind) in [
+            ("midl", RewardConfig::Midl),
+            ("disagreement", RewardConfig::Disagreement),
+            ("euclid", RewardConfig::Euclid),
+        ] {
+            let parsed: RewardConfig = toml::Value::String(name.into()).try_into().unwrap();
+            assert_eq!(parsed, kind);
+            let reward = kind
+                .build(&RewardSettings::default(), &ens, &Seeds::new(0))
+                .unwrap();
+            assert_eq!(reward.name(), name);
+        }
+        let settings: RewardSettings = toml::from_str("[midl]\nbeta = 0.1\n").unwrap();
+        assert_eq!(settings.midl.beta, 0.1);
+        assert_eq!(settings.midl.exploration_scale, 1.0);
+        let err = toml::from_str::<RewardSettings>("[midl]\nbetta = 0.1\n")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("unknown field `betta`"), "{err}");
+        let bad = RewardSettings {
+            midl: MidlRewardConfig {
+                beta: f64::NAN,
+                ..Default::default()
+            },
+            ..Default::default()
+        };
+        let err = RewardConfig::Midl
+            .build(&bad, &ens, &Seeds::new(0))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.starts_with("invalid config value `reward_settings.midl.beta` = NaN"),
+            "{err}"
+        );
+    }
+}

@@ -1,0 +1,136 @@
+//! After warm-up, a matching update and an intrinsic reward allocate nothing: the training hot
+//! path runs once per environment step.
+//!
+//! The global allocator of this test binary counts every allocation made while counting is on.
+//! The binary holds this one test, so nothing else allocates while it counts.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
+use midl_core::rng::Seeds;
+use midl_models::{
+    Batch, Ensemble, EnsembleConfig, GateConfig, MatchingConfig, MatchingSettings, MemberConfig,
+    MlpMemberConfig, RewardConfig, RewardSettings, WindMemberConfig,
+};
+
+/// The system allocator, counting allocations and reallocations while [`COUNTING`] is set.
+struct Counting;
+
+static COUNTING: AtomicBool = AtomicBool::new(false);
+static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+fn count() {
+    if COUNTING.load(Ordering::Relaxed) {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+// SAFETY: every call goes unchanged to the system allocator; counting touches only atomics,
+// which do not allocate.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        count();
+        // SAFETY: the caller's guarantees on `layout` are passed on as they are.
+        unsafe { System.alloc(layout) }
+    }
+
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        count();
+        // SAFETY: as for `alloc`.
+        unsafe { System.alloc_zeroed(layout) }
+    }
+
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        count();
+        // SAFETY: `ptr` was allocated by `System` through this wrapper with `layout`.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: `ptr` was allocated by `System` through this wrapper with `layout`.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// Transitions of the toy, `s' = s + a + 0.2 (sign x, sign y)`, varying with `step`; rows of
+/// every skill and of `z'`.
+fn fill(batch: &mut Batch<f32>, step: usize) {
+    for i in 0..batch.len() {
+        for j in 0..2 {
+            let s = (((i * 7 + j * 3 + step * 11) % 23) as f32 - 11.0) / 11.0;
+            let a = (((i * 5 + j + step) % 9) as f32 - 4.0) / 10.0;
+            batch.s[(i, j)] = s;
+            batch.a[(i, j)] = a;
+            batch.s_next[(i, j)] = s + a + 0.2 * s.signum();
+        }
+        batch.z[i] = (i + step) % 5;
+    }
+}
+
+#[test]
+fn updates_and_rewards_allocate_nothing_after_warm_up() {
+    let members = [
+        MemberConfig::Wind(WindMemberConfig::default()),
+        MemberConfig::Mlp(MlpMemberConfig {
+            hidden: vec![16, 16],
+            ..MlpMemberConfig::default()
+        }),
+    ];
+    for member in members {
+        let cfg = EnsembleConfig {
+            member,
+            gate: GateConfig {
+                hidden: vec![16],
+                ..GateConfig::default()
+            },
+            ..EnsembleConfig::default()
+        };
+        let seeds = Seeds::new(0);
+        let mut ensemble = Ensemble::<f32>::new(&cfg, 2, 2, &seeds).unwrap();
+        let mut batch = Batch::zeros(64, 2, 2);
+        let mut out = vec![0.0f32; 64];
+        for matching in [
+            MatchingConfig::Skill,
+            MatchingConfig::Em,
+            MatchingConfig::Ot,
+            MatchingConfig::Shared,
+        ] {
+            for reward in [
+                RewardConfig::Midl,
+                RewardConfig::Disagreement,
+                RewardConfig::Euclid,
+            ] {
+                let mut m = matching
+                    .build(&MatchingSettings::default(), &ensemble)
+                    .unwrap();
+                let mut r = reward
+                    .build(&RewardSettings::default(), &ensemble, &seeds)
+                    .unwrap();
+                let mut step = |t: usize, ensemble: &mut Ensemble<f32>| {
+                    fill(&mut batch, t);
+                    m.update(ensemble, &batch).unwrap();
+                    r.update(&batch).unwrap();
+                    r.reward(ensemble, &batch, &mut out).unwrap();
+                };
+                for t in 0..2 {
+                    step(t, &mut ensemble);
+                }
+                ALLOCATIONS.store(0, Ordering::Relaxed);
+                COUNTING.store(true, Ordering::SeqCst);
+                for t in 2..7 {
+                    step(t, &mut ensemble);
+                }
+                COUNTING.store(false, Ordering::SeqCst);
+                let n = ALLOCATIONS.load(Ordering::Relaxed);
+                assert_eq!(
+                    n, 0,
+                    "{:?} with {matching:?} and {reward:?}: {n} allocations in 5 steps",
+                    cfg.member
+                );
+            }
+        }
+    }
+}
