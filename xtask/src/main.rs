@@ -13,6 +13,8 @@ use std::time::{Duration, SystemTime};
 use anyhow::{bail, ensure, Context, Result};
 use serde_json::Value;
 
+mod reproduce;
+
 const USAGE: &str = "\
 usage: cargo xtask <command> [options]
 
@@ -27,6 +29,12 @@ commands:
                          writes target/bench/torch_<NAME>.json
   ci
       Runs .ci/run: format check, clippy, tests (the same as CI).
+  reproduce toy [--seeds N] [--jobs J] [--paper-only]
+      Runs the quadrant-wind toy (paper Section 4.1) for UMP, EUCLID and MIDL (per-skill, EM,
+      OT matching), and MIDL with two other wind sets, over N seeds (default 10), J processes
+      at a time (default 2); writes results/toy/summary.md and results/toy/toy.png, and one
+      folder per run under results/toy/runs/.
+        --paper-only     only the five method rows, not the changed-wind rows
   help
       Prints this message.
 ";
@@ -72,6 +80,7 @@ const BENCHES: &[BenchSpec] = &[BenchSpec {
 #[derive(Debug, PartialEq)]
 enum Cmd {
     Bench(BenchArgs),
+    Reproduce(reproduce::Args),
     Ci,
     Help,
 }
@@ -105,6 +114,7 @@ fn main() {
         }
         Cmd::Bench(args) => bench(&args),
         Cmd::Ci => ci(),
+        Cmd::Reproduce(args) => reproduce::reproduce(&args),
     };
     if let Err(err) = result {
         eprintln!("error: {err:#}");
@@ -124,6 +134,7 @@ fn parse_args(args: &[String]) -> Result<Cmd> {
             Ok(Cmd::Ci)
         }
         "bench" => parse_bench_args(rest),
+        "reproduce" => reproduce::parse_args(rest).map(Cmd::Reproduce),
         other => bail!("unknown command `{other}`"),
     }
 }

@@ -1,0 +1,90 @@
+//! The one error type of midl-agents: bad configs, failures of the crates below, and output
+//! files that cannot be written. Shape mismatches are programming errors and panic instead.
+
+use std::path::PathBuf;
+
+/// What can go wrong in midl-agents at run time.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A config key that no config type knows.
+    #[error("unknown config key `{key}`{}", closest.as_ref().map(|c| format!("; the closest valid key is `{c}`")).unwrap_or_default())]
+    UnknownKey {
+        /// The key as written, as a dotted path (`env.action_bnd`).
+        key: String,
+        /// The valid key nearest to it in spelling, if any is near.
+        closest: Option<String>,
+    },
+    /// A config value of the wrong type or outside its documented range.
+    #[error("config key `{key}`: {reason}")]
+    InvalidConfig {
+        /// The key as a dotted path (`env.winds`, `agent.lr`).
+        key: String,
+        /// What is wrong with its value, as a sentence fragment.
+        reason: String,
+    },
+    /// The config file is not valid TOML.
+    #[error("the config is not valid TOML: {0}")]
+    Toml(String),
+    /// A `--set key=value` override that cannot be applied.
+    #[error("override `{text}`: {reason}")]
+    BadOverride {
+        /// The override as given.
+        text: String,
+        /// Why it cannot be applied.
+        reason: String,
+    },
+    /// The environment refused something at run time.
+    #[error(transparent)]
+    Env(#[from] midl_envs::Error),
+    /// A numerical failure in midl-core (a non-finite value, Sinkhorn not converged).
+    #[error(transparent)]
+    Core(#[from] midl_core::Error),
+    /// A failure in the models (a non-finite loss, a matching that did not converge).
+    #[error(transparent)]
+    Models(#[from] midl_models::Error),
+    /// A training quantity became NaN or infinite.
+    #[error("{what} is not finite")]
+    NonFinite {
+        /// Which quantity (`critic loss`, `intrinsic reward`).
+        what: &'static str,
+    },
+    /// An error during training, with the environment step at which it happened.
+    #[error("at step {step}")]
+    AtStep {
+        /// The environment step.
+        step: usize,
+        /// What went wrong.
+        #[source]
+        source: Box<Error>,
+    },
+    /// An output file or folder could not be written.
+    #[error("writing {path}: {source}")]
+    Io {
+        /// The file or folder.
+        path: PathBuf,
+        /// What the operating system said.
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+/// Result with midl-agents' [`Error`].
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl Error {
+    /// Shorthand for [`Error::InvalidConfig`].
+    pub fn config(key: impl Into<String>, reason: impl Into<String>) -> Self {
+        Error::InvalidConfig {
+            key: key.into(),
+            reason: reason.into(),
+        }
+    }
+
+    /// The config key this error is about, if it is about one.
+    pub fn key(&self) -> Option<&str> {
+        match self {
+            Error::UnknownKey { key, .. } | Error::InvalidConfig { key, .. } => Some(key),
+            _ => None,
+        }
+    }
+}

@@ -1,0 +1,396 @@
+//! Config files with `--set key=value` overrides, laid over a config type's defaults.
+//!
+//! [`resolve`] turns a TOML text and a list of overrides into a value of any config type `C`
+//! (serde, `Default`, `deny_unknown_fields`) in four steps:
+//!
+//! 1. parse the text into a TOML tree;
+//! 2. apply each override: `key` is a dotted path (`env.action_bound`), `value` a TOML value
+//!    (`0.5`, `[[0.3, 0.3], ...]`, `"em"`); a value that is not TOML is taken as a bare string, so
+//!    `--set method=ump` works without quotes;
+//! 3. check every key against the keys of `C::default()` serialised to TOML, so an unknown key is
+//!    an [`Error::UnknownKey`] that names the full path and the closest valid key;
+//! 4. lay the tree over the serialised defaults and deserialise. Every missing key thus takes the
+//!    value of `C::default()`, also inside a table the file gives in part. When deserialising
+//!    fails, each key the user gave is tried alone over the defaults to find the one at fault, and
+//!    the error names it.
+//!
+//! A table with a `kind` key is an internally tagged enum (`member = { kind = "wind", ... }`):
+//! when the user's `kind` differs from the default's, the user's table replaces the default one
+//! whole instead of merging into it, and its keys are left to the variant's own
+//! `deny_unknown_fields`.
+//!
+//! Nothing here checks ranges; the config type's own `validate` does that afterwards.
+
+use serde::de::DeserializeOwned;
+use serde::Serialize;
+use toml::{Table, Value};
+
+use crate::{Error, Result};
+
+/// Reads a config of type `C` from TOML `text` with `overrides` (`key=value`) applied, as
+/// described in the [module docs](self).
+pub fn resolve<C>(text: &str, overrides: &[String]) -> Result<C>
+where
+    C: Serialize + DeserializeOwned + Default,
+{
+    let mut user: Table = toml::from_str(text).map_err(|e| Error::Toml(e.to_string()))?;
+    for text in overrides {
+        apply_override(&mut user, text)?;
+    }
+    let defaults = Table::try_from(C::default()).expect("a config's defaults serialise to TOML");
+    check_keys(&user, &defaults, "", &defaults)?;
+    let mut merged = defaults.clone();
+    merge(&mut merged, &user);
+    match merged.try_into::<C>() {
+        Ok(config) => Ok(config),
+        Err(err) => {
+            Err(attribute::<C>(&user, &defaults).unwrap_or_else(|| Error::Toml(message(&err))))
+        }
+    }
+}
+
+/// Serialises a config to TOML text, every key included (the resolved config of a run).
+pub fn to_toml<C: Serialize>(config: &C) -> String {
+    toml::to_string(config).expect("a config serialises to TOML")
+}
+
+/// Applies one `key=value` override to `tree`.
+fn apply_override(tree: &mut Table, text: &str) -> Result<()> {
+    let bad = |reason: String| Error::BadOverride {
+        text: text.to_owned(),
+        reason,
+    };
+    let Some((key, raw)) = text.split_once('=') else {
+        return Err(bad("expected key=value".into()));
+    };
+    let key = key.trim();
+    let path: Vec<&str> = key.split('.').collect();
+    if path.iter().any(|p| {
+        p.is_empty()
+            || !p
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+    }) {
+        return Err(bad(format!(
+            "`{key}` is not a dotted key like `env.action_bound`"
+        )));
+    }
+    let value = parse_value(raw.trim()).map_err(bad)?;
+    let (last, parents) = path.split_last().expect("split yields at least one part");
+    let mut table = tree;
+    for (depth, part) in parents.iter().enumerate() {
+        let entry = table
+            .entry((*part).to_owned())
+            .or_insert_with(|| Value::Table(Table::new()));
+        table = match entry {
+            Value::Table(t) => t,
+            _ => {
+                return Err(bad(format!(
+                    "`{}` is a value, not a table",
+                    path[..=depth].join(".")
+                )));
+            }
+        };
+    }
+    table.insert((*last).to_owned(), value);
+    Ok(())
+}
+
+/// A TOML value from the right-hand side of an override; a bare word is a string.
+fn parse_value(raw: &str) -> std::result::Result<Value, String> {
+    match toml::from_str::<Table>(&format!("v = {raw}")) {
+        Ok(mut t) => Ok(t.remove("v").expect("the key was just parsed")),
+        Err(err) => {
+            let bare = !raw.is_empty()
+                && raw
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || matches!(c, '_' | '-' | '.' | '/'));
+            if bare {
+                Ok(Value::String(raw.to_owned()))
+            } else {
+                Err(format!("`{raw}` is not a TOML value ({})", message(&err)))
+            }
+        }
+    }
+}
+
+/// Checks that every key of `user` exists in `schema` (the serialised defaults), descending
+/// where both sides hold a table.
+fn check_keys(user: &Table, schema: &Table, prefix: &str, root: &Table) -> Result<()> {
+    for (key, value) in user {
+        let path = join(prefix, key);
+        match schema.get(key) {
+            None => {
+                return Err(Error::UnknownKey {
+                    closest: closest_key(&path, root),
+                    key: path,
+                })
+            }
+            Some(Value::Table(sub)) => {
+                if let Value::Table(user_sub) = value {
+                    if !other_kind(user_sub, sub) {
+                        check_keys(user_sub, sub, &path, root)?;
+                    }
+                }
+            }
+            Some(_) => {}
+        }
+    }
+    Ok(())
+}
+
+/// Whether `user` is a tagged table of another `kind` than `schema`.
+fn other_kind(user: &Table, schema: &Table) -> bool {
+    matches!((user.get("kind"), schema.get("kind")), (Some(u), Some(s)) if u != s)
+}
+
+/// Lays `user` over `base`: tables merge key by key, anything else replaces.
+fn merge(base: &mut Table, user: &Table) {
+    for (key, value) in user {
+        match (base.get_mut(key), value) {
+            (Some(Value::Table(b)), Value::Table(u)) if !other_kind(u, b) => merge(b, u),
+            _ => {
+                base.insert(key.clone(), value.clone());
+            }
+        }
+    }
+}
+
+/// Finds the key the user gave whose value alone, over the defaults, fails to deserialise.
+fn attribute<C: DeserializeOwned>(user: &Table, defaults: &Table) -> Option<Error> {
+    let mut leaves = Vec::new();
+    collect_leaves(user, "", &mut leaves);
+    for (path, value) in leaves {
+        let mut single = defaults.clone();
+        set_path(&mut single, &path, value.clone());
+        if let Err(err) = single.try_into::<C>() {
+            return Some(Error::config(path, message(&err)));
+        }
+    }
+    None
+}
+
+/// Every non-table value of `tree` with its dotted path, in key order.
+fn collect_leaves<'a>(tree: &'a Table, prefix: &str, out: &mut Vec<(String, &'a Value)>) {
+    for (key, value) in tree {
+        let path = join(prefix, key);
+        match value {
+            Value::Table(sub) if !sub.is_empty() && !sub.contains_key("kind") => {
+                collect_leaves(sub, &path, out)
+            }
+            _ => out.push((path, value)),
+        }
+    }
+}
+
+/// Sets the value at a dotted path, replacing whatever is on the way.
+fn set_path(tree: &mut Table, path: &str, value: Value) {
+    let parts: Vec<&str> = path.split('.').collect();
+    let (last, parents) = parts.split_last().expect("a path has a part");
+    let mut table = tree;
+    for part in parents {
+        let entry = table
+            .entry((*part).to_owned())
+            .or_insert_with(|| Value::Table(Table::new()));
+        if !entry.is_table() {
+            *entry = Value::Table(Table::new());
+        }
+        table = entry.as_table_mut().expect("made a table above");
+    }
+    table.insert((*last).to_owned(), value);
+}
+
+fn join(prefix: &str, key: &str) -> String {
+    if prefix.is_empty() {
+        key.to_owned()
+    } else {
+        format!("{prefix}.{key}")
+    }
+}
+
+/// A TOML error as one line (toml's messages may span lines with a source excerpt).
+fn message(err: &impl std::fmt::Display) -> String {
+    let text = err.to_string();
+    let lines: Vec<&str> = text
+        .lines()
+        .map(str::trim)
+        .filter(|l| !l.is_empty())
+        .collect();
+    // toml puts the excerpt first and the message last; a deserialisation error is one line.
+    lines.last().map(|l| l.to_string()).unwrap_or(text)
+}
+
+/// The valid key nearest in spelling to the unknown `path`: by the edit distance between last
+/// parts, plus one for a key under another table. `None` when nothing is within a third of the
+/// key's length (at least 2).
+fn closest_key(path: &str, root: &Table) -> Option<String> {
+    let mut all = Vec::new();
+    collect_paths(root, "", &mut all);
+    let split = |p: &str| match p.rsplit_once('.') {
+        Some((parent, last)) => (parent.to_owned(), last.to_owned()),
+        None => (String::new(), p.to_owned()),
+    };
+    let (parent, last) = split(path);
+    let limit = (last.chars().count() / 3).max(2);
+    all.into_iter()
+        .map(|c| {
+            let (cp, cl) = split(&c);
+            (levenshtein(&last, &cl) + usize::from(cp != parent), c)
+        })
+        .filter(|(d, _)| *d <= limit)
+        .min_by_key(|(d, _)| *d)
+        .map(|(_, c)| c)
+}
+
+/// Every key path of `tree`, tables included.
+fn collect_paths(tree: &Table, prefix: &str, out: &mut Vec<String>) {
+    for (key, value) in tree {
+        let path = join(prefix, key);
+        out.push(path.clone());
+        if let Value::Table(sub) = value {
+            collect_paths(sub, &path, out);
+        }
+    }
+}
+
+/// Edit distance (insertions, deletions, substitutions) between two strings.
+fn levenshtein(a: &str, b: &str) -> usize {
+    let b: Vec<char> = b.chars().collect();
+    let mut row: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.chars().enumerate() {
+        let mut diagonal = row[0];
+        row[0] = i + 1;
+        for (j, &cb) in b.iter().enumerate() {
+            let above = row[j + 1];
+            row[j + 1] = (above + 1)
+                .min(row[j] + 1)
+                .min(diagonal + usize::from(ca != cb));
+            diagonal = above;
+        }
+    }
+    row[b.len()]
+}
+
+#[cfg(test)]
+mod tests {
+    use serde::Deserialize;
+
+    use super::*;
+
+    #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+    #[serde(default, deny_unknown_fields)]
+    struct Inner {
+        rate: f64,
+        pairs: Vec<[f64; 2]>,
+    }
+
+    impl Default for Inner {
+        fn default() -> Self {
+            Inner {
+                rate: 0.5,
+                pairs: vec![[1.0, 2.0]],
+            }
+        }
+    }
+
+    #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+    #[serde(default, deny_unknown_fields)]
+    struct Outer {
+        name: String,
+        steps: usize,
+        inner: Inner,
+    }
+
+    impl Default for Outer {
+        fn default() -> Self {
+            Outer {
+                name: "midl".into(),
+                steps: 10,
+                inner: Inner::default(),
+            }
+        }
+    }
+
+    fn sets(list: &[&str]) -> Vec<String> {
+        list.iter().map(|s| s.to_string()).collect()
+    }
+
+    #[test]
+    fn missing_keys_take_the_defaults_also_inside_a_partial_table() {
+        let c: Outer = resolve("[inner]\nrate = 2.0\n", &[]).unwrap();
+        assert_eq!(
+            c,
+            Outer {
+                inner: Inner {
+                    rate: 2.0,
+                    ..Inner::default()
+                },
+                ..Outer::default()
+            }
+        );
+    }
+
+    #[test]
+    fn overrides_parse_toml_values_and_bare_words() {
+        let c: Outer = resolve(
+            "steps = 3",
+            &sets(&[
+                "inner.pairs=[[0.3, 0.3], [-1, 2.5]]",
+                "name=ump",
+                "steps = 7",
+            ]),
+        )
+        .unwrap();
+        assert_eq!(c.steps, 7);
+        assert_eq!(c.name, "ump");
+        assert_eq!(c.inner.pairs, vec![[0.3, 0.3], [-1.0, 2.5]]);
+    }
+
+    #[test]
+    fn unknown_keys_name_the_path_and_the_closest_key() {
+        let err = resolve::<Outer>("[inner]\nrat = 1.0\n", &[]).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "unknown config key `inner.rat`; the closest valid key is `inner.rate`"
+        );
+        let err = resolve::<Outer>("", &sets(&["rate=1"])).unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "unknown config key `rate`; the closest valid key is `inner.rate`"
+        );
+        let err = resolve::<Outer>("zzzzzzzz = 1", &[]).unwrap_err();
+        assert_eq!(err.to_string(), "unknown config key `zzzzzzzz`");
+    }
+
+    #[test]
+    fn type_errors_name_the_key() {
+        let err = resolve::<Outer>("[inner]\nrate = \"fast\"\n", &[]).unwrap_err();
+        assert_eq!(err.key(), Some("inner.rate"), "{err}");
+        let err = resolve::<Outer>("", &sets(&["steps=-1"])).unwrap_err();
+        assert_eq!(err.key(), Some("steps"), "{err}");
+        let err = resolve::<Outer>("", &sets(&["inner.pairs=[[1, 2, 3]]"])).unwrap_err();
+        assert_eq!(err.key(), Some("inner.pairs"), "{err}");
+    }
+
+    #[test]
+    fn malformed_overrides_are_refused() {
+        for bad in ["steps", "inner..rate=1", "inner.rate=[1,", "name.x=1"] {
+            let err = resolve::<Outer>("", &sets(&[bad])).unwrap_err();
+            assert!(
+                matches!(err, Error::BadOverride { .. } | Error::InvalidConfig { .. }),
+                "{bad}: {err}"
+            );
+        }
+        assert!(matches!(
+            resolve::<Outer>("steps = ", &[]),
+            Err(Error::Toml(_))
+        ));
+    }
+
+    #[test]
+    fn levenshtein_counts_edits() {
+        assert_eq!(levenshtein("kitten", "sitting"), 3);
+        assert_eq!(levenshtein("", "abc"), 3);
+        assert_eq!(levenshtein("same", "same"), 0);
+    }
+}

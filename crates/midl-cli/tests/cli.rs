@@ -1,0 +1,111 @@
+//! The `midl` binary end to end: bad configs are refused with the key named and nothing
+//! written; a good one writes every output file.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn midl() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_midl"))
+}
+
+/// A fresh, not yet existing folder under the system's temporary folder.
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("midl-cli-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+fn toy_config() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/toy.toml")
+}
+
+/// Runs `midl pretrain` with the overrides; returns (success, stderr).
+fn pretrain(config: &std::path::Path, sets: &[&str], out: &std::path::Path) -> (bool, String) {
+    let mut cmd = midl();
+    cmd.arg("pretrain").arg(config);
+    for s in sets {
+        cmd.arg("--set").arg(s);
+    }
+    let output = cmd
+        .arg("--out")
+        .arg(out)
+        .output()
+        .expect("the midl binary runs");
+    (
+        output.status.success(),
+        String::from_utf8_lossy(&output.stderr).into_owned(),
+    )
+}
+
+#[test]
+fn bad_configs_are_refused_naming_the_key_and_write_nothing() {
+    let cases: &[(&[&str], &str)] = &[
+        (
+            &["env.action_bnd=0.5"],
+            "unknown config key `env.action_bnd`; the closest valid key is `env.action_bound`",
+        ),
+        (
+            &["env.winds=[[0.2,0.2],[-0.2,0.2],[-0.2,-0.2]]"],
+            "`env.winds`",
+        ),
+        (&["env.action_bound=-0.5"], "`env.action_bound`"),
+        (&["method=ppo"], "`method`"),
+        (&["agent.lr=nan"], "`agent.lr`"),
+    ];
+    for (sets, expected) in cases {
+        let out = scratch("bad");
+        let (ok, stderr) = pretrain(&toy_config(), sets, &out);
+        assert!(!ok, "{sets:?} was accepted");
+        assert!(
+            stderr.contains(expected),
+            "{sets:?}: stderr `{stderr}` lacks `{expected}`"
+        );
+        assert_eq!(
+            stderr.trim().lines().count(),
+            1,
+            "the error is one line: {stderr}"
+        );
+        assert!(!out.exists(), "{sets:?}: {} was created", out.display());
+    }
+}
+
+#[test]
+fn an_unreadable_config_is_one_sentence() {
+    let out = scratch("missing");
+    let (ok, stderr) = pretrain(&PathBuf::from("no/such/config.toml"), &[], &out);
+    assert!(!ok);
+    assert!(
+        stderr.starts_with("error: reading no/such/config.toml"),
+        "{stderr}"
+    );
+    assert!(!out.exists());
+}
+
+#[test]
+fn a_short_run_writes_every_output() {
+    let out = scratch("good");
+    let (ok, stderr) = pretrain(
+        &toy_config(),
+        &["steps=300", "pretrain.batch_size=32", "seed=3"],
+        &out,
+    );
+    assert!(ok, "{stderr}");
+    for name in ["config.toml", "metrics.csv", "visits.csv", "result.json"] {
+        assert!(out.join(name).is_file(), "{name} is missing");
+    }
+    let metrics = std::fs::read_to_string(out.join("metrics.csv")).unwrap();
+    assert!(
+        metrics.starts_with("step,episode,skill,episode_return,"),
+        "{metrics}"
+    );
+    assert_eq!(
+        metrics.lines().count(),
+        1 + 6,
+        "a header and one row per 50-step episode"
+    );
+    let resolved = std::fs::read_to_string(out.join("config.toml")).unwrap();
+    assert!(resolved.contains("seed = 3"), "{resolved}");
+    let result = std::fs::read_to_string(out.join("result.json")).unwrap();
+    assert!(result.contains("\"method\": \"midl\""), "{result}");
+    std::fs::remove_dir_all(out).unwrap();
+}
