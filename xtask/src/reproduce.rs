@@ -86,69 +86,79 @@ pub fn parse_args(args: &[String]) -> Result<Args> {
 #[derive(Debug, Clone)]
 struct Experiment {
     /// Folder prefix and row key.
-    name: &'static str,
+    name: String,
     /// What the row shows.
-    label: &'static str,
+    label: String,
     /// `--set` overrides on top of configs/toy.toml.
     sets: Vec<String>,
 }
 
 /// The winds of the changed-wind rows, with their common norm.
 const WINDS_03: &str = "[[0.3,0.3],[-0.3,0.3],[-0.3,-0.3],[0.3,-0.3]]";
-/// The default winds turned by 30° counter-clockwise, each keeping its quadrant's general
-/// direction but no longer symmetric about the axes' diagonals; norm 0.2·√2.
-const WINDS_ROTATED: &str = "[[0.0732,0.2732],[-0.2732,0.0732],[-0.0732,-0.2732],[0.2732,-0.0732]]";
+/// The default winds turned by 30° counter-clockwise: no longer symmetric about the diagonals,
+/// and in quadrants I and III close to an axis; norm 0.2·√2 to eight decimals.
+const WINDS_ROTATED: &str =
+    "[[0.07320508,0.27320508],[-0.27320508,0.07320508],[-0.07320508,-0.27320508],[0.27320508,-0.07320508]]";
 
 fn experiments(paper_only: bool) -> Vec<Experiment> {
     let sets = |list: &[&str]| list.iter().map(|s| s.to_string()).collect::<Vec<_>>();
     let mut list = vec![
         Experiment {
-            name: "ump",
-            label: "UMP (Disagreement, shared matching)",
+            name: "ump".into(),
+            label: "UMP (Disagreement, shared matching)".into(),
             sets: sets(&["method=ump", "matching=shared"]),
         },
         Experiment {
-            name: "euclid",
-            label: "EUCLID (per-skill matching)",
+            name: "euclid".into(),
+            label: "EUCLID (per-skill matching)".into(),
             sets: sets(&["method=euclid", "matching=skill"]),
         },
         Experiment {
-            name: "midl",
-            label: "MIDL (per-skill matching, F.2)",
+            name: "midl".into(),
+            label: "MIDL (per-skill matching, F.2)".into(),
             sets: sets(&["method=midl", "matching=skill"]),
         },
         Experiment {
-            name: "midl-em",
-            label: "MIDL + EM (G.1)",
+            name: "midl-em".into(),
+            label: "MIDL + EM (G.1)".into(),
             sets: sets(&["method=midl", "matching=em"]),
         },
         Experiment {
-            name: "midl-ot",
-            label: "MIDL + OT (G.2)",
+            name: "midl-ot".into(),
+            label: "MIDL + OT (G.2)".into(),
             sets: sets(&["method=midl", "matching=ot"]),
         },
     ];
     if !paper_only {
-        let norm_03 = format!("ensemble.member.norm={}", 0.3 * std::f64::consts::SQRT_2);
-        let rotated_norm = (0.0732f64.powi(2) + 0.2732f64.powi(2)).sqrt();
-        list.push(Experiment {
-            name: "midl-winds03",
-            label: "MIDL, winds 0.3·(sign x, sign y)",
-            sets: vec![
-                "method=midl".into(),
-                format!("env.winds={WINDS_03}"),
-                norm_03,
-            ],
-        });
-        list.push(Experiment {
-            name: "midl-rotated",
-            label: "MIDL, winds turned by 30°",
-            sets: vec![
-                "method=midl".into(),
-                format!("env.winds={WINDS_ROTATED}"),
-                format!("ensemble.member.norm={rotated_norm}"),
-            ],
-        });
+        let (x, y) = (0.07320508f64, 0.27320508f64);
+        let winds = [
+            (
+                "winds03",
+                "winds 0.3·(sign x, sign y)",
+                WINDS_03,
+                0.3 * std::f64::consts::SQRT_2,
+            ),
+            (
+                "rotated",
+                "winds turned by 30°",
+                WINDS_ROTATED,
+                (x * x + y * y).sqrt(),
+            ),
+        ];
+        for (tag, what, set, norm) in winds {
+            for (matching, label) in [("skill", "MIDL"), ("em", "MIDL + EM")] {
+                list.push(Experiment {
+                    name: format!("midl-{}{tag}", if matching == "em" { "em-" } else { "" }),
+                    label: format!("{label}, {what}"),
+                    sets: vec![
+                        "method=midl".into(),
+                        format!("matching={matching}"),
+                        format!("env.winds={set}"),
+                        format!("ensemble.member.norm={norm}"),
+                    ],
+                });
+            }
+        }
     }
     list
 }
@@ -210,7 +220,7 @@ pub fn reproduce(args: &Args) -> Result<()> {
                 .arg(&dir)
                 .stdout(Stdio::null())
                 .stderr(Stdio::piped());
-            jobs.push((exp.name, seed, dir, cmd));
+            jobs.push((exp.name.as_str(), seed, dir, cmd));
         }
     }
     eprintln!(
@@ -218,6 +228,7 @@ pub fn reproduce(args: &Args) -> Result<()> {
         jobs.len(),
         args.jobs
     );
+    let load = load_average();
     let started = Instant::now();
     run_pool(
         jobs.iter_mut()
@@ -234,7 +245,7 @@ pub fn reproduce(args: &Args) -> Result<()> {
             .or_default()
             .push(read_result(dir, *seed)?);
     }
-    let summary = summary_md(&exps, &results, args, wall);
+    let summary = summary_md(&exps, &results, args, wall, load.as_deref());
     fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     write_atomic(&out.join("summary.md"), &summary)?;
     let png = out.join("toy.png");
@@ -336,6 +347,7 @@ fn summary_md(
     results: &BTreeMap<&str, Vec<RunOutcome>>,
     args: &Args,
     wall: f64,
+    load: Option<&str>,
 ) -> String {
     let mut s = String::new();
     let n = args.seeds;
@@ -355,7 +367,7 @@ fn summary_md(
     let _ = writeln!(s, "| experiment | all four recovered | winds recovered per seed (0, 1, ...) | mean s per run | overrides |");
     let _ = writeln!(s, "| --- | --- | --- | --- | --- |");
     for exp in exps {
-        let runs = &results[exp.name];
+        let runs = &results[exp.name.as_str()];
         let ok = runs.iter().filter(|r| r.recovered).count();
         let per_seed: Vec<String> = runs.iter().map(|r| r.recovered_count.to_string()).collect();
         let mean_s = runs.iter().map(|r| r.seconds).sum::<f64>() / runs.len() as f64;
@@ -384,13 +396,13 @@ fn summary_md(
     let _ = writeln!(s, "|{}", " --- |".repeat(exps.len() + 1));
     let members = exps
         .iter()
-        .map(|e| results[e.name][0].learned.len())
+        .map(|e| results[e.name.as_str()][0].learned.len())
         .max()
         .unwrap_or(0);
     for k in 0..members {
         let _ = write!(s, "| model {} |", k + 1);
         for exp in exps {
-            match results[exp.name][0].learned.get(k) {
+            match results[exp.name.as_str()][0].learned.get(k) {
                 Some(w) => {
                     let _ = write!(s, " ({:+.4}, {:+.4}) |", w[0], w[1]);
                 }
@@ -399,16 +411,23 @@ fn summary_md(
         }
         let _ = writeln!(s);
     }
-    let _ = write!(s, "| true winds |");
+    let mut sets: Vec<(String, Vec<&str>)> = Vec::new();
     for exp in exps {
-        let t = &results[exp.name][0].true_winds;
+        let t = &results[exp.name.as_str()][0].true_winds;
         let text: Vec<String> = t
             .iter()
-            .map(|w| format!("({:+.2}, {:+.2})", w[0], w[1]))
+            .map(|w| format!("({:+.4}, {:+.4})", w[0], w[1]))
             .collect();
-        let _ = write!(s, " {} |", text.join(" "));
+        let text = text.join(", ");
+        match sets.iter_mut().find(|(w, _)| *w == text) {
+            Some((_, names)) => names.push(&exp.name),
+            None => sets.push((text, vec![&exp.name])),
+        }
     }
     let _ = writeln!(s);
+    for (winds, names) in sets {
+        let _ = writeln!(s, "- True winds of {}: {winds}.", names.join(", "));
+    }
     let total: usize = results.values().map(Vec::len).sum();
     let run_seconds: f64 = results.values().flatten().map(|r| r.seconds).sum();
     let (fast, slow) = results
@@ -433,15 +452,38 @@ fn summary_md(
          step) takes 11.8 s on one thread.",
         run_seconds / total as f64
     );
+    if let Some(load) = load {
+        let _ = writeln!(
+            s,
+            "- The machine's load average when the runs started: {load} (other work shares its cores, \
+             so times vary between invocations)."
+        );
+    }
+    let _ = writeln!(s, "\n## The figure\n");
+    let _ = writeln!(
+        s,
+        "`toy.png` has one panel per row of the first table, in its order, four to a line, each from \
+         seed 0. Small grey arrows: the true wind field. Dots: the states each skill visited (the \
+         latest in its sub-buffer), in the skill's colour: skill 1 blue, 2 orange, 3 green, 4 red, \
+         the exploration skill z' grey. In each quadrant, the thick dark grey arrow is the true wind \
+         and the coloured arrows are the learned winds of the members nearest to it, member k in \
+         skill k's colour. The figure has no text."
+    );
     let _ = writeln!(s, "\n## Reading the paper\n");
     let _ = writeln!(
         s,
         "The paper reports one run per method: MIDL recovers all four winds, EUCLID three and UMP two \
          (Table 1). How each method is set up where the paper is silent (the action bound, σ, UMP's \
-         members, EUCLID's diversity term, β, the skill interval) is written in `configs/toy.toml` and \
-         in midl-agents' crate documentation."
+         members, EUCLID's diversity term, β, the skill interval, skill relabelling) is written in \
+         `configs/toy.toml` and in midl-agents' crate documentation."
     );
     s
+}
+
+/// The first number of `/proc/loadavg`, where the system has one.
+fn load_average() -> Option<String> {
+    let text = fs::read_to_string("/proc/loadavg").ok()?;
+    text.split_whitespace().next().map(str::to_owned)
 }
 
 /// The seed-0 run of every experiment, for the figure.
@@ -451,7 +493,7 @@ fn figure_panels(
 ) -> Result<Vec<figure::Panel>> {
     exps.iter()
         .map(|exp| {
-            let r = &results[exp.name][0];
+            let r = &results[exp.name.as_str()][0];
             debug_assert_eq!(r.seed, 0);
             let visits = read_visits(&r.dir.join("visits.csv"))?;
             Ok(figure::Panel {

@@ -89,25 +89,30 @@ impl Method {
 #[serde(default, deny_unknown_fields)]
 pub struct PretrainConfig {
     /// Environment steps between two draws of the skill `z` (uniform over the method's skills);
-    /// a skill is also drawn at the start of every episode. At least 1. Default 100, one draw per
-    /// 100-step episode: Algorithm 1 draws `z` and then rolls out `π^z` (lines 4–5); the paper
+    /// a skill is also drawn at the start of every episode. At least 1. Default 50, one draw per
+    /// 50-step episode: Algorithm 1 draws `z` and then rolls out `π^z` (lines 4–5); the paper
     /// gives no interval (URLB's DIAYN redraws every 50 steps).
     pub skill_every: usize,
     /// Steps at the start that act uniformly at random instead of with the policy. Default 0
     /// (paper Table 9: seed steps 0 in pretraining).
     pub seed_steps: usize,
     /// Transitions per update batch, sampled uniformly from all sub-buffers; at least 1. Updates
-    /// start once the replay holds this many. Default 256, the reference benchmark's toy (URLB
-    /// uses 1024).
+    /// start once the replay holds this many. Default 64: the reference benchmark's toy uses 256
+    /// and URLB 1024; on the toy 64 learns as well at a quarter of the cost.
     pub batch_size: usize,
-    /// Environment steps per update of models and policy; at least 1. Default 1, one update per
-    /// step as in the reference benchmark's toy (URLB updates every 2 steps).
+    /// Environment steps per update of models and policy; at least 1. Default 2, URLB's
+    /// `update_every_steps` (the reference benchmark's toy updates every step).
     pub update_every: usize,
-    /// Transitions each skill's sub-buffer `D_z` holds; at least 1. Default 100000, more than a
-    /// toy run collects, so nothing is evicted (URLB keeps 1e6 in all).
+    /// Transitions each skill's sub-buffer `D_z` holds; at least 1. Default 300, six episodes of
+    /// the skill: member z then fits what skill z does now, not the random wandering of its first
+    /// episodes, which a buffer that keeps everything (URLB: 1e6) would mix in for good.
     pub replay_capacity: usize,
     /// Share of each update batch whose rows get, for the policy update only, a skill drawn
     /// uniformly from the method's skills instead of the one that collected them, in [0, 1].
+    /// Default 1: the intrinsic reward is a function of `(s, a, s', z)` for any `z`, so every
+    /// transition can teach every skill, which DDPG needs to learn four skills in 5000 steps
+    /// (Algorithm 1 leaves the policy's batch open; URLB's skill agents use the acting skill).
+    /// Members and gate always learn from the skill that collected each row (Eq. 9).
     pub relabel_skills: f64,
     /// States of each skill written to `visits.csv` (evenly spaced over its sub-buffer, the most
     /// recent included), for the figure. Default 1000.
@@ -120,7 +125,7 @@ impl Default for PretrainConfig {
             skill_every: 50,
             seed_steps: 0,
             batch_size: 64,
-            update_every: 1,
+            update_every: 2,
             replay_capacity: 300,
             relabel_skills: 1.0,
             visits_per_skill: 1000,
@@ -263,6 +268,12 @@ impl ExperimentConfig {
         positive("pretrain.batch_size", p.batch_size)?;
         positive("pretrain.update_every", p.update_every)?;
         positive("pretrain.replay_capacity", p.replay_capacity)?;
+        if !(0.0..=1.0).contains(&p.relabel_skills) {
+            return Err(Error::config(
+                "pretrain.relabel_skills",
+                format!("{} must be in [0, 1]", p.relabel_skills),
+            ));
+        }
         self.agent.validate("agent")?;
         self.ensemble.validate(2, 2).map_err(models_key)?;
         self.matching_settings

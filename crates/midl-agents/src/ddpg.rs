@@ -32,8 +32,9 @@ use crate::{Error, Result};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct DdpgConfig {
-    /// Width of the trunk and of every hidden layer of actor and critic; at least 1. Default 64:
-    /// the reference benchmark's toy policy is `2 → 64 → 64 → 2` (URLB uses 1024 for DMC).
+    /// Width of the trunk and of every hidden layer of actor and critic; at least 1. Default 32,
+    /// for the 2-D toy (the reference benchmark's toy policy is `2 → 64 → 64 → 2`; URLB uses
+    /// 1024 for DeepMind Control).
     pub hidden_dim: usize,
     /// Adam learning rate of actor and critic; positive. Default `1e-3`, the reference
     /// benchmark's toy (URLB uses `1e-4` for 2M-step runs; the toy has 5k steps).
@@ -41,7 +42,9 @@ pub struct DdpgConfig {
     /// Polyak coefficient of the target critic after every update, in (0, 1]. Default 0.01
     /// (URLB `critic_target_tau`).
     pub critic_target_tau: f64,
-    /// Discount γ in [0, 1]. Default 0.99 (URLB).
+    /// Discount γ in [0, 1]. Default 0.9 for the toy (URLB: 0.99): the critic's targets then
+    /// stay within about ten steps' rewards, which Adam at `1e-3` fits within a 5000-step run,
+    /// and reaching a quadrant takes a few steps.
     pub discount: f64,
     /// Std of the Gaussian exploration noise on `[-1, 1]` actions; non-negative. Default 0.2
     /// (URLB `stddev_schedule`).

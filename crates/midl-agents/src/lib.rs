@@ -20,32 +20,50 @@
 //!
 //! # The toy, and where the paper is open
 //!
-//! The defaults ([`ExperimentConfig::default`], `configs/toy.toml`) are the paper's toy
-//! (Section 4.1, H.2): the quadrant-wind point mass, four wind members of fixed norm `0.2·√2`,
-//! 5000 steps. What the paper does not say is read as follows.
+//! The defaults ([`ExperimentConfig::default`], `configs/toy.toml`, which a test keeps equal)
+//! are the paper's toy (Section 4.1, H.2): the quadrant-wind point mass, four wind members of
+//! fixed norm `0.2·√2`, 5000 steps. What the paper does not say is read as follows.
 //!
 //! - **Action bound 0.5.** The paper gives none; midl-envs defaults to 0.1, the reference
 //!   benchmark's. With 0.1 < 0.2, the wind outweighs any action, an episode never leaves the
 //!   quadrant it starts in, and the reset distribution, not the skill, decides where data comes
 //!   from: no skill could specialise. 0.5 lets a skill move against the wind at 0.3 per step.
+//! - **Episodes of 50 steps** ([`config::TOY_EPISODE_LENGTH`]; the reference benchmark resets
+//!   every 100), with a skill drawn at each episode start (Algorithm 1, lines 4–5; the paper
+//!   gives no interval). Episodes then stay inside the arena and each skill starts from many
+//!   places within 5000 steps.
 //! - **σ = 0.1** for the members' fixed-variance Gaussians ([`config::TOY_SIGMA`]), so that a
 //!   member one quadrant off is 8 nats less likely than the right one.
 //! - **UMP's members** ([`Method::Ump`]): one exploration policy (`z'`) with the Disagreement
 //!   reward (Eq. 15), and the four members trained on all data through the gated mixture
-//!   likelihood (matching `shared`): the paper's Section 4.2 gives every method a gate, and UMP
-//!   has no skills to assign data by.
+//!   likelihood (matching `shared`): Section 4.2 gives every method a gate, and UMP has no
+//!   skills to assign data by.
 //! - **EUCLID on the toy** ([`Method::Euclid`]): skills `Z` without `z'`, member z on skill z's
 //!   data (per-skill matching), and Eq. 16's diversity term as a learned skill discriminator
-//!   `log q(z|s') − log p(z)` (DIAYN's form; see midl-models' `EuclidReward`). On the toy, wind
-//!   members predict the same spread everywhere, so the disagreement term is constant over states
-//!   and only the diversity term steers the skills.
-//! - **β = 1** in Eq. 8 (midl-models' default); on the toy the disagreement term is constant over
-//!   states, so β does not change which quadrant a skill prefers.
-//! - **Skill resampling**: at every episode start and every `pretrain.skill_every` steps
-//!   (default 100, i.e. once per 100-step episode), uniformly over `Z ∪ {z'}` (Algorithm 1,
-//!   line 4).
-//! - **DDPG**: URLB's architecture and constants, with a hidden width of 64, learning rate 1e-3,
-//!   one-step targets, one update per step and batch 256 ([`DdpgConfig`], [`PretrainConfig`]).
+//!   `log q(z|s') − log p(z)` (DIAYN's form; see midl-models' `EuclidReward`).
+//! - **β = 1** in Eq. 8 (midl-models' default). Wind members predict `s + a + w_z`, so their
+//!   disagreement is the same in every state: on the toy the exploration term of Eq. 8, UMP's
+//!   whole reward and `z'`'s reward are constant over states, and β changes nothing.
+//! - **DDPG** ([`DdpgConfig`]): URLB's architecture and constants, with hidden width 32,
+//!   learning rate 1e-3 and γ = 0.9 for a 5000-step run, one-step targets, batch 64 every
+//!   2 steps (URLB's `update_every_steps`).
+//! - **Skill relabelling** ([`PretrainConfig::relabel_skills`], default 1): the policy update
+//!   evaluates each sampled transition's reward for a uniformly drawn skill, since Eq. 8 is a
+//!   function of `(s, a, s', z)` for any `z`; without it DDPG does not learn four skills in
+//!   5000 steps. Members and gate learn from the collecting skill (Eq. 9).
+//! - **Replay** of 300 transitions per skill ([`PretrainConfig::replay_capacity`]), so member z
+//!   fits what skill z does now rather than its first, random episodes.
+//!
+//! # What the toy shows with these readings
+//!
+//! `cargo xtask reproduce toy` writes the measured counts to `results/toy/summary.md`. With
+//! per-skill matching (F.2), MIDL seldom recovers all four winds: skills settle where their
+//! member already fits best, and nothing in Eq. 8 moves two skills that share a quadrant, or a
+//! skill whose member sits between two quadrants, since with an accurate gate the
+//! dynamic-matching term is about zero wherever a skill's member is the best, shared or not, and
+//! the disagreement term is constant. EM matching (G.1), whose members follow the data rather
+//! than the skill labels, recovers all four in about half the seeds or more; so does UMP's gated
+//! mixture on its exploration data.
 //!
 //! Features: none.
 

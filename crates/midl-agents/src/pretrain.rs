@@ -144,8 +144,18 @@ pub struct PretrainOutcome {
 /// ([`ExperimentConfig::validate`]).
 ///
 /// # Errors
-/// An environment, model or numerical failure, as [`Error::AtStep`] with the step.
+/// A setting that the environment, the ensemble, the matching or the reward refuses; then an
+/// environment, model or numerical failure, as [`Error::AtStep`] with the step.
 pub fn pretrain(config: &ExperimentConfig) -> Result<PretrainOutcome> {
+    pretrain_then(config, || Ok(()))
+}
+
+/// [`pretrain`], calling `ready` once every component is built (so every setting has been
+/// accepted) and before the first step; an error from `ready` ends the run.
+pub(crate) fn pretrain_then(
+    config: &ExperimentConfig,
+    ready: impl FnOnce() -> Result<()>,
+) -> Result<PretrainOutcome> {
     let start = Instant::now();
     midl_core::set_threads(config.threads);
     let seeds = Seeds::new(config.seed);
@@ -176,6 +186,7 @@ pub fn pretrain(config: &ExperimentConfig) -> Result<PretrainOutcome> {
     );
     let p = &config.pretrain;
     let mut replay = SkillReplay::new(num_skills, p.replay_capacity, ds, da);
+    ready()?;
 
     let mut env_rng = seeds.fork("env", 0);
     let mut skill_rng = seeds.fork("skill", 0);

@@ -14,7 +14,7 @@ use std::path::Path;
 use serde::{Deserialize, Serialize};
 
 use crate::output::RunDir;
-use crate::pretrain::{pretrain, PretrainOutcome};
+use crate::pretrain::{pretrain_then, PretrainOutcome};
 use crate::{ExperimentConfig, Result};
 
 /// The summary of a finished run, written as `result.json`.
@@ -98,17 +98,24 @@ fn serde_plain<E: Serialize>(e: &E) -> String {
         .unwrap_or_default()
 }
 
-/// Validates `config`, creates `out`, writes the resolved config, pretrains, and writes the
-/// metrics, the visited states and the result. Nothing is written when the config is invalid.
+/// Validates `config`, builds every component, creates `out`, writes the resolved config,
+/// pretrains, and writes the metrics, the visited states and the result. Nothing is written when
+/// a setting is refused.
 ///
 /// # Errors
 /// A config error (before anything is written), a training failure, or an output file that
 /// cannot be written.
 pub fn run_pretrain(config: &ExperimentConfig, out: &Path) -> Result<RunResult> {
     config.validate()?;
-    let dir = RunDir::create(out)?;
-    dir.write("config.toml", config.to_toml().as_bytes())?;
-    let outcome = pretrain(config)?;
+    // The folder is created only once every component has accepted its settings.
+    let mut dir = None;
+    let outcome = pretrain_then(config, || {
+        let d = RunDir::create(out)?;
+        d.write("config.toml", config.to_toml().as_bytes())?;
+        dir = Some(d);
+        Ok(())
+    })?;
+    let dir = dir.expect("pretraining calls `ready` before it returns");
     dir.write("metrics.csv", outcome.metrics.to_csv().as_bytes())?;
     let mut visits = String::from("skill,x,y\n");
     for (z, x, y) in &outcome.visits {

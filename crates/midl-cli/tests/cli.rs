@@ -51,6 +51,11 @@ fn bad_configs_are_refused_naming_the_key_and_write_nothing() {
         (&["env.action_bound=-0.5"], "`env.action_bound`"),
         (&["method=ppo"], "`method`"),
         (&["agent.lr=nan"], "`agent.lr`"),
+        // Refused when the reward is built, still before anything is written.
+        (
+            &["method=euclid", "reward_settings.euclid.lr=-1"],
+            "`reward_settings.euclid.lr`",
+        ),
     ];
     for (sets, expected) in cases {
         let out = scratch("bad");
