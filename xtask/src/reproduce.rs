@@ -386,7 +386,8 @@ fn summary_md(
     );
     let _ = writeln!(
         s,
-        "True winds: quadrant I (+,+), II (−,+), III (−,−), IV (+,−).\n"
+        "Members in the order the ensemble holds them (member k is skill k's); true winds listed \
+         for quadrants I (+,+), II (−,+), III (−,−), IV (+,−).\n"
     );
     let _ = write!(s, "| member |");
     for exp in exps {
