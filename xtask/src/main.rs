@@ -13,6 +13,7 @@ use std::time::{Duration, SystemTime};
 use anyhow::{bail, ensure, Context, Result};
 use serde_json::Value;
 
+mod mujoco;
 mod reproduce;
 
 const USAGE: &str = "\
@@ -35,6 +36,11 @@ commands:
       at a time (default 2); writes results/toy/summary.md and results/toy/toy.png, and one
       folder per run under results/toy/runs/.
         --paper-only     only the five method rows, not the changed-wind rows
+  setup-mujoco
+      Downloads the pinned mujoco 3.17.0 and dm-control 1.0.50 wheels with pip (by hash) and
+      unpacks the MuJoCo library and dm_control's model files into .mujoco/ (ignored by git);
+      does nothing when that is already done. Needed before building with the `mujoco`
+      feature of midl-envs.
   help
       Prints this message.
 ";
@@ -81,6 +87,7 @@ const BENCHES: &[BenchSpec] = &[BenchSpec {
 enum Cmd {
     Bench(BenchArgs),
     Reproduce(reproduce::Args),
+    SetupMujoco,
     Ci,
     Help,
 }
@@ -115,6 +122,7 @@ fn main() {
         Cmd::Bench(args) => bench(&args),
         Cmd::Ci => ci(),
         Cmd::Reproduce(args) => reproduce::reproduce(&args),
+        Cmd::SetupMujoco => mujoco::setup(&repo_root(), "python3"),
     };
     if let Err(err) = result {
         eprintln!("error: {err:#}");
@@ -135,6 +143,11 @@ fn parse_args(args: &[String]) -> Result<Cmd> {
         }
         "bench" => parse_bench_args(rest),
         "reproduce" => reproduce::parse_args(rest).map(Cmd::Reproduce),
+        "setup-mujoco" => Ok(if mujoco::parse_args(rest)? {
+            Cmd::Help
+        } else {
+            Cmd::SetupMujoco
+        }),
         other => bail!("unknown command `{other}`"),
     }
 }
