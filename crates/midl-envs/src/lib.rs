@@ -3,9 +3,11 @@
 //!
 //! It owns the trait and its specs ([`EnvSpec`], [`BoxSpec`]), the wrappers ([`TimeLimit`],
 //! [`ActionRepeat`] with summed rewards, [`RescaleAction`] to `[-1, 1]`), the [`contract`]
-//! suite that every environment must pass, and native environments in pure Rust, starting with
-//! the paper's quadrant-wind point mass ([`point_mass_wind`], Section 4.1 and H.2). It knows
-//! nothing about models, agents or planning, and does not depend on midl-core.
+//! suite that every environment must pass, and native environments in pure Rust: the paper's
+//! quadrant-wind point mass ([`point_mass_wind`], Section 4.1 and H.2) and dm_control-style
+//! control domains with URLB-style downstream tasks and a `reward_free` mode ([`cartpole`]),
+//! their rewards built from dm_control's soft indicator ([`tolerance`]). It knows nothing about
+//! models, agents or planning, and does not depend on midl-core.
 //!
 //! Conventions: every number is `f64` (observations, actions, rewards, states); `step` writes
 //! into caller-provided buffers and allocates nothing; randomness is an argument of `reset`, and
@@ -38,13 +40,18 @@
 //!
 //! Features: none yet; DeepMind Control on MuJoCo will come behind `mujoco`.
 
+pub mod cartpole;
 pub mod contract;
 mod env;
 mod error;
 pub mod point_mass_wind;
+mod rigid;
+mod sample;
 mod spec;
+pub mod tolerance;
 mod wrappers;
 
+pub use cartpole::{Cartpole, CartpoleConfig};
 pub use env::{Env, StepOutcome};
 pub use error::{Error, Result};
 pub use point_mass_wind::{PointMassWind, PointMassWindConfig};

@@ -5,7 +5,7 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
-use midl_envs::{ActionRepeat, Env, PointMassWindConfig, RescaleAction, TimeLimit};
+use midl_envs::{ActionRepeat, CartpoleConfig, Env, PointMassWindConfig, RescaleAction, TimeLimit};
 use rand::SeedableRng;
 
 struct Counting;
@@ -73,4 +73,65 @@ fn stepping_a_wrapped_boxed_env_allocates_nothing() {
         "the allocation counter missed a Box ({probe})"
     );
     assert!(sum.is_finite() && sum < 0.0);
+}
+
+/// Steps `env` through 1000 calls with state round trips and resets, and returns the number
+/// of allocations and the summed reward.
+fn count_steps(env: &mut dyn Env, actions: &[&[f64]]) -> (usize, f64) {
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let mut obs = [0.0; 16];
+    let obs = &mut obs[..env.obs_dim()];
+    let mut state = [0.0; 16];
+    let state = &mut state[..env.state_dim()];
+    let before = allocations();
+    let mut sum = 0.0;
+    env.reset(&mut rng, obs).unwrap();
+    for t in 0..1000 {
+        let out = env.step(actions[t % actions.len()], obs).unwrap();
+        sum += out.reward;
+        env.state(state);
+        env.set_state(state).unwrap();
+        if out.done() {
+            env.reset(&mut rng, obs).unwrap();
+        }
+    }
+    (allocations() - before, sum)
+}
+
+/// A domain's name, the environment and the actions it cycles through.
+type Case = (&'static str, Box<dyn Env>, Vec<&'static [f64]>);
+
+#[test]
+fn stepping_the_native_domains_allocates_nothing() {
+    let cartpole = |task: &str| -> Box<dyn Env> {
+        let config = CartpoleConfig {
+            task: task.into(),
+            episode_length: 300,
+            action_repeat: 2,
+            ..Default::default()
+        };
+        Box::new(config.make().unwrap())
+    };
+    let cases: Vec<Case> = vec![
+        (
+            "cartpole balance",
+            cartpole("balance"),
+            vec![&[0.3], &[-1.0], &[1.0]],
+        ),
+        (
+            "cartpole swingup_sparse",
+            cartpole("swingup_sparse"),
+            vec![&[1.0], &[-0.2]],
+        ),
+        (
+            "cartpole reward_free",
+            cartpole("reward_free"),
+            vec![&[0.0], &[-1.0]],
+        ),
+    ];
+    for (name, mut env, actions) in cases {
+        let (used, sum) = count_steps(&mut *env, &actions);
+        assert_eq!(used, 0, "{name}: {used} allocations in 1000 steps");
+        assert!(sum.is_finite() && sum >= 0.0, "{name}: {sum}");
+    }
 }
