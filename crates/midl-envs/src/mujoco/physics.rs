@@ -1,0 +1,268 @@
+//! MuJoCo physics as dm_control's `mujoco.Physics` drives it: model loading from the unpacked
+//! dm-control wheel, the reset context, the legacy step, the joint randomiser, and the state
+//! that `Env::state` exchanges.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex, OnceLock};
+
+use mujoco_rs::mujoco_c::{mjtJoint, mjtObj, mjtState};
+use mujoco_rs::prelude::*;
+use rand::{Rng, RngCore};
+
+use super::MujocoError;
+
+/// The environment variable that overrides where dm_control's model files are: a folder
+/// holding `suite/` (and `third_party/kinova/`), laid out as in the dm-control wheel.
+pub const ASSETS_ENV: &str = "MIDL_DM_CONTROL_DIR";
+
+/// The folder `cargo xtask setup-mujoco` unpacks into, as the workspace's `.cargo/config.toml`
+/// gives it at build time (absent when built outside the workspace).
+const BUILT_IN_ASSETS: Option<&str> = option_env!("MIDL_DM_CONTROL_DIR");
+
+/// The folder holding dm_control's `suite/`: `$MIDL_DM_CONTROL_DIR` at run time if set, else
+/// the workspace's `.mujoco/dm_control` recorded at build time.
+pub fn assets_dir() -> Result<PathBuf, MujocoError> {
+    match std::env::var_os(ASSETS_ENV) {
+        Some(dir) if !dir.is_empty() => Ok(PathBuf::from(dir)),
+        _ => BUILT_IN_ASSETS
+            .map(PathBuf::from)
+            .ok_or(MujocoError::NoAssetsDir),
+    }
+}
+
+/// Loads `<assets>/<relative>` once per process; later calls share the compiled model, which
+/// is never modified (every environment owns its own `MjData`).
+pub(crate) fn load_model(relative: &str) -> Result<Arc<MjModel>, MujocoError> {
+    static CACHE: OnceLock<Mutex<HashMap<PathBuf, Arc<MjModel>>>> = OnceLock::new();
+    let path = assets_dir()?.join(relative);
+    let cache = CACHE.get_or_init(Default::default);
+    let mut cache = cache.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some(model) = cache.get(&path) {
+        return Ok(Arc::clone(model));
+    }
+    if !path.is_file() {
+        return Err(MujocoError::MissingModel { path });
+    }
+    let model = MjModel::from_xml(&path).map_err(|e| MujocoError::Load {
+        path: path.clone(),
+        message: format!("{e:?}"),
+    })?;
+    let model = Arc::new(model);
+    cache.insert(path, Arc::clone(&model));
+    Ok(model)
+}
+
+/// The MuJoCo state components `Env::state` carries: time, qpos, qvel, actuator activations
+/// and the solver's warm start, which is everything a step reads besides the control it sets
+/// (MuJoCo's `mjSTATE_INTEGRATION` without the user inputs, which every step overwrites or
+/// which the DMC tasks leave at zero).
+pub(crate) const STATE_SPEC: u32 = mjtState::mjSTATE_TIME as u32
+    | mjtState::mjSTATE_QPOS as u32
+    | mjtState::mjSTATE_QVEL as u32
+    | mjtState::mjSTATE_ACT as u32
+    | mjtState::mjSTATE_WARMSTART as u32;
+
+/// One simulation: a shared model and this environment's data.
+#[derive(Debug)]
+pub struct Physics {
+    /// The simulation data (its model inside).
+    pub(crate) data: MjData<Arc<MjModel>>,
+    /// Physics steps per control step (dm_control's `n_sub_steps`).
+    pub(crate) n_sub_steps: usize,
+}
+
+impl Physics {
+    /// A physics for `model`, with `n_sub_steps = round(control_timestep / model timestep)`
+    /// as dm_control's `compute_n_steps` (which refuses a ratio that is not whole).
+    pub(crate) fn new(model: Arc<MjModel>, control_timestep: f64) -> Result<Self, MujocoError> {
+        let dt = model.opt().timestep;
+        let ratio = control_timestep / dt;
+        let n = ratio.round();
+        if !(n >= 1.0 && (ratio - n).abs() < 1e-8) {
+            return Err(MujocoError::Timestep {
+                control: control_timestep,
+                physics: dt,
+            });
+        }
+        let data = MjData::new(model);
+        Ok(Physics {
+            data,
+            n_sub_steps: n as usize,
+        })
+    }
+
+    /// The model.
+    pub fn model(&self) -> &MjModel {
+        self.data.model()
+    }
+
+    /// Simulated seconds since the reset.
+    pub fn data_time(&self) -> f64 {
+        self.data.ffi().time
+    }
+
+    /// Generalised positions.
+    pub fn qpos(&self) -> &[f64] {
+        self.data.qpos()
+    }
+
+    /// Generalised velocities.
+    pub fn qvel(&self) -> &[f64] {
+        self.data.qvel()
+    }
+
+    /// Each joint's range `(low, high)` as compiled (radians for hinges), in joint order.
+    pub fn joint_ranges(&self) -> Vec<(f64, f64)> {
+        self.model()
+            .jnt_range()
+            .iter()
+            .map(|r| (r[0], r[1]))
+            .collect()
+    }
+
+    /// Id of a named body; panics if the model has none (a domain's names are constants).
+    pub(crate) fn body(&self, name: &str) -> usize {
+        self.id(mjtObj::mjOBJ_BODY, name)
+    }
+
+    /// Start of a named sensor's values in `sensordata`; panics if there is none.
+    pub(crate) fn sensor_adr(&self, name: &str) -> usize {
+        let id = self.id(mjtObj::mjOBJ_SENSOR, name);
+        self.model().sensor_adr()[id] as usize
+    }
+
+    fn id(&self, kind: mjtObj, name: &str) -> usize {
+        // `mjtObj` and `MjtObjBase` share their values.
+        // SAFETY: both are `#[repr(u32)]`-style C enums with the same discriminants.
+        let base: MjtObjBase = unsafe { std::mem::transmute(kind as u32) };
+        self.model()
+            .name_to_id(base, name)
+            .unwrap_or_else(|| panic!("the model has no {kind:?} named `{name}`"))
+    }
+
+    /// dm_control's `reset_context` entry: `mj_resetData`, which zeroes velocities, controls,
+    /// time and the warm start and puts qpos at the model's `qpos0`.
+    pub(crate) fn reset_data(&mut self) {
+        self.data.reset();
+    }
+
+    /// dm_control's `reset_context` exit (`after_reset`): `mj_forward`, so that every derived
+    /// quantity (kinematics, sensors) matches qpos and qvel. dm_control disables actuation
+    /// there; the controls are zero after a reset, so it changes nothing here.
+    pub(crate) fn after_reset(&mut self) {
+        self.data.forward();
+    }
+
+    /// Sets the controls and advances one control step the way dm_control's legacy
+    /// `Physics.step` does (`legacy_step = True`): `mj_step2` (the position stage of this state
+    /// is already computed), `n_sub_steps - 1` full `mj_step`s, then `mj_step1`, so that
+    /// kinematics and position/velocity sensors are those of the new state.
+    pub(crate) fn step(&mut self, ctrl: &[f64]) {
+        self.data.ctrl_mut().copy_from_slice(ctrl);
+        self.data.step2();
+        for _ in 1..self.n_sub_steps {
+            self.data.step();
+        }
+        self.data.step1();
+    }
+
+    /// dm_control's `randomize_limited_and_rotational_joints`: limited hinges and slides
+    /// uniform in their range, limited balls a random rotation of at most the range's upper
+    /// bound, unlimited hinges uniform in `[-π, π]`, unlimited balls uniform on the unit
+    /// 3-sphere, free joints' quaternions normalised `rand(4)` (dm_control's own choice, kept
+    /// for comparability), free joints' positions untouched.
+    pub(crate) fn randomize_limited_and_rotational_joints(&mut self, rng: &mut dyn RngCore) {
+        let njnt = self.model().ffi().njnt as usize;
+        for j in 0..njnt {
+            let (kind, limited, range, adr) = {
+                let m = self.model();
+                (
+                    m.jnt_type()[j],
+                    m.jnt_limited()[j],
+                    m.jnt_range()[j],
+                    m.jnt_qposadr()[j] as usize,
+                )
+            };
+            let qpos = self.data.qpos_mut();
+            match (kind, limited) {
+                (mjtJoint::mjJNT_HINGE | mjtJoint::mjJNT_SLIDE, true) => {
+                    qpos[adr] = uniform(rng, range[0], range[1]);
+                }
+                (mjtJoint::mjJNT_BALL, true) => {
+                    let q = random_limited_quaternion(rng, range[1]);
+                    qpos[adr..adr + 4].copy_from_slice(&q);
+                }
+                (mjtJoint::mjJNT_HINGE, false) => {
+                    qpos[adr] = uniform(rng, -std::f64::consts::PI, std::f64::consts::PI);
+                }
+                (mjtJoint::mjJNT_BALL, false) => {
+                    let q = normalised([normal(rng), normal(rng), normal(rng), normal(rng)]);
+                    qpos[adr..adr + 4].copy_from_slice(&q);
+                }
+                (mjtJoint::mjJNT_FREE, false) => {
+                    let q = normalised([rng.random(), rng.random(), rng.random(), rng.random()]);
+                    qpos[adr + 3..adr + 7].copy_from_slice(&q);
+                }
+                _ => {}
+            }
+        }
+    }
+
+    /// Length of the MuJoCo part of the state.
+    pub(crate) fn state_len(&self) -> usize {
+        self.model().state_size(STATE_SPEC)
+    }
+
+    /// Writes the MuJoCo part of the state.
+    pub(crate) fn read_state(&self, out: &mut [f64]) {
+        let n = self.data.read_state_into(STATE_SPEC, out);
+        debug_assert_eq!(n, out.len());
+    }
+
+    /// Restores a state written by [`read_state`](Self::read_state) and recomputes what
+    /// depends on it (`mj_forward`), as the end of every step leaves it.
+    pub(crate) fn write_state(&mut self, state: &[f64]) {
+        self.data
+            .set_state(state, STATE_SPEC)
+            .expect("a state of the right length");
+        self.data.forward();
+    }
+
+    /// Starts from a given physics state the way dm_control's `reset_context` leaves it:
+    /// `mj_resetData`, then qpos and qvel set, then `mj_forward`.
+    pub(crate) fn reset_to(&mut self, qpos: &[f64], qvel: &[f64]) {
+        self.reset_data();
+        self.data.qpos_mut().copy_from_slice(qpos);
+        self.data.qvel_mut().copy_from_slice(qvel);
+        self.after_reset();
+    }
+}
+
+/// numpy's `uniform(low, high)`: `low + (high - low)·u`, u uniform in [0, 1).
+fn uniform(rng: &mut dyn RngCore, low: f64, high: f64) -> f64 {
+    let u: f64 = rng.random();
+    low + (high - low) * u
+}
+
+/// A standard normal draw (Box–Muller on two uniforms; the first of the pair).
+pub(crate) fn normal(rng: &mut dyn RngCore) -> f64 {
+    // 1 - u lies in (0, 1], so the logarithm is finite.
+    let u1: f64 = 1.0 - rng.random::<f64>();
+    let u2: f64 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
+}
+
+fn normalised(q: [f64; 4]) -> [f64; 4] {
+    let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+    q.map(|v| v / n)
+}
+
+/// dm_control's `random_limited_quaternion`: a rotation about a uniformly random axis by an
+/// angle uniform in `[0, limit]`, as `mju_axisAngle2Quat` writes it.
+fn random_limited_quaternion(rng: &mut dyn RngCore, limit: f64) -> [f64; 4] {
+    let axis = normalised([normal(rng), normal(rng), normal(rng), 0.0]);
+    let angle = rng.random::<f64>() * limit;
+    let (s, c) = (angle / 2.0).sin_cos();
+    [c, axis[0] * s, axis[1] * s, axis[2] * s]
+}

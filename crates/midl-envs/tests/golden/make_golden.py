@@ -1,0 +1,128 @@
+#!/usr/bin/env python3
+"""Generates the golden trajectories under this folder with Python dm_control.
+
+Not needed by the tests, which only read the JSON files it writes. Run it from anywhere:
+
+    python3 make_golden.py
+
+It builds a throwaway virtual environment in a temporary folder, installs the pinned
+mujoco==3.17.0 and dm-control==1.0.50 from the Python package registry into it, re-runs
+itself there, and writes one `<domain>_<task>.json` per task next to this file.
+
+Each file holds a few short trajectories. A trajectory starts from a physics state (qpos,
+qvel), set the way dm_control's `reset_context` leaves it (data reset, qpos and qvel set,
+mj_forward), and records the observation after that reset, then per step the action, the
+reward and the flat observation (dm_control's observation dict in order). The first
+trajectory's state is dm_control's own seeded reset; the others are states reached by random
+actions, so that the tests also cover moving states. midl's seeding differs from
+dm_control's, which is why the state is carried rather than the seed.
+"""
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+
+MUJOCO = "mujoco==3.17.0"
+DM_CONTROL = "dm-control==1.0.50"
+HERE = os.path.dirname(os.path.abspath(__file__))
+STEPS = 20
+WARMUPS = [None, 150, 400]  # None: dm_control's reset state; n: after n random steps
+
+
+def bootstrap():
+    with tempfile.TemporaryDirectory(prefix="midl-golden-") as tmp:
+        venv = os.path.join(tmp, "venv")
+        subprocess.run([sys.executable, "-m", "venv", venv], check=True)
+        python = os.path.join(venv, "bin", "python")
+        subprocess.run([python, "-m", "pip", "install", "--quiet", MUJOCO, DM_CONTROL],
+                       check=True)
+        env = dict(os.environ, MIDL_GOLDEN_INSIDE="1", MUJOCO_GL="disable")
+        subprocess.run([python, os.path.abspath(__file__)], check=True, env=env)
+
+
+def flat(obs):
+    import numpy as np
+    return np.concatenate([np.asarray(v, dtype=np.float64).ravel() for v in obs.values()])
+
+
+def walker_flip_reward(physics):
+    """URLB's walker flip (custom_dmc_tasks/walker.py): the suite walker's stand reward
+    times (5 move + 1)/6, move = tol(torso subtree angular momentum about y, (5, inf),
+    margin 5, value 0, linear)."""
+    from dm_control.utils import rewards
+    standing = rewards.tolerance(physics.torso_height(), bounds=(1.2, float("inf")),
+                                 margin=0.6)
+    upright = (1 + physics.torso_upright()) / 2
+    stand = (3 * standing + upright) / 4
+    move = rewards.tolerance(physics.named.data.subtree_angmom["torso"][1],
+                             bounds=(5, float("inf")), margin=5, value_at_margin=0,
+                             sigmoid="linear")
+    return stand * (5 * move + 1) / 6
+
+
+# (domain, task): (how to load it, a reward override or None)
+TASKS = {
+    ("walker", "stand"): (("walker", "stand"), None),
+    ("walker", "walk"): (("walker", "walk"), None),
+    ("walker", "run"): (("walker", "run"), None),
+    # URLB's flip is not in the suite; its physics and observation are the suite walker's.
+    ("walker", "flip"): (("walker", "walk"), walker_flip_reward),
+}
+
+
+def generate():
+    import mujoco
+    import numpy as np
+    from dm_control import suite
+    assert mujoco.__version__ == "3.17.0", mujoco.__version__
+    for index, ((domain, task), ((load_domain, load_task), reward_fn)) in enumerate(TASKS.items()):
+        trajectories = []
+        for k, warmup in enumerate(WARMUPS):
+            seed = 1000 * index + k
+            env = suite.load(load_domain, load_task, task_kwargs={"random": seed})
+            rng = np.random.RandomState(seed + 7)
+            spec = env.action_spec()
+            # URLB's action_scale: a in [-1, 1] -> min + (a + 1) (max - min) / 2.
+            scale = (spec.maximum - spec.minimum) / 2.0
+            shift = spec.minimum + scale
+            env.reset()
+            physics = env.physics
+            if warmup is not None:
+                for _ in range(warmup):
+                    env.step(shift + scale * rng.uniform(-1, 1, spec.shape))
+            qpos = physics.data.qpos.copy()
+            qvel = physics.data.qvel.copy()
+            env.reset()
+            with physics.reset_context():
+                physics.data.qpos[:] = qpos
+                physics.data.qvel[:] = qvel
+            initial_obs = flat(env.task.get_observation(physics))
+            actions, rewards_, observations = [], [], []
+            for _ in range(STEPS):
+                a = rng.uniform(-1, 1, spec.shape)
+                ts = env.step(shift + scale * a)
+                reward = ts.reward if reward_fn is None else reward_fn(physics)
+                actions.append(a.tolist())
+                rewards_.append(float(reward))
+                observations.append(flat(ts.observation).tolist())
+            trajectories.append({
+                "qpos": qpos.tolist(), "qvel": qvel.tolist(),
+                "initial_obs": initial_obs.tolist(), "actions": actions,
+                "rewards": rewards_, "obs": observations,
+            })
+        out = {"domain": domain, "task": task, "mujoco": "3.17.0", "dm_control": "1.0.50",
+               "trajectories": trajectories}
+        path = os.path.join(HERE, f"{domain}_{task}.json")
+        with open(path, "w") as f:
+            json.dump(out, f, separators=(",", ":"))
+            f.write("\n")
+        print("wrote", os.path.basename(path))
+
+
+if __name__ == "__main__":
+    if os.environ.get("MIDL_GOLDEN_INSIDE") == "1":
+        generate()
+    else:
+        bootstrap()
