@@ -28,14 +28,12 @@
 
 mod physics;
 mod rollout;
-mod tolerance;
 pub mod walker;
 
 use rand::RngCore;
 
 pub use physics::{assets_dir, Physics, ASSETS_ENV};
 pub use rollout::{parse_actions_csv, rollout, InitState, Trajectory};
-pub use tolerance::{tolerance, Sigmoid};
 
 use crate::{BoxSpec, Env, EnvSpec, Error, Result, StepOutcome};
 

@@ -11,6 +11,7 @@ use mujoco_rs::prelude::*;
 use rand::{Rng, RngCore};
 
 use super::MujocoError;
+use crate::sample::{standard_normal as normal, uniform};
 
 /// The environment variable that overrides where dm_control's model files are: a folder
 /// holding `suite/` (and `third_party/kinova/`), laid out as in the dm-control wheel.
@@ -237,20 +238,6 @@ impl Physics {
         self.data.qvel_mut().copy_from_slice(qvel);
         self.after_reset();
     }
-}
-
-/// numpy's `uniform(low, high)`: `low + (high - low)·u`, u uniform in [0, 1).
-fn uniform(rng: &mut dyn RngCore, low: f64, high: f64) -> f64 {
-    let u: f64 = rng.random();
-    low + (high - low) * u
-}
-
-/// A standard normal draw (Box–Muller on two uniforms; the first of the pair).
-pub(crate) fn normal(rng: &mut dyn RngCore) -> f64 {
-    // 1 - u lies in (0, 1], so the logarithm is finite.
-    let u1: f64 = 1.0 - rng.random::<f64>();
-    let u2: f64 = rng.random();
-    (-2.0 * u1.ln()).sqrt() * (2.0 * std::f64::consts::PI * u2).cos()
 }
 
 fn normalised(q: [f64; 4]) -> [f64; 4] {

@@ -21,8 +21,8 @@
 use rand::RngCore;
 
 use super::physics::Physics;
-use super::tolerance::{tolerance, Sigmoid, DEFAULT_VALUE_AT_MARGIN};
 use super::{Domain, DomainInfo};
+use crate::tolerance::{Sigmoid, Tolerance, DEFAULT_VALUE_AT_MARGIN};
 
 /// Torso height above which `standing` is 1 (`_STAND_HEIGHT`).
 const STAND_HEIGHT: f64 = 1.2;
@@ -51,26 +51,40 @@ pub(crate) struct Walker {
     torso: usize,
     /// Start of the `torso_subtreelinvel` sensor in sensordata.
     subtreelinvel: usize,
+    /// tol(torso height, (1.2, ∞), margin 0.6), Gaussian with 0.1 at the margin.
+    standing: Tolerance,
+    /// walk's move term: tol(x-velocity, (1, ∞), margin 0.5, 0.5 at the margin, linear).
+    walk: Tolerance,
+    /// run's move term: tol(x-velocity, (8, ∞), margin 4, 0.5 at the margin, linear).
+    run: Tolerance,
+    /// flip's move term: tol(angular momentum, (5, ∞), margin 5, 0 at the margin, linear).
+    spin: Tolerance,
 }
 
 impl Walker {
     pub(crate) fn new(physics: &Physics) -> Self {
+        let tol = |bounds, margin, sigmoid, value| {
+            Tolerance::new(bounds, margin, sigmoid, value).expect("walker's constants are valid")
+        };
+        let inf = f64::INFINITY;
         Walker {
             torso: physics.body("torso"),
             subtreelinvel: physics.sensor_adr("torso_subtreelinvel"),
+            standing: tol(
+                (STAND_HEIGHT, inf),
+                STAND_HEIGHT / 2.0,
+                Sigmoid::Gaussian,
+                DEFAULT_VALUE_AT_MARGIN,
+            ),
+            walk: tol((WALK_SPEED, inf), WALK_SPEED / 2.0, Sigmoid::Linear, 0.5),
+            run: tol((RUN_SPEED, inf), RUN_SPEED / 2.0, Sigmoid::Linear, 0.5),
+            spin: tol((SPIN_SPEED, inf), SPIN_SPEED, Sigmoid::Linear, 0.0),
         }
     }
 
     fn stand_reward(&self, physics: &Physics) -> f64 {
         let data = &physics.data;
-        let height = data.xpos()[self.torso][2];
-        let standing = tolerance(
-            height,
-            (STAND_HEIGHT, f64::INFINITY),
-            STAND_HEIGHT / 2.0,
-            Sigmoid::Gaussian,
-            DEFAULT_VALUE_AT_MARGIN,
-        );
+        let standing = self.standing.eval(data.xpos()[self.torso][2]);
         let upright = (1.0 + data.xmat()[self.torso][8]) / 2.0;
         (3.0 * standing + upright) / 4.0
     }
@@ -133,27 +147,9 @@ impl Domain for Walker {
         let data = &physics.data;
         let move_reward = match INFO.tasks[task] {
             "stand" => return stand,
-            "walk" | "run" => {
-                let speed = if INFO.tasks[task] == "walk" {
-                    WALK_SPEED
-                } else {
-                    RUN_SPEED
-                };
-                tolerance(
-                    data.sensordata()[self.subtreelinvel],
-                    (speed, f64::INFINITY),
-                    speed / 2.0,
-                    Sigmoid::Linear,
-                    0.5,
-                )
-            }
-            "flip" => tolerance(
-                data.subtree_angmom()[self.torso][1],
-                (SPIN_SPEED, f64::INFINITY),
-                SPIN_SPEED,
-                Sigmoid::Linear,
-                0.0,
-            ),
+            "walk" => self.walk.eval(data.sensordata()[self.subtreelinvel]),
+            "run" => self.run.eval(data.sensordata()[self.subtreelinvel]),
+            "flip" => self.spin.eval(data.subtree_angmom()[self.torso][1]),
             other => unreachable!("walker has no task `{other}`"),
         };
         stand * (5.0 * move_reward + 1.0) / 6.0
