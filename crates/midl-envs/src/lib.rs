@@ -5,9 +5,9 @@
 //! [`ActionRepeat`] with summed rewards, [`RescaleAction`] to `[-1, 1]`), the [`contract`]
 //! suite that every environment must pass, and native environments in pure Rust: the paper's
 //! quadrant-wind point mass ([`point_mass_wind`], Section 4.1 and H.2) and dm_control-style
-//! control domains with URLB-style downstream tasks and a `reward_free` mode ([`cartpole`]),
-//! their rewards built from dm_control's soft indicator ([`tolerance`]). It knows nothing about
-//! models, agents or planning, and does not depend on midl-core.
+//! control domains with URLB-style downstream tasks and a `reward_free` mode ([`cartpole`],
+//! [`pendulum`]), their rewards built from dm_control's soft indicator ([`tolerance`]). It
+//! knows nothing about models, agents or planning, and does not depend on midl-core.
 //!
 //! Conventions: every number is `f64` (observations, actions, rewards, states); `step` writes
 //! into caller-provided buffers and allocates nothing; randomness is an argument of `reset`, and
@@ -42,10 +42,11 @@
 
 pub mod cartpole;
 pub mod contract;
-#[cfg(feature = "mujoco")]
-pub mod mujoco;
 mod env;
 mod error;
+#[cfg(feature = "mujoco")]
+pub mod mujoco;
+pub mod pendulum;
 pub mod point_mass_wind;
 mod rigid;
 mod sample;
@@ -56,6 +57,7 @@ mod wrappers;
 pub use cartpole::{Cartpole, CartpoleConfig};
 pub use env::{Env, StepOutcome};
 pub use error::{Error, Result};
+pub use pendulum::{Pendulum, PendulumConfig};
 pub use point_mass_wind::{PointMassWind, PointMassWindConfig};
 pub use spec::{BoxSpec, EnvSpec};
 pub use wrappers::{ActionRepeat, RescaleAction, TimeLimit};

@@ -17,6 +17,11 @@ pub(crate) fn capsule_inertia(mass: f64, radius: f64, length: f64) -> f64 {
         + m_sph * (2.0 * r * r / 5.0 + h * h / 4.0 + 3.0 * h * r / 8.0)
 }
 
+/// Moment of inertia of a solid sphere about an axis through its centre, `2 m r² / 5`.
+pub(crate) fn sphere_inertia(mass: f64, radius: f64) -> f64 {
+    0.4 * mass * radius * radius
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -28,6 +33,6 @@ mod tests {
         assert!((rod - 2.0 * 9.0 / 12.0).abs() < 1e-5, "{rod}");
         // A zero-length capsule is a sphere, 2 m r² / 5.
         let ball = capsule_inertia(2.0, 0.5, 0.0);
-        assert!((ball - 0.4 * 2.0 * 0.25).abs() < 1e-15, "{ball}");
+        assert!((ball - sphere_inertia(2.0, 0.5)).abs() < 1e-15, "{ball}");
     }
 }

@@ -5,7 +5,10 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
-use midl_envs::{ActionRepeat, CartpoleConfig, Env, PointMassWindConfig, RescaleAction, TimeLimit};
+use midl_envs::{
+    ActionRepeat, CartpoleConfig, Env, PendulumConfig, PointMassWindConfig, RescaleAction,
+    TimeLimit,
+};
 use rand::SeedableRng;
 
 struct Counting;
@@ -127,6 +130,19 @@ fn stepping_the_native_domains_allocates_nothing() {
             "cartpole reward_free",
             cartpole("reward_free"),
             vec![&[0.0], &[-1.0]],
+        ),
+        (
+            "pendulum swingup",
+            Box::new(
+                PendulumConfig {
+                    task: "swingup".into(),
+                    episode_length: 200,
+                    ..Default::default()
+                }
+                .make()
+                .unwrap(),
+            ),
+            vec![&[1.0], &[1.0], &[-0.7]],
         ),
     ];
     for (name, mut env, actions) in cases {
