@@ -6,8 +6,9 @@
 //! suite that every environment must pass, and native environments in pure Rust: the paper's
 //! quadrant-wind point mass ([`point_mass_wind`], Section 4.1 and H.2) and dm_control-style
 //! control domains with URLB-style downstream tasks and a `reward_free` mode ([`cartpole`],
-//! [`pendulum`]), their rewards built from dm_control's soft indicator ([`tolerance`]). It
-//! knows nothing about models, agents or planning, and does not depend on midl-core.
+//! [`pendulum`], [`reacher`]), their rewards built from dm_control's soft indicator
+//! ([`tolerance`]). It knows nothing about models, agents or planning, and does not depend on
+//! midl-core.
 //!
 //! Conventions: every number is `f64` (observations, actions, rewards, states); `step` writes
 //! into caller-provided buffers and allocates nothing; randomness is an argument of `reset`, and
@@ -48,6 +49,7 @@ mod error;
 pub mod mujoco;
 pub mod pendulum;
 pub mod point_mass_wind;
+pub mod reacher;
 mod rigid;
 mod sample;
 mod spec;
@@ -59,5 +61,6 @@ pub use env::{Env, StepOutcome};
 pub use error::{Error, Result};
 pub use pendulum::{Pendulum, PendulumConfig};
 pub use point_mass_wind::{PointMassWind, PointMassWindConfig};
+pub use reacher::{Reacher, ReacherConfig};
 pub use spec::{BoxSpec, EnvSpec};
 pub use wrappers::{ActionRepeat, RescaleAction, TimeLimit};

@@ -4,6 +4,20 @@
 
 use std::f64::consts::PI;
 
+/// MuJoCo's default geom density, kg/m³, for geoms without a `mass` attribute.
+pub(crate) const DEFAULT_DENSITY: f64 = 1000.0;
+
+/// Volume of a capsule: a cylinder of `length` (the `fromto` segment) and `radius`, capped by
+/// two hemispheres.
+pub(crate) fn capsule_volume(radius: f64, length: f64) -> f64 {
+    PI * radius * radius * length + 4.0 / 3.0 * PI * radius.powi(3)
+}
+
+/// Volume of a sphere.
+pub(crate) fn sphere_volume(radius: f64) -> f64 {
+    4.0 / 3.0 * PI * radius.powi(3)
+}
+
 /// Moment of inertia of a capsule of total `mass` about an axis through its centre,
 /// perpendicular to its segment: the cylinder part `m_c (h²/12 + r²/4)` plus the two
 /// hemispheres `m_s (2r²/5 + h²/4 + 3hr/8)`, the masses split by volume.
@@ -34,5 +48,7 @@ mod tests {
         // A zero-length capsule is a sphere, 2 m r² / 5.
         let ball = capsule_inertia(2.0, 0.5, 0.0);
         assert!((ball - sphere_inertia(2.0, 0.5)).abs() < 1e-15, "{ball}");
+        assert!((capsule_volume(0.5, 0.0) - sphere_volume(0.5)).abs() < 1e-15);
+        assert!((capsule_volume(1.0, 2.0) - (2.0 * PI + 4.0 / 3.0 * PI)).abs() < 1e-12);
     }
 }

@@ -6,8 +6,8 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
 use midl_envs::{
-    ActionRepeat, CartpoleConfig, Env, PendulumConfig, PointMassWindConfig, RescaleAction,
-    TimeLimit,
+    ActionRepeat, CartpoleConfig, Env, PendulumConfig, PointMassWindConfig, ReacherConfig,
+    RescaleAction, TimeLimit,
 };
 use rand::SeedableRng;
 
@@ -143,6 +143,21 @@ fn stepping_the_native_domains_allocates_nothing() {
                 .unwrap(),
             ),
             vec![&[1.0], &[1.0], &[-0.7]],
+        ),
+        (
+            "reacher reach_top_left",
+            Box::new(
+                ReacherConfig {
+                    task: "reach_top_left".into(),
+                    episode_length: 150,
+                    action_repeat: 3,
+                    reward_margin: 0.05,
+                    ..Default::default()
+                }
+                .make()
+                .unwrap(),
+            ),
+            vec![&[1.0, -1.0], &[0.2, 0.9], &[-1.0, 0.0]],
         ),
     ];
     for (name, mut env, actions) in cases {
