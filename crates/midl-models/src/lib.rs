@@ -109,14 +109,13 @@ pub mod matching;
 pub mod member;
 pub mod reward;
 mod simd;
-pub mod told;
 #[cfg(test)]
 mod testing;
+pub mod told;
 
 pub use batch::Batch;
 pub use ensemble::{Ensemble, EnsembleConfig, Evaluation, GateConfig};
 pub use error::{Error, Result};
-pub use told::{SequenceBatch, Told, ToldConfig, ToldLosses, WorldModel};
 pub use matching::{
     Em, EmConfig, Matching, MatchingConfig, MatchingSettings, MatchingStats, OptimConfig, Ot,
     OtConfig, PerSkill, PerSkillConfig, Shared, SharedConfig, SharedLoss,
@@ -128,3 +127,4 @@ pub use reward::{
     Disagreement, DisagreementConfig, EuclidConfig, EuclidReward, IntrinsicReward, MidlReward,
     MidlRewardConfig, RewardConfig, RewardSettings,
 };
+pub use told::{SequenceBatch, Told, ToldConfig, ToldLosses, WorldModel};
