@@ -6,9 +6,9 @@
 //! suite that every environment must pass, and native environments in pure Rust: the paper's
 //! quadrant-wind point mass ([`point_mass_wind`], Section 4.1 and H.2) and dm_control-style
 //! control domains with URLB-style downstream tasks and a `reward_free` mode ([`cartpole`],
-//! [`pendulum`], [`reacher`]), their rewards built from dm_control's soft indicator
-//! ([`tolerance`]). It knows nothing about models, agents or planning, and does not depend on
-//! midl-core.
+//! [`pendulum`], [`reacher`], [`point_mass`]), their rewards built from dm_control's soft
+//! indicator ([`tolerance`]). It knows nothing about models, agents or planning, and does not
+//! depend on midl-core.
 //!
 //! Conventions: every number is `f64` (observations, actions, rewards, states); `step` writes
 //! into caller-provided buffers and allocates nothing; randomness is an argument of `reset`, and
@@ -48,6 +48,7 @@ mod error;
 #[cfg(feature = "mujoco")]
 pub mod mujoco;
 pub mod pendulum;
+pub mod point_mass;
 pub mod point_mass_wind;
 pub mod reacher;
 mod rigid;
@@ -60,6 +61,7 @@ pub use cartpole::{Cartpole, CartpoleConfig};
 pub use env::{Env, StepOutcome};
 pub use error::{Error, Result};
 pub use pendulum::{Pendulum, PendulumConfig};
+pub use point_mass::{PointMass, PointMassConfig};
 pub use point_mass_wind::{PointMassWind, PointMassWindConfig};
 pub use reacher::{Reacher, ReacherConfig};
 pub use spec::{BoxSpec, EnvSpec};

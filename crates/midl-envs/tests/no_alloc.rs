@@ -6,8 +6,8 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
 use midl_envs::{
-    ActionRepeat, CartpoleConfig, Env, PendulumConfig, PointMassWindConfig, ReacherConfig,
-    RescaleAction, TimeLimit,
+    ActionRepeat, CartpoleConfig, Env, PendulumConfig, PointMassConfig, PointMassWindConfig,
+    ReacherConfig, RescaleAction, TimeLimit,
 };
 use rand::SeedableRng;
 
@@ -158,6 +158,19 @@ fn stepping_the_native_domains_allocates_nothing() {
                 .unwrap(),
             ),
             vec![&[1.0, -1.0], &[0.2, 0.9], &[-1.0, 0.0]],
+        ),
+        (
+            "point_mass reach_bottom_right",
+            Box::new(
+                PointMassConfig {
+                    task: "reach_bottom_right".into(),
+                    episode_length: 250,
+                    ..Default::default()
+                }
+                .make()
+                .unwrap(),
+            ),
+            vec![&[1.0, -1.0], &[1.0, -0.5], &[-0.3, 1.0]],
         ),
     ];
     for (name, mut env, actions) in cases {
