@@ -225,3 +225,33 @@ impl Planner for Cem {
         self.pop.best_value()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_refit_is_the_plain_elite_mean_and_std() {
+        // Elites (values 3, 2, 1) have actions 0.3, -0.1, 0.4: mean 0.2, MLE variance
+        // (0.01 + 0.09 + 0.04) / 3; the non-elite 0.9 is ignored.
+        let config = CemConfig {
+            num_samples: 4,
+            num_elites: 3,
+            horizon: 1,
+            min_std: 0.0,
+            ..CemConfig::default()
+        };
+        let mut cem = Cem::new(config, 1, 1).unwrap();
+        let pop = &mut cem.pop;
+        pop.warm_start(2.0);
+        pop.values[..4].copy_from_slice(&[3.0, 2.0, 1.0, 0.0]);
+        for (row, a) in [0.3f32, -0.1, 0.4, 0.9].into_iter().enumerate() {
+            pop.set_action(row, 0, 0, a);
+        }
+        pop.select_elites();
+        cem.refit();
+        assert!((cem.pop.mean[0] - 0.2).abs() < 1e-6, "{}", cem.pop.mean[0]);
+        let std = (0.14f32 / 3.0).sqrt();
+        assert!((cem.pop.std[0] - std).abs() < 1e-6, "{}", cem.pop.std[0]);
+    }
+}

@@ -284,3 +284,69 @@ impl Planner for Mppi {
         self.pop.best_value()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tdmpc_defaults_are_the_reference_values() {
+        let c = MppiConfig::tdmpc();
+        assert_eq!(c, MppiConfig::default());
+        assert_eq!(
+            (c.iterations, c.num_samples, c.num_elites, c.horizon),
+            (6, 512, 64, 5)
+        );
+        assert_eq!(c.num_pi_trajs(), 25);
+        assert_eq!(
+            (c.temperature, c.momentum, c.min_std, c.max_std),
+            (0.5, 0.1, 0.05, 2.0)
+        );
+        assert_eq!(c.discount, 0.99);
+        c.validate().unwrap();
+    }
+
+    #[test]
+    fn the_refit_is_tdmpcs_weighted_mean_and_std_with_momentum() {
+        // Four samples, two elites with values 1 and 0, temperature ln 3 / 1: weights
+        // 3/4 and 1/4. Step 0 actions of the elites: 0.4 and -0.4 -> m = 0.2,
+        // var = 0.75·0.2² + 0.25·0.6² = 0.12; mean 0 -> 0.9·0.2 = 0.18.
+        let config = MppiConfig {
+            num_samples: 4,
+            num_elites: 2,
+            mixture_coef: 0.0,
+            horizon: 1,
+            temperature: 3f32.ln(),
+            min_std: 0.0,
+            ..MppiConfig::tdmpc()
+        };
+        let mut mppi = Mppi::new(config, 1, 1).unwrap();
+        let pop = &mut mppi.pop;
+        pop.warm_start(2.0);
+        pop.values[..4].copy_from_slice(&[-5.0, 1.0, 0.0, -7.0]);
+        for (row, a) in [0.9f32, 0.4, -0.4, 0.1].into_iter().enumerate() {
+            pop.set_action(row, 0, 0, a);
+        }
+        pop.select_elites();
+        mppi.refit();
+        let w = mppi.elite_weights();
+        assert!(
+            (w[0] - 0.75).abs() < 1e-6 && (w[1] - 0.25).abs() < 1e-6,
+            "{w:?}"
+        );
+        assert!(
+            (mppi.pop.mean[0] - 0.18).abs() < 1e-6,
+            "{}",
+            mppi.pop.mean[0]
+        );
+        assert!(
+            (mppi.pop.std[0] - 0.12f32.sqrt()).abs() < 1e-6,
+            "{}",
+            mppi.pop.std[0]
+        );
+        // The std bound applies: a lower bound of 0.5 lifts it.
+        mppi.pop.std_lb = 0.5;
+        mppi.refit();
+        assert_eq!(mppi.pop.std[0], 0.5);
+    }
+}

@@ -316,6 +316,13 @@ impl Population {
         self.actions[t * self.cap * a + j * self.rows + row]
     }
 
+    /// Sets action `j` at step `t` of sequence `row` of the current call (tests only).
+    #[cfg(test)]
+    pub fn set_action(&mut self, row: usize, t: usize, j: usize, value: f32) {
+        let a = self.sizes.action_dim;
+        self.actions[t * self.cap * a + j * self.rows + row] = value;
+    }
+
     /// The first action of sequence `row`, into `out`.
     pub fn first_action(&self, row: usize, out: &mut [f32]) {
         for (j, x) in out.iter_mut().enumerate() {
@@ -449,4 +456,33 @@ pub(crate) fn check_common(c: &Common) -> Result<()> {
         return Err(Error::config("discount", c.discount, "must be in (0, 1]"));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn nan_to_num_is_torchs() {
+        assert_eq!(nan_to_num(f32::NAN), 0.0);
+        assert_eq!(nan_to_num(f32::INFINITY), f32::MAX);
+        assert_eq!(nan_to_num(f32::NEG_INFINITY), f32::MIN);
+        assert_eq!(nan_to_num(-3.5), -3.5);
+    }
+
+    #[test]
+    fn elites_are_the_top_values_best_first_ties_by_row() {
+        let sizes = Sizes {
+            state_dim: 1,
+            action_dim: 1,
+            max_horizon: 1,
+            num_samples: 6,
+            num_pi_trajs: 0,
+            num_elites: 3,
+        };
+        let mut pop = Population::new(sizes, 0.0);
+        pop.values[..6].copy_from_slice(&[0.5, 2.0, -1.0, 2.0, 1.0, 0.0]);
+        pop.select_elites();
+        assert_eq!(pop.elites, [1, 3, 4]);
+    }
 }

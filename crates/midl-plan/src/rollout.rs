@@ -14,7 +14,15 @@ use crate::Result;
 /// leaves at their defaults, and planners then plan without them.
 ///
 /// Implementations write into the caller's buffers and must not allocate once warmed up, so
-/// that a plan call allocates nothing. Shapes are checked by `assert_eq!` (a wrong shape is a
+/// that a plan call allocates nothing.
+///
+/// How the planners of this crate call it, so that an implementation can size its scratch
+/// buffers once: in one plan call, `prior_action` and `step` first see the `num_pi_trajs`
+/// policy rows (`horizon` calls of `prior_action`, `horizon − 1` of `step`), then every
+/// iteration steps all `num_samples + num_pi_trajs` rows `horizon` times (only `num_samples`
+/// when the model has no policy) and asks for their `terminal_value` once. The views are
+/// column-major, and the column stride of the policy rows' actions exceeds their row count:
+/// an implementation must not assume a particular stride. Shapes are checked by `assert_eq!` (a wrong shape is a
 /// programming error); a model failure is an [`crate::Error::Model`].
 pub trait Rollout {
     /// Columns of a rollout state.
