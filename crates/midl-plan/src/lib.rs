@@ -7,7 +7,8 @@
 //! [`Cem`] (the classic cross-entropy method), and [`EnvRollout`], which makes an environment's
 //! true dynamics a rollout. It knows nothing about how a model is trained, and a planner sees
 //! a model only through [`Rollout`]. Planners own their buffers, sized once at construction;
-//! a plan call allocates nothing. Randomness is an argument of every plan call.
+//! a plan call allocates nothing. Randomness is an argument of every plan call. The
+//! [`contract`] module checks a [`Rollout`] implementation against the rules planners rely on.
 //!
 //! ```
 //! use midl_core::rng::Seeds;
@@ -57,6 +58,7 @@
 //! Features: none.
 
 mod cem;
+pub mod contract;
 mod env_rollout;
 mod error;
 mod mppi;

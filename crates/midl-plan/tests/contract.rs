@@ -594,3 +594,80 @@ fn a_model_of_other_dimensions_is_a_programming_error() {
     let mut rng = Seeds::new(0).fork("plan", 0);
     let _ = mppi.plan(&[0.0; 3], &mut model, &mut rng, Mode::Eval, &mut [0.0; 2]);
 }
+
+#[test]
+fn the_rollouts_here_meet_the_rollout_contract() {
+    use midl_envs::{CartpoleConfig, Env};
+    use midl_plan::contract::check_rollout_contract;
+    use midl_plan::EnvRollout;
+
+    let mut rng = Seeds::new(6).fork("contract", 0);
+    let sys = Lqr::double_integrator(0.2);
+    let (p, k) = sys.riccati();
+    let states = midl_core::Mat::from_fn(5, 4, |i, c| ((i * 4 + c) as f32 * 0.37).sin());
+    check_rollout_contract(&mut sys.rollout(None), states.as_ref(), &mut rng);
+    check_rollout_contract(
+        &mut sys.rollout(Some(&p)).with_policy(&k),
+        states.as_ref(),
+        &mut rng,
+    );
+
+    let config = CartpoleConfig {
+        task: "swingup".into(),
+        action_repeat: 2,
+        ..Default::default()
+    };
+    let mut env = config.make().unwrap();
+    let mut model = EnvRollout::new(config.make().unwrap()).unwrap();
+    let mut obs = [0.0; 5];
+    let mut rows = Vec::new();
+    let mut s = [0.0f32; 5];
+    for seed in 0..4 {
+        env.reset(&mut Seeds::new(seed).fork("env", 0), &mut obs)
+            .unwrap();
+        for _ in 0..seed * 10 {
+            env.step(&[0.7], &mut obs).unwrap();
+        }
+        model.rollout_state(&env, &mut s);
+        rows.push(s);
+    }
+    let states = midl_core::Mat::from_fn(4, 5, |i, c| rows[i][c]);
+    check_rollout_contract(&mut model, states.as_ref(), &mut rng);
+}
+
+#[test]
+#[should_panic(expected = "rule 4")]
+fn the_rollout_contract_catches_rows_that_depend_on_each_other() {
+    /// Rewards every row with the batch's mean action: not row independent.
+    #[derive(Debug)]
+    struct Coupled;
+    impl Rollout for Coupled {
+        fn state_dim(&self) -> usize {
+            1
+        }
+        fn action_dim(&self) -> usize {
+            1
+        }
+        fn step(
+            &mut self,
+            states: MatRef<'_, f32>,
+            actions: MatRef<'_, f32>,
+            mut next: MatMut<'_, f32>,
+            rewards: &mut [f32],
+        ) -> Result<()> {
+            let n = states.nrows();
+            let mean = (0..n).map(|i| actions[(i, 0)]).sum::<f32>() / n as f32;
+            for i in 0..n {
+                next[(i, 0)] = states[(i, 0)];
+                rewards[i] = mean;
+            }
+            Ok(())
+        }
+    }
+    let states = midl_core::Mat::from_fn(4, 1, |i, _| i as f32);
+    midl_plan::contract::check_rollout_contract(
+        &mut Coupled,
+        states.as_ref(),
+        &mut Seeds::new(0).fork("contract", 0),
+    );
+}
