@@ -1,0 +1,316 @@
+//! `midl envs` end to end: the list, a rollout that matches the library's, and bad input
+//! refused in one sentence with a non-zero exit and no output file.
+
+use std::process::Command;
+
+fn midl() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_midl"))
+}
+
+/// Runs `midl` with `args`; returns (success, stdout, stderr).
+fn run(args: &[&str]) -> (bool, String, String) {
+    let out = midl().args(args).output().expect("the midl binary runs");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into_owned(),
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+#[cfg(not(feature = "mujoco"))]
+#[test]
+fn without_the_feature_envs_says_how_to_get_it() {
+    let (ok, _, err) = run(&["envs", "list"]);
+    assert!(!ok);
+    assert!(
+        err.contains("built without the `mujoco` feature") && err.contains("setup-mujoco"),
+        "{err}"
+    );
+}
+
+#[cfg(feature = "mujoco")]
+mod with_mujoco {
+    use super::*;
+    use std::path::{Path, PathBuf};
+
+    use midl_envs::mujoco::{self, InitState};
+    use midl_envs::Env;
+
+    /// A fresh, empty folder under the system's temporary folder.
+    fn scratch(name: &str) -> PathBuf {
+        let dir =
+            std::env::temp_dir().join(format!("midl-envs-test-{}-{name}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        dir
+    }
+
+    /// A path as a command-line argument.
+    fn s(p: &Path) -> &str {
+        p.to_str().unwrap()
+    }
+
+    const ACTIONS: &str = "0.5,-0.25,1,-1,0,0.125\n-0.75,0.5,0.25,1,-0.5,0\n0,0,0,0,0,0\n";
+
+    #[test]
+    fn list_shows_every_task_with_its_sizes() {
+        let (ok, out, err) = run(&["envs", "list"]);
+        assert!(ok, "{err}");
+        let lines: Vec<&str> = out.lines().collect();
+        assert!(lines[0].starts_with("domain"), "{out}");
+        let tasks: usize = mujoco::domains().iter().map(|d| d.tasks.len()).sum();
+        assert_eq!(lines.len(), 1 + tasks, "{out}");
+        let walk: Vec<&str> = lines
+            .iter()
+            .find(|l| l.starts_with("walker") && l.contains(" walk "))
+            .unwrap()
+            .split_whitespace()
+            .collect();
+        assert_eq!(walk, ["walker", "walk", "24", "6", "1000"]);
+    }
+
+    /// Parses the rollout CSV into (header, rows of numbers).
+    fn read_csv(path: &Path) -> (Vec<String>, Vec<Vec<f64>>) {
+        let text = std::fs::read_to_string(path).unwrap();
+        let mut lines = text.lines();
+        let header = lines
+            .next()
+            .unwrap()
+            .split(',')
+            .map(str::to_owned)
+            .collect();
+        let rows = lines
+            .map(|l| l.split(',').map(|v| v.parse().unwrap()).collect())
+            .collect();
+        (header, rows)
+    }
+
+    #[test]
+    fn rollouts_match_the_library_from_a_seed_and_from_a_state() {
+        let dir = scratch("good");
+        let actions = dir.join("a.csv");
+        std::fs::write(&actions, ACTIONS).unwrap();
+        let parsed = mujoco::parse_actions_csv(ACTIONS, 6).unwrap();
+        let init = InitState {
+            qpos: vec![0.0, 0.1, 0.2, 0.3, -0.4, 0.1, 0.2, -0.3, 0.0],
+            qvel: vec![0.5, 0.0, -0.5, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0],
+        };
+        let state = dir.join("s.json");
+        std::fs::write(
+            &state,
+            format!(r#"{{"qpos": {:?}, "qvel": {:?}}}"#, init.qpos, init.qvel),
+        )
+        .unwrap();
+        for (task, from) in [("walk", None), ("flip", Some(&init))] {
+            let out = dir.join(format!("{task}.csv"));
+            let mut args = vec!["envs", "rollout", "--env", "walker", "--task", task];
+            match from {
+                Some(_) => args.extend(["--init-state", s(&state)]),
+                None => args.extend(["--seed", "11"]),
+            }
+            args.extend(["--actions", s(&actions), "--out", s(&out)]);
+            let (ok, _, err) = run(&args);
+            assert!(ok, "{err}");
+            let (header, rows) = read_csv(&out);
+            assert_eq!(header.len(), 2 + 24);
+            assert_eq!(&header[..3], ["step", "reward", "obs_0"]);
+            assert_eq!(header[25], "obs_23");
+            let mut env = mujoco::make("walker", task).unwrap();
+            let expected = mujoco::rollout(&mut env, 11, from, &parsed).unwrap();
+            assert_eq!(rows.len(), 3);
+            for (t, row) in rows.iter().enumerate() {
+                assert_eq!(row[0], (t + 1) as f64);
+                // Shortest round-trip printing: the CSV holds the exact values.
+                assert_eq!(row[1], expected.rewards[t], "{task} step {t}");
+                assert_eq!(
+                    &row[2..],
+                    &expected.obs[t * 24..(t + 1) * 24],
+                    "{task} step {t}"
+                );
+            }
+            assert_eq!(env.obs_dim(), 24);
+        }
+    }
+
+    #[test]
+    fn bad_input_is_one_sentence_and_writes_nothing() {
+        let dir = scratch("bad");
+        let good = dir.join("good.csv");
+        std::fs::write(&good, ACTIONS).unwrap();
+        let file = |name: &str, text: &str| {
+            let p = dir.join(name);
+            std::fs::write(&p, text).unwrap();
+            p
+        };
+        let short = file("short.csv", "0,0,0\n");
+        let big = file("big.csv", "0,0,0,0,0,0\n0,0,1.5,0,0,0\n");
+        let text = file("text.csv", "0,0,zero,0,0,0\n");
+        let empty = file("empty.csv", "\n");
+        let long = file("long.csv", &"0,0,0,0,0,0\n".repeat(1001));
+        let bad_state = file("state.json", r#"{"qpos": [0, 0], "qvel": []}"#);
+        let typo_state = file("typo.json", r#"{"qpos": [], "qvel": [], "time": 0}"#);
+        let missing = dir.join("none.csv");
+        let out = dir.join("out.csv");
+        let cases: Vec<(Vec<&str>, &str)> = vec![
+            (
+                vec![
+                    "--env",
+                    "walkr",
+                    "--task",
+                    "walk",
+                    "--seed",
+                    "0",
+                    "--actions",
+                    s(&good),
+                ],
+                "unknown domain `walkr`",
+            ),
+            (
+                vec![
+                    "--env",
+                    "walker",
+                    "--task",
+                    "jog",
+                    "--seed",
+                    "0",
+                    "--actions",
+                    s(&good),
+                ],
+                "unknown task `jog`",
+            ),
+            (
+                vec![
+                    "--env",
+                    "walker",
+                    "--task",
+                    "walk",
+                    "--seed",
+                    "0",
+                    "--actions",
+                    s(&short),
+                ],
+                "row 1 of the actions has 3 values",
+            ),
+            (
+                vec![
+                    "--env",
+                    "walker",
+                    "--task",
+                    "walk",
+                    "--seed",
+                    "0",
+                    "--actions",
+                    s(&big),
+                ],
+                "row 2, column 3 of the actions is `1.5`",
+            ),
+            (
+                vec![
+                    "--env",
+                    "walker",
+                    "--task",
+                    "walk",
+                    "--seed",
+                    "0",
+                    "--actions",
+                    s(&text),
+                ],
+                "column 3 of the actions is `zero`",
+            ),
+            (
+                vec![
+                    "--env",
+                    "walker",
+                    "--task",
+                    "walk",
+                    "--seed",
+                    "0",
+                    "--actions",
+                    s(&empty),
+                ],
+                "holds no action",
+            ),
+            (
+                vec![
+                    "--env",
+                    "walker",
+                    "--task",
+                    "walk",
+                    "--seed",
+                    "0",
+                    "--actions",
+                    s(&long),
+                ],
+                "1001 actions are more than the 1000 steps",
+            ),
+            (
+                vec![
+                    "--env",
+                    "walker",
+                    "--task",
+                    "walk",
+                    "--seed",
+                    "0",
+                    "--actions",
+                    s(&missing),
+                ],
+                "reading",
+            ),
+            (
+                vec![
+                    "--env",
+                    "walker",
+                    "--task",
+                    "walk",
+                    "--init-state",
+                    s(&bad_state),
+                    "--actions",
+                    s(&good),
+                ],
+                "qpos must have 9 values",
+            ),
+            (
+                vec![
+                    "--env",
+                    "walker",
+                    "--task",
+                    "walk",
+                    "--init-state",
+                    s(&typo_state),
+                    "--actions",
+                    s(&good),
+                ],
+                "unknown field `time`",
+            ),
+        ];
+        for (args, expected) in cases {
+            let mut all = vec!["envs", "rollout"];
+            all.extend(&args);
+            all.extend(["--out", s(&out)]);
+            let (ok, _, err) = run(&all);
+            assert!(!ok, "{args:?} succeeded");
+            assert!(err.contains(expected), "{args:?}: {err}");
+            assert_eq!(
+                err.trim().lines().count(),
+                1,
+                "{args:?}: not one line: {err}"
+            );
+            assert!(!out.exists(), "{args:?} wrote {}", out.display());
+        }
+        // No seed and no state is refused by the parser.
+        let (ok, _, err) = run(&[
+            "envs",
+            "rollout",
+            "--env",
+            "walker",
+            "--task",
+            "walk",
+            "--actions",
+            s(&good),
+            "--out",
+            s(&out),
+        ]);
+        assert!(!ok && err.contains("--seed"), "{err}");
+        assert!(!out.exists());
+    }
+}
