@@ -165,17 +165,16 @@ pub fn check_rollout_contract(
             bits(&again),
             "rollout contract, rule 5: terminal values are not deterministic"
         );
-        for i in 0..n {
+        for (i, &value) in values.iter().enumerate() {
             assert!(
-                values[i].is_finite(),
-                "rollout contract, rule 5: terminal value {i} is {}",
-                values[i]
+                value.is_finite(),
+                "rollout contract, rule 5: terminal value {i} is {value}"
             );
             let mut one = [0.0f32];
             model
                 .terminal_value(states.subrows(i, 1), &mut one)
                 .unwrap();
-            close(one[0], values[i], || {
+            close(one[0], value, || {
                 format!("rule 5: terminal value of row {i} alone")
             });
         }
