@@ -156,3 +156,67 @@ fn missing_model_files_name_the_file_and_the_set_up_command() {
         .unwrap();
     assert!(status.success(), "the child test failed");
 }
+
+#[test]
+fn quadruped_meets_the_env_contract() {
+    check_env_contract(|| Box::new(mujoco::make("quadruped", "walk").unwrap()));
+}
+
+#[test]
+fn quadruped_seeded_resets_are_deterministic_and_in_dm_controls_distribution() {
+    let mut env = mujoco::make("quadruped", "stand").unwrap();
+    assert_eq!(env.spec().time_limit, Some(1000));
+    assert_eq!((env.obs_dim(), env.action_dim()), (78, 12));
+    let mut obs = vec![0.0; 78];
+    let mut other = obs.clone();
+    let mut sums = [0.0; 4];
+    let n = 100;
+    for seed in 0..n {
+        env.reset(&mut ChaCha8Rng::seed_from_u64(seed), &mut obs)
+            .unwrap();
+        let mut again = mujoco::make("quadruped", "stand").unwrap();
+        again
+            .reset(&mut ChaCha8Rng::seed_from_u64(seed), &mut other)
+            .unwrap();
+        assert_eq!(obs, other, "seed {seed}: two resets differ");
+        let qpos = env.physics().qpos().to_vec();
+        let qvel = env.physics().qvel().to_vec();
+        // The free root at x = y = 0, a unit quaternion, every hinge at 0, at rest.
+        assert_eq!(&qpos[..2], &[0.0, 0.0], "seed {seed}");
+        let q = &qpos[3..7];
+        let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!((norm - 1.0).abs() < 1e-12, "seed {seed}: |q| = {norm}");
+        assert!(qpos[7..].iter().all(|&v| v == 0.0), "seed {seed}");
+        assert!(qvel.iter().all(|&v| v == 0.0), "seed {seed}");
+        // The lowest non-contacting height on the 1 cm grid from 0.
+        assert_eq!(
+            env.physics().ncon(),
+            0,
+            "seed {seed}: contacts at the start"
+        );
+        let z = qpos[2];
+        let steps = (z / 0.01).round();
+        assert!((z - steps * 0.01).abs() < 1e-9, "seed {seed}: z = {z}");
+        if steps > 0.0 {
+            let mut lower = qpos.clone();
+            lower[2] = z - 0.01;
+            let init = InitState {
+                qpos: lower,
+                qvel: vec![0.0; qvel.len()],
+            };
+            again.reset_to(&init, &mut other).unwrap();
+            assert!(
+                again.physics().ncon() > 0,
+                "seed {seed}: 1 cm lower has no contact"
+            );
+        }
+        for (s, v) in sums.iter_mut().zip(q) {
+            *s += v;
+        }
+    }
+    // A uniform rotation: each quaternion component has mean 0 and variance 1/4.
+    for (k, s) in sums.iter().enumerate() {
+        let mean = s / n as f64;
+        assert!(mean.abs() < 0.2, "q[{k}] mean {mean}");
+    }
+}

@@ -103,3 +103,14 @@ fn walker_matches_dm_control() {
         assert_eq!(replay("walker", task), 60, "walker {task}: steps compared");
     }
 }
+
+#[test]
+fn quadruped_matches_dm_control() {
+    for task in ["walk", "run", "stand", "jump"] {
+        assert_eq!(
+            replay("quadruped", task),
+            60,
+            "quadruped {task}: steps compared"
+        );
+    }
+}

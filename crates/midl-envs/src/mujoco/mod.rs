@@ -8,7 +8,7 @@
 //! dm_control steps it ([`Physics`]), so that a rollout from the same physics state with the
 //! same actions gives dm_control's observations and rewards (the golden tests check it).
 //!
-//! Domains: [`walker`] (stand, walk, run, flip). Each domain documents its observation layout.
+//! Domains: [`walker`] (stand, walk, run, flip), [`quadruped`] (walk, run, stand, jump). Each domain documents its observation layout.
 //! Actions are in `[-1, 1]` per coordinate and mapped affinely onto the actuators' control
 //! ranges, as URLB's `action_scale` wrapper does; the episode is truncated at dm_control's
 //! time limit; `step` allocates nothing (MuJoCo's own arena aside).
@@ -27,6 +27,7 @@
 //! ```
 
 mod physics;
+pub mod quadruped;
 mod rollout;
 pub mod walker;
 
@@ -118,7 +119,7 @@ impl DomainInfo {
 
 /// Every domain there is, in the order `midl envs list` prints them.
 pub fn domains() -> &'static [DomainInfo] {
-    &[walker::INFO]
+    &[walker::INFO, quadruped::INFO]
 }
 
 /// A domain's task logic: what dm_control's `Task` subclass does, on top of the physics.
@@ -165,10 +166,14 @@ pub fn make(domain: &str, task: &str) -> std::result::Result<DmcEnv, MujocoError
                 name: domain.to_owned(),
                 valid: domains().iter().map(|d| d.name.to_owned()).collect(),
             })?;
-    let model = physics::load_model(info.model)?;
-    let physics = Physics::new(model, info.control_timestep)?;
+    let model = match info.name {
+        "quadruped" => quadruped::model()?,
+        _ => physics::load_model(info.model)?,
+    };
+    let physics = Physics::new(&model, info.control_timestep)?;
     let logic: Box<dyn Domain> = match info.name {
         "walker" => Box::new(walker::Walker::new(&physics)),
+        "quadruped" => Box::new(quadruped::Quadruped::new(&physics)),
         other => unreachable!("domain `{other}` is listed but not built"),
     };
     let mut env = DmcEnv::new(physics, logic);

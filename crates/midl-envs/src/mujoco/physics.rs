@@ -3,10 +3,10 @@
 //! that `Env::state` exchanges.
 
 use std::collections::HashMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, OnceLock};
 
-use mujoco_rs::mujoco_c::{mjtJoint, mjtObj, mjtState};
+use mujoco_rs::mujoco_c::{mjtDisableBit, mjtJoint, mjtObj, mjtState};
 use mujoco_rs::prelude::*;
 use rand::{Rng, RngCore};
 
@@ -32,25 +32,39 @@ pub fn assets_dir() -> Result<PathBuf, MujocoError> {
     }
 }
 
-/// Loads `<assets>/<relative>` once per process; later calls share the compiled model, which
-/// is never modified (every environment owns its own `MjData`).
+/// Loads `<assets>/<relative>` once per process; later calls share the compiled model, of
+/// which every environment takes its own copy (`mj_copyModel`, far cheaper than parsing).
 pub(crate) fn load_model(relative: &str) -> Result<Arc<MjModel>, MujocoError> {
-    static CACHE: OnceLock<Mutex<HashMap<PathBuf, Arc<MjModel>>>> = OnceLock::new();
+    load_cached(relative, "", |path| {
+        MjModel::from_xml(path).map_err(|e| MujocoError::Load {
+            path: path.to_owned(),
+            message: format!("{e:?}"),
+        })
+    })
+}
+
+/// Builds the model of `<assets>/<relative>` with `build` once per process and `variant`
+/// (a name for the edit `build` makes, empty for none); the file must exist.
+pub(crate) fn load_cached(
+    relative: &str,
+    variant: &str,
+    build: impl FnOnce(&Path) -> Result<MjModel, MujocoError>,
+) -> Result<Arc<MjModel>, MujocoError> {
+    /// Compiled models by (file, variant).
+    type Cache = Mutex<HashMap<(PathBuf, String), Arc<MjModel>>>;
+    static CACHE: OnceLock<Cache> = OnceLock::new();
     let path = assets_dir()?.join(relative);
+    let key = (path.clone(), variant.to_owned());
     let cache = CACHE.get_or_init(Default::default);
     let mut cache = cache.lock().unwrap_or_else(|e| e.into_inner());
-    if let Some(model) = cache.get(&path) {
+    if let Some(model) = cache.get(&key) {
         return Ok(Arc::clone(model));
     }
     if !path.is_file() {
         return Err(MujocoError::MissingModel { path });
     }
-    let model = MjModel::from_xml(&path).map_err(|e| MujocoError::Load {
-        path: path.clone(),
-        message: format!("{e:?}"),
-    })?;
-    let model = Arc::new(model);
-    cache.insert(path, Arc::clone(&model));
+    let model = Arc::new(build(&path)?);
+    cache.insert(key, Arc::clone(&model));
     Ok(model)
 }
 
@@ -64,11 +78,12 @@ pub(crate) const STATE_SPEC: u32 = mjtState::mjSTATE_TIME as u32
     | mjtState::mjSTATE_ACT as u32
     | mjtState::mjSTATE_WARMSTART as u32;
 
-/// One simulation: a shared model and this environment's data.
+/// One simulation: this environment's copy of the model and its data.
 #[derive(Debug)]
 pub struct Physics {
-    /// The simulation data (its model inside).
-    pub(crate) data: MjData<Arc<MjModel>>,
+    /// The simulation data (its model inside, owned so that a reset can disable actuation
+    /// for its `mj_forward` as dm_control does).
+    pub(crate) data: MjData<Box<MjModel>>,
     /// Physics steps per control step (dm_control's `n_sub_steps`).
     pub(crate) n_sub_steps: usize,
 }
@@ -76,7 +91,7 @@ pub struct Physics {
 impl Physics {
     /// A physics for `model`, with `n_sub_steps = round(control_timestep / model timestep)`
     /// as dm_control's `compute_n_steps` (which refuses a ratio that is not whole).
-    pub(crate) fn new(model: Arc<MjModel>, control_timestep: f64) -> Result<Self, MujocoError> {
+    pub(crate) fn new(model: &MjModel, control_timestep: f64) -> Result<Self, MujocoError> {
         let dt = model.opt().timestep;
         let ratio = control_timestep / dt;
         let n = ratio.round();
@@ -86,7 +101,7 @@ impl Physics {
                 physics: dt,
             });
         }
-        let data = MjData::new(model);
+        let data = MjData::new(Box::new(model.clone()));
         Ok(Physics {
             data,
             n_sub_steps: n as usize,
@@ -101,6 +116,11 @@ impl Physics {
     /// Simulated seconds since the reset.
     pub fn data_time(&self) -> f64 {
         self.data.ffi().time
+    }
+
+    /// Number of contacts in the current state.
+    pub fn ncon(&self) -> usize {
+        self.data.ffi().ncon as usize
     }
 
     /// Generalised positions.
@@ -133,6 +153,11 @@ impl Physics {
         self.model().sensor_adr()[id] as usize
     }
 
+    /// Id of a named joint; panics if there is none.
+    pub(crate) fn joint(&self, name: &str) -> usize {
+        self.id(mjtObj::mjOBJ_JOINT, name)
+    }
+
     fn id(&self, kind: mjtObj, name: &str) -> usize {
         // `mjtObj` and `MjtObjBase` share their values.
         // SAFETY: both are `#[repr(u32)]`-style C enums with the same discriminants.
@@ -148,11 +173,15 @@ impl Physics {
         self.data.reset();
     }
 
-    /// dm_control's `reset_context` exit (`after_reset`): `mj_forward`, so that every derived
-    /// quantity (kinematics, sensors) matches qpos and qvel. dm_control disables actuation
-    /// there; the controls are zero after a reset, so it changes nothing here.
+    /// dm_control's `reset_context` exit (`after_reset`): `mj_forward` with actuation
+    /// disabled, so that every derived quantity (kinematics, sensors, acceleration-stage
+    /// sensors included) matches qpos and qvel as dm_control computes them.
     pub(crate) fn after_reset(&mut self) {
+        let flag = mjtDisableBit::mjDSBL_ACTUATION as i32;
+        let saved = self.data.model_opt().disableflags;
+        self.data.model_opt_mut().disableflags = saved | flag;
         self.data.forward();
+        self.data.model_opt_mut().disableflags = saved;
     }
 
     /// Sets the controls and advances one control step the way dm_control's legacy

@@ -62,6 +62,27 @@ def walker_flip_reward(physics):
     return stand * (5 * move + 1) / 6
 
 
+def quadruped_upright(physics):
+    from dm_control.utils import rewards
+    return rewards.tolerance(physics.torso_upright(), bounds=(1.0, float("inf")),
+                             sigmoid="linear", margin=2.0, value_at_margin=0)
+
+
+def quadruped_stand_reward(physics):
+    """URLB's quadruped stand (custom_dmc_tasks/quadruped.py): the upright term alone."""
+    return float(quadruped_upright(physics))
+
+
+def quadruped_jump_reward(physics):
+    """URLB's quadruped jump: upright times tol(z of the `center_of_mass` subtreecom sensor,
+    (1, inf), margin 1, value 0.5, linear)."""
+    from dm_control.utils import rewards
+    height = physics.named.data.sensordata["center_of_mass"][2]
+    jump = rewards.tolerance(height, bounds=(1.0, float("inf")), margin=1.0,
+                             value_at_margin=0.5, sigmoid="linear")
+    return float(quadruped_upright(physics)) * jump
+
+
 # (domain, task): (how to load it, a reward override or None)
 TASKS = {
     ("walker", "stand"): (("walker", "stand"), None),
@@ -69,6 +90,11 @@ TASKS = {
     ("walker", "run"): (("walker", "run"), None),
     # URLB's flip is not in the suite; its physics and observation are the suite walker's.
     ("walker", "flip"): (("walker", "walk"), walker_flip_reward),
+    ("quadruped", "walk"): (("quadruped", "walk"), None),
+    ("quadruped", "run"): (("quadruped", "run"), None),
+    # URLB's stand and jump use the walk model (floor 10) with their own rewards.
+    ("quadruped", "stand"): (("quadruped", "walk"), quadruped_stand_reward),
+    ("quadruped", "jump"): (("quadruped", "walk"), quadruped_jump_reward),
 }
 
 
@@ -77,7 +103,10 @@ def generate():
     import numpy as np
     from dm_control import suite
     assert mujoco.__version__ == "3.17.0", mujoco.__version__
+    only = sys.argv[1:]  # optional domain names: regenerate only those
     for index, ((domain, task), ((load_domain, load_task), reward_fn)) in enumerate(TASKS.items()):
+        if only and domain not in only:
+            continue
         trajectories = []
         for k, warmup in enumerate(WARMUPS):
             seed = 1000 * index + k
