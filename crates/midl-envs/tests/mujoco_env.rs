@@ -220,3 +220,54 @@ fn quadruped_seeded_resets_are_deterministic_and_in_dm_controls_distribution() {
         assert!(mean.abs() < 0.2, "q[{k}] mean {mean}");
     }
 }
+
+#[test]
+fn humanoid_meets_the_env_contract() {
+    check_env_contract(|| Box::new(mujoco::make("humanoid", "walk").unwrap()));
+}
+
+#[test]
+fn humanoid_seeded_resets_are_deterministic_and_in_dm_controls_distribution() {
+    let mut env = mujoco::make("humanoid", "stand").unwrap();
+    assert_eq!(env.spec().time_limit, Some(1000));
+    assert_eq!((env.obs_dim(), env.action_dim()), (67, 21));
+    let ranges = env.physics().joint_ranges();
+    let mut obs = vec![0.0; 67];
+    let mut other = obs.clone();
+    for seed in 0..50 {
+        env.reset(&mut ChaCha8Rng::seed_from_u64(seed), &mut obs)
+            .unwrap();
+        let mut again = mujoco::make("humanoid", "stand").unwrap();
+        again
+            .reset(&mut ChaCha8Rng::seed_from_u64(seed), &mut other)
+            .unwrap();
+        assert_eq!(obs, other, "seed {seed}: two resets differ");
+        let qpos = env.physics().qpos();
+        // The root keeps the model's position (humanoid.xml: 0 0 1.5); its quaternion is a normalised
+        // uniform 4-vector, so every component is non-negative.
+        assert_eq!(&qpos[..3], &[0.0, 0.0, 1.5], "seed {seed}");
+        let q = &qpos[3..7];
+        let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!(
+            (norm - 1.0).abs() < 1e-12 && q.iter().all(|&v| v >= 0.0),
+            "seed {seed}: {q:?}"
+        );
+        // Every hinge within its limits, at rest, and nothing touching.
+        for (j, &(lo, hi)) in ranges.iter().enumerate().skip(1) {
+            let v = qpos[7 + j - 1];
+            assert!(
+                lo <= v && v <= hi,
+                "seed {seed}: joint {j} = {v} outside [{lo}, {hi}]"
+            );
+        }
+        assert!(
+            env.physics().qvel().iter().all(|&v| v == 0.0),
+            "seed {seed}"
+        );
+        assert_eq!(
+            env.physics().ncon(),
+            0,
+            "seed {seed}: contacts at the start"
+        );
+    }
+}

@@ -114,3 +114,14 @@ fn quadruped_matches_dm_control() {
         );
     }
 }
+
+#[test]
+fn humanoid_matches_dm_control() {
+    for task in ["stand", "walk", "run"] {
+        assert_eq!(
+            replay("humanoid", task),
+            60,
+            "humanoid {task}: steps compared"
+        );
+    }
+}

@@ -8,7 +8,8 @@
 //! dm_control steps it ([`Physics`]), so that a rollout from the same physics state with the
 //! same actions gives dm_control's observations and rewards (the golden tests check it).
 //!
-//! Domains: [`walker`] (stand, walk, run, flip), [`quadruped`] (walk, run, stand, jump). Each domain documents its observation layout.
+//! Domains: [`walker`] (stand, walk, run, flip), [`quadruped`] (walk, run, stand, jump),
+//! [`humanoid`] (stand, walk, run). Each domain documents its observation layout.
 //! Actions are in `[-1, 1]` per coordinate and mapped affinely onto the actuators' control
 //! ranges, as URLB's `action_scale` wrapper does; the episode is truncated at dm_control's
 //! time limit; `step` allocates nothing (MuJoCo's own arena aside).
@@ -26,6 +27,7 @@
 //! # Ok::<(), mujoco::MujocoError>(())
 //! ```
 
+pub mod humanoid;
 mod physics;
 pub mod quadruped;
 mod rollout;
@@ -119,7 +121,7 @@ impl DomainInfo {
 
 /// Every domain there is, in the order `midl envs list` prints them.
 pub fn domains() -> &'static [DomainInfo] {
-    &[walker::INFO, quadruped::INFO]
+    &[walker::INFO, quadruped::INFO, humanoid::INFO]
 }
 
 /// A domain's task logic: what dm_control's `Task` subclass does, on top of the physics.
@@ -174,6 +176,7 @@ pub fn make(domain: &str, task: &str) -> std::result::Result<DmcEnv, MujocoError
     let logic: Box<dyn Domain> = match info.name {
         "walker" => Box::new(walker::Walker::new(&physics)),
         "quadruped" => Box::new(quadruped::Quadruped::new(&physics)),
+        "humanoid" => Box::new(humanoid::Humanoid::new(&physics)),
         other => unreachable!("domain `{other}` is listed but not built"),
     };
     let mut env = DmcEnv::new(physics, logic);

@@ -153,6 +153,18 @@ impl Physics {
         self.model().sensor_adr()[id] as usize
     }
 
+    /// Every joint's name, in joint order.
+    pub(crate) fn joint_names(&self) -> Vec<String> {
+        let m = self.model();
+        (0..m.ffi().njnt as usize)
+            .map(|j| {
+                m.id_to_name(MjtObjBase::mjOBJ_JOINT, j)
+                    .unwrap_or_default()
+                    .to_owned()
+            })
+            .collect()
+    }
+
     /// Id of a named joint; panics if there is none.
     pub(crate) fn joint(&self, name: &str) -> usize {
         self.id(mjtObj::mjOBJ_JOINT, name)

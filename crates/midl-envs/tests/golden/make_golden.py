@@ -95,6 +95,9 @@ TASKS = {
     # URLB's stand and jump use the walk model (floor 10) with their own rewards.
     ("quadruped", "stand"): (("quadruped", "walk"), quadruped_stand_reward),
     ("quadruped", "jump"): (("quadruped", "walk"), quadruped_jump_reward),
+    ("humanoid", "stand"): (("humanoid", "stand"), None),
+    ("humanoid", "walk"): (("humanoid", "walk"), None),
+    ("humanoid", "run"): (("humanoid", "run"), None),
 }
 
 
