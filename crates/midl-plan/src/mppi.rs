@@ -135,6 +135,10 @@ impl MppiConfig {
 ///    instead, so the planner clamps it to `[−1, 1]` itself, which executes the same action.
 ///    The final mean is kept for the next call's warm start.
 ///
+/// What belongs to the caller (the agent), not the planner: §1.4's step 1 (uniform random
+/// actions during the first `seed_steps` of training), and the schedules of steps 2 and 5,
+/// fed in through [`Planner::set_horizon`] and [`Planner::set_std_lower_bound`].
+///
 /// Randomness, in order per call: the policy noise (the model's), then per iteration
 /// `H · action_dim` columns of `num_samples` standard normals (time-major), then one uniform
 /// for the elite, then `action_dim` normals in training mode.
