@@ -37,8 +37,9 @@ commands:
       folder per run under results/toy/runs/.
         --paper-only     only the five method rows, not the changed-wind rows
   setup-mujoco
-      Downloads the pinned mujoco 3.17.0 and dm-control 1.0.50 wheels with pip (by hash) and
-      unpacks the MuJoCo library and dm_control's model files into .mujoco/ (ignored by git);
+      Downloads the pinned mujoco 3.17.0, dm-control 1.0.50 and gymnasium 1.4.0 wheels with pip
+      (by hash) and unpacks the MuJoCo library, dm_control's model files and Gymnasium's
+      swimmer.xml into .mujoco/ (ignored by git);
       does nothing when that is already done. Needed before building with the `mujoco`
       feature of midl-envs.
   help

@@ -14,7 +14,9 @@
 //! - `dm_control/suite/*.xml`, `dm_control/suite/common/*.xml` and `dm_control/third_party/kinova/`
 //!   (XMLs and meshes), keeping the wheel's layout so that includes and `meshdir` resolve
 //!   (`MIDL_DM_CONTROL_DIR` points there);
-//! - `licenses/`: MuJoCo's and dm_control's licence files from the wheels, and the Kinova
+//! - `gymnasium/envs/mujoco/assets/swimmer.xml`, Gymnasium's Swimmer model, beside
+//!   `dm_control/` as the two packages sit in an installed Python environment;
+//! - `licenses/`: MuJoCo's, dm_control's and Gymnasium's licence files from the wheels, and the Kinova
 //!   assets' BSD-3-Clause notice, which the wheel does not carry;
 //! - `SETUP_COMPLETE`, written last, naming the versions and hashes; when it is present and
 //!   the files are in place, a second run does nothing.
@@ -40,6 +42,13 @@ const MUJOCO_WHEEL_SHA256: &str =
 /// sha256 of `dm_control-1.0.50-py3-none-any.whl` (reference §2).
 const DM_CONTROL_WHEEL_SHA256: &str =
     "5434e1e51ff69016867426da7df6064b18d140e4d0a628f879bbcf0e7d0a586d";
+
+/// The Gymnasium release whose wheel carries Swimmer-v5's `swimmer.xml`.
+pub const GYMNASIUM_VERSION: &str = "1.4.0";
+
+/// sha256 of `gymnasium-1.4.0-py3-none-any.whl`.
+const GYMNASIUM_WHEEL_SHA256: &str =
+    "1cb947c59e7c72d8eabb2c2274c00cd20948e69f8452a9ef4092223be24fdf0e";
 
 /// sha256 of `mujoco/libmujoco.so.3.17.0` inside the wheel, the same in every CPython tag
 /// (reference §2).
@@ -80,14 +89,15 @@ IN CONTRACT, STRICT LIABILITY, OR TORT (INCLUDING NEGLIGENCE OR OTHERWISE) ARISI
 OF THE USE OF THIS SOFTWARE, EVEN IF ADVISED OF THE POSSIBILITY OF SUCH DAMAGE.
 ";
 
-/// Unpacks the needed members of the two wheels and prints the library's sha256.
+/// Unpacks the needed members of the three wheels and prints the file count and the library's
+/// sha256.
 ///
-/// argv: mujoco wheel, dm-control wheel, destination folder. A member is kept when its path
-/// matches one of the rules; the wheel's `dm_control/` prefix is kept, MuJoCo's library goes
-/// to `lib/` and the licence files to `licenses/<project>/`.
+/// argv: mujoco wheel, dm-control wheel, gymnasium wheel, destination folder. A member is kept
+/// when its path matches one of the rules; the wheels' `dm_control/` and `gymnasium/` prefixes
+/// are kept, MuJoCo's library goes to `lib/` and the licence files to `licenses/<project>/`.
 const EXTRACT_PY: &str = r#"
 import hashlib, os, sys, zipfile
-mj_wheel, dmc_wheel, dest = sys.argv[1:4]
+mj_wheel, dmc_wheel, gym_wheel, dest = sys.argv[1:5]
 def put(zf, member, target):
     target = os.path.join(dest, target)
     os.makedirs(os.path.dirname(target), exist_ok=True)
@@ -117,7 +127,14 @@ with zipfile.ZipFile(dmc_wheel) as zf:
             put(zf, n, n); count += 1
         elif n.startswith("dm_control-1.0.50.dist-info/licenses/"):
             put(zf, n, "licenses/dm_control/" + n.split("/licenses/", 1)[1]); count += 1
-for required in ["dm_control/suite/walker.xml", "dm_control/suite/common/visual.xml",
+with zipfile.ZipFile(gym_wheel) as zf:
+    for n in zf.namelist():
+        if n == "gymnasium/envs/mujoco/assets/swimmer.xml":
+            put(zf, n, n); count += 1
+        elif n.startswith("gymnasium-1.4.0.dist-info/licenses/") and not n.endswith("/"):
+            put(zf, n, "licenses/gymnasium/" + n.split("/licenses/", 1)[1]); count += 1
+for required in ["gymnasium/envs/mujoco/assets/swimmer.xml",
+                 "dm_control/suite/walker.xml", "dm_control/suite/common/visual.xml",
                  "dm_control/third_party/kinova/jaco_arm.xml"]:
     if not os.path.isfile(os.path.join(dest, required)):
         sys.exit("the dm-control wheel has no " + required)
@@ -131,7 +148,8 @@ fn stamp() -> String {
     format!(
         "mujoco {MUJOCO_VERSION} wheel sha256 {MUJOCO_WHEEL_SHA256}\n\
          {LIB_NAME} sha256 {LIB_SHA256}\n\
-         dm-control {DM_CONTROL_VERSION} wheel sha256 {DM_CONTROL_WHEEL_SHA256}\n"
+         dm-control {DM_CONTROL_VERSION} wheel sha256 {DM_CONTROL_WHEEL_SHA256}\n\
+         gymnasium {GYMNASIUM_VERSION} wheel sha256 {GYMNASIUM_WHEEL_SHA256}\n"
     )
 }
 
@@ -152,6 +170,9 @@ fn is_complete(dir: &Path) -> bool {
         && dir.join("lib").join(LIB_NAME).is_file()
         && dir.join("lib/libmujoco.so").is_file()
         && dir.join("dm_control/suite/walker.xml").is_file()
+        && dir
+            .join("gymnasium/envs/mujoco/assets/swimmer.xml")
+            .is_file()
         && dir.join("licenses/kinova/LICENSE").is_file()
 }
 
@@ -164,7 +185,7 @@ fn check_python(python: &str) -> Result<()> {
         Ok(output) => output,
         Err(err) if err.kind() == ErrorKind::NotFound => bail!(
             "`{python}` is not on PATH; `cargo xtask setup-mujoco` needs Python 3 with pip to \
-             download the pinned mujoco and dm-control wheels"
+             download the pinned mujoco, dm-control and gymnasium wheels"
         ),
         Err(err) => return Err(err).with_context(|| format!("running `{python} -m pip`")),
     };
@@ -183,8 +204,8 @@ pub fn setup(root: &Path, python: &str) -> Result<()> {
     let dir = root.join(DIR_NAME);
     if is_complete(&dir) {
         println!(
-            "MuJoCo {MUJOCO_VERSION} and dm-control {DM_CONTROL_VERSION} are already set up in \
-             {}; nothing to do",
+            "MuJoCo {MUJOCO_VERSION}, dm-control {DM_CONTROL_VERSION} and gymnasium \
+             {GYMNASIUM_VERSION}'s files are already set up in {}; nothing to do",
             dir.display()
         );
         return Ok(());
@@ -192,7 +213,7 @@ pub fn setup(root: &Path, python: &str) -> Result<()> {
     check_python(python)?;
     // Start from a clean slate: whatever an interrupted run left behind goes.
     let _ = fs::remove_file(dir.join("SETUP_COMPLETE"));
-    for sub in ["lib", "dm_control", "licenses", "wheels"] {
+    for sub in ["lib", "dm_control", "gymnasium", "licenses", "wheels"] {
         let path = dir.join(sub);
         if path.exists() {
             fs::remove_dir_all(&path).with_context(|| format!("removing {}", path.display()))?;
@@ -205,12 +226,16 @@ pub fn setup(root: &Path, python: &str) -> Result<()> {
         &requirements,
         format!(
             "mujoco=={MUJOCO_VERSION} --hash=sha256:{MUJOCO_WHEEL_SHA256}\n\
-             dm-control=={DM_CONTROL_VERSION} --hash=sha256:{DM_CONTROL_WHEEL_SHA256}\n"
+             dm-control=={DM_CONTROL_VERSION} --hash=sha256:{DM_CONTROL_WHEEL_SHA256}\n\
+             gymnasium=={GYMNASIUM_VERSION} --hash=sha256:{GYMNASIUM_WHEEL_SHA256}\n"
         ),
     )
     .with_context(|| format!("writing {}", requirements.display()))?;
 
-    println!("downloading mujoco {MUJOCO_VERSION} and dm-control {DM_CONTROL_VERSION} with pip");
+    println!(
+        "downloading mujoco {MUJOCO_VERSION}, dm-control {DM_CONTROL_VERSION} and gymnasium \
+         {GYMNASIUM_VERSION} with pip"
+    );
     let status = Command::new(python)
         .args([
             "-m",
@@ -230,7 +255,7 @@ pub fn setup(root: &Path, python: &str) -> Result<()> {
         .with_context(|| format!("running `{python} -m pip download`"))?;
     ensure!(
         status.success(),
-        "`pip download` of the pinned mujoco and dm-control wheels failed ({status}); see its \
+        "`pip download` of the pinned mujoco, dm-control and gymnasium wheels failed ({status}); see its \
          output above"
     );
     let find = |prefix: &str| -> Result<PathBuf> {
@@ -253,11 +278,13 @@ pub fn setup(root: &Path, python: &str) -> Result<()> {
     };
     let mj_wheel = find(&format!("mujoco-{MUJOCO_VERSION}-"))?;
     let dmc_wheel = find(&format!("dm_control-{DM_CONTROL_VERSION}-"))?;
+    let gym_wheel = find(&format!("gymnasium-{GYMNASIUM_VERSION}-"))?;
 
     let output = Command::new(python)
         .args(["-c", EXTRACT_PY])
         .arg(&mj_wheel)
         .arg(&dmc_wheel)
+        .arg(&gym_wheel)
         .arg(&dir)
         .output()
         .with_context(|| format!("running `{python}` to unpack the wheels"))?;
@@ -285,7 +312,7 @@ pub fn setup(root: &Path, python: &str) -> Result<()> {
     fs::write(dir.join("SETUP_COMPLETE"), stamp())?;
     println!(
         "unpacked {count} files into {}: {LIB_NAME} (sha256 checked), dm_control's suite and \
-         kinova model files, and their licences",
+         kinova model files, Gymnasium's swimmer.xml, and their licences",
         dir.display()
     );
     Ok(())

@@ -271,3 +271,34 @@ fn humanoid_seeded_resets_are_deterministic_and_in_dm_controls_distribution() {
         );
     }
 }
+
+#[test]
+fn swimmer_meets_the_env_contract() {
+    check_env_contract(|| Box::new(mujoco::make("swimmer", "forward").unwrap()));
+}
+
+#[test]
+fn swimmer_seeded_resets_are_deterministic_and_in_gymnasiums_distribution() {
+    let mut env = mujoco::make("swimmer", "forward").unwrap();
+    assert_eq!(env.spec().time_limit, Some(1000));
+    assert_eq!((env.obs_dim(), env.action_dim()), (8, 2));
+    let mut obs = vec![0.0; 8];
+    let mut other = obs.clone();
+    let mut extremes = [f64::INFINITY, f64::NEG_INFINITY];
+    for seed in 0..100 {
+        env.reset(&mut ChaCha8Rng::seed_from_u64(seed), &mut obs)
+            .unwrap();
+        let mut again = mujoco::make("swimmer", "forward").unwrap();
+        again
+            .reset(&mut ChaCha8Rng::seed_from_u64(seed), &mut other)
+            .unwrap();
+        assert_eq!(obs, other, "seed {seed}: two resets differ");
+        // qpos0 is 0 for every joint, so qpos and qvel are U(-0.1, 0.1) per coordinate.
+        let physics = env.physics();
+        for &v in physics.qpos().iter().chain(physics.qvel()) {
+            assert!(v.abs() <= 0.1, "seed {seed}: {v}");
+            extremes = [extremes[0].min(v), extremes[1].max(v)];
+        }
+    }
+    assert!(extremes[0] < -0.09 && extremes[1] > 0.09, "{extremes:?}");
+}

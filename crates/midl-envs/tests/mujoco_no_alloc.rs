@@ -69,7 +69,7 @@ fn stepping_a_dmc_env_allocates_nothing() {
         }
         let used = allocations() - before;
         assert_eq!(used, 0, "{}: {used} allocations in 1500 steps", info.name);
-        assert!(sum.is_finite() && sum > 0.0, "{}: return {sum}", info.name);
+        assert!(sum.is_finite() && sum != 0.0, "{}: return {sum}", info.name);
     }
     // The counter itself works: one boxed value is one allocation.
     let before = allocations();

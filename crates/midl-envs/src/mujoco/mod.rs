@@ -9,7 +9,7 @@
 //! same actions gives dm_control's observations and rewards (the golden tests check it).
 //!
 //! Domains: [`walker`] (stand, walk, run, flip), [`quadruped`] (walk, run, stand, jump),
-//! [`humanoid`] (stand, walk, run). Each domain documents its observation layout.
+//! [`humanoid`] (stand, walk, run), and Gymnasium's Swimmer-v5 as [`swimmer`] (forward). Each domain documents its observation layout.
 //! Actions are in `[-1, 1]` per coordinate and mapped affinely onto the actuators' control
 //! ranges, as URLB's `action_scale` wrapper does; the episode is truncated at dm_control's
 //! time limit; `step` allocates nothing (MuJoCo's own arena aside).
@@ -31,11 +31,12 @@ pub mod humanoid;
 mod physics;
 pub mod quadruped;
 mod rollout;
+pub mod swimmer;
 pub mod walker;
 
 use rand::RngCore;
 
-pub use physics::{assets_dir, Physics, ASSETS_ENV};
+pub use physics::{assets_dir, Physics, StepScheme, ASSETS_ENV};
 pub use rollout::{parse_actions_csv, rollout, InitState, Trajectory};
 
 use crate::{BoxSpec, Env, EnvSpec, Error, Result, StepOutcome};
@@ -121,7 +122,7 @@ impl DomainInfo {
 
 /// Every domain there is, in the order `midl envs list` prints them.
 pub fn domains() -> &'static [DomainInfo] {
-    &[walker::INFO, quadruped::INFO, humanoid::INFO]
+    &[walker::INFO, quadruped::INFO, humanoid::INFO, swimmer::INFO]
 }
 
 /// A domain's task logic: what dm_control's `Task` subclass does, on top of the physics.
@@ -172,11 +173,12 @@ pub fn make(domain: &str, task: &str) -> std::result::Result<DmcEnv, MujocoError
         "quadruped" => quadruped::model()?,
         _ => physics::load_model(info.model)?,
     };
-    let physics = Physics::new(&model, info.control_timestep)?;
+    let mut physics = Physics::new(&model, info.control_timestep)?;
     let logic: Box<dyn Domain> = match info.name {
         "walker" => Box::new(walker::Walker::new(&physics)),
         "quadruped" => Box::new(quadruped::Quadruped::new(&physics)),
         "humanoid" => Box::new(humanoid::Humanoid::new(&physics)),
+        "swimmer" => Box::new(swimmer::Swimmer::new(&mut physics)),
         other => unreachable!("domain `{other}` is listed but not built"),
     };
     let mut env = DmcEnv::new(physics, logic);

@@ -84,8 +84,22 @@ pub struct Physics {
     /// The simulation data (its model inside, owned so that a reset can disable actuation
     /// for its `mj_forward` as dm_control does).
     pub(crate) data: MjData<Box<MjModel>>,
-    /// Physics steps per control step (dm_control's `n_sub_steps`).
+    /// Physics steps per control step (dm_control's `n_sub_steps`, Gymnasium's `frame_skip`).
     pub(crate) n_sub_steps: usize,
+    /// How a control step runs: dm_control's legacy step, or Gymnasium's `do_simulation`.
+    pub(crate) scheme: StepScheme,
+    /// qpos[0] before the last step (Gymnasium's rewards difference positions).
+    pub(crate) qpos0_before: f64,
+}
+
+/// How one control step drives MuJoCo.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StepScheme {
+    /// dm_control's `Physics.step` with `legacy_step = True`: `mj_step2`, `n - 1` × `mj_step`,
+    /// `mj_step1`.
+    DmControl,
+    /// Gymnasium's `MujocoEnv.do_simulation`: `n` × `mj_step`, then `mj_rnePostConstraint`.
+    Gymnasium,
 }
 
 impl Physics {
@@ -105,6 +119,8 @@ impl Physics {
         Ok(Physics {
             data,
             n_sub_steps: n as usize,
+            scheme: StepScheme::DmControl,
+            qpos0_before: 0.0,
         })
     }
 
@@ -140,6 +156,11 @@ impl Physics {
             .iter()
             .map(|r| (r[0], r[1]))
             .collect()
+    }
+
+    /// Seconds of simulated time per control step.
+    pub(crate) fn control_dt(&self) -> f64 {
+        self.model().opt().timestep * self.n_sub_steps as f64
     }
 
     /// Id of a named body; panics if the model has none (a domain's names are constants).
@@ -196,17 +217,30 @@ impl Physics {
         self.data.model_opt_mut().disableflags = saved;
     }
 
-    /// Sets the controls and advances one control step the way dm_control's legacy
-    /// `Physics.step` does (`legacy_step = True`): `mj_step2` (the position stage of this state
-    /// is already computed), `n_sub_steps - 1` full `mj_step`s, then `mj_step1`, so that
-    /// kinematics and position/velocity sensors are those of the new state.
+    /// Sets the controls and advances one control step. With [`StepScheme::DmControl`], the
+    /// way dm_control's legacy `Physics.step` does (`legacy_step = True`): `mj_step2` (the
+    /// position stage of this state is already computed), `n_sub_steps - 1` full `mj_step`s,
+    /// then `mj_step1`, so that kinematics and position/velocity sensors are those of the new
+    /// state. With [`StepScheme::Gymnasium`]: `n_sub_steps` × `mj_step`, then
+    /// `mj_rnePostConstraint`.
     pub(crate) fn step(&mut self, ctrl: &[f64]) {
+        self.qpos0_before = self.data.qpos()[0];
         self.data.ctrl_mut().copy_from_slice(ctrl);
-        self.data.step2();
-        for _ in 1..self.n_sub_steps {
-            self.data.step();
+        match self.scheme {
+            StepScheme::DmControl => {
+                self.data.step2();
+                for _ in 1..self.n_sub_steps {
+                    self.data.step();
+                }
+                self.data.step1();
+            }
+            StepScheme::Gymnasium => {
+                for _ in 0..self.n_sub_steps {
+                    self.data.step();
+                }
+                self.data.rne_post_constraint();
+            }
         }
-        self.data.step1();
     }
 
     /// dm_control's `randomize_limited_and_rotational_joints`: limited hinges and slides

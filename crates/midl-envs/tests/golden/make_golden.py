@@ -6,8 +6,9 @@ Not needed by the tests, which only read the JSON files it writes. Run it from a
     python3 make_golden.py
 
 It builds a throwaway virtual environment in a temporary folder, installs the pinned
-mujoco==3.17.0 and dm-control==1.0.50 from the Python package registry into it, re-runs
-itself there, and writes one `<domain>_<task>.json` per task next to this file.
+mujoco==3.17.0, dm-control==1.0.50 and gymnasium==1.4.0 from the Python package registry into
+it, re-runs itself there, and writes one `<domain>_<task>.json` per task next to this file
+(Swimmer-v5 as `swimmer_forward.json`).
 
 Each file holds a few short trajectories. A trajectory starts from a physics state (qpos,
 qvel), set the way dm_control's `reset_context` leaves it (data reset, qpos and qvel set,
@@ -26,6 +27,8 @@ import tempfile
 
 MUJOCO = "mujoco==3.17.0"
 DM_CONTROL = "dm-control==1.0.50"
+GYMNASIUM = "gymnasium==1.4.0"
+EXTRAS = ["imageio", "packaging"]  # imported by gymnasium.envs.mujoco, not in its wheel's deps
 HERE = os.path.dirname(os.path.abspath(__file__))
 STEPS = 20
 WARMUPS = [None, 150, 400]  # None: dm_control's reset state; n: after n random steps
@@ -36,7 +39,8 @@ def bootstrap():
         venv = os.path.join(tmp, "venv")
         subprocess.run([sys.executable, "-m", "venv", venv], check=True)
         python = os.path.join(venv, "bin", "python")
-        subprocess.run([python, "-m", "pip", "install", "--quiet", MUJOCO, DM_CONTROL],
+        subprocess.run([python, "-m", "pip", "install", "--quiet", MUJOCO, DM_CONTROL,
+                        GYMNASIUM, *EXTRAS],
                        check=True)
         env = dict(os.environ, MIDL_GOLDEN_INSIDE="1", MUJOCO_GL="disable")
         subprocess.run([python, os.path.abspath(__file__)], check=True, env=env)
@@ -153,8 +157,51 @@ def generate():
         print("wrote", os.path.basename(path))
 
 
+def generate_swimmer():
+    """Gymnasium's Swimmer-v5 with its default arguments. A trajectory's start is set as
+    `reset` then `set_state(qpos, qvel)` (mj_resetData, qpos and qvel, mj_forward)."""
+    import gymnasium
+    import numpy as np
+    trajectories = []
+    for k, warmup in enumerate(WARMUPS):
+        seed = 9000 + k
+        env = gymnasium.make("Swimmer-v5").unwrapped
+        rng = np.random.RandomState(seed + 7)
+        env.reset(seed=seed)
+        if warmup is not None:
+            for _ in range(warmup):
+                env.step(rng.uniform(-1, 1, 2))
+        qpos = env.data.qpos.copy()
+        qvel = env.data.qvel.copy()
+        env.reset(seed=seed)
+        env.set_state(qpos, qvel)
+        initial_obs = env._get_obs()
+        actions, rewards_, observations = [], [], []
+        for _ in range(STEPS):
+            a = rng.uniform(-1, 1, 2)
+            obs, reward, terminated, truncated, _ = env.step(a)
+            assert not terminated
+            actions.append(a.tolist())
+            rewards_.append(float(reward))
+            observations.append(np.asarray(obs, dtype=np.float64).tolist())
+        trajectories.append({
+            "qpos": qpos.tolist(), "qvel": qvel.tolist(),
+            "initial_obs": initial_obs.tolist(), "actions": actions,
+            "rewards": rewards_, "obs": observations,
+        })
+    out = {"domain": "swimmer", "task": "forward", "mujoco": "3.17.0", "gymnasium": "1.4.0",
+           "trajectories": trajectories}
+    path = os.path.join(HERE, "swimmer_forward.json")
+    with open(path, "w") as f:
+        json.dump(out, f, separators=(",", ":"))
+        f.write("\n")
+    print("wrote", os.path.basename(path))
+
+
 if __name__ == "__main__":
     if os.environ.get("MIDL_GOLDEN_INSIDE") == "1":
         generate()
+        if not sys.argv[1:] or "swimmer" in sys.argv[1:]:
+            generate_swimmer()
     else:
         bootstrap()
