@@ -10,7 +10,7 @@
 //! lookahead), 128 samples, 16 elites, 4 iterations, no terminal value, everything else
 //! TD-MPC's (MPPI) or classic (CEM). Measured with these settings on seeds 0 and 1: returns
 //! 249 and 252 (MPPI), 262 and 248 (CEM); the mean reward of the last 10 agent steps 0.89–0.98,
-//! that is the pole is up and held; uniformly random actions return 10–38.
+//! that is the pole is up and held; uniformly random actions return 38 and 28.
 //!
 //! Asserted, for both planners and both seeds: a return of at least 200 and a mean
 //! per-environment-step reward of at least 0.8 over the last 10 agent steps.
