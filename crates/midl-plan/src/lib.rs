@@ -5,7 +5,8 @@
 //! It owns the rollout trait, the object-safe [`Planner`] trait and its two implementations,
 //! [`Mppi`] (TD-MPC's planner, reference §1.4, with [`MppiConfig::tdmpc`] as its defaults) and
 //! [`Cem`] (the classic cross-entropy method), and [`EnvRollout`], which makes an environment's
-//! true dynamics a rollout. It knows nothing about how a model is trained, and a planner sees
+//! true dynamics a rollout, and TD-MPC's planner schedules ([`PlannerSchedules`]: the horizon
+//! and std bound over training). It knows nothing about how a model is trained, and a planner sees
 //! a model only through [`Rollout`]. Planners own their buffers, sized once at construction;
 //! a plan call allocates nothing. Randomness is an argument of every plan call. The
 //! [`contract`] module checks a [`Rollout`] implementation against the rules planners rely on.
@@ -65,6 +66,7 @@ mod mppi;
 mod planner;
 mod population;
 mod rollout;
+mod schedule;
 
 pub use cem::{Cem, CemConfig};
 pub use env_rollout::EnvRollout;
@@ -72,3 +74,4 @@ pub use error::{Error, Result};
 pub use mppi::{Mppi, MppiConfig};
 pub use planner::{Mode, Planner};
 pub use rollout::Rollout;
+pub use schedule::{LinearSchedule, PlannerSchedules};
