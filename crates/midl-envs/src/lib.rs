@@ -39,7 +39,8 @@
 //! # Ok::<(), midl_envs::Error>(())
 //! ```
 //!
-//! Features: none yet; DeepMind Control on MuJoCo will come behind `mujoco`.
+//! Features: `mujoco` adds [`mujoco`], DeepMind Control's walker, quadruped and humanoid and
+//! Gymnasium's Swimmer-v5 on MuJoCo 3.17.0 (run `cargo xtask setup-mujoco` first).
 
 pub mod cartpole;
 pub mod contract;
