@@ -6,14 +6,19 @@
 //! 4 s, 400 environment steps, so its return is at most 400. The planning model is the same
 //! environment (`CartpoleConfig::make`, time limit included), so plans see the true dynamics.
 //!
-//! Planner settings, chosen so that an episode takes about half a second: horizon 10 (0.8 s of
+//! Planner settings, chosen so that an episode takes under a second: horizon 15 (1.2 s of
 //! lookahead), 128 samples, 16 elites, 4 iterations, no terminal value, everything else
-//! TD-MPC's (MPPI) or classic (CEM). Measured with these settings on seeds 0 and 1: returns
-//! 249 and 252 (MPPI), 262 and 248 (CEM); the mean reward of the last 10 agent steps 0.89–0.98,
-//! that is the pole is up and held; uniformly random actions return 38 and 28.
+//! TD-MPC's (MPPI) or classic (CEM). Measured with these settings on seeds 0 and 1, under
+//! both rail models midl-envs has used (an inelastic stop, and MuJoCo's soft limit): returns
+//! 258–260 (MPPI) and 266–271 (CEM); the mean reward of the last 10 agent steps 0.91–0.98, that
+//! is the pole is up and held; the cart stays within |x| < 1 of the rail's ±1.8. Uniformly
+//! random actions, which do hit the rail, return 28 to 46. (With horizon 10 the plans swing up
+//! by running into the end of the rail, and the outcome then depends on how the rail's limit
+//! is modelled; 15 steps see far enough to swing up in the middle.)
 //!
-//! Asserted, for both planners and both seeds: a return of at least 200 and a mean
-//! per-environment-step reward of at least 0.8 over the last 10 agent steps.
+//! Asserted, for both planners and both seeds: a return of at least 230, a mean
+//! per-environment-step reward of at least 0.8 over the last 10 agent steps, and the cart
+//! never beyond |x| = 1.5.
 
 use midl_core::rng::{uniform, Seeds};
 use midl_envs::{CartpoleConfig, Env};
@@ -21,14 +26,15 @@ use midl_plan::{Cem, CemConfig, EnvRollout, Mode, Mppi, MppiConfig, Planner};
 
 const REPEAT: usize = 8;
 const STEPS: usize = 50;
-const HORIZON: usize = 10;
+const HORIZON: usize = 15;
 const SAMPLES: usize = 128;
 const ELITES: usize = 16;
 const ITERATIONS: usize = 4;
 
 /// Runs one swing-up episode with `planner` (uniform random actions when `None`) and returns
-/// the return and the mean per-environment-step reward over the last 10 agent steps.
-fn episode(mut planner: Option<&mut dyn Planner>, seed: u64) -> (f64, f64) {
+/// the return, the mean per-environment-step reward over the last 10 agent steps and the
+/// largest |x| of the cart.
+fn episode(mut planner: Option<&mut dyn Planner>, seed: u64) -> (f64, f64, f64) {
     let config = CartpoleConfig {
         task: "swingup".into(),
         action_repeat: REPEAT,
@@ -42,7 +48,7 @@ fn episode(mut planner: Option<&mut dyn Planner>, seed: u64) -> (f64, f64) {
     env.reset(&mut seeds.fork("env", 0), &mut obs).unwrap();
     let mut state = [0.0f32; 5];
     let mut action = [0.0f32; 1];
-    let (mut ret, mut tail) = (0.0, 0.0);
+    let (mut ret, mut tail, mut reach) = (0.0, 0.0, 0.0f64);
     if let Some(p) = planner.as_deref_mut() {
         p.reset();
     }
@@ -57,21 +63,26 @@ fn episode(mut planner: Option<&mut dyn Planner>, seed: u64) -> (f64, f64) {
         let out = env.step(&[f64::from(action[0])], &mut obs).unwrap();
         assert!(!out.done(), "the episode ended early at step {t}");
         ret += out.reward;
+        reach = reach.max(obs[0].abs());
         if t >= STEPS - 10 {
             tail += out.reward / (10 * REPEAT) as f64;
         }
     }
-    (ret, tail)
+    (ret, tail, reach)
 }
 
 fn check(name: &str, planner: &mut dyn Planner) {
     for seed in [0, 1] {
-        let (ret, tail) = episode(Some(&mut *planner), seed);
-        let (random, _) = episode(None, seed);
+        let (ret, tail, reach) = episode(Some(&mut *planner), seed);
+        let (random, _, _) = episode(None, seed);
         eprintln!(
-            "{name}, seed {seed}: return {ret:.1} (random {random:.1}), last-10 mean {tail:.3}"
+            "{name}, seed {seed}: return {ret:.1} (random {random:.1}), last-10 mean {tail:.3}, largest |x| {reach:.2}"
         );
-        assert!(ret >= 200.0, "{name}, seed {seed}: return {ret} < 200");
+        assert!(ret >= 230.0, "{name}, seed {seed}: return {ret} < 230");
+        assert!(
+            reach < 1.5,
+            "{name}, seed {seed}: the cart went to |x| = {reach}"
+        );
         assert!(
             tail >= 0.8,
             "{name}, seed {seed}: the pole is not held up ({tail})"

@@ -671,3 +671,71 @@ fn the_rollout_contract_catches_rows_that_depend_on_each_other() {
         &mut Seeds::new(0).fork("contract", 0),
     );
 }
+
+#[test]
+fn a_policy_that_stops_answering_mid_rollout_is_a_model_error() {
+    /// Has a prior action for the first state it sees only.
+    #[derive(Debug)]
+    struct Fickle {
+        asked: usize,
+    }
+    impl Rollout for Fickle {
+        fn state_dim(&self) -> usize {
+            4
+        }
+        fn action_dim(&self) -> usize {
+            2
+        }
+        fn step(
+            &mut self,
+            states: MatRef<'_, f32>,
+            _actions: MatRef<'_, f32>,
+            mut next: MatMut<'_, f32>,
+            rewards: &mut [f32],
+        ) -> Result<()> {
+            for i in 0..states.nrows() {
+                for c in 0..4 {
+                    next[(i, c)] = states[(i, c)];
+                }
+                rewards[i] = 0.0;
+            }
+            Ok(())
+        }
+        fn prior_action(
+            &mut self,
+            _states: MatRef<'_, f32>,
+            mut actions: MatMut<'_, f32>,
+            _rng: &mut dyn RngCore,
+        ) -> Result<bool> {
+            self.asked += 1;
+            actions.fill(0.0);
+            Ok(self.asked == 1)
+        }
+    }
+    for (name, _) in planners(5) {
+        // CEM's default has no policy sequences; give both planners some.
+        let mut planner: Box<dyn Planner> = if name == "MPPI" {
+            Box::new(Mppi::new(MppiConfig::tdmpc(), 4, 2).unwrap())
+        } else {
+            let config = CemConfig {
+                mixture_coef: 0.05,
+                ..CemConfig::default()
+            };
+            Box::new(Cem::new(config, 4, 2).unwrap())
+        };
+        let mut rng = Seeds::new(0).fork("plan", 0);
+        let err = planner
+            .plan(
+                &S0,
+                &mut Fickle { asked: 0 },
+                &mut rng,
+                Mode::Eval,
+                &mut [0.0; 2],
+            )
+            .unwrap_err();
+        assert!(
+            matches!(&err, Error::Model { what } if what.contains("rollout step 1")),
+            "{name}: {err}"
+        );
+    }
+}

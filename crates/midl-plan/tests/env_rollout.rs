@@ -86,17 +86,17 @@ fn refusals_come_back_as_model_errors_with_the_environments_message() {
     let mut model = EnvRollout::new(Cartpole::new(swingup()).unwrap()).unwrap();
     let mut next = Mat::<f32>::zeros(1, 4);
     let mut rewards = [0.0f32; 1];
-    let off_rail = MatRef::from_row_major_slice(&[5.0f32, 0.0, 0.0, 0.0], 1, 4);
+    let infinite = MatRef::from_row_major_slice(&[0.0f32, 0.0, f32::INFINITY, 0.0], 1, 4);
     let err = model
         .step(
-            off_rail,
+            infinite,
             MatRef::from_row_major_slice(&[0.0f32], 1, 1),
             next.as_mut(),
             &mut rewards,
         )
         .unwrap_err();
     match &err {
-        Error::Model { what } => assert!(what.starts_with("state[0] = 5"), "{what}"),
+        Error::Model { what } => assert!(what.starts_with("state[2] = inf"), "{what}"),
         other => panic!("{other:?}"),
     }
     let fine = MatRef::from_row_major_slice(&[0.0f32, 0.0, 0.0, 0.0], 1, 4);
@@ -128,4 +128,23 @@ fn only_a_unit_action_box_is_accepted() {
     );
     let model = EnvRollout::new(RescaleAction::new(config.make().unwrap()).unwrap()).unwrap();
     assert_eq!(model.action_dim(), 2);
+}
+
+#[test]
+fn a_boxed_environment_works_and_rollout_state_rounds_to_f32() {
+    let env: Box<dyn Env> = Box::new(swingup().make().unwrap());
+    let mut model = EnvRollout::new(env).unwrap();
+    let mut acting = swingup().make().unwrap();
+    let mut obs = [0.0; 5];
+    acting
+        .reset(&mut Seeds::new(1).fork("env", 0), &mut obs)
+        .unwrap();
+    let mut exact = [0.0f64; 5];
+    acting.state(&mut exact);
+    let mut state = [0.0f32; 5];
+    model.rollout_state(&acting, &mut state);
+    for c in 0..5 {
+        assert_eq!(state[c], exact[c] as f32);
+    }
+    assert_eq!(model.env().spec().name, "cartpole");
 }
