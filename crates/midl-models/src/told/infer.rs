@@ -13,7 +13,12 @@ use crate::simd::end_wide_vector_state;
 /// Buffers of the inference paths, sized by the first call.
 #[derive(Debug)]
 pub(crate) struct Infer {
-    ws: MlpWorkspace<f32>,
+    /// One workspace per network kind (see `update::Work`).
+    enc_ws: MlpWorkspace<f32>,
+    gate_ws: MlpWorkspace<f32>,
+    dyn_ws: MlpWorkspace<f32>,
+    rew_ws: MlpWorkspace<f32>,
+    pi_ws: MlpWorkspace<f32>,
     q_ws: QWorkspace,
     za: Mat<f32>,
     /// The gate's probabilities: `(n, K)`.
@@ -29,7 +34,11 @@ pub(crate) struct Infer {
 impl Default for Infer {
     fn default() -> Self {
         Self {
-            ws: Default::default(),
+            enc_ws: Default::default(),
+            gate_ws: Default::default(),
+            dyn_ws: Default::default(),
+            rew_ws: Default::default(),
+            pi_ws: Default::default(),
             q_ws: Default::default(),
             za: Mat::new(),
             probs: Mat::new(),
@@ -61,7 +70,7 @@ impl Told {
         let Told {
             pi, store, infer, ..
         } = self;
-        let mu = pi.forward_inference(store, z, &mut infer.ws);
+        let mu = pi.forward_inference(store, z, &mut infer.pi_ws);
         infer.a.resize_with(mu.nrows(), mu.ncols(), |_, _| 0.0);
         infer.a.copy_from(mu);
         end_wide_vector_state();
@@ -83,7 +92,7 @@ impl WorldModel for Told {
         );
         let out = self
             .encoder
-            .forward_inference(&self.store, obs, &mut self.infer.ws);
+            .forward_inference(&self.store, obs, &mut self.infer.enc_ws);
         z.copy_from(out);
         end_wide_vector_state();
     }
@@ -105,13 +114,13 @@ impl WorldModel for Told {
         } = self;
         concat_into(z, a, &mut infer.za);
         let Some(gate) = gate else {
-            let y = members[0].forward_inference(store, infer.za.as_ref(), &mut infer.ws);
+            let y = members[0].forward_inference(store, infer.za.as_ref(), &mut infer.dyn_ws);
             out.copy_from(y);
             end_wide_vector_state();
             return;
         };
         // z' = Σ_k q_ψ(k|z, a) d_k(z, a), the mean of the gated mixture (Eq. 6).
-        let logits = gate.forward_inference(store, infer.za.as_ref(), &mut infer.ws);
+        let logits = gate.forward_inference(store, infer.za.as_ref(), &mut infer.gate_ws);
         let (n, k) = (logits.nrows(), logits.ncols());
         infer.probs.resize_with(n, k, |_, _| 0.0);
         infer.probs.copy_from(logits);
@@ -132,7 +141,7 @@ impl WorldModel for Told {
         infer.acc.resize_with(n, l, |_, _| 0.0);
         infer.acc.fill(0.0);
         for (m, member) in members.iter().enumerate() {
-            let y = member.forward_inference(store, infer.za.as_ref(), &mut infer.ws);
+            let y = member.forward_inference(store, infer.za.as_ref(), &mut infer.dyn_ws);
             end_wide_vector_state();
             for d in 0..l {
                 let (acc, p, yc) = (
@@ -159,7 +168,7 @@ impl WorldModel for Told {
             ..
         } = self;
         concat_into(z, a, &mut infer.za);
-        let y = reward.forward_inference(store, infer.za.as_ref(), &mut infer.ws);
+        let y = reward.forward_inference(store, infer.za.as_ref(), &mut infer.rew_ws);
         for (r, o) in out.iter_mut().enumerate() {
             *o = y[(r, 0)];
         }

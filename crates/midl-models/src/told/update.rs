@@ -23,6 +23,10 @@ pub(crate) const ACTION_EPS: f32 = 1e-6;
 pub(crate) struct Work {
     tape: Tape<f32>,
     pi_tape: Tape<f32>,
+    /// One workspace per network kind: a workspace that serves shapes of different widths and
+    /// batches in turn would grow at every call.
+    enc_ws: MlpWorkspace<f32>,
+    pi_ws: MlpWorkspace<f32>,
     mlp_ws: MlpWorkspace<f32>,
     q_ws: QWorkspace,
     /// `h⁻(s_0 .. s_H)`: `((H + 1)·B, L)`.
@@ -73,6 +77,8 @@ impl Default for Work {
         Self {
             tape: Default::default(),
             pi_tape: Default::default(),
+            enc_ws: Default::default(),
+            pi_ws: Default::default(),
             mlp_ws: Default::default(),
             q_ws: Default::default(),
             z_tgt: Mat::new(),
@@ -205,13 +211,13 @@ impl Told {
         } = self;
 
         // ---------------------------------------------------------------- 1. targets
-        let zt = encoder.forward_inference(target, batch.obs.as_ref(), &mut w.mlp_ws);
+        let zt = encoder.forward_inference(target, batch.obs.as_ref(), &mut w.enc_ws);
         w.z_tgt.resize_with(zt.nrows(), l, |_, _| 0.0);
         w.z_tgt.copy_from(zt);
-        let zn = encoder.forward_inference(store, batch.obs.as_ref().subrows(b, hb), &mut w.mlp_ws);
+        let zn = encoder.forward_inference(store, batch.obs.as_ref().subrows(b, hb), &mut w.enc_ws);
         w.z_next.resize_with(hb, l, |_, _| 0.0);
         w.z_next.copy_from(zn);
-        let mu = pi.forward_inference(store, w.z_next.as_ref(), &mut w.mlp_ws);
+        let mu = pi.forward_inference(store, w.z_next.as_ref(), &mut w.pi_ws);
         w.a_next.resize_with(hb, na, |_, _| 0.0);
         w.a_next.copy_from(mu);
         end_wide_vector_state();

@@ -1,0 +1,155 @@
+//! TOLD's benchmark cases at the shapes of the shared PyTorch anchor (`torch_anchor.py`, which
+//! takes them from MIDL's Table 9): observations 24, actions 6, latent 50, encoder 256, MLPs
+//! 1024, gate 256, batch 512, horizon 5.
+//!
+//! Criterion group `told`, with the anchor's case names:
+//!
+//! - `told_update`: one TD-MPC update ([`Told::update`]) with a single dynamics model;
+//! - `ensemble_update`: the same with 4 latent dynamics members and the gate, `skill`
+//!   matching, each quarter of the batch from one skill (the anchor's "row i of quarter k
+//!   uses expert k").
+//!
+//! Differences from the anchor's update that cost time: none of substance. The anchor EMAs the
+//! target encoder and Qs every update, this model every second one (paper Table 9); the anchor
+//! has no logit penalty on the gate (a `(2560, 4)` square here).
+//!
+//! `MIDL_THREADS` (default 1) sets the threads faer may use. Before a case is timed, the bench
+//! checks that its second call allocates nothing on the calling thread (with one thread; with
+//! more it reports the count, faer's thread pool allocates job records).
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::hint::black_box;
+use std::time::Duration;
+
+use criterion::{criterion_group, criterion_main, Criterion};
+use midl_core::rng::{fill_normal, uniform, Seeds};
+use midl_models::{SequenceBatch, Told, ToldConfig};
+
+const OBS_DIM: usize = 24;
+const ACTION_DIM: usize = 6;
+const BATCH: usize = 512;
+const HORIZON: usize = 5;
+const N_EXPERTS: usize = 4;
+
+/// The system allocator, counting the calling thread's allocations while its `COUNTING` is set.
+struct Counting;
+
+thread_local! {
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
+}
+
+fn count() {
+    // `try_with`: the allocator also runs while a thread's locals are torn down.
+    let _ = COUNTING.try_with(|on| {
+        if on.get() {
+            let _ = ALLOCATIONS.try_with(|n| n.set(n.get() + 1));
+        }
+    });
+}
+
+// SAFETY: every call goes unchanged to the system allocator; counting touches only
+// constant-initialised thread locals without destructors, which do not allocate.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        count();
+        // SAFETY: the caller's guarantees on `layout` are passed on.
+        unsafe { System.alloc(layout) }
+    }
+
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        count();
+        // SAFETY: as for `alloc`.
+        unsafe { System.alloc_zeroed(layout) }
+    }
+
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        count();
+        // SAFETY: `ptr` came from `System` through this wrapper with `layout`.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: as for `realloc`.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// Calls `f` twice and panics if the second call allocates on this thread (with one thread;
+/// with more, prints the count).
+#[track_caller]
+fn assert_steady<R>(case: &str, mut f: impl FnMut() -> R) {
+    black_box(f());
+    ALLOCATIONS.with(|n| n.set(0));
+    COUNTING.with(|on| on.set(true));
+    black_box(f());
+    COUNTING.with(|on| on.set(false));
+    let n = ALLOCATIONS.with(|n| n.get());
+    if midl_core::threads() == 1 {
+        assert_eq!(n, 0, "{case}: the second call allocated {n} times");
+    } else if n > 0 {
+        eprintln!(
+            "{case}: {n} allocations per call with {} threads",
+            midl_core::threads()
+        );
+    }
+}
+
+/// Threads from `MIDL_THREADS`, 1 when unset.
+fn threads() -> usize {
+    std::env::var("MIDL_THREADS")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1)
+}
+
+/// The anchor's batch: standard normal observations, uniform actions in [-1, 1], standard
+/// normal rewards; sequence `i` from skill `i / (B / 4)` (for the ensemble).
+fn batch() -> SequenceBatch {
+    let mut rng = Seeds::new(0).fork("data", 0);
+    let mut b = SequenceBatch::zeros(HORIZON, BATCH, OBS_DIM, ACTION_DIM);
+    for j in 0..OBS_DIM {
+        fill_normal(b.obs.col_as_slice_mut(j), &mut rng);
+    }
+    for j in 0..ACTION_DIM {
+        b.actions
+            .col_as_slice_mut(j)
+            .iter_mut()
+            .for_each(|x| *x = uniform(&mut rng, -1.0, 1.0));
+    }
+    fill_normal(&mut b.rewards, &mut rng);
+    b.skills = (0..BATCH).map(|i| i / (BATCH / N_EXPERTS)).collect();
+    b
+}
+
+fn bench_told(c: &mut Criterion) {
+    midl_core::set_threads(threads());
+    let mut group = c.benchmark_group("told");
+    group
+        .sample_size(10)
+        .warm_up_time(Duration::from_secs(3))
+        .measurement_time(Duration::from_secs(15));
+    for (case, members) in [("told_update", 1), ("ensemble_update", N_EXPERTS)] {
+        let mut data = batch();
+        if members == 1 {
+            data.skills.fill(0);
+        }
+        let cfg = ToldConfig {
+            num_members: members,
+            ..ToldConfig::paper()
+        };
+        let mut told = Told::new(&cfg, OBS_DIM, ACTION_DIM, &Seeds::new(0)).expect("paper config");
+        let mut rng = Seeds::new(0).fork("noise", 0);
+        let mut update = || told.update(&data, &mut rng).expect("finite losses");
+        assert_steady(case, &mut update);
+        group.bench_function(case, |b| b.iter(&mut update));
+    }
+    group.finish();
+}
+
+criterion_group!(benches, bench_told);
+criterion_main!(benches);

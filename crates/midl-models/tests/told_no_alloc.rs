@@ -1,0 +1,141 @@
+//! After warm-up, a TOLD update and every planning call allocate nothing: the update runs once
+//! per environment step, the rollout hundreds of times per plan.
+//!
+//! The global allocator of this test binary counts every allocation made while counting is on.
+//! The binary holds this one test, so nothing else allocates while it counts.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
+use midl_core::rng::{uniform, Seeds};
+use midl_core::Mat;
+use midl_models::{MatchingConfig, SequenceBatch, Told, ToldConfig, WorldModel};
+use midl_plan::Rollout;
+
+/// The system allocator, counting allocations and reallocations while [`COUNTING`] is set.
+struct Counting;
+
+static COUNTING: AtomicBool = AtomicBool::new(false);
+static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+fn count() {
+    if COUNTING.load(Ordering::Relaxed) {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+// SAFETY: every call goes unchanged to the system allocator; counting touches only atomics,
+// which do not allocate.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        count();
+        // SAFETY: the caller's guarantees on `layout` are passed on as they are.
+        unsafe { System.alloc(layout) }
+    }
+
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        count();
+        // SAFETY: as for `alloc`.
+        unsafe { System.alloc_zeroed(layout) }
+    }
+
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        count();
+        // SAFETY: `ptr` was allocated by `System` through this wrapper with `layout`.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: `ptr` was allocated by `System` through this wrapper with `layout`.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// Allocations made by `f`.
+fn allocations(f: impl FnOnce()) -> usize {
+    ALLOCATIONS.store(0, Ordering::Relaxed);
+    COUNTING.store(true, Ordering::Relaxed);
+    f();
+    COUNTING.store(false, Ordering::Relaxed);
+    ALLOCATIONS.load(Ordering::Relaxed)
+}
+
+/// Random data in place, new values at every call.
+fn fill(batch: &mut SequenceBatch, rng: &mut midl_core::rng::Rng) {
+    for m in [&mut batch.obs, &mut batch.actions] {
+        for j in 0..m.ncols() {
+            m.col_as_slice_mut(j)
+                .iter_mut()
+                .for_each(|x| *x = uniform(rng, -1.0, 1.0));
+        }
+    }
+    batch
+        .rewards
+        .iter_mut()
+        .for_each(|x| *x = uniform(rng, 0.0, 1.0));
+}
+
+#[test]
+fn updates_and_planning_calls_allocate_nothing_after_warm_up() {
+    let (obs, act, h, b) = (5, 2, 3, 24);
+    let mut rng = Seeds::new(0).fork("data", 0);
+    for (k, matching) in [
+        (1, MatchingConfig::Skill),
+        (3, MatchingConfig::Skill),
+        (2, MatchingConfig::Em),
+    ] {
+        let cfg = ToldConfig {
+            latent_dim: 6,
+            enc_dim: 16,
+            mlp_dim: 16,
+            num_members: k,
+            matching,
+            horizon: h,
+            ..ToldConfig::small()
+        };
+        let mut told = Told::new(&cfg, obs, act, &Seeds::new(1)).unwrap();
+        let mut batch = SequenceBatch::zeros(h, b, obs, act);
+        // Every skill and the exploration skill z' = k, in a fixed composition.
+        batch.skills = (0..b).map(|i| i % (k + 1)).collect();
+        batch.weights = vec![1.0; b];
+        let mut noise = Seeds::new(2).fork("noise", 0);
+        for _ in 0..2 {
+            fill(&mut batch, &mut rng);
+            told.update(&batch, &mut noise).unwrap();
+        }
+        fill(&mut batch, &mut rng);
+        let n = allocations(|| {
+            for _ in 0..3 {
+                told.update(&batch, &mut noise).unwrap();
+            }
+        });
+        assert_eq!(n, 0, "K = {k}, {matching:?}: {n} allocations in 3 updates");
+
+        // The planner's calls on 40 rows.
+        let z = Mat::from_fn(40, 6, |i, j| {
+            0.1 * (i as f32 - 20.0) * (j as f32 - 2.0) * 0.05
+        });
+        let a = Mat::from_fn(40, act, |i, j| ((i + j) % 5) as f32 * 0.4 - 0.8);
+        let (mut next, mut r, mut v, mut prior) = (
+            Mat::zeros(40, 6),
+            vec![0.0; 40],
+            vec![0.0; 40],
+            Mat::zeros(40, act),
+        );
+        let o = Mat::from_fn(40, obs, |i, j| (i * j) as f32 * 0.01);
+        let mut calls = |told: &mut Told| {
+            told.encode(o.as_ref(), next.as_mut());
+            told.step(z.as_ref(), a.as_ref(), next.as_mut(), &mut r)
+                .unwrap();
+            told.terminal_value(z.as_ref(), &mut v).unwrap();
+            told.prior_action(z.as_ref(), prior.as_mut(), &mut noise)
+                .unwrap();
+        };
+        calls(&mut told);
+        let n = allocations(|| calls(&mut told));
+        assert_eq!(n, 0, "K = {k}: {n} allocations in the planning calls");
+    }
+}
