@@ -32,11 +32,19 @@
 //! Classical fourth-order Runge–Kutta on `(x, θ, ẋ, θ̇)` with the action held over the step,
 //! at dm_control's physics step `dt = 0.01` s (the XML's `timestep="0.01"
 //! integrator="RK4"`), one physics step per environment step (dm_control's control step
-//! equals the physics step here). The slider limit is a perfectly inelastic stop: when a step
-//! ends past `±1.8` the cart is put on the limit and an impulse along the slider removes its
-//! outward velocity (the pole's generalised momentum is kept, so `θ̇` changes by
-//! `m l cos θ · ẋ / (I + m l²)`). This approximates MuJoCo's soft, critically damped limit
-//! (`solreflimit=".08 1"`); it only acts when the cart reaches the end of the rail.
+//! equals the physics step here). The rail's ends, `x = ±1.8`, are modelled one of two ways
+//! ([`CartpoleConfig::rail`]):
+//! - [`Rail::Inelastic`], the default: a perfectly inelastic stop. When a step ends past the
+//!   end, the cart is put on it and an impulse along the slider removes its outward velocity
+//!   (the pole's generalised momentum is kept, so `θ̇` changes by
+//!   `m l cos θ · ẋ / (I + m l²)`). midl-plan's swing-up tests were measured on it.
+//! - [`Rail::Soft`]: MuJoCo's soft limit with the XML's `solreflimit=".08 1"` and the default
+//!   `solimp` (the crate's private `limit` module computes the force), evaluated at every
+//!   Runge–Kutta stage as MuJoCo's RK4 does. With it, trajectories match MuJoCo 3.17.0 on
+//!   dm_control's `cartpole.xml` to rounding, rail hits included (tested against recorded
+//!   MuJoCo states); the cart then sinks up to about 0.15 m past the end when it hits it fast.
+//!
+//! Both agree exactly until the cart reaches an end.
 //! Without damping, control or the limit, the energy
 //! `E = ½ q̇ᵀ M(θ) q̇ + m g l cos θ` is conserved to the integrator's accuracy (tested: below
 //! `1e-6 J` over 5 s).
@@ -44,7 +52,8 @@
 //! # Observation, action, state
 //!
 //! Observation (5), dm_control's layout (`position = (cart position, xmat zz, xmat xz)`,
-//! then `velocity`): `[x, cos θ, sin θ, ẋ, θ̇]`, bounds `[−1.8, 1.8] × [−1, 1]² × ℝ²`.
+//! then `velocity`): `[x, cos θ, sin θ, ẋ, θ̇]`, bounds `[−1.8, 1.8] × [−1, 1]² × ℝ²` with
+//! the inelastic rail and `ℝ × [−1, 1]² × ℝ²` with the soft one.
 //! Action (1): `u ∈ [−1, 1]`, the force `10 u` on the cart, positive along `+x`.
 //! State (4): `[x, θ, ẋ, θ̇]`, with `θ` not wrapped (as MuJoCo's hinge `qpos`).
 //!
@@ -72,6 +81,7 @@
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
+use crate::limit::SoftLimit;
 use crate::rigid::capsule_inertia;
 use crate::sample::{standard_normal, uniform};
 use crate::tolerance::{Sigmoid, Tolerance};
@@ -105,6 +115,8 @@ pub const GRAVITY: f64 = 9.81;
 pub const GEAR: f64 = 10.0;
 /// The slider's range is `[−SLIDER_LIMIT, SLIDER_LIMIT]` in m (`range="-1.8 1.8"`).
 pub const SLIDER_LIMIT: f64 = 1.8;
+/// The slider limit's `solreflimit` `(timeconst, dampratio)` (`cartpole.xml`).
+pub const SLIDER_SOLREF: (f64, f64) = (0.08, 1.0);
 
 /// Configuration of [`Cartpole`]; in a config file every key is optional and an unknown key is
 /// an error.
@@ -126,6 +138,20 @@ pub struct CartpoleConfig {
     /// Hinge (pole) damping in N·m·s/rad; finite and non-negative. Default 2e-6
     /// (`cartpole.xml`, class `pole`).
     pub hinge_damping: f64,
+    /// How the rail's ends stop the cart: `inelastic` (default, the stop midl-plan's tests
+    /// were measured on) or `soft` (MuJoCo's soft limit, matching dm_control exactly); see
+    /// the module docs.
+    pub rail: Rail,
+}
+
+/// How the rail's ends at `x = ±1.8` stop the cart (module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Rail {
+    /// A perfectly inelastic stop at the end.
+    Inelastic,
+    /// MuJoCo's soft limit with `solreflimit = (0.08, 1)`.
+    Soft,
 }
 
 impl Default for CartpoleConfig {
@@ -136,6 +162,7 @@ impl Default for CartpoleConfig {
             action_repeat: 1,
             slider_damping: 5e-4,
             hinge_damping: 2e-6,
+            rail: Rail::Inelastic,
         }
     }
 }
@@ -275,6 +302,8 @@ pub struct Cartpole {
     rewards: Rewards,
     /// Pole inertia about the hinge, `I + m l²`.
     pole_hinge_inertia: f64,
+    /// The rail's soft limit.
+    slider: SoftLimit,
     /// `[x, θ, ẋ, θ̇]`.
     s: [f64; 4],
     needs_reset: bool,
@@ -286,11 +315,15 @@ impl Cartpole {
         config.validate()?;
         let task = Task::from_name(&config.task).expect("validated task name");
         let inf = f64::INFINITY;
+        let x_bound = match config.rail {
+            Rail::Inelastic => SLIDER_LIMIT,
+            Rail::Soft => inf,
+        };
         let spec = EnvSpec {
             name: NAME.to_owned(),
             observation: BoxSpec::new(
-                vec![-SLIDER_LIMIT, -1.0, -1.0, -inf, -inf],
-                vec![SLIDER_LIMIT, 1.0, 1.0, inf, inf],
+                vec![-x_bound, -1.0, -1.0, -inf, -inf],
+                vec![x_bound, 1.0, 1.0, inf, inf],
             ),
             action: BoxSpec::symmetric(1, 1.0),
             state_dim: 4,
@@ -299,12 +332,22 @@ impl Cartpole {
         };
         let l = POLE_LENGTH / 2.0;
         let inertia = capsule_inertia(POLE_MASS, POLE_RADIUS, POLE_LENGTH);
+        let pole_hinge_inertia = inertia + POLE_MASS * l * l;
+        // (M⁻¹)₁₁ at the reference configuration θ = 0, MuJoCo's dof_invweight0.
+        let (m11, m12, m22) = (CART_MASS + POLE_MASS, POLE_MASS * l, pole_hinge_inertia);
+        let inv_weight0 = m22 / (m11 * m22 - m12 * m12);
         Ok(Cartpole {
             config,
             spec,
             task,
             rewards: Rewards::new(),
-            pole_hinge_inertia: inertia + POLE_MASS * l * l,
+            pole_hinge_inertia,
+            slider: SoftLimit::new(
+                (-SLIDER_LIMIT, SLIDER_LIMIT),
+                SLIDER_SOLREF,
+                TIMESTEP,
+                inv_weight0,
+            ),
             s: [0.0, 0.0, 0.0, 0.0],
             needs_reset: true,
         })
@@ -344,24 +387,32 @@ impl Cartpole {
         )
     }
 
-    /// `d/dt [x, θ, ẋ, θ̇]` under the cart force `force` (module docs).
+    /// `d/dt [x, θ, ẋ, θ̇]` under the cart force `force`, the rail's soft limit included
+    /// (module docs).
     fn derivative(&self, s: [f64; 4], force: f64) -> [f64; 4] {
-        let [_, th, xd, thd] = s;
+        let [x, th, xd, thd] = s;
         let (sin, cos) = th.sin_cos();
         let ml = POLE_MASS * (POLE_LENGTH / 2.0);
         let (m11, m12, m22) = (CART_MASS + POLE_MASS, ml * cos, self.pole_hinge_inertia);
         let r1 = force - self.config.slider_damping * xd + ml * sin * thd * thd;
         let r2 = ml * GRAVITY * sin - self.config.hinge_damping * thd;
         let det = m11 * m22 - m12 * m12;
-        [
-            xd,
-            thd,
-            (m22 * r1 - m12 * r2) / det,
-            (m11 * r2 - m12 * r1) / det,
-        ]
+        let mut xdd = (m22 * r1 - m12 * r2) / det;
+        let mut thdd = (m11 * r2 - m12 * r1) / det;
+        // The soft limit's generalised force f on the slider adds M⁻¹ e₁ f.
+        let f = match self.config.rail {
+            Rail::Soft => self.slider.force(x, xd, xdd, m22 / det),
+            Rail::Inelastic => 0.0,
+        };
+        if f != 0.0 {
+            xdd += m22 / det * f;
+            thdd -= m12 / det * f;
+        }
+        [xd, thd, xdd, thdd]
     }
 
-    /// One RK4 step of `dt` from `s` under `force`, then the slider stop.
+    /// One RK4 step of `dt` from `s` under `force`, then the inelastic stop if that is the
+    /// rail.
     fn integrate(&self, s: [f64; 4], force: f64) -> [f64; 4] {
         let dt = TIMESTEP;
         let add = |a: [f64; 4], k: [f64; 4], h: f64| {
@@ -380,7 +431,7 @@ impl Cartpole {
         for i in 0..4 {
             n[i] = s[i] + dt / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]);
         }
-        if n[0].abs() > SLIDER_LIMIT {
+        if self.config.rail == Rail::Inelastic && n[0].abs() > SLIDER_LIMIT {
             let side = n[0].signum();
             n[0] = side * SLIDER_LIMIT;
             if n[2] * side > 0.0 {
@@ -456,7 +507,7 @@ impl Env for Cartpole {
                 });
             }
         }
-        if state[0].abs() > SLIDER_LIMIT {
+        if self.config.rail == Rail::Inelastic && state[0].abs() > SLIDER_LIMIT {
             return Err(Error::InvalidState {
                 index: 0,
                 value: state[0],
@@ -515,6 +566,12 @@ mod tests {
             };
             check_env_contract(move || Box::new(config.make().unwrap()));
         }
+        let soft = CartpoleConfig {
+            task: "swingup".into(),
+            rail: Rail::Soft,
+            ..Default::default()
+        };
+        check_env_contract(move || Box::new(soft.make().unwrap()));
         let repeated = CartpoleConfig {
             task: "swingup".into(),
             action_repeat: 8,
@@ -676,8 +733,12 @@ mod tests {
             .make()
             .unwrap();
             e.reset(&mut rng, &mut obs).unwrap();
-            for t in 0..1000 {
-                let u = if (t / 50) % 2 == 0 { 1.0 } else { -1.0 };
+            for t in 0..1000usize {
+                let u = if (t / 50).is_multiple_of(2) {
+                    1.0
+                } else {
+                    -1.0
+                };
                 let out = e.step(&[u], &mut obs).unwrap();
                 assert!((0.0..=1.0).contains(&out.reward), "{task}: {}", out.reward);
                 assert!(obs[0].abs() <= SLIDER_LIMIT);
@@ -686,7 +747,7 @@ mod tests {
     }
 
     #[test]
-    fn the_rail_stops_the_cart_inelastically() {
+    fn the_inelastic_rail_stops_the_cart_at_the_end() {
         let mut e = env("swingup");
         e.set_state(&[1.79, PI, 2.0, 0.0]).unwrap();
         let mut obs = [0.0; 5];
@@ -702,6 +763,50 @@ mod tests {
         assert!(obs[0] < SLIDER_LIMIT && obs[3] < 0.0);
         let err = e.set_state(&[1.81, 0.0, 0.0, 0.0]).unwrap_err().to_string();
         assert!(err.contains("state[0]") && err.contains("rail"), "{err}");
+    }
+
+    #[test]
+    fn the_soft_rail_stops_the_cart_as_mujoco_does() {
+        let mut e = Cartpole::new(CartpoleConfig {
+            rail: Rail::Soft,
+            ..Default::default()
+        })
+        .unwrap();
+        e.set_state(&[1.79, PI, 2.0, 0.0]).unwrap();
+        let mut obs = [0.0; 5];
+        let mut max_x: f64 = 0.0;
+        for _ in 0..100 {
+            e.step(&[1.0], &mut obs).unwrap();
+            max_x = max_x.max(obs[0]);
+        }
+        // Hitting the end at 2 m/s it sinks in by centimetres, then rests against it while the
+        // 10 N push is balanced a few millimetres in.
+        assert!(
+            max_x > SLIDER_LIMIT && max_x < SLIDER_LIMIT + 0.1,
+            "{max_x}"
+        );
+        assert!(
+            obs[0] > SLIDER_LIMIT && obs[0] < SLIDER_LIMIT + 0.01,
+            "{}",
+            obs[0]
+        );
+        assert!(obs[3].abs() < 1e-2, "{}", obs[3]);
+        // Pulling back moves it off the end; the limit never pulls.
+        for _ in 0..20 {
+            e.step(&[-1.0], &mut obs).unwrap();
+        }
+        assert!(obs[0] < SLIDER_LIMIT && obs[3] < 0.0);
+        assert!(e.set_state(&[1.81, 0.0, 0.0, 0.0]).is_ok());
+        // Away from the ends both rails give the same trajectory, bit for bit.
+        let mut hard = env("reward_free");
+        for e in [&mut e as &mut Cartpole, &mut hard] {
+            e.set_state(&[0.0, 1.0, 0.0, 0.0]).unwrap();
+            for t in 0..200 {
+                e.step(&[0.5 * (0.1 * t as f64).sin()], &mut obs).unwrap();
+            }
+        }
+        assert_eq!(e.physics_state(), hard.physics_state());
+        assert!(e.physics_state()[0].abs() < SLIDER_LIMIT);
     }
 
     #[test]
@@ -779,6 +884,12 @@ mod tests {
             toml::from_str::<CartpoleConfig>(&text).unwrap(),
             CartpoleConfig::default()
         );
+        let c: CartpoleConfig = toml::from_str("rail = \"soft\"").unwrap();
+        assert_eq!(c.rail, Rail::Soft);
+        let err = toml::from_str::<CartpoleConfig>("rail = \"rubber\"")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("inelastic") && err.contains("soft"), "{err}");
         let err = toml::from_str::<CartpoleConfig>("dampin = 1.0")
             .unwrap_err()
             .to_string();

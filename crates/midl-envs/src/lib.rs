@@ -46,6 +46,7 @@ pub mod cartpole;
 pub mod contract;
 mod env;
 mod error;
+mod limit;
 #[cfg(feature = "mujoco")]
 pub mod mujoco;
 pub mod pendulum;
@@ -58,7 +59,7 @@ mod spec;
 pub mod tolerance;
 mod wrappers;
 
-pub use cartpole::{Cartpole, CartpoleConfig};
+pub use cartpole::{Cartpole, CartpoleConfig, Rail};
 pub use env::{Env, StepOutcome};
 pub use error::{Error, Result};
 pub use pendulum::{Pendulum, PendulumConfig};

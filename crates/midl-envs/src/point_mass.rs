@@ -21,17 +21,20 @@
 //! # Integration
 //!
 //! MuJoCo's default `Euler` integrator at the XML's `timestep="0.02"` s, one physics step per
-//! environment step, exactly: implicit damping, `(m + dt b) v' = m v + dt · 0.1 u`, then
-//! `x' = x + dt v'`. The velocity under a constant force tends to `0.1 u / b` (at most
+//! environment step: implicit damping, `(m + dt b) v' = m v + dt (0.1 u + f)`, then
+//! `x' = x + dt v'`, where `f` is the wall's force: MuJoCo's soft joint limit with the default
+//! `solref` `(0.02, 1)` (raised to two physics steps, 0.04 s, by MuJoCo's `refsafe`) and
+//! `solimp`, computed from the unconstrained acceleration at the start of the step
+//! (the crate's private `limit` module). Trajectories match MuJoCo 3.17.0 on dm_control's
+//! `point_mass.xml` to rounding, wall hits included (tested against recorded MuJoCo states).
+//! Away from the walls, the velocity under a constant force tends to `0.1 u / b` (at most
 //! 0.1 m/s, the scheme's exact fixed point); without force it decays by `m / (m + dt b)` per
-//! step. The joint limits are perfectly inelastic walls: a step that ends past `±0.29` puts the
-//! mass on the wall and zeroes its outward velocity (MuJoCo's soft limit, which this
-//! approximates, is critically damped).
+//! step.
 //!
 //! # Observation, action, state
 //!
 //! Observation (4), dm_control's layout (`position`, `velocity`): `[x, y, ẋ, ẏ]`, bounds
-//! `[−0.29, 0.29]² × ℝ²`; the same for every task. Action (2): the force directions, `+x` and
+//! `ℝ⁴` (the soft walls let the mass a little past `±0.29`); the same for every task. Action (2): the force directions, `+x` and
 //! `+y`. State (4): `[x, y, ẋ, ẏ]`.
 //!
 //! # Tasks and rewards
@@ -53,6 +56,7 @@
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
+use crate::limit::SoftLimit;
 use crate::sample::uniform;
 use crate::tolerance::{Sigmoid, Tolerance};
 use crate::{ActionRepeat, BoxSpec, Env, EnvSpec, Error, Result, StepOutcome, TimeLimit};
@@ -75,8 +79,11 @@ pub const TIMESTEP: f64 = 0.02;
 pub const MASS: f64 = 0.3;
 /// Force per unit action in N (the motors' `gear=".1"`).
 pub const GEAR: f64 = 0.1;
-/// Each coordinate lies in `[−WALL, WALL]` m (the joints' `range="-.29 .29"`).
+/// Each coordinate lies in `[−WALL, WALL]` m (the joints' `range="-.29 .29"`), up to the
+/// walls' softness.
 pub const WALL: f64 = 0.29;
+/// The walls' `solref` `(timeconst, dampratio)`: MuJoCo's default (the XML sets none).
+pub const WALL_SOLREF: (f64, f64) = (0.02, 1.0);
 
 /// Configuration of [`PointMass`]; in a config file every key is optional and an unknown key
 /// is an error.
@@ -213,6 +220,8 @@ pub struct PointMass {
     task: Task,
     near_target: Tolerance,
     small_control: Tolerance,
+    /// The soft walls, the same on both axes.
+    wall: SoftLimit,
     /// `[x, y, ẋ, ẏ]`.
     s: [f64; 4],
     needs_reset: bool,
@@ -224,10 +233,9 @@ impl PointMass {
     pub fn new(config: PointMassConfig) -> Result<Self> {
         config.validate()?;
         let task = Task::from_name(&config.task).expect("validated task name");
-        let inf = f64::INFINITY;
         let spec = EnvSpec {
             name: NAME.to_owned(),
-            observation: BoxSpec::new(vec![-WALL, -WALL, -inf, -inf], vec![WALL, WALL, inf, inf]),
+            observation: BoxSpec::unbounded(4),
             action: BoxSpec::symmetric(2, 1.0),
             state_dim: 4,
             time_limit: None,
@@ -238,6 +246,8 @@ impl PointMass {
             near_target: Tolerance::new((0.0, size), size, Sigmoid::Gaussian, 0.1)?,
             small_control: Tolerance::new((0.0, 0.0), 1.0, Sigmoid::Quadratic, 0.0)
                 .expect("dm_control's constants are valid"),
+            // dof_invweight0 = 1/m for a slide joint carrying the mass alone.
+            wall: SoftLimit::new((-WALL, WALL), WALL_SOLREF, TIMESTEP, 1.0 / MASS),
             config,
             spec,
             task,
@@ -267,22 +277,16 @@ impl PointMass {
         }
     }
 
-    /// One implicit-damping Euler step per axis, then the walls (module docs).
+    /// One implicit-damping Euler step per axis with the walls' soft limit (module docs).
     fn integrate(&self, s: [f64; 4], action: &[f64]) -> [f64; 4] {
         let dt = TIMESTEP;
         let b = self.config.damping;
         let mut n = s;
         for i in 0..2 {
-            let v = (MASS * s[2 + i] + dt * GEAR * action[i]) / (MASS + dt * b);
-            let mut x = s[i] + dt * v;
-            let mut v = v;
-            if x.abs() > WALL {
-                x = x.signum() * WALL;
-                if v * x > 0.0 {
-                    v = 0.0;
-                }
-            }
-            n[i] = x;
+            let (x, v, force) = (s[i], s[2 + i], GEAR * action[i]);
+            let wall = self.wall.force(x, v, (force - b * v) / MASS, 1.0 / MASS);
+            let v = (MASS * v + dt * (force + wall)) / (MASS + dt * b);
+            n[i] = x + dt * v;
             n[2 + i] = v;
         }
         n
@@ -343,13 +347,6 @@ impl Env for PointMass {
                     index,
                     value,
                     reason: "must be finite".into(),
-                });
-            }
-            if index < 2 && value.abs() > WALL {
-                return Err(Error::InvalidState {
-                    index,
-                    value,
-                    reason: format!("the position must lie inside the walls [-{WALL}, {WALL}]"),
                 });
             }
         }
@@ -447,16 +444,26 @@ mod tests {
     }
 
     #[test]
-    fn walls_stop_the_mass() {
+    fn walls_stop_the_mass_softly() {
         let mut e = env("reward_free");
         let mut obs = [0.0; 4];
-        e.set_state(&[0.289, -0.289, 0.1, -0.1]).unwrap();
-        e.step(&[1.0, -1.0], &mut obs).unwrap();
-        assert_eq!(obs, [WALL, -WALL, 0.0, 0.0]);
-        e.step(&[-1.0, 1.0], &mut obs).unwrap();
+        e.set_state(&[0.28, -0.28, 0.1, -0.1]).unwrap();
+        let (mut max_x, mut min_y): (f64, f64) = (0.0, 0.0);
+        for _ in 0..100 {
+            e.step(&[1.0, -1.0], &mut obs).unwrap();
+            max_x = max_x.max(obs[0]);
+            min_y = min_y.min(obs[1]);
+        }
+        // Pushed into the corner it sinks in by well under a millimetre and rests there.
+        assert!(max_x > WALL && max_x < WALL + 1e-3, "{max_x}");
+        assert!(min_y < -WALL && min_y > -WALL - 1e-3, "{min_y}");
+        assert!(obs[2].abs() < 1e-6 && obs[3].abs() < 1e-6, "{obs:?}");
+        // Pushing away frees it; the walls never pull.
+        for _ in 0..5 {
+            e.step(&[-1.0, 1.0], &mut obs).unwrap();
+        }
         assert!(obs[0] < WALL && obs[2] < 0.0 && obs[1] > -WALL && obs[3] > 0.0);
-        let err = e.set_state(&[0.0, 0.3, 0.0, 0.0]).unwrap_err().to_string();
-        assert!(err.contains("state[1]") && err.contains("walls"), "{err}");
+        assert!(e.set_state(&[0.0, 0.3, 0.0, 0.0]).is_ok());
     }
 
     #[test]

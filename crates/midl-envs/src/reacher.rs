@@ -34,21 +34,23 @@
 //!
 //! # Integration
 //!
-//! MuJoCo's default `Euler` integrator (the XML has no `integrator` attribute): semi-implicit
-//! Euler with implicit damping, `(M + h b I) q̇' = M q̇ + h (τ − c)`, then `q' = q + h q̇'`, run
-//! `substeps` times per 0.02 s environment step (the XML's `timestep="0.02"`) with
-//! `h = 0.02 / substeps`. `substeps = 1` is dm_control's scheme exactly; the default 10 is
-//! midl's choice, because this first-order scheme with a configuration-dependent mass matrix
-//! does not conserve energy at 0.02 s: undamped and uncontrolled, a spinning arm (5 rad/s)
-//! changes its kinetic energy by 61% over 5 s with one step, 5.1% with ten (tested below 6%),
-//! and with the XML's damping and bang-bang torques the joint angles after 2 s are 0.034 rad
-//! from a 0.1 ms reference with one step and 0.012 rad with ten. (RK4 does conserve the
-//! undamped energy, but the damping is stiff, `b / λ_min(M) ≈ 230 /s`, so explicit or split
-//! treatments of it were less accurate than implicit Euler.) The wrist limit is a perfectly
-//! inelastic stop, applied after every substep: one that ends past `±160°` puts the wrist on
-//! the limit and an impulse at the wrist removes its outward velocity, keeping the shoulder's
-//! generalised momentum (`q̇₁` changes by `M₁₂ q̇₂ / M₁₁`); MuJoCo's limit is a soft
-//! constraint with default `solref` (0.02 s, critically damped), which this approximates.
+//! MuJoCo's default `Euler` integrator (the XML has no `integrator` attribute) at the XML's
+//! `timestep="0.02"` s, one physics step per environment step by default: semi-implicit Euler
+//! with implicit damping, `(M + h b I) q̇' = M q̇ + h (τ − c + J f)`, then `q' = q + h q̇'`,
+//! where `J f` is the wrist limit's force, MuJoCo's soft limit with the default `solref`
+//! `(0.02, 1)` (raised to two physics steps, 0.04 s, by MuJoCo's `refsafe`) and `solimp`,
+//! computed from the unconstrained acceleration at the start of the step
+//! (the crate's private `limit` module). With this, trajectories match MuJoCo 3.17.0 on dm_control's
+//! `reacher.xml` to rounding, limit hits included (tested against recorded MuJoCo states).
+//!
+//! This first-order scheme with a configuration-dependent mass matrix does not conserve
+//! energy well at 0.02 s: undamped and uncontrolled, an arm spinning at 5 rad/s changes its
+//! kinetic energy by 61% over 5 s (a slower one, 1 rad/s over 3 s, by 2.5%; tested below 4%).
+//! `substeps = k` runs k steps of `0.02 / k` s per environment step (MuJoCo with that
+//! timestep), and the error falls as `1/k` (5.1% with 10, 0.5% with 100 at 5 rad/s; tested).
+//! (RK4 conserves the undamped energy, but the damping is stiff, `b / λ_min(M) ≈ 230 /s`, so
+//! explicit or split treatments of it were less accurate than implicit Euler on damped,
+//! driven motion.) dm_control's 0.02 s is the default, so that this is dm_control's reacher.
 //!
 //! # Observation, action, state
 //!
@@ -83,6 +85,7 @@ use std::f64::consts::PI;
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
+use crate::limit::SoftLimit;
 use crate::rigid::{
     capsule_inertia, capsule_volume, sphere_inertia, sphere_volume, DEFAULT_DENSITY,
 };
@@ -120,6 +123,8 @@ pub const FINGER_RADIUS: f64 = 0.01;
 pub const GEAR: f64 = 0.05;
 /// The wrist's range is `±WRIST_LIMIT` rad (`range="-160 160"` degrees).
 pub const WRIST_LIMIT: f64 = 160.0 * PI / 180.0;
+/// The wrist limit's `solref` `(timeconst, dampratio)`: MuJoCo's default (the XML sets none).
+pub const WRIST_SOLREF: (f64, f64) = (0.02, 1.0);
 /// The fingertip's largest distance from the shoulder, m.
 pub const MAX_REACH: f64 = UPPER_LENGTH + FINGER_DISTANCE;
 
@@ -149,8 +154,8 @@ pub struct ReacherConfig {
     /// Margin of the reward's tolerance in m; finite and non-negative. Default 0, dm_control's
     /// sparse reward (module docs).
     pub reward_margin: f64,
-    /// Physics substeps per environment step, at least 1. Default 10 (midl's choice, module
-    /// docs; dm_control takes 1 step of 0.02 s).
+    /// Physics steps per environment step, each of `0.02 / substeps` s; at least 1. Default 1
+    /// (dm_control's single 0.02 s step; more conserve energy better, module docs).
     pub substeps: usize,
 }
 
@@ -164,7 +169,7 @@ impl Default for ReacherConfig {
             target_offset: 0.1,
             target_radius: 0.05,
             reward_margin: 0.0,
-            substeps: 10,
+            substeps: 1,
         }
     }
 }
@@ -318,6 +323,8 @@ pub struct Reacher {
     spec: EnvSpec,
     task: Task,
     inertia: Inertia,
+    /// The wrist's soft limit.
+    wrist: SoftLimit,
     near_target: Tolerance,
     /// `[q₁, q₂, q̇₁, q̇₂]`.
     s: [f64; 4],
@@ -348,11 +355,21 @@ impl Reacher {
             Sigmoid::Gaussian,
             0.1,
         )?;
+        let inertia = Inertia::from_xml();
+        // (M⁻¹)₂₂ at the reference configuration q = 0, MuJoCo's dof_invweight0.
+        let (m11, m12, m22) = inertia.mass_matrix(0.0);
+        let wrist = SoftLimit::new(
+            (-WRIST_LIMIT, WRIST_LIMIT),
+            WRIST_SOLREF,
+            TIMESTEP / config.substeps as f64,
+            m11 / (m11 * m22 - m12 * m12),
+        );
         Ok(Reacher {
             config,
             spec,
             task,
-            inertia: Inertia::from_xml(),
+            inertia,
+            wrist,
             near_target,
             s: [0.0; 4],
             needs_reset: true,
@@ -392,8 +409,8 @@ impl Reacher {
         0.5 * (m11 * v1 * v1 + 2.0 * m12 * v1 * v2 + m22 * v2 * v2)
     }
 
-    /// One environment step: `substeps` semi-implicit Euler steps with implicit damping, each
-    /// followed by the wrist stop (module docs).
+    /// One environment step: `substeps` semi-implicit Euler steps with implicit damping and
+    /// the wrist's soft limit (module docs).
     fn integrate(&self, mut s: [f64; 4], tau: [f64; 2]) -> [f64; 4] {
         let h = TIMESTEP / self.config.substeps as f64;
         for _ in 0..self.config.substeps {
@@ -409,31 +426,17 @@ impl Reacher {
         let h = self.inertia.beta * q2.sin();
         let c1 = -h * (2.0 * v1 * v2 + v2 * v2);
         let c2 = h * v1 * v1;
+        // The limit's force from the unconstrained acceleration M⁻¹ (τ − c − b q̇).
+        let det = m11 * m22 - m12 * m12;
+        let (g1, g2) = (tau[0] - c1 - b * v1, tau[1] - c2 - b * v2);
+        let a2 = (m11 * g2 - m12 * g1) / det;
+        let f = self.wrist.force(q2, v2, a2, m11 / det);
         let r1 = m11 * v1 + m12 * v2 + dt * (tau[0] - c1);
-        let r2 = m12 * v1 + m22 * v2 + dt * (tau[1] - c2);
+        let r2 = m12 * v1 + m22 * v2 + dt * (tau[1] - c2 + f);
         let (a11, a22) = (m11 + dt * b, m22 + dt * b);
         let det = a11 * a22 - m12 * m12;
-        let (mut v1, mut v2) = ((a22 * r1 - m12 * r2) / det, (a11 * r2 - m12 * r1) / det);
-        let q1 = q1 + dt * v1;
-        let mut q2 = q2 + dt * v2;
-        if q2.abs() > WRIST_LIMIT {
-            (q2, v1, v2) = self.wrist_stop(q2, v1, v2);
-        }
-        [q1, q2, v1, v2]
-    }
-
-    /// The inelastic stop for a wrist at `q₂` past its limit: the wrist goes onto the limit and
-    /// an impulse at the wrist removes an outward `q̇₂`, keeping `M₁₁ q̇₁ + M₁₂ q̇₂` (the
-    /// shoulder feels no impulse). Returns `(q₂, q̇₁, q̇₂)`.
-    fn wrist_stop(&self, q2: f64, v1: f64, v2: f64) -> (f64, f64, f64) {
-        let side = q2.signum();
-        let q2 = side * WRIST_LIMIT;
-        if v2 * side > 0.0 {
-            let (m11, m12, _) = self.inertia.mass_matrix(q2);
-            (q2, v1 + m12 / m11 * v2, 0.0)
-        } else {
-            (q2, v1, v2)
-        }
+        let (v1, v2) = ((a22 * r1 - m12 * r2) / det, (a11 * r2 - m12 * r1) / det);
+        [q1 + dt * v1, q2 + dt * v2, v1, v2]
     }
 
     fn write_obs(&self, obs: &mut [f64]) {
@@ -505,13 +508,6 @@ impl Env for Reacher {
                 });
             }
         }
-        if state[1].abs() > WRIST_LIMIT {
-            return Err(Error::InvalidState {
-                index: 1,
-                value: state[1],
-                reason: format!("the wrist angle must lie in [-{WRIST_LIMIT}, {WRIST_LIMIT}] rad"),
-            });
-        }
         self.s = [state[0], state[1], state[2], state[3]];
         self.needs_reset = false;
         Ok(())
@@ -581,22 +577,22 @@ mod tests {
         assert!((min_reach() - 0.24 * (10f64.to_radians()).sin()).abs() < 1e-12);
     }
 
-    /// Largest relative change of the kinetic energy over 5 s of a freely spinning arm.
-    fn undamped_energy_change(substeps: usize) -> (f64, f64) {
+    /// Largest relative change of the kinetic energy over `steps` steps of an arm spinning
+    /// freely at `speed` rad/s.
+    fn undamped_energy_change(substeps: usize, speed: f64, steps: usize) -> (f64, f64) {
         let mut e = Reacher::new(ReacherConfig {
             damping: 0.0,
             substeps,
             ..Default::default()
         })
         .unwrap();
-        // Spinning at 5 rad/s with the wrist bent: the wrist swings about straight, away from
-        // its limits.
-        e.set_state(&[0.3, 0.5, 5.0, 0.0]).unwrap();
+        // Spinning with the wrist bent: the wrist swings about straight, away from its limits.
+        e.set_state(&[0.3, 0.5, speed, 0.0]).unwrap();
         let e0 = e.energy();
         let mut obs = [0.0; 8];
         let mut max_dev: f64 = 0.0;
         let mut min_q2 = f64::INFINITY;
-        for _ in 0..250 {
+        for _ in 0..steps {
             e.step(&[0.0, 0.0], &mut obs).unwrap();
             max_dev = max_dev.max((e.energy() - e0).abs() / e0);
             min_q2 = min_q2.min(e.physics_state()[1]);
@@ -607,17 +603,23 @@ mod tests {
 
     #[test]
     fn energy_is_conserved_without_damping_and_control() {
-        let (dev, min_q2) = undamped_energy_change(10);
-        let (dev1, _) = undamped_energy_change(1);
-        let (dev100, _) = undamped_energy_change(100);
-        eprintln!("reacher, 5 s undamped: |ΔE|/E <= {dev1:.4} (1 substep), {dev:.4} (10), {dev100:.4} (100)");
-        assert!(dev < 0.06, "energy changed by {dev} of itself");
-        assert!(min_q2 < 0.0, "the wrist did not swing: {min_q2}");
-        // First order: ten times the substeps, about a tenth of the error.
-        assert!(
-            dev100 < 0.15 * dev && dev < 0.15 * dev1,
-            "{dev1} {dev} {dev100}"
+        // dm_control's step, a slow arm over 3 s.
+        let (slow, min_q2) = undamped_energy_change(1, 1.0, 150);
+        // A fast arm over 5 s: first-order convergence in the step.
+        let (dev1, _) = undamped_energy_change(1, 5.0, 250);
+        let (dev10, _) = undamped_energy_change(10, 5.0, 250);
+        let (dev100, _) = undamped_energy_change(100, 5.0, 250);
+        eprintln!(
+            "reacher, undamped: |ΔE|/E <= {slow:.4} (1 rad/s, 3 s); at 5 rad/s over 5 s \
+             {dev1:.4} (1 substep), {dev10:.4} (10), {dev100:.4} (100)"
         );
+        assert!(slow < 0.04, "energy changed by {slow} of itself");
+        assert!(min_q2 < 0.0, "the wrist did not swing: {min_q2}");
+        assert!(
+            dev100 < 0.15 * dev10 && dev10 < 0.15 * dev1,
+            "{dev1} {dev10} {dev100}"
+        );
+        assert!(dev10 < 0.06, "{dev10}");
     }
 
     #[test]
@@ -652,45 +654,34 @@ mod tests {
     }
 
     #[test]
-    fn the_wrist_stops_at_its_limit_keeping_shoulder_momentum() {
-        let mut e = Reacher::new(ReacherConfig {
-            damping: 0.0,
-            substeps: 1,
-            ..Default::default()
-        })
-        .unwrap();
-        e.set_state(&[0.0, WRIST_LIMIT - 0.01, 0.0, 10.0]).unwrap();
-        let mut obs = [0.0; 8];
-        let before = e.energy();
-        e.step(&[0.0, 0.0], &mut obs).unwrap();
-        let [_, q2, _, v2] = e.physics_state();
-        assert_eq!((q2, v2), (WRIST_LIMIT, 0.0));
-        assert!(e.energy() < 0.5 * before, "{before} -> {}", e.energy());
-        // The stop keeps the shoulder's generalised momentum and dissipates energy.
-        let (m11, m12, m22) = Inertia::from_xml().mass_matrix(WRIST_LIMIT);
-        let (q2, v1, v2) = e.wrist_stop(WRIST_LIMIT + 0.01, 0.5, 10.0);
-        assert_eq!((q2, v2), (WRIST_LIMIT, 0.0));
-        assert!((m11 * v1 - (m11 * 0.5 + m12 * 10.0)).abs() < 1e-15);
-        let before = 0.5 * (m11 * 0.25 + 2.0 * m12 * 0.5 * 10.0 + m22 * 100.0);
-        assert!(0.5 * m11 * v1 * v1 < before);
-        // Moving back into range is left alone.
-        assert_eq!(
-            e.wrist_stop(-WRIST_LIMIT - 0.01, 0.5, 3.0),
-            (-WRIST_LIMIT, 0.5, 3.0)
-        );
-        // With substeps the stop acts inside the step; the wrist stays in range.
+    fn the_wrist_limit_stops_the_hand_softly() {
         let mut e = env("reward_free");
-        e.set_state(&[0.0, WRIST_LIMIT - 0.01, 0.0, 10.0]).unwrap();
-        for _ in 0..5 {
+        e.set_state(&[0.0, WRIST_LIMIT - 0.05, 0.0, 5.0]).unwrap();
+        let mut obs = [0.0; 8];
+        let mut max_q2: f64 = 0.0;
+        for _ in 0..50 {
             e.step(&[0.0, 1.0], &mut obs).unwrap();
-            let [_, q2, _, v2] = e.physics_state();
-            assert!(
-                q2 <= WRIST_LIMIT && q2 > WRIST_LIMIT - 0.05 && v2.abs() < 1.0,
-                "{q2} {v2}"
-            );
+            max_q2 = max_q2.max(e.physics_state()[1]);
         }
-        let err = e.set_state(&[0.0, 2.8, 0.0, 0.0]).unwrap_err().to_string();
-        assert!(err.contains("state[1]") && err.contains("wrist"), "{err}");
+        // Driven into the limit at 5 rad/s and held there by full torque, the wrist sinks in
+        // by some degrees (MuJoCo too: its soft limit has a 0.04 s time constant at this step,
+        // and the wrist's inverse inertia is large) and comes to rest where the limit's force
+        // balances the torque, `r = (1 − d)/d · a₀ / (K d)` ≈ 0.08 rad past it.
+        let [_, q2, _, v2] = e.physics_state();
+        assert!(
+            max_q2 > WRIST_LIMIT && max_q2 < WRIST_LIMIT + 0.2,
+            "{max_q2}"
+        );
+        assert!(
+            q2 > WRIST_LIMIT && q2 < WRIST_LIMIT + 0.12 && v2.abs() < 1e-3,
+            "{q2} {v2}"
+        );
+        // Torque the other way frees it; the limit never pulls.
+        for _ in 0..5 {
+            e.step(&[0.0, -1.0], &mut obs).unwrap();
+        }
+        assert!(e.physics_state()[1] < WRIST_LIMIT && obs[7] < 0.0);
+        assert!(e.set_state(&[0.0, 2.8, 0.0, 0.0]).is_ok());
     }
 
     #[test]
