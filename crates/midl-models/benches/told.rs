@@ -7,7 +7,11 @@
 //! - `told_update`: one TD-MPC update ([`Told::update`]) with a single dynamics model;
 //! - `ensemble_update`: the same with 4 latent dynamics members and the gate, `skill`
 //!   matching, each quarter of the batch from one skill (the anchor's "row i of quarter k
-//!   uses expert k").
+//!   uses expert k");
+//! - `mppi_plan`: one plan call of midl-plan's [`Mppi`] from an encoded observation on the
+//!   gated 4-member mixture (6 iterations, 512 sequences of which 24 follow the policy,
+//!   horizon 5, 64 elites, temperature 0.5), the encoding included, as the anchor's `plan`;
+//! - `mppi_plan_single`: the same on the single dynamics model of `told_update`.
 //!
 //! Differences from the anchor's update that cost time: none of substance. The anchor EMAs the
 //! target encoder and Qs every update, this model every second one (paper Table 9); the anchor
@@ -24,7 +28,8 @@ use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, Criterion};
 use midl_core::rng::{fill_normal, uniform, Seeds};
-use midl_models::{SequenceBatch, Told, ToldConfig};
+use midl_models::{SequenceBatch, Told, ToldConfig, WorldModel};
+use midl_plan::{Mode, Mppi, MppiConfig, Planner};
 
 const OBS_DIM: usize = 24;
 const ACTION_DIM: usize = 6;
@@ -147,6 +152,45 @@ fn bench_told(c: &mut Criterion) {
         let mut update = || told.update(&data, &mut rng).expect("finite losses");
         assert_steady(case, &mut update);
         group.bench_function(case, |b| b.iter(&mut update));
+    }
+
+    // Planning: 488 Gaussian sequences plus int(mixture_coef · 488) = 24 policy sequences,
+    // 512 in all, as the anchor's MPPI_SAMPLES and MPPI_PI_TRAJS.
+    let mppi_cfg = MppiConfig {
+        num_samples: 488,
+        mixture_coef: 24.5 / 488.0,
+        ..MppiConfig::tdmpc()
+    };
+    assert_eq!(mppi_cfg.num_pi_trajs(), 24);
+    let mut rng = Seeds::new(0).fork("obs", 0);
+    let mut obs = midl_core::Mat::zeros(1, OBS_DIM);
+    for j in 0..OBS_DIM {
+        obs[(0, j)] = midl_core::rng::standard_normal(&mut rng);
+    }
+    for (case, members) in [("mppi_plan", N_EXPERTS), ("mppi_plan_single", 1)] {
+        let cfg = ToldConfig {
+            num_members: members,
+            ..ToldConfig::paper()
+        };
+        let mut told = Told::new(&cfg, OBS_DIM, ACTION_DIM, &Seeds::new(0)).expect("paper config");
+        let mut mppi = Mppi::new(mppi_cfg.clone(), cfg.latent_dim, ACTION_DIM).expect("config");
+        let mut z = midl_core::Mat::zeros(1, cfg.latent_dim);
+        let mut state = vec![0.0f32; cfg.latent_dim];
+        let mut action = vec![0.0f32; ACTION_DIM];
+        let mut rng = Seeds::new(0).fork("plan", 0);
+        let mut plan = || {
+            // The first call of an episode, as the anchor's (no warm start).
+            mppi.reset();
+            told.encode(obs.as_ref(), z.as_mut());
+            for (j, s) in state.iter_mut().enumerate() {
+                *s = z[(0, j)];
+            }
+            mppi.plan(&state, &mut told, &mut rng, Mode::Train, &mut action)
+                .expect("a plan");
+            action[0]
+        };
+        assert_steady(case, &mut plan);
+        group.bench_function(case, |b| b.iter(&mut plan));
     }
     group.finish();
 }
