@@ -44,10 +44,10 @@
 //!   dm_control's `cartpole.xml` to rounding, rail hits included (tested against recorded
 //!   MuJoCo states); the cart then sinks up to about 0.15 m past the end when it hits it fast.
 //!
-//! Both agree exactly until the cart reaches an end.
-//! Without damping, control or the limit, the energy
-//! `E = ½ q̇ᵀ M(θ) q̇ + m g l cos θ` is conserved to the integrator's accuracy (tested: below
-//! `1e-6 J` over 5 s).
+//! Both agree exactly until the cart reaches an end. Without damping, control or the rail,
+//! the energy `E = ½ q̇ᵀ M(θ) q̇ + m g l cos θ` is conserved to the integrator's accuracy:
+//! released 1 rad from upright, the pole swings for 5 s with `|ΔE| <= 2.2e-8 J` (tested below
+//! `1e-6 J`; the swing's energy range is 0.8 J).
 //!
 //! # Observation, action, state
 //!

@@ -39,13 +39,13 @@
 //! with implicit damping, `(M + h b I) q̇' = M q̇ + h (τ − c + J f)`, then `q' = q + h q̇'`,
 //! where `J f` is the wrist limit's force, MuJoCo's soft limit with the default `solref`
 //! `(0.02, 1)` (raised to two physics steps, 0.04 s, by MuJoCo's `refsafe`) and `solimp`,
-//! computed from the unconstrained acceleration at the start of the step
-//! (the crate's private `limit` module). With this, trajectories match MuJoCo 3.17.0 on dm_control's
+//! computed from the unconstrained acceleration at the start of the step (the crate's
+//! private `limit` module). With this, trajectories match MuJoCo 3.17.0 on dm_control's
 //! `reacher.xml` to rounding, limit hits included (tested against recorded MuJoCo states).
 //!
 //! This first-order scheme with a configuration-dependent mass matrix does not conserve
 //! energy well at 0.02 s: undamped and uncontrolled, an arm spinning at 5 rad/s changes its
-//! kinetic energy by 61% over 5 s (a slower one, 1 rad/s over 3 s, by 2.5%; tested below 4%).
+//! kinetic energy by 61% over 5 s (a slower one, 1 rad/s over 3 s, by 1.3%; tested below 4%).
 //! `substeps = k` runs k steps of `0.02 / k` s per environment step (MuJoCo with that
 //! timestep), and the error falls as `1/k` (5.1% with 10, 0.5% with 100 at 5 rad/s; tested).
 //! (RK4 conserves the undamped energy, but the damping is stiff, `b / λ_min(M) ≈ 230 /s`, so

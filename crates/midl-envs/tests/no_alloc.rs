@@ -6,7 +6,7 @@ use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
 use midl_envs::{
-    ActionRepeat, CartpoleConfig, Env, PendulumConfig, PointMassConfig, PointMassWindConfig,
+    ActionRepeat, CartpoleConfig, Env, PendulumConfig, PointMassConfig, PointMassWindConfig, Rail,
     ReacherConfig, RescaleAction, TimeLimit,
 };
 use rand::SeedableRng;
@@ -125,6 +125,19 @@ fn stepping_the_native_domains_allocates_nothing() {
             "cartpole swingup_sparse",
             cartpole("swingup_sparse"),
             vec![&[1.0], &[-0.2]],
+        ),
+        (
+            "cartpole soft rail",
+            Box::new(
+                CartpoleConfig {
+                    task: "swingup".into(),
+                    rail: Rail::Soft,
+                    ..Default::default()
+                }
+                .make()
+                .unwrap(),
+            ),
+            vec![&[1.0], &[1.0], &[0.5]],
         ),
         (
             "cartpole reward_free",
