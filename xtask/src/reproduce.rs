@@ -100,6 +100,11 @@ const WINDS_03: &str = "[[0.3,0.3],[-0.3,0.3],[-0.3,-0.3],[0.3,-0.3]]";
 const WINDS_ROTATED: &str =
     "[[0.07320508,0.27320508],[-0.27320508,0.07320508],[-0.07320508,-0.27320508],[0.27320508,-0.07320508]]";
 
+/// Four winds of norm 0.2·√2 that are not 90° apart: at 0°, 100°, 225° and 300° (one per
+/// quadrant, counter-clockwise from the +x axis), to eight decimals.
+const WINDS_UNEVEN: &str =
+    "[[0.28284271,0.0],[-0.04911512,0.2785457],[-0.2,-0.2],[0.14142136,-0.24494897]]";
+
 fn experiments(paper_only: bool) -> Vec<Experiment> {
     let sets = |list: &[&str]| list.iter().map(|s| s.to_string()).collect::<Vec<_>>();
     let mut list = vec![
@@ -130,6 +135,26 @@ fn experiments(paper_only: bool) -> Vec<Experiment> {
         },
     ];
     if !paper_only {
+        // The members' start: independent random directions instead of the spread default.
+        for (name, label, method, matching) in [
+            ("ump-random", "UMP, random member start", "ump", "shared"),
+            (
+                "midl-em-random",
+                "MIDL + EM, random member start",
+                "midl",
+                "em",
+            ),
+        ] {
+            list.push(Experiment {
+                name: name.into(),
+                label: label.into(),
+                sets: sets(&[
+                    &format!("method={method}"),
+                    &format!("matching={matching}"),
+                    "ensemble.member.init=random",
+                ]),
+            });
+        }
         let (x, y) = (0.07320508f64, 0.27320508f64);
         let winds = [
             (
@@ -144,20 +169,24 @@ fn experiments(paper_only: bool) -> Vec<Experiment> {
                 WINDS_ROTATED,
                 (x * x + y * y).sqrt(),
             ),
+            (
+                "uneven",
+                "winds at 0°, 100°, 225° and 300°",
+                WINDS_UNEVEN,
+                0.2 * std::f64::consts::SQRT_2,
+            ),
         ];
         for (tag, what, set, norm) in winds {
-            for (matching, label) in [("skill", "MIDL"), ("em", "MIDL + EM")] {
-                list.push(Experiment {
-                    name: format!("midl-{}{tag}", if matching == "em" { "em-" } else { "" }),
-                    label: format!("{label}, {what}"),
-                    sets: vec![
-                        "method=midl".into(),
-                        format!("matching={matching}"),
-                        format!("env.winds={set}"),
-                        format!("ensemble.member.norm={norm}"),
-                    ],
-                });
-            }
+            list.push(Experiment {
+                name: format!("midl-em-{tag}"),
+                label: format!("MIDL + EM, {what}"),
+                sets: vec![
+                    "method=midl".into(),
+                    "matching=em".into(),
+                    format!("env.winds={set}"),
+                    format!("ensemble.member.norm={norm}"),
+                ],
+            });
         }
     }
     list
@@ -171,6 +200,8 @@ struct RunOutcome {
     true_winds: Vec<[f64; 2]>,
     recovered_count: u64,
     recovered: bool,
+    /// Different quadrants held by the skills of `Z` at the end (0 for UMP).
+    distinct_skill_quadrants: u64,
     seconds: f64,
     dir: PathBuf,
 }
@@ -335,6 +366,9 @@ fn read_result(dir: &Path, seed: u64) -> Result<RunOutcome> {
         recovered: v["recovered"]
             .as_bool()
             .with_context(|| format!("no recovered {}", ctx()))?,
+        distinct_skill_quadrants: v["distinct_skill_quadrants"]
+            .as_u64()
+            .with_context(|| format!("no distinct_skill_quadrants {}", ctx()))?,
         seconds: v["seconds"]
             .as_f64()
             .with_context(|| format!("no seconds {}", ctx()))?,
@@ -364,16 +398,31 @@ fn summary_md(
         n - 1
     );
     let _ = writeln!(s, "## Runs that recovered all four winds\n");
-    let _ = writeln!(s, "| experiment | all four recovered | winds recovered per seed (0, 1, ...) | mean s per run | overrides |");
-    let _ = writeln!(s, "| --- | --- | --- | --- | --- |");
+    let _ = writeln!(
+        s,
+        "The column *skills apart* counts the runs whose four skills end in four different quadrants \
+         (each skill's quadrant is the one holding most of the states in its sub-buffer), as the \
+         paper's Figure 2 shows MIDL's skills; UMP has no skills besides `z'`.\n"
+    );
+    let _ = writeln!(s, "| experiment | all four recovered | winds recovered per seed (0, 1, ...) | skills apart | mean s per run | overrides |");
+    let _ = writeln!(s, "| --- | --- | --- | --- | --- | --- |");
     for exp in exps {
         let runs = &results[exp.name.as_str()];
         let ok = runs.iter().filter(|r| r.recovered).count();
         let per_seed: Vec<String> = runs.iter().map(|r| r.recovered_count.to_string()).collect();
         let mean_s = runs.iter().map(|r| r.seconds).sum::<f64>() / runs.len() as f64;
+        let apart = if runs.iter().all(|r| r.distinct_skill_quadrants == 0) {
+            "–".to_string()
+        } else {
+            let k = runs
+                .iter()
+                .filter(|r| r.distinct_skill_quadrants == 4)
+                .count();
+            format!("{k} / {}", runs.len())
+        };
         let _ = writeln!(
             s,
-            "| {} | {ok} / {} | {} | {mean_s:.2} | `{}` |",
+            "| {} | {ok} / {} | {} | {apart} | {mean_s:.2} | `{}` |",
             exp.label,
             runs.len(),
             per_seed.join(", "),
@@ -475,8 +524,20 @@ fn summary_md(
         s,
         "The paper reports one run per method: MIDL recovers all four winds, EUCLID three and UMP two \
          (Table 1). How each method is set up where the paper is silent (the action bound, σ, UMP's \
-         members, EUCLID's diversity term, β, the skill interval, skill relabelling) is written in \
-         `configs/toy.toml` and in midl-agents' crate documentation."
+         members, EUCLID's diversity term, β, the skill interval, skill relabelling, the matching and \
+         the members' start) is written in `configs/toy.toml` and in midl-agents' crate documentation."
+    );
+    let _ = writeln!(
+        s,
+        "\nWhat decides the outcome here is the matching and the members' start, not the skills' \
+         data. The toy's dynamics are deterministic, so with an accurate gate Eq. 8's dynamic-matching \
+         term is about zero wherever a skill's member is the best, whether the skill has its quadrant \
+         to itself or shares it, and the wind members' disagreement is the same in every state: \
+         nothing in the reward keeps skills apart, and the *skills apart* column shows how often \
+         they end apart anyway. Members that follow the data (EM, and UMP's gated mixture) recover \
+         the winds from whatever every skill and `z'` collect, the first steps of each episode in \
+         its random start quadrant included; members that follow their skill (per-skill matching, \
+         EUCLID) end up sharing a quadrant when their skills do."
     );
     s
 }

@@ -29,6 +29,7 @@
 
 use midl_core::nn::Activation;
 use midl_envs::PointMassWindConfig;
+use midl_models::member::WindInit;
 use midl_models::{
     EnsembleConfig, GateConfig, MatchingConfig, MatchingSettings, MemberConfig, RewardConfig,
     RewardSettings, WindMemberConfig,
@@ -134,15 +135,18 @@ impl Default for PretrainConfig {
 }
 
 /// A pretraining run, as one TOML file. Every key is optional; [`ExperimentConfig::default`]
-/// is the toy of paper Section 4.1 with MIDL and per-skill matching.
+/// is the toy of paper Section 4.1 with MIDL and EM matching.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ExperimentConfig {
     /// `ump`, `euclid` or `midl`. Default `midl`.
     pub method: Method,
     /// How members and gate learn from the data: `skill` (F.2), `em` (G.1), `ot` (G.2) or
-    /// `shared` (all members on all data through the gated mixture). Default `skill`. UMP has no
-    /// skills, so `skill` is refused with `method = "ump"`.
+    /// `shared` (all members on all data through the gated mixture). Default `em`: on the toy,
+    /// per-skill matching recovers all four winds in none of 10 seeds and EM in 10 of 10
+    /// (`results/toy/summary.md`; the crate docs say why). F.2 says the paper used per-skill
+    /// matching for its nearly deterministic robot domains; G.1 offers EM as the alternative.
+    /// UMP has no skills, so `skill` is refused with `method = "ump"`.
     pub matching: MatchingConfig,
     /// The run's seed; every random stream is forked from it by name. Default 0.
     pub seed: u64,
@@ -163,8 +167,9 @@ pub struct ExperimentConfig {
     pub pretrain: PretrainConfig,
     /// The skill-conditioned DDPG agent.
     pub agent: DdpgConfig,
-    /// The dynamics ensemble. Default four wind members of norm `0.2·√2` (paper H.2),
-    /// `σ = 0.1`, and midl-models' gate.
+    /// The dynamics ensemble. Default four wind members of norm `0.2·√2` (paper H.2) starting
+    /// evenly spread in angle (`init = "spread"`, [`WindInit::Spread`]), `σ = 0.1`, and a gate
+    /// `(s, a) → 32 → 4` with ReLU.
     pub ensemble: EnsembleConfig,
     /// Settings of the matching variants (only the chosen variant's table is read).
     pub matching_settings: MatchingSettings,
@@ -192,7 +197,7 @@ impl Default for ExperimentConfig {
     fn default() -> Self {
         ExperimentConfig {
             method: Method::Midl,
-            matching: MatchingConfig::Skill,
+            matching: MatchingConfig::Em,
             seed: 0,
             steps: 5000,
             checkpoint_every: 0,
@@ -206,7 +211,10 @@ impl Default for ExperimentConfig {
             agent: DdpgConfig::default(),
             ensemble: EnsembleConfig {
                 sigma: TOY_SIGMA,
-                member: MemberConfig::Wind(WindMemberConfig::default()),
+                member: MemberConfig::Wind(WindMemberConfig {
+                    init: WindInit::Spread,
+                    ..WindMemberConfig::default()
+                }),
                 gate: GateConfig {
                     hidden: vec![32],
                     activation: Activation::Relu,
@@ -373,7 +381,7 @@ mod tests {
             ("", &["env.action_bound=-0.5"], "env.action_bound"),
             ("", &["agent.lr=0"], "agent.lr"),
             ("", &["method=dqn"], "method"),
-            ("", &["method=ump"], "matching"),
+            ("", &["method=ump", "matching=skill"], "matching"),
             ("", &["ensemble.sigma=-1"], "ensemble.sigma"),
             (
                 "",

@@ -57,13 +57,29 @@
 //! # What the toy shows with these readings
 //!
 //! `cargo xtask reproduce toy` writes the measured counts to `results/toy/summary.md`. With
-//! per-skill matching (F.2), MIDL seldom recovers all four winds: skills settle where their
-//! member already fits best, and nothing in Eq. 8 moves two skills that share a quadrant, or a
-//! skill whose member sits between two quadrants, since with an accurate gate the
-//! dynamic-matching term is about zero wherever a skill's member is the best, shared or not, and
-//! the disagreement term is constant. EM matching (G.1), whose members follow the data rather
-//! than the skill labels, recovers all four in about half the seeds or more; so does UMP's gated
-//! mixture on its exploration data.
+//! per-skill matching (F.2), MIDL seldom recovers all four winds, whatever the members' start:
+//! skills settle where their member already fits best, and nothing in Eq. 8 moves two skills
+//! that share a quadrant, or a skill whose member sits between two quadrants. The toy's dynamics
+//! are deterministic, so with an accurate gate the dynamic-matching term `log q(s'|s,a,z) −
+//! log q(s'|s,a)` (the log of the posterior of `z` over the gate's prior) is about zero wherever
+//! a skill's member is the best, shared or not; and the disagreement term is constant, since
+//! wind members predict `s + a + w_z` everywhere. A shared quadrant and a quadrant of one's own
+//! earn the same, and per-skill members follow their skill wherever it drifts.
+//!
+//! Two readings make the result robust, and both are the defaults:
+//! - **EM matching** (G.1, `matching = "em"`): members follow the data by their posterior, not
+//!   the skill that collected it, so every quadrant that any skill (or `z'`) visits pulls the
+//!   member that explains it best, and two members on one quadrant split when data of another
+//!   arrives.
+//! - **Spread wind members** (`ensemble.member.init = "spread"`, midl-models' `WindInit`): the
+//!   four directions start evenly spaced in angle with one random rotation. With independent
+//!   random directions, two members often start nearest the same true wind (for four
+//!   directions, all four start in different basins only 4!/4⁴ ≈ 9% of the time) and EM then
+//!   recovers all four winds in about half the seeds.
+//!
+//! UMP's gated mixture on its exploration data (matching `shared`) profits from the spread start
+//! as much as MIDL with EM does: on the toy the matching, not the skills' data, decides the
+//! outcome. The summary reports every variant as it comes out.
 //!
 //! Features: none.
 

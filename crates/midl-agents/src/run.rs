@@ -11,6 +11,7 @@
 
 use std::path::Path;
 
+use midl_envs::point_mass_wind::quadrant;
 use serde::{Deserialize, Serialize};
 
 use crate::output::RunDir;
@@ -44,6 +45,14 @@ pub struct RunResult {
     pub gate_accuracy: Option<f64>,
     /// Transitions collected by each skill, `z'` last.
     pub transitions_per_skill: Vec<usize>,
+    /// For each skill, `z'` last, the quadrant (0 = I, ..., 3 = IV) that holds most of the
+    /// states in its sub-buffer at the end (the states of `visits.csv`; `null` for a skill
+    /// without data).
+    pub skill_quadrants: Vec<Option<usize>>,
+    /// How many different quadrants the skills of `Z` (not `z'`) hold: 4 when each of four
+    /// skills ends in a quadrant of its own, as the paper's Figure 2 shows MIDL's skills; 0
+    /// for UMP, which has no skills but `z'`.
+    pub distinct_skill_quadrants: usize,
     /// Wall-clock seconds of the pretraining (setup included, writing the files excluded).
     pub seconds: f64,
     /// Environment steps per second.
@@ -83,11 +92,48 @@ impl RunResult {
             recovered: m.is_some_and(|m| m.recovered),
             gate_accuracy,
             transitions_per_skill: outcome.transitions_per_skill.clone(),
+            skill_quadrants: skill_quadrants(config, outcome),
+            distinct_skill_quadrants: {
+                let num_members = config.ensemble.num_members;
+                let mut held: Vec<usize> = skill_quadrants(config, outcome)
+                    .into_iter()
+                    .enumerate()
+                    .filter(|&(z, _)| z < num_members)
+                    .filter_map(|(_, q)| q)
+                    .collect();
+                held.sort_unstable();
+                held.dedup();
+                held.len()
+            },
             seconds: outcome.seconds,
             steps_per_second: config.steps as f64 / outcome.seconds.max(1e-12),
             threads: config.threads,
         }
     }
+}
+
+/// The majority quadrant of each acting skill's visited states, `z'` last (see
+/// [`RunResult::skill_quadrants`]).
+fn skill_quadrants(config: &ExperimentConfig, outcome: &PretrainOutcome) -> Vec<Option<usize>> {
+    majority_quadrants(&config.skills(), &outcome.visits)
+}
+
+/// For each of `skills`, the quadrant holding most of its `visits` (`(skill, x, y)`), the lower
+/// quadrant on a tie, `None` without visits.
+fn majority_quadrants(skills: &[usize], visits: &[(usize, f32, f32)]) -> Vec<Option<usize>> {
+    let num_skills = skills.iter().max().map_or(0, |&z| z + 1);
+    let mut counts = vec![[0usize; 4]; num_skills];
+    for &(z, x, y) in visits {
+        counts[z][quadrant([f64::from(x), f64::from(y)])] += 1;
+    }
+    skills
+        .iter()
+        .map(|&z| {
+            let c = counts[z];
+            let best = (0..4).max_by_key(|&q| (c[q], std::cmp::Reverse(q)))?;
+            (c[best] > 0).then_some(best)
+        })
+        .collect()
 }
 
 /// A unit enum's serde name (`"em"`).
@@ -126,4 +172,27 @@ pub fn run_pretrain(config: &ExperimentConfig, out: &Path) -> Result<RunResult> 
     let json = serde_json::to_string_pretty(&result).expect("a run result serialises") + "\n";
     dir.write("result.json", json.as_bytes())?;
     Ok(result)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::majority_quadrants;
+
+    #[test]
+    fn each_skill_gets_the_quadrant_of_most_of_its_states() {
+        let visits = [
+            (0, 1.0, 2.0),
+            (0, -1.0, 2.0),
+            (0, 3.0, 0.0), // on the axis: quadrant I
+            (1, -1.0, -1.0),
+            (2, 0.5, -4.0),
+            (2, -0.5, -4.0),
+        ];
+        assert_eq!(
+            majority_quadrants(&[0, 1, 2, 3], &visits),
+            vec![Some(0), Some(2), Some(2), None],
+            "a tie goes to the lower quadrant; a skill without data has none"
+        );
+        assert_eq!(majority_quadrants(&[3], &visits), vec![None]);
+    }
 }

@@ -27,9 +27,10 @@ fn recovered(seeds: std::ops::Range<u64>, extra: &[String]) -> Vec<usize> {
 
 #[test]
 fn midl_with_em_recovers_all_four_winds() {
+    // Measured: all four in each of seeds 0 to 9 (results/toy/summary.md).
     let counts = recovered(0..6, &[]);
     assert!(
-        counts.iter().filter(|&&c| c == 4).count() >= 2,
+        counts.iter().filter(|&&c| c == 4).count() >= 5,
         "winds recovered per seed: {counts:?}"
     );
     assert!(
@@ -45,8 +46,12 @@ fn midl_with_em_recovers_other_winds_too() {
         "env.winds=[[0.3,0.3],[-0.3,0.3],[-0.3,-0.3],[0.3,-0.3]]".to_string(),
         format!("ensemble.member.norm={norm}"),
     ];
+    // Measured: all four in each of seeds 0 to 9.
     let counts = recovered(0..6, &extra);
-    assert!(counts.contains(&4), "winds recovered per seed: {counts:?}");
+    assert!(
+        counts.iter().filter(|&&c| c == 4).count() >= 5,
+        "winds recovered per seed: {counts:?}"
+    );
     assert!(
         counts.iter().all(|&c| c >= 2),
         "winds recovered per seed: {counts:?}"

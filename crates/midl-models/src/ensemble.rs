@@ -12,7 +12,7 @@ use midl_core::{Float, Mat, MatRef, ParamId, ParamStore, Tape, Var};
 use serde::{Deserialize, Serialize};
 
 use crate::error::invalid;
-use crate::member::{Member, MemberConfig, MemberWorkspace};
+use crate::member::{Member, MemberConfig, MemberWorkspace, WindInit, WindMember};
 use crate::Result;
 
 /// Settings of the gating network `q_ψ(z|s,a)`: an MLP from `[s, a]` to `|Z|` logits.
@@ -193,7 +193,9 @@ pub struct Ensemble<T: Float = f32> {
 
 impl<T: Float> Ensemble<T> {
     /// Builds the ensemble for states of `state_dim` and actions of `action_dim` features.
-    /// Member `k` is drawn from `seeds.fork("member", k)`, the gate from `seeds.fork("gate", 0)`.
+    /// Member `k` is drawn from `seeds.fork("member", k)` (wind members with
+    /// [`crate::WindInit::Spread`] are then turned to evenly spaced directions), the gate from
+    /// `seeds.fork("gate", 0)`.
     /// The gate's last layer starts at zero, so `q_ψ(z|s,a)` starts uniform (the prior of
     /// Eq. 20).
     ///
@@ -217,6 +219,12 @@ impl<T: Float> Ensemble<T> {
                 action_dim,
                 &mut rng,
             )?);
+        }
+        if let MemberConfig::Wind(w) = &cfg.member {
+            if w.init == WindInit::Spread {
+                let vs: Vec<ParamId> = members.iter().map(|m| m.params()[0]).collect();
+                WindMember::spread(&mut store, &vs, w.norm, &mut seeds.fork("member_spread", 0));
+            }
         }
         let mut dims = vec![state_dim + action_dim];
         dims.extend(&cfg.gate.hidden);
@@ -641,7 +649,10 @@ mod tests {
             msg.starts_with("invalid config value `ensemble.num_members` = 0"),
             "{msg}"
         );
-        let wind = MemberConfig::Wind(WindMemberConfig { norm: -1.0 });
+        let wind = MemberConfig::Wind(WindMemberConfig {
+            norm: -1.0,
+            ..WindMemberConfig::default()
+        });
         let msg = bad(EnsembleConfig {
             member: wind,
             ..EnsembleConfig::default()

@@ -16,7 +16,7 @@ use midl_core::{Float, Mat, MatRef, ParamId, ParamStore, Tape, Var};
 use serde::{Deserialize, Serialize};
 
 pub use mlp::{MlpMember, MlpMemberConfig};
-pub use wind::{WindMember, WindMemberConfig};
+pub use wind::{WindInit, WindMember, WindMemberConfig};
 
 use crate::Result;
 

@@ -1,6 +1,6 @@
 //! The toy's member: a learnable wind vector of fixed norm (paper H.2).
 
-use midl_core::rng::{standard_normal, Rng};
+use midl_core::rng::{standard_normal, unit_f64, Rng};
 use midl_core::{Float, Mat, MatRef, ParamId, ParamStore, Tape, Var};
 use serde::{Deserialize, Serialize};
 
@@ -16,14 +16,33 @@ pub struct WindMemberConfig {
     /// `0.2·√2 ≈ 0.2828`, the norm of the toy's true wind `0.2·(sign x, sign y)` (paper H.2:
     /// "constrained to have the same magnitude (0.2√2) as the wind").
     pub norm: f64,
+    /// How the members' directions start (the paper does not say); see [`WindInit`].
+    pub init: WindInit,
 }
 
 impl Default for WindMemberConfig {
     fn default() -> Self {
         Self {
             norm: 0.2 * std::f64::consts::SQRT_2,
+            init: WindInit::Random,
         }
     }
+}
+
+/// The starting directions of an ensemble's wind members.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum WindInit {
+    /// Each member independently uniform on the sphere (its own stream
+    /// `seeds.fork("member", k)`).
+    #[default]
+    Random,
+    /// In the plane only: the `|Z|` members evenly spaced in angle, `θ_k = θ_0 + 2πk/|Z|`, with
+    /// one uniformly random `θ_0` (stream `seeds.fork("member_spread", 0)`): every member starts
+    /// as far from the others as possible, so that no two start in the same basin. This is the
+    /// usual symmetry-breaking start of a mixture's components (k-means++ spreads its centres
+    /// for the same reason), and it assumes nothing about the true winds.
+    Spread,
 }
 
 impl WindMemberConfig {
@@ -35,6 +54,13 @@ impl WindMemberConfig {
                 &format!("{key}.norm"),
                 self.norm,
                 "the wind norm must be positive and finite",
+            ));
+        }
+        if self.init == WindInit::Spread && state_dim != 2 {
+            return Err(invalid(
+                &format!("{key}.init"),
+                "\"spread\"",
+                &format!("evenly spread directions are defined in the plane, the state has {state_dim} dimensions"),
             ));
         }
         if action_dim != state_dim {
@@ -103,6 +129,28 @@ impl WindMember {
             v: [v],
             norm: cfg.norm,
             dim,
+        }
+    }
+
+    /// Turns the 2-D directions `vs` (each `(1, 2)`, of length `norm`) to `θ_k = θ_0 + 2πk/n`
+    /// with `θ_0` uniform from `rng` ([`WindInit::Spread`]).
+    pub(crate) fn spread<T: Float>(
+        store: &mut ParamStore<T>,
+        vs: &[ParamId],
+        norm: f64,
+        rng: &mut Rng,
+    ) {
+        let theta0 = std::f64::consts::TAU * unit_f64(rng);
+        for (k, &v) in vs.iter().enumerate() {
+            let theta = theta0 + std::f64::consts::TAU * k as f64 / vs.len() as f64;
+            let m = store.value_mut(v);
+            assert_eq!(
+                (m.nrows(), m.ncols()),
+                (1, 2),
+                "WindMember::spread: 2-D directions"
+            );
+            m[(0, 0)] = T::of(norm * theta.cos());
+            m[(0, 1)] = T::of(norm * theta.sin());
         }
     }
 
@@ -317,13 +365,71 @@ mod tests {
             .validate("ensemble.member", 2, 3)
             .unwrap_err();
         assert!(err.to_string().contains("action_dim == state_dim"), "{err}");
-        let err = WindMemberConfig { norm: 0.0 }
-            .validate("ensemble.member", 2, 2)
-            .unwrap_err();
+        let err = WindMemberConfig {
+            norm: 0.0,
+            ..WindMemberConfig::default()
+        }
+        .validate("ensemble.member", 2, 2)
+        .unwrap_err();
         assert!(
             err.to_string()
                 .starts_with("invalid config value `ensemble.member.norm` = 0"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn spread_members_start_evenly_spaced_with_the_norm_and_a_seeded_rotation() {
+        use crate::{Ensemble, EnsembleConfig, MemberConfig};
+        let cfg = |init| EnsembleConfig {
+            member: MemberConfig::Wind(WindMemberConfig {
+                init,
+                ..WindMemberConfig::default()
+            }),
+            ..EnsembleConfig::default()
+        };
+        let norm = WindMemberConfig::default().norm;
+        let spread = |seed| {
+            Ensemble::<f64>::new(&cfg(WindInit::Spread), 2, 2, &Seeds::new(seed))
+                .unwrap()
+                .learned_winds()
+                .unwrap()
+        };
+        let winds = spread(3);
+        let k = winds.len();
+        assert_eq!(k, 4);
+        for (i, w) in winds.iter().enumerate() {
+            assert!((w[0].hypot(w[1]) - norm).abs() < 1e-12, "member {i}: {w:?}");
+            // Member i + 1 is member i turned by 2π/|Z|.
+            let next = winds[(i + 1) % k];
+            let turn =
+                (next[1].atan2(next[0]) - w[1].atan2(w[0])).rem_euclid(std::f64::consts::TAU);
+            assert!(
+                (turn - std::f64::consts::TAU / k as f64).abs() < 1e-9,
+                "turn {turn}"
+            );
+        }
+        assert_eq!(spread(3), winds, "the same seed gives the same start");
+        assert_ne!(spread(4), winds, "another seed turns the spread");
+        let random = Ensemble::<f64>::new(&cfg(WindInit::Random), 2, 2, &Seeds::new(3))
+            .unwrap()
+            .learned_winds()
+            .unwrap();
+        assert_ne!(random, winds);
+    }
+
+    #[test]
+    fn a_spread_start_outside_the_plane_is_a_config_error() {
+        let cfg = WindMemberConfig {
+            init: WindInit::Spread,
+            ..WindMemberConfig::default()
+        };
+        let err = cfg
+            .validate("ensemble.member", 3, 3)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("ensemble.member.init"), "{err}");
+        assert!(err.contains("3 dimensions"), "{err}");
+        assert!(cfg.validate("ensemble.member", 2, 2).is_ok());
     }
 }
