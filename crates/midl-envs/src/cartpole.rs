@@ -34,15 +34,16 @@
 //! integrator="RK4"`), one physics step per environment step (dm_control's control step
 //! equals the physics step here). The rail's ends, `x = ±1.8`, are modelled one of two ways
 //! ([`CartpoleConfig::rail`]):
-//! - [`Rail::Inelastic`], the default: a perfectly inelastic stop. When a step ends past the
-//!   end, the cart is put on it and an impulse along the slider removes its outward velocity
-//!   (the pole's generalised momentum is kept, so `θ̇` changes by
-//!   `m l cos θ · ẋ / (I + m l²)`). midl-plan's swing-up tests were measured on it.
-//! - [`Rail::Soft`]: MuJoCo's soft limit with the XML's `solreflimit=".08 1"` and the default
-//!   `solimp` (the crate's private `limit` module computes the force), evaluated at every
-//!   Runge–Kutta stage as MuJoCo's RK4 does. With it, trajectories match MuJoCo 3.17.0 on
-//!   dm_control's `cartpole.xml` to rounding, rail hits included (tested against recorded
-//!   MuJoCo states); the cart then sinks up to about 0.15 m past the end when it hits it fast.
+//! - [`Rail::Soft`], the default: MuJoCo's soft limit with the XML's `solreflimit=".08 1"`
+//!   and the default `solimp` (the crate's private `limit` module computes the force),
+//!   evaluated at every Runge–Kutta stage as MuJoCo's RK4 does. With it, trajectories match
+//!   MuJoCo 3.17.0 on dm_control's `cartpole.xml` to rounding, rail hits included (tested
+//!   against recorded MuJoCo states); the cart sinks up to about 0.15 m past the end when it
+//!   hits it fast.
+//! - [`Rail::Inelastic`]: a perfectly inelastic stop. When a step ends past the end, the cart
+//!   is put on it and an impulse along the slider removes its outward velocity (the pole's
+//!   generalised momentum is kept, so `θ̇` changes by `m l cos θ · ẋ / (I + m l²)`); the cart
+//!   then never leaves `[−1.8, 1.8]`.
 //!
 //! Both agree exactly until the cart reaches an end. Without damping, control or the rail,
 //! the energy `E = ½ q̇ᵀ M(θ) q̇ + m g l cos θ` is conserved to the integrator's accuracy:
@@ -138,9 +139,9 @@ pub struct CartpoleConfig {
     /// Hinge (pole) damping in N·m·s/rad; finite and non-negative. Default 2e-6
     /// (`cartpole.xml`, class `pole`).
     pub hinge_damping: f64,
-    /// How the rail's ends stop the cart: `inelastic` (default, the stop midl-plan's tests
-    /// were measured on) or `soft` (MuJoCo's soft limit, matching dm_control exactly); see
-    /// the module docs.
+    /// How the rail's ends stop the cart: `soft` (MuJoCo's soft limit, so that this is
+    /// dm_control's cartpole exactly; the default) or `inelastic` (a hard stop); see the
+    /// module docs.
     pub rail: Rail,
 }
 
@@ -148,10 +149,10 @@ pub struct CartpoleConfig {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Rail {
+    /// MuJoCo's soft limit with `solreflimit = (0.08, 1)`, dm_control's rail.
+    Soft,
     /// A perfectly inelastic stop at the end.
     Inelastic,
-    /// MuJoCo's soft limit with `solreflimit = (0.08, 1)`.
-    Soft,
 }
 
 impl Default for CartpoleConfig {
@@ -162,7 +163,7 @@ impl Default for CartpoleConfig {
             action_repeat: 1,
             slider_damping: 5e-4,
             hinge_damping: 2e-6,
-            rail: Rail::Inelastic,
+            rail: Rail::Soft,
         }
     }
 }
@@ -566,12 +567,12 @@ mod tests {
             };
             check_env_contract(move || Box::new(config.make().unwrap()));
         }
-        let soft = CartpoleConfig {
+        let hard = CartpoleConfig {
             task: "swingup".into(),
-            rail: Rail::Soft,
+            rail: Rail::Inelastic,
             ..Default::default()
         };
-        check_env_contract(move || Box::new(soft.make().unwrap()));
+        check_env_contract(move || Box::new(hard.make().unwrap()));
         let repeated = CartpoleConfig {
             task: "swingup".into(),
             action_repeat: 8,
@@ -741,14 +742,18 @@ mod tests {
                 };
                 let out = e.step(&[u], &mut obs).unwrap();
                 assert!((0.0..=1.0).contains(&out.reward), "{task}: {}", out.reward);
-                assert!(obs[0].abs() <= SLIDER_LIMIT);
+                assert!(obs[0].abs() < SLIDER_LIMIT + 0.2, "{}", obs[0]);
             }
         }
     }
 
     #[test]
     fn the_inelastic_rail_stops_the_cart_at_the_end() {
-        let mut e = env("swingup");
+        let mut e = Cartpole::new(CartpoleConfig {
+            rail: Rail::Inelastic,
+            ..Default::default()
+        })
+        .unwrap();
         e.set_state(&[1.79, PI, 2.0, 0.0]).unwrap();
         let mut obs = [0.0; 5];
         e.step(&[1.0], &mut obs).unwrap();
@@ -767,11 +772,7 @@ mod tests {
 
     #[test]
     fn the_soft_rail_stops_the_cart_as_mujoco_does() {
-        let mut e = Cartpole::new(CartpoleConfig {
-            rail: Rail::Soft,
-            ..Default::default()
-        })
-        .unwrap();
+        let mut e = env("swingup");
         e.set_state(&[1.79, PI, 2.0, 0.0]).unwrap();
         let mut obs = [0.0; 5];
         let mut max_x: f64 = 0.0;
@@ -798,7 +799,11 @@ mod tests {
         assert!(obs[0] < SLIDER_LIMIT && obs[3] < 0.0);
         assert!(e.set_state(&[1.81, 0.0, 0.0, 0.0]).is_ok());
         // Away from the ends both rails give the same trajectory, bit for bit.
-        let mut hard = env("reward_free");
+        let mut hard = Cartpole::new(CartpoleConfig {
+            rail: Rail::Inelastic,
+            ..Default::default()
+        })
+        .unwrap();
         for e in [&mut e as &mut Cartpole, &mut hard] {
             e.set_state(&[0.0, 1.0, 0.0, 0.0]).unwrap();
             for t in 0..200 {
@@ -884,8 +889,8 @@ mod tests {
             toml::from_str::<CartpoleConfig>(&text).unwrap(),
             CartpoleConfig::default()
         );
-        let c: CartpoleConfig = toml::from_str("rail = \"soft\"").unwrap();
-        assert_eq!(c.rail, Rail::Soft);
+        let c: CartpoleConfig = toml::from_str("rail = \"inelastic\"").unwrap();
+        assert_eq!(c.rail, Rail::Inelastic);
         let err = toml::from_str::<CartpoleConfig>("rail = \"rubber\"")
             .unwrap_err()
             .to_string();

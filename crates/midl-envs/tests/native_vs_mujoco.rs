@@ -9,8 +9,8 @@
 //! `repr`. The native state vectors are laid out the same way (`[q, q̇]`). Over all 300
 //! steps the largest difference measured was 1.5e-14 (reacher velocities); the tolerance
 //! 1e-9 leaves room for other platforms' libm while any change of constants, equations,
-//! integrator or limit model fails it (cartpole's default inelastic rail is 0.58 rad off after
-//! the hit, so cartpole is checked with `rail = soft`).
+//! integrator or limit model fails it (cartpole's `rail = inelastic` option is 0.58 rad off
+//! after the hit, so cartpole is checked with its default `rail = soft`, named explicitly).
 
 use midl_envs::{
     Cartpole, CartpoleConfig, Env, Pendulum, PendulumConfig, PointMass, PointMassConfig, Rail,

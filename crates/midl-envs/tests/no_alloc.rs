@@ -127,11 +127,11 @@ fn stepping_the_native_domains_allocates_nothing() {
             vec![&[1.0], &[-0.2]],
         ),
         (
-            "cartpole soft rail",
+            "cartpole inelastic rail",
             Box::new(
                 CartpoleConfig {
                     task: "swingup".into(),
-                    rail: Rail::Soft,
+                    rail: Rail::Inelastic,
                     ..Default::default()
                 }
                 .make()
