@@ -7,10 +7,12 @@
 //! (Eq. 21, 25); the dynamic-matching variants behind [`Matching`] ([`PerSkill`], F.2;
 //! [`Em`], G.1; [`Ot`], G.2; [`Shared`] for UMP); and the intrinsic rewards behind
 //! [`IntrinsicReward`] ([`MidlReward`], Eq. 8; [`Disagreement`], Eq. 13; [`EuclidReward`],
-//! Eq. 16). It knows nothing about environments, replay or policies: a batch of transitions
-//! ([`Batch`]) goes in, parameter updates and rewards come out. Training runs in `f32`; every
-//! type is generic over midl-core's [`Float`](midl_core::Float) so that the gradient checks run
-//! the same code in `f64`.
+//! Eq. 16); and TD-MPC's TOLD world model whose latent dynamics is the gated ensemble
+//! ([`Told`], behind the object-safe [`WorldModel`], also a `midl_plan::Rollout` over latents).
+//! It knows nothing about environments or replay: a batch of transitions ([`Batch`]) or of
+//! sequences ([`SequenceBatch`]) goes in, parameter updates and rewards come out. Training runs
+//! in `f32`; every type but [`Told`] (`f32` only, as the planners) is generic over midl-core's
+//! [`Float`](midl_core::Float) so that the gradient checks run the same code in `f64`.
 //!
 //! Config enums become trait objects in one place each: [`MemberConfig::build`],
 //! [`MatchingConfig::build`], [`RewardConfig::build`]. Every config struct is serde with

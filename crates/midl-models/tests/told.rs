@@ -160,15 +160,31 @@ fn tiny(num_members: usize) -> ToldConfig {
     }
 }
 
+/// What [`hand_losses`] computes.
+struct Hand {
+    /// Batch means: consistency, reward, value; the gate's loss; the total.
+    losses: [f64; 5],
+    /// The PER priorities, one per sequence.
+    priorities: Vec<f64>,
+    /// The rollout's latents z_0 .. z_H, each `B` rows.
+    zs: Vec<Vec<Vec<f64>>>,
+}
+
 /// The losses of reference §1.2 computed by hand in f64 from the parameters, for a model of
-/// one or two members with `skill` matching.
+/// one or more members with `skill` matching (sequences of the exploration skill `z' = K`
+/// rolled out by the gate's probabilities).
 fn hand_losses(
     online: &ParamStore<f32>,
     target: &ParamStore<f32>,
     cfg: &ToldConfig,
     batch: &SequenceBatch,
-) -> [f64; 5] {
-    let (h, b, k) = (cfg.horizon, batch.batch_size(), cfg.num_members);
+) -> Hand {
+    let (h, b, k, l) = (
+        cfg.horizon,
+        batch.batch_size(),
+        cfg.num_members,
+        cfg.latent_dim,
+    );
     let obs = |t: usize| rows(&batch.obs, t * b, b);
     let act = |t: usize| rows(&batch.actions, t * b, b);
     let member = |m: usize, x: &[Vec<f64>]| {
@@ -180,7 +196,9 @@ fn hand_losses(
         mlp(online, &name, 3, x)
     };
     let mut z = mlp(online, "encoder", 2, &obs(0));
+    let mut zs = vec![z.clone()];
     let (mut cons, mut rew, mut val) = (vec![0.0; b], vec![0.0; b], vec![0.0; b]);
+    let mut priorities = vec![0.0; b];
     let (mut gate, mut penalty) = (0.0, 0.0);
     for t in 0..h {
         let rho = cfg.rho.powi(t as i32);
@@ -192,40 +210,51 @@ fn hand_losses(
         let a_next = pi(online, &z_on);
         let x = cat(&z_on, &a_next);
         let (t1, t2) = (q(target, "q1", &x), q(target, "q2", &x));
-        let mut next = vec![vec![0.0; cfg.latent_dim]; b];
-        for i in 0..b {
-            let m = batch.skills[i].min(k - 1);
-            next[i] = member(m, &za[i..i + 1]).remove(0);
-            let r = batch.rewards[t * b + i] as f64;
-            let y = r + cfg.discount * t1[i].min(t2[i]);
-            let c = (0..cfg.latent_dim)
-                .map(|d| (next[i][d] - z_tgt[i][d]).powi(2))
-                .sum::<f64>()
-                / cfg.latent_dim as f64;
-            cons[i] += rho * c;
-            rew[i] += rho * (r_hat[i][0] - r).powi(2);
-            val[i] += rho * ((q1[i] - y).powi(2) + (q2[i] - y).powi(2));
-        }
+        // The gate's probabilities on the real latent transition (h⁻(s_t), a_t), and Eq. 28.
+        let mut probs = vec![vec![1.0; k]; b];
         if k > 1 {
-            // Eq. 28 on the real latent transition (h⁻(s_t), a_t) -> h⁻(s_{t+1}).
-            let zs = mlp(target, "encoder", 2, &obs(t));
-            let x = cat(&zs, &act(t));
+            let zt = mlp(target, "encoder", 2, &obs(t));
+            let x = cat(&zt, &act(t));
             let logits = mlp(online, "gate", 2, &x);
             for i in 0..b {
                 let mx = logits[i].iter().cloned().fold(f64::NEG_INFINITY, f64::max);
                 let s: f64 = logits[i].iter().map(|l| (l - mx).exp()).sum();
                 for m in 0..k {
-                    let p = (logits[i][m] - mx).exp() / s;
+                    probs[i][m] = (logits[i][m] - mx).exp() / s;
                     let f = member(m, &x[i..i + 1]).remove(0);
-                    let e: f64 = (0..cfg.latent_dim)
-                        .map(|d| (f[d] - z_tgt[i][d]).powi(2))
-                        .sum();
-                    gate += p * e / (h * b) as f64;
+                    let e: f64 = (0..l).map(|d| (f[d] - z_tgt[i][d]).powi(2)).sum();
+                    gate += probs[i][m] * e / (h * b) as f64;
                     penalty += cfg.gate_logit_penalty * logits[i][m].powi(2) / (h * b) as f64;
                 }
             }
         }
+        let mut next = vec![vec![0.0; l]; b];
+        for i in 0..b {
+            let weights: Vec<f64> = if batch.skills[i] < k {
+                (0..k)
+                    .map(|m| f64::from(u8::from(m == batch.skills[i])))
+                    .collect()
+            } else {
+                probs[i].clone()
+            };
+            let mut c = 0.0;
+            for m in 0..k {
+                let f = member(m, &za[i..i + 1]).remove(0);
+                for d in 0..l {
+                    next[i][d] += weights[m] * f[d];
+                }
+                c += weights[m] * (0..l).map(|d| (f[d] - z_tgt[i][d]).powi(2)).sum::<f64>()
+                    / l as f64;
+            }
+            let r = batch.rewards[t * b + i] as f64;
+            let y = r + cfg.discount * t1[i].min(t2[i]);
+            cons[i] += rho * c;
+            rew[i] += rho * (r_hat[i][0] - r).powi(2);
+            val[i] += rho * ((q1[i] - y).powi(2) + (q2[i] - y).powi(2));
+            priorities[i] += rho * ((q1[i] - y).abs() + (q2[i] - y).abs());
+        }
         z = next;
+        zs.push(z.clone());
     }
     let clamp = |v: f64| v.min(1e4);
     let mut total = 0.0;
@@ -239,7 +268,11 @@ fn hand_losses(
     total /= (b * h) as f64;
     total += cfg.gate_coef * (gate + penalty);
     let mean = |v: &[f64]| v.iter().sum::<f64>() / b as f64;
-    [mean(&cons), mean(&rew), mean(&val), gate, total]
+    Hand {
+        losses: [mean(&cons), mean(&rew), mean(&val), gate, total],
+        priorities,
+        zs,
+    }
 }
 
 fn close(a: f64, b: f64, what: &str) {
@@ -251,7 +284,7 @@ fn close(a: f64, b: f64, what: &str) {
 
 #[test]
 fn each_loss_matches_a_hand_computation() {
-    for k in [1, 2] {
+    for k in [1, 2, 3] {
         let cfg = tiny(k);
         let mut told = Told::new(&cfg, 4, 2, &Seeds::new(1)).unwrap();
         // Random online and (different) target parameters, so that no head is zero.
@@ -259,10 +292,16 @@ fn each_loss_matches_a_hand_computation() {
         randomize(told.target_store_mut(), 20 + k as u64, 0.6);
         let mut batch = random_batch(2, 4, 4, 2, 3);
         batch.weights = vec![0.5, 2.0, 1.0, 0.25];
-        batch.skills = vec![0, 1, 1, 0].into_iter().map(|z| z.min(k - 1)).collect();
+        // With three members, the last sequence is of the exploration skill z' = 3.
+        batch.skills = match k {
+            1 => vec![0; 4],
+            2 => vec![0, 1, 1, 0],
+            _ => vec![0, 2, 1, 3],
+        };
         let before = told.store().clone();
         let target = told.target_store().clone();
-        let [cons, rew, val, gate, total] = hand_losses(&before, &target, &cfg, &batch);
+        let hand = hand_losses(&before, &target, &cfg, &batch);
+        let [cons, rew, val, gate, total] = hand.losses;
         let losses = told
             .update(&batch, &mut Seeds::new(0).fork("noise", 0))
             .unwrap();
@@ -271,34 +310,21 @@ fn each_loss_matches_a_hand_computation() {
         close(losses.value, val, "value");
         close(losses.gate, gate, "gate");
         close(losses.total, total, "total");
+        for (i, (&p, &e)) in told.priorities().iter().zip(&hand.priorities).enumerate() {
+            close(p as f64, e, &format!("priority {i}"));
+        }
         assert!(losses.grad_norm > 0.0);
 
         // The policy loss: π before its step, the Qs after the model step, z_t of the rollout
         // under the parameters before the update.
         let after = told.store();
-        let (b, h) = (4, 2);
-        let mut z = mlp(&before, "encoder", 2, &rows(&batch.obs, 0, b));
         let mut pi_loss = 0.0;
-        for t in 0..=h {
-            let a = pi(&before, &z);
-            let x = cat(&z, &a);
+        for (t, z) in hand.zs.iter().enumerate() {
+            let a = pi(&before, z);
+            let x = cat(z, &a);
             let (q1, q2) = (q(after, "q1", &x), q(after, "q2", &x));
-            let m = (0..b).map(|i| q1[i].min(q2[i])).sum::<f64>() / b as f64;
+            let m = (0..z.len()).map(|i| q1[i].min(q2[i])).sum::<f64>() / z.len() as f64;
             pi_loss -= cfg.rho.powi(t as i32) * m;
-            if t < h {
-                let za = cat(&z, &rows(&batch.actions, t * b, b));
-                z = (0..b)
-                    .map(|i| {
-                        let m = batch.skills[i];
-                        let name = if k == 1 {
-                            "dynamics".to_string()
-                        } else {
-                            format!("dynamics.{m}")
-                        };
-                        mlp(&before, &name, 3, &za[i..i + 1]).remove(0)
-                    })
-                    .collect();
-            }
         }
         close(losses.pi, pi_loss, "pi");
     }
