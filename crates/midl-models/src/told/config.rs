@@ -129,7 +129,6 @@ impl ToldConfig {
 
     /// The paper's settings at sizes that train in minutes on two CPU cores: latent 32,
     /// encoder 64, MLPs 128, gate `[32]`; every coefficient as [`paper`](Self::paper).
-    /// An update at batch 256 takes a few milliseconds.
     pub fn small() -> Self {
         Self {
             latent_dim: 32,
