@@ -21,7 +21,7 @@ usage: cargo xtask <command> [options]
 
 commands:
   bench [NAME...] [--threads N] [--quick] [--torch PYTHON]
-      Runs midl's criterion benchmarks (all of them, or the named ones: core), prints the
+      Runs midl's criterion benchmarks (all of them, or the named ones: core, told, plan), prints the
       median of every case in milliseconds and writes target/bench/<NAME>.json.
         --threads N      threads for midl (MIDL_THREADS) and for PyTorch (default 1)
         --quick          criterion's quick mode: few samples, for a smoke run
@@ -65,23 +65,71 @@ struct BenchSpec {
     cases: &'static [&'static str],
     /// The PyTorch script in `shared/bench/` that measures the same cases, if there is one.
     torch_script: Option<&'static str>,
+    /// Extra arguments for the PyTorch script (besides `--threads N`).
+    torch_args: &'static [&'static str],
+    /// How the PyTorch script prints its figures.
+    torch_output: TorchOutput,
+}
+
+/// The output format of a PyTorch reference script.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum TorchOutput {
+    /// One flat JSON object `{"<case>": median_ms, ...}` on the last line (`torch_core.py`).
+    FlatLastLine,
+    /// One indented JSON object for the whole output, the medians under
+    /// `torch.threads_<N>.<case>.median_ms` (`torch_anchor.py`).
+    Anchor,
 }
 
 /// Every benchmark the xtask knows.
-const BENCHES: &[BenchSpec] = &[BenchSpec {
-    name: "core",
-    package: "midl-core",
-    target: "core",
-    group: "core",
-    cases: &[
-        "mlp_step_b512",
-        "ensemble4_step_b512",
-        "mlp_forward_b537",
-        "matmul_512x1056x1024",
-        "matmul_512x1024x1024",
-    ],
-    torch_script: Some("torch_core.py"),
-}];
+const BENCHES: &[BenchSpec] = &[
+    BenchSpec {
+        name: "core",
+        package: "midl-core",
+        target: "core",
+        group: "core",
+        cases: &[
+            "mlp_step_b512",
+            "ensemble4_step_b512",
+            "mlp_forward_b537",
+            "matmul_512x1056x1024",
+            "matmul_512x1024x1024",
+        ],
+        torch_script: Some("torch_core.py"),
+        torch_args: &[],
+        torch_output: TorchOutput::FlatLastLine,
+    },
+    BenchSpec {
+        name: "told",
+        package: "midl-models",
+        target: "told",
+        group: "told",
+        cases: &[
+            "told_update",
+            "ensemble_update",
+            "mppi_plan",
+            "mppi_plan_single",
+        ],
+        torch_script: Some("torch_anchor.py"),
+        torch_args: &[
+            "--only",
+            "told_update,ensemble_update,mppi_plan,mppi_plan_single",
+            "--skip-numpy",
+            "--skip-cpu",
+        ],
+        torch_output: TorchOutput::Anchor,
+    },
+    BenchSpec {
+        name: "plan",
+        package: "midl-plan",
+        target: "plan",
+        group: "plan",
+        cases: &["mppi_tdmpc_537x5x6_s50_a6", "cem_512x5x6_s50_a6"],
+        torch_script: None,
+        torch_args: &[],
+        torch_output: TorchOutput::FlatLastLine,
+    },
+];
 
 /// A parsed command line.
 #[derive(Debug, PartialEq)]
@@ -288,7 +336,7 @@ fn bench(args: &BenchArgs) -> Result<()> {
                 println!("no PyTorch reference for `{}`; skipped", spec.name);
                 continue;
             };
-            let torch = run_torch(&root, python, script, args.threads)?;
+            let torch = run_torch(&root, python, script, spec, args.threads)?;
             println!(
                 "\n{} ({} thread(s)), midl vs PyTorch:",
                 spec.name, args.threads
@@ -484,6 +532,7 @@ fn run_torch(
     root: &Path,
     python: &str,
     script: &str,
+    spec: &BenchSpec,
     threads: usize,
 ) -> Result<serde_json::Map<String, Value>> {
     let path = root.join("..").join("shared").join("bench").join(script);
@@ -493,15 +542,40 @@ fn run_torch(
         path.display()
     );
     let mut cmd = Command::new(python);
-    cmd.arg(&path).args(["--threads", &threads.to_string()]);
+    cmd.arg(&path)
+        .args(["--threads", &threads.to_string()])
+        .args(spec.torch_args);
     let line = format!("{cmd:?}");
     let output = cmd
         .stderr(process::Stdio::inherit())
         .output()
         .with_context(|| format!("starting {line}"))?;
     ensure!(output.status.success(), "{line} failed ({})", output.status);
-    parse_torch_output(&String::from_utf8_lossy(&output.stdout))
-        .with_context(|| format!("reading the output of {line}"))
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    match spec.torch_output {
+        TorchOutput::FlatLastLine => parse_torch_output(&stdout),
+        TorchOutput::Anchor => parse_anchor_output(&stdout, threads),
+    }
+    .with_context(|| format!("reading the output of {line}"))
+}
+
+/// The medians of `torch_anchor.py`'s output for `threads`, flattened to
+/// `{"threads": N, "<case>": median_ms, ...}`.
+fn parse_anchor_output(stdout: &str, threads: usize) -> Result<serde_json::Map<String, Value>> {
+    let all: Value =
+        serde_json::from_str(stdout.trim()).context("its output is not one JSON object")?;
+    let key = format!("threads_{threads}");
+    let Some(Value::Object(cases)) = all.get("torch").and_then(|t| t.get(&key)) else {
+        bail!("its output has no `torch.{key}` object");
+    };
+    let mut flat = serde_json::Map::new();
+    flat.insert("threads".into(), Value::from(threads));
+    for (case, v) in cases {
+        if let Some(ms) = v.get("median_ms").and_then(Value::as_f64) {
+            flat.insert(case.clone(), Value::from(ms));
+        }
+    }
+    Ok(flat)
 }
 
 /// The last non-empty line of the script's output, which must be a JSON object.
@@ -585,6 +659,8 @@ mod tests {
         group: "core",
         cases: &["b_case", "a_case"],
         torch_script: None,
+        torch_args: &[],
+        torch_output: TorchOutput::FlatLastLine,
     };
 
     #[test]
@@ -732,6 +808,27 @@ mod tests {
         assert_eq!(fs::read_to_string(&path).unwrap(), "new");
         let names: Vec<_> = fs::read_dir(path.parent().unwrap()).unwrap().collect();
         assert_eq!(names.len(), 1);
+    }
+
+    #[test]
+    fn anchor_output_gives_the_medians_of_the_thread_count() {
+        let out = r#"{
+ "meta": {"torch": "2.15"},
+ "torch": {
+  "threads_2": {"threads": 2, "told_update": {"median_ms": 700.0}},
+  "threads_1": {"threads": 1, "rounds": 2,
+                "told_update": {"median_ms": 1215.5, "samples_ms": [1, 2]},
+                "mppi_plan": {"median_ms": 1945.0}}
+ }
+}"#;
+        let flat = parse_anchor_output(out, 1).unwrap();
+        assert_eq!(flat["threads"], 1);
+        assert_eq!(flat["told_update"], 1215.5);
+        assert_eq!(flat["mppi_plan"], 1945.0);
+        assert_eq!(flat.len(), 3, "{flat:?}");
+        let err = parse_anchor_output(out, 4).unwrap_err().to_string();
+        assert!(err.contains("torch.threads_4"), "{err}");
+        assert!(parse_anchor_output("not json", 1).is_err());
     }
 
     #[test]
