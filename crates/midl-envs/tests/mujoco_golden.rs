@@ -39,6 +39,8 @@ fn replay(domain: &str, task: &str) -> usize {
     let mut env = mujoco::make(domain, task).unwrap();
     let mut obs = vec![0.0; env.obs_dim()];
     let mut compared = 0;
+    // Largest deviations seen, printed for the record (`--nocapture`).
+    let (mut reward_dev, mut obs_dev) = (0.0f64, 0.0f64);
     for (k, traj) in golden["trajectories"]
         .as_array()
         .unwrap()
@@ -67,6 +69,7 @@ fn replay(domain: &str, task: &str) -> usize {
         let observations = traj["obs"].as_array().unwrap();
         for (t, action) in actions.iter().enumerate() {
             let out = env.step(&floats(action), &mut obs).unwrap();
+            reward_dev = reward_dev.max((out.reward - rewards[t]).abs());
             assert!(
                 (out.reward - rewards[t]).abs() <= 1e-6,
                 "{domain}_{task} #{k} step {t}: reward {}, dm_control {}",
@@ -75,6 +78,7 @@ fn replay(domain: &str, task: &str) -> usize {
             );
             let expected = floats(&observations[t]);
             for (i, (&a, &b)) in obs.iter().zip(&expected).enumerate() {
+                obs_dev = obs_dev.max((a - b).abs() / b.abs().max(1.0));
                 assert!(
                     close(a, b),
                     "{domain}_{task} #{k} step {t}: obs[{i}] ({}) = {a}, dm_control {b}",
@@ -84,6 +88,10 @@ fn replay(domain: &str, task: &str) -> usize {
             compared += 1;
         }
     }
+    eprintln!(
+        "{domain}_{task}: {compared} steps, largest reward deviation {reward_dev:.3e}, \
+         largest relative observation deviation {obs_dev:.3e}"
+    );
     compared
 }
 
