@@ -153,8 +153,10 @@ pub struct ExperimentConfig {
     /// Environment steps of pretraining; at least 1. Default 5000 (paper Section 4.1: "After 5k
     /// unsupervised steps").
     pub steps: usize,
-    /// Steps between checkpoints; 0 for none, the only value accepted until checkpoints exist.
-    /// Default 0.
+    /// Environment steps between two checkpoints of the run folder (`checkpoint/`, everything a
+    /// `--resume` needs; see [`crate::checkpoint`]); 0 for none. Default 0: the toy takes about
+    /// a second. Not accepted with `method = "euclid"`, whose discriminator checkpoints do not
+    /// hold yet.
     pub checkpoint_every: usize,
     /// Threads for midl-core's matrix products; at least 1. Default 1, with which a run is
     /// reproducible bit for bit.
@@ -258,10 +260,10 @@ impl ExperimentConfig {
         };
         positive("steps", self.steps)?;
         positive("threads", self.threads)?;
-        if self.checkpoint_every != 0 {
+        if self.checkpoint_every != 0 && self.method == Method::Euclid {
             return Err(Error::config(
                 "checkpoint_every",
-                "checkpoints are not implemented yet; only 0 is accepted",
+                "checkpoints do not hold EUCLID's discriminator yet; use 0 with method = \"euclid\"",
             ));
         }
         if self.method == Method::Ump && self.matching == MatchingConfig::Skill {
@@ -390,7 +392,11 @@ mod tests {
             ),
             ("", &["steps=0"], "steps"),
             ("", &["seed=-3"], "seed"),
-            ("", &["checkpoint_every=100"], "checkpoint_every"),
+            (
+                "",
+                &["method=euclid", "checkpoint_every=100"],
+                "checkpoint_every",
+            ),
         ];
         for (text, sets, key) in cases {
             let err = load(text, sets).unwrap_err();

@@ -218,6 +218,15 @@ impl Critic {
     }
 }
 
+/// The parts of a [`Ddpg`] that a checkpoint saves and restores.
+pub(crate) struct DdpgState<'a> {
+    pub actor: &'a mut ParamStore<f32>,
+    pub actor_opt: &'a mut Adam<f32>,
+    pub critic: &'a mut ParamStore<f32>,
+    pub critic_target: &'a mut ParamStore<f32>,
+    pub critic_opt: &'a mut Adam<f32>,
+}
+
 /// A skill-conditioned DDPG agent (see the [module docs](self)).
 #[derive(Debug)]
 pub struct Ddpg {
@@ -336,6 +345,19 @@ impl Ddpg {
     /// The config the agent was built with.
     pub fn config(&self) -> &DdpgConfig {
         &self.config
+    }
+
+    /// What a checkpoint holds of the agent, by name: the actor's, the critic's and the target
+    /// critic's parameters, and the two optimisers. Everything else of the agent is scratch
+    /// that the next call overwrites.
+    pub(crate) fn learned_state_mut(&mut self) -> DdpgState<'_> {
+        DdpgState {
+            actor: &mut self.actor_store,
+            actor_opt: &mut self.actor_opt,
+            critic: &mut self.critic_store,
+            critic_target: &mut self.critic_target,
+            critic_opt: &mut self.critic_opt,
+        }
     }
 
     /// The action for state `s` and skill `z`, in environment units: the actor's mean plus

@@ -57,6 +57,22 @@ pub enum Error {
         #[source]
         source: Box<Error>,
     },
+    /// A checkpoint file that is truncated, corrupt, or of another run.
+    #[error("checkpoint {path}: {reason}")]
+    Checkpoint {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with it, as a sentence fragment.
+        reason: String,
+    },
+    /// A run folder that cannot be resumed (no config, or already finished).
+    #[error("cannot resume {path}: {reason}")]
+    Resume {
+        /// The run folder.
+        path: PathBuf,
+        /// Why, as a sentence fragment.
+        reason: String,
+    },
     /// An output file or folder could not be written.
     #[error("writing {path}: {source}")]
     Io {

@@ -5,7 +5,11 @@
 //! EUCLID ([`pretrain()`]), the experiment config with its overrides and validation
 //! ([`ExperimentConfig`]), and a run's output folder ([`run_pretrain`]). The models, matching
 //! variants and intrinsic rewards come from midl-models, the environments from midl-envs.
-//! Finetuning (Algorithm 2) and checkpoints are not here yet.
+//! With `checkpoint_every = N` a run writes a checkpoint every N steps ([`checkpoint`]: every
+//! parameter, optimiser state, replay buffer, random stream and counter, replaced atomically as
+//! a whole), and [`resume_pretrain`] continues a killed run from its folder; with one thread
+//! and a fixed seed the resumed run writes the bytes of one never interrupted
+//! (`tests/resume.rs`). Finetuning (Algorithm 2) is not here yet.
 //!
 //! ```
 //! use midl_agents::{pretrain, ExperimentConfig};
@@ -83,6 +87,7 @@
 //!
 //! Features: none.
 
+pub mod checkpoint;
 pub mod config;
 pub mod ddpg;
 mod error;
@@ -100,4 +105,4 @@ pub use eval::{match_winds, WindMatch, RECOVERY_TOLERANCE};
 pub use output::RunDir;
 pub use pretrain::{pretrain, Metrics, MetricsRow, PretrainOutcome};
 pub use replay::SkillReplay;
-pub use run::{run_pretrain, RunResult};
+pub use run::{resume_pretrain, run_pretrain, run_pretrain_with, RunControl, RunResult};

@@ -18,10 +18,10 @@
 
 use std::time::Instant;
 
-use midl_core::rng::{below, uniform, Seeds};
+use midl_core::rng::{below, uniform, Rng, Seeds};
 use midl_envs::point_mass_wind::quadrant;
-use midl_envs::Env;
-use midl_models::{Batch, Ensemble, MatchingStats};
+use midl_envs::{Env, PointMassWind, TimeLimit};
+use midl_models::{Batch, Ensemble, IntrinsicReward, Matching, MatchingStats};
 use serde::Serialize;
 
 use crate::ddpg::{Ddpg, DdpgStats};
@@ -156,191 +156,332 @@ pub(crate) fn pretrain_then(
     config: &ExperimentConfig,
     ready: impl FnOnce() -> Result<()>,
 ) -> Result<PretrainOutcome> {
-    let start = Instant::now();
-    midl_core::set_threads(config.threads);
-    let seeds = Seeds::new(config.seed);
-    let mut env = config.env.make()?;
-    let true_winds = env.inner().winds();
-    let (ds, da) = (env.obs_dim(), env.action_dim());
-    let bound = config.env.action_bound;
-
-    let mut ensemble = Ensemble::new(&config.ensemble, ds, da, &seeds.child("ensemble"))?;
-    let k = ensemble.num_members();
-    let mut matching = config
-        .matching
-        .build(&config.matching_settings, &ensemble)?;
-    let mut reward =
-        config
-            .method
-            .reward()
-            .build(&config.reward_settings, &ensemble, &seeds.child("reward"))?;
-    let skills = config.skills();
-    let num_skills = k + 1;
-    let mut agent = Ddpg::new(
-        config.agent.clone(),
-        ds,
-        da,
-        num_skills,
-        bound,
-        &mut seeds.fork("agent", 0),
-    );
-    let p = &config.pretrain;
-    let mut replay = SkillReplay::new(num_skills, p.replay_capacity, ds, da);
+    let mut run = Pretrainer::new(config)?;
     ready()?;
+    while !run.is_done() {
+        run.step()?;
+    }
+    Ok(run.finish())
+}
 
-    let mut env_rng = seeds.fork("env", 0);
-    let mut skill_rng = seeds.fork("skill", 0);
-    let mut act_rng = seeds.fork("act", 0);
-    let mut replay_rng = seeds.fork("replay", 0);
-    let mut update_rng = seeds.fork("update", 0);
-    let mut relabel_rng = seeds.fork("relabel", 0);
+/// The random streams of the loop, each forked from the run's seed by name.
+#[derive(Debug)]
+pub(crate) struct Streams {
+    pub env: Rng,
+    pub skill: Rng,
+    pub act: Rng,
+    pub replay: Rng,
+    pub update: Rng,
+    pub relabel: Rng,
+}
 
-    let mut batch = Batch::zeros(p.batch_size, ds, da);
-    let mut not_done = vec![0.0f32; p.batch_size];
-    let mut rewards = vec![0.0f32; p.batch_size];
-    let mut gate_log_probs = midl_core::Mat::new();
-    let mut episode = EpisodeLog::new(config.env.episode_length, ds, da);
+impl Streams {
+    /// The streams' names, in the order of [`Streams::all_mut`].
+    pub const NAMES: [&'static str; 6] = ["env", "skill", "act", "replay", "update", "relabel"];
 
-    let mut obs = vec![0.0; ds];
-    let mut next_obs = vec![0.0; ds];
-    let mut action = vec![0.0; da];
-    env.reset(&mut env_rng, &mut obs)?;
-    let mut z = skills[below(&mut skill_rng, skills.len())];
-    let mut episode_skill = z;
-    let mut episode_steps = 0usize;
-    let mut episodes = 0usize;
-    let mut last = LastUpdate::default();
-    let mut metrics = Metrics::default();
+    /// Every stream, in the order of [`Streams::NAMES`].
+    pub fn all_mut(&mut self) -> [&mut Rng; 6] {
+        [
+            &mut self.env,
+            &mut self.skill,
+            &mut self.act,
+            &mut self.replay,
+            &mut self.update,
+            &mut self.relabel,
+        ]
+    }
+}
 
-    for step in 0..config.steps {
+/// Algorithm 1 as a state machine: every component and every counter of a run between two
+/// environment steps, so that a checkpoint can save it whole ([`crate::checkpoint`]).
+pub(crate) struct Pretrainer<'c> {
+    pub config: &'c ExperimentConfig,
+    start: Instant,
+    /// Seconds spent before this process resumed the run (0 for a fresh run).
+    pub prior_seconds: f64,
+    pub env: TimeLimit<PointMassWind>,
+    true_winds: [[f64; 2]; 4],
+    pub ensemble: Ensemble,
+    pub matching: Box<dyn Matching>,
+    reward: Box<dyn IntrinsicReward>,
+    skills: Vec<usize>,
+    num_skills: usize,
+    pub agent: Ddpg,
+    pub replay: SkillReplay,
+    pub rng: Streams,
+    /// The latest update batch (its states and actions feed the gate accuracy).
+    pub batch: Batch,
+    not_done: Vec<f32>,
+    rewards: Vec<f32>,
+    gate_log_probs: midl_core::Mat<f32>,
+    pub episode: EpisodeLog,
+    pub obs: Vec<f64>,
+    next_obs: Vec<f64>,
+    action: Vec<f64>,
+    /// The acting skill.
+    pub z: usize,
+    /// The skill drawn at the start of the current episode.
+    pub episode_skill: usize,
+    /// Steps taken in the current episode.
+    pub episode_steps: usize,
+    /// Episodes finished.
+    pub episodes: usize,
+    /// Environment steps taken.
+    pub steps_done: usize,
+    pub last: LastUpdate,
+    pub metrics: Metrics,
+}
+
+impl<'c> Pretrainer<'c> {
+    /// Builds every component of `config`'s run and resets the environment (step 0).
+    pub fn new(config: &'c ExperimentConfig) -> Result<Self> {
+        let start = Instant::now();
+        midl_core::set_threads(config.threads);
+        let seeds = Seeds::new(config.seed);
+        let mut env = config.env.make()?;
+        let true_winds = env.inner().winds();
+        let (ds, da) = (env.obs_dim(), env.action_dim());
+        let bound = config.env.action_bound;
+
+        let ensemble = Ensemble::new(&config.ensemble, ds, da, &seeds.child("ensemble"))?;
+        let k = ensemble.num_members();
+        let matching = config
+            .matching
+            .build(&config.matching_settings, &ensemble)?;
+        let reward = config.method.reward().build(
+            &config.reward_settings,
+            &ensemble,
+            &seeds.child("reward"),
+        )?;
+        let skills = config.skills();
+        let num_skills = k + 1;
+        let agent = Ddpg::new(
+            config.agent.clone(),
+            ds,
+            da,
+            num_skills,
+            bound,
+            &mut seeds.fork("agent", 0),
+        );
+        let p = &config.pretrain;
+        let replay = SkillReplay::new(num_skills, p.replay_capacity, ds, da);
+        let mut rng = Streams {
+            env: seeds.fork("env", 0),
+            skill: seeds.fork("skill", 0),
+            act: seeds.fork("act", 0),
+            replay: seeds.fork("replay", 0),
+            update: seeds.fork("update", 0),
+            relabel: seeds.fork("relabel", 0),
+        };
+        let mut obs = vec![0.0; ds];
+        env.reset(&mut rng.env, &mut obs)?;
+        let z = skills[below(&mut rng.skill, skills.len())];
+        Ok(Pretrainer {
+            config,
+            start,
+            prior_seconds: 0.0,
+            env,
+            true_winds,
+            ensemble,
+            matching,
+            reward,
+            skills,
+            num_skills,
+            agent,
+            replay,
+            rng,
+            batch: Batch::zeros(p.batch_size, ds, da),
+            not_done: vec![0.0f32; p.batch_size],
+            rewards: vec![0.0f32; p.batch_size],
+            gate_log_probs: midl_core::Mat::new(),
+            episode: EpisodeLog::new(config.env.episode_length, ds, da),
+            obs,
+            next_obs: vec![0.0; ds],
+            action: vec![0.0; da],
+            z,
+            episode_skill: z,
+            episode_steps: 0,
+            episodes: 0,
+            steps_done: 0,
+            last: LastUpdate::default(),
+            metrics: Metrics::default(),
+        })
+    }
+
+    /// Whether every step of the config has been taken.
+    pub fn is_done(&self) -> bool {
+        self.steps_done >= self.config.steps
+    }
+
+    /// Takes one environment step, with its update; returns whether it ended an episode (whose
+    /// row is then the last of [`Pretrainer::metrics`]).
+    pub fn step(&mut self) -> Result<bool> {
+        let step = self.steps_done;
         let at = |e: Error| Error::AtStep {
             step: step + 1,
             source: Box::new(e),
         };
-        if episode_steps > 0 && episode_steps % p.skill_every == 0 {
-            z = skills[below(&mut skill_rng, skills.len())];
+        let p = &self.config.pretrain;
+        let bound = self.config.env.action_bound;
+        if self.episode_steps > 0 && self.episode_steps % p.skill_every == 0 {
+            self.z = self.skills[below(&mut self.rng.skill, self.skills.len())];
         }
+        let z = self.z;
         if step < p.seed_steps {
-            for a in &mut action {
-                *a = uniform(&mut act_rng, -bound, bound);
+            for a in &mut self.action {
+                *a = uniform(&mut self.rng.act, -bound, bound);
             }
         } else {
-            agent.act(&obs, z, true, &mut act_rng, &mut action);
+            self.agent
+                .act(&self.obs, z, true, &mut self.rng.act, &mut self.action);
         }
-        let outcome = env.step(&action, &mut next_obs).map_err(|e| at(e.into()))?;
-        replay.push(z, &obs, &action, &next_obs, outcome.terminated);
-        episode.push(z, &obs, &action, &next_obs);
-        episode_steps += 1;
+        let outcome = self
+            .env
+            .step(&self.action, &mut self.next_obs)
+            .map_err(|e| at(e.into()))?;
+        self.replay.push(
+            z,
+            &self.obs,
+            &self.action,
+            &self.next_obs,
+            outcome.terminated,
+        );
+        self.episode
+            .push(z, &self.obs, &self.action, &self.next_obs);
+        self.episode_steps += 1;
 
-        if replay.len() >= p.batch_size && (step + 1) % p.update_every == 0 {
-            replay.sample(&mut replay_rng, &mut batch, &mut not_done);
-            last.matching = matching
-                .update(&mut ensemble, &batch)
+        if self.replay.len() >= p.batch_size && (step + 1) % p.update_every == 0 {
+            let (batch, last) = (&mut self.batch, &mut self.last);
+            self.replay
+                .sample(&mut self.rng.replay, batch, &mut self.not_done);
+            last.matching = self
+                .matching
+                .update(&mut self.ensemble, batch)
                 .map_err(|e| at(e.into()))?;
-            reward.update(&batch).map_err(|e| at(e.into()))?;
-            relabel(&mut batch, &skills, p.relabel_skills, &mut relabel_rng);
-            reward
-                .reward(&ensemble, &batch, &mut rewards)
+            self.reward.update(batch).map_err(|e| at(e.into()))?;
+            relabel(batch, &self.skills, p.relabel_skills, &mut self.rng.relabel);
+            self.reward
+                .reward(&self.ensemble, batch, &mut self.rewards)
                 .map_err(|e| at(e.into()))?;
-            last.ddpg = agent
-                .update(&batch, &rewards, &not_done, &mut update_rng)
+            last.ddpg = self
+                .agent
+                .update(batch, &self.rewards, &self.not_done, &mut self.rng.update)
                 .map_err(at)?;
             last.batch_reward =
-                rewards.iter().map(|&r| f64::from(r)).sum::<f64>() / rewards.len() as f64;
+                self.rewards.iter().map(|&r| f64::from(r)).sum::<f64>() / self.rewards.len() as f64;
             last.updated = true;
         }
 
-        if outcome.done() {
-            episodes += 1;
-            let episode_return = episode
-                .intrinsic_return(&ensemble, reward.as_mut())
-                .map_err(at)?;
-            let winds = ensemble.learned_winds();
-            let wm = winds
-                .as_ref()
-                .map(|w| match_winds(&true_winds, w, RECOVERY_TOLERANCE));
-            let gate_accuracy = match (&wm, last.updated) {
-                (Some(m), true) => {
-                    ensemble.gate_log_probs(
-                        batch.s.as_ref(),
-                        batch.a.as_ref(),
-                        &mut gate_log_probs,
-                    );
-                    gate_accuracy(&batch, &gate_log_probs, m)
-                }
-                _ => f64::NAN,
-            };
-            let nan_unless = |x: f64| if last.updated { x } else { f64::NAN };
-            metrics.rows.push(MetricsRow {
-                step: step + 1,
-                episode: episodes,
-                skill: episode_skill,
-                episode_return,
-                batch_reward: nan_unless(last.batch_reward),
-                member_loss: nan_unless(last.matching.member_loss),
-                gate_loss: nan_unless(last.matching.gate_loss),
-                log_likelihood: nan_unless(last.matching.log_likelihood),
-                critic_loss: nan_unless(f64::from(last.ddpg.critic_loss)),
-                actor_loss: nan_unless(f64::from(last.ddpg.actor_loss)),
-                gate_accuracy,
-                wind_error: wm.as_ref().map_or(f64::NAN, |m| m.max_distance),
-                winds_recovered: wm.as_ref().map_or(0, |m| m.recovered_count),
-            });
-            env.reset(&mut env_rng, &mut obs)
-                .map_err(|e| at(e.into()))?;
-            z = skills[below(&mut skill_rng, skills.len())];
-            episode_skill = z;
-            episode_steps = 0;
-            episode.clear();
-        } else {
-            obs.copy_from_slice(&next_obs);
+        self.steps_done += 1;
+        if !outcome.done() {
+            self.obs.copy_from_slice(&self.next_obs);
+            return Ok(false);
         }
+        self.episodes += 1;
+        let episode_return = self
+            .episode
+            .intrinsic_return(&self.ensemble, self.reward.as_mut())
+            .map_err(at)?;
+        let winds = self.ensemble.learned_winds();
+        let wm = winds
+            .as_ref()
+            .map(|w| match_winds(&self.true_winds, w, RECOVERY_TOLERANCE));
+        let last = &self.last;
+        let gate_accuracy = match (&wm, last.updated) {
+            (Some(m), true) => {
+                self.ensemble.gate_log_probs(
+                    self.batch.s.as_ref(),
+                    self.batch.a.as_ref(),
+                    &mut self.gate_log_probs,
+                );
+                gate_accuracy(&self.batch, &self.gate_log_probs, m)
+            }
+            _ => f64::NAN,
+        };
+        let nan_unless = |x: f64| if last.updated { x } else { f64::NAN };
+        self.metrics.rows.push(MetricsRow {
+            step: step + 1,
+            episode: self.episodes,
+            skill: self.episode_skill,
+            episode_return,
+            batch_reward: nan_unless(last.batch_reward),
+            member_loss: nan_unless(last.matching.member_loss),
+            gate_loss: nan_unless(last.matching.gate_loss),
+            log_likelihood: nan_unless(last.matching.log_likelihood),
+            critic_loss: nan_unless(f64::from(last.ddpg.critic_loss)),
+            actor_loss: nan_unless(f64::from(last.ddpg.actor_loss)),
+            gate_accuracy,
+            wind_error: wm.as_ref().map_or(f64::NAN, |m| m.max_distance),
+            winds_recovered: wm.as_ref().map_or(0, |m| m.recovered_count),
+        });
+        self.env
+            .reset(&mut self.rng.env, &mut self.obs)
+            .map_err(|e| at(e.into()))?;
+        self.z = self.skills[below(&mut self.rng.skill, self.skills.len())];
+        self.episode_skill = self.z;
+        self.episode_steps = 0;
+        self.episode.clear();
+        Ok(true)
     }
 
-    let learned_winds = ensemble.learned_winds();
-    let wind_match = learned_winds
-        .as_ref()
-        .map(|w| match_winds(&true_winds, w, RECOVERY_TOLERANCE));
-    let mut visits = Vec::new();
-    for skill in 0..num_skills {
-        let states = replay.states_of(skill);
-        let n = states.len() / ds;
-        let keep = p.visits_per_skill.min(n);
-        for j in 0..keep {
-            // Evenly spaced, ending at the most recent state.
-            let i = n - 1 - (j * n) / keep.max(1);
-            visits.push((skill, states[i * ds], states[i * ds + 1]));
+    /// Seconds of the run so far, those before a resume included.
+    pub fn seconds(&self) -> f64 {
+        self.prior_seconds + self.start.elapsed().as_secs_f64()
+    }
+
+    /// The outcome of the finished run.
+    pub fn finish(self) -> PretrainOutcome {
+        let seconds = self.seconds();
+        let (ds, p) = (self.replay.dims().0, &self.config.pretrain);
+        let learned_winds = self.ensemble.learned_winds();
+        let wind_match = learned_winds
+            .as_ref()
+            .map(|w| match_winds(&self.true_winds, w, RECOVERY_TOLERANCE));
+        let mut visits = Vec::new();
+        for skill in 0..self.num_skills {
+            let states = self.replay.states_of(skill);
+            let n = states.len() / ds;
+            let keep = p.visits_per_skill.min(n);
+            for j in 0..keep {
+                // Evenly spaced, ending at the most recent state.
+                let i = n - 1 - (j * n) / keep.max(1);
+                visits.push((skill, states[i * ds], states[i * ds + 1]));
+            }
+        }
+        let transitions_per_skill = (0..self.num_skills)
+            .map(|s| self.replay.len_of(s))
+            .collect();
+        PretrainOutcome {
+            ensemble: self.ensemble,
+            agent: self.agent,
+            metrics: self.metrics,
+            true_winds: self.true_winds,
+            learned_winds,
+            wind_match,
+            visits,
+            transitions_per_skill,
+            seconds,
         }
     }
-    let transitions_per_skill = (0..num_skills).map(|s| replay.len_of(s)).collect();
-    Ok(PretrainOutcome {
-        ensemble,
-        agent,
-        metrics,
-        true_winds,
-        learned_winds,
-        wind_match,
-        visits,
-        transitions_per_skill,
-        seconds: start.elapsed().as_secs_f64(),
-    })
 }
 
 /// Statistics of the latest update.
 #[derive(Debug, Default)]
-struct LastUpdate {
-    updated: bool,
-    matching: MatchingStats,
-    ddpg: DdpgStats,
-    batch_reward: f64,
+pub(crate) struct LastUpdate {
+    pub updated: bool,
+    pub matching: MatchingStats,
+    pub ddpg: DdpgStats,
+    pub batch_reward: f64,
 }
 
 /// The transitions of the current episode, for its intrinsic return.
 #[derive(Debug)]
-struct EpisodeLog {
-    batch: Batch,
+pub(crate) struct EpisodeLog {
+    /// The transitions in rows `0..len`.
+    pub batch: Batch,
     rewards: Vec<f32>,
-    len: usize,
+    /// Transitions of the episode so far.
+    pub len: usize,
 }
 
 impl EpisodeLog {

@@ -29,6 +29,23 @@ struct SubBuffer {
     next: usize,
 }
 
+/// One sub-buffer's storage, as [`SkillReplay::raw`] lends it out for checkpoints.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct RawSubBuffer<'a> {
+    /// `s` of each slot: capacity × state_dim.
+    pub s: &'a [f32],
+    /// `a` of each slot: capacity × action_dim.
+    pub a: &'a [f32],
+    /// `s'` of each slot: capacity × state_dim.
+    pub s_next: &'a [f32],
+    /// `not_done` of each slot: capacity.
+    pub not_done: &'a [f32],
+    /// Filled slots.
+    pub len: usize,
+    /// The slot the next push writes.
+    pub next: usize,
+}
+
 /// Per-skill replay: `num_skills` sub-buffers of `capacity` transitions each.
 #[derive(Debug, Clone)]
 pub struct SkillReplay {
@@ -157,6 +174,58 @@ impl SkillReplay {
         }
         batch.z[row] = z;
         not_done[row] = b.not_done[i];
+    }
+
+    /// The dimensions `(state_dim, action_dim)` of a transition.
+    pub fn dims(&self) -> (usize, usize) {
+        (self.state_dim, self.action_dim)
+    }
+
+    /// Sub-buffer `z` as a checkpoint saves it: `s`, `a`, `s'` and `not_done` of every slot
+    /// (filled or not), the number of filled slots and the slot the next push writes.
+    pub(crate) fn raw(&self, z: usize) -> RawSubBuffer<'_> {
+        let b = &self.buffers[z];
+        RawSubBuffer {
+            s: &b.s,
+            a: &b.a,
+            s_next: &b.s_next,
+            not_done: &b.not_done,
+            len: b.len,
+            next: b.next,
+        }
+    }
+
+    /// Restores sub-buffer `z` from what [`raw`](Self::raw) gave; the slices must have the
+    /// lengths `raw` gives. Returns a sentence naming what is wrong otherwise.
+    pub(crate) fn restore_raw(
+        &mut self,
+        z: usize,
+        raw: RawSubBuffer<'_>,
+    ) -> std::result::Result<(), String> {
+        let capacity = self.capacity;
+        let b = &mut self.buffers[z];
+        if raw.s.len() != b.s.len()
+            || raw.a.len() != b.a.len()
+            || raw.s_next.len() != b.s_next.len()
+            || raw.not_done.len() != b.not_done.len()
+        {
+            return Err(format!(
+                "sub-buffer {z} has other shapes than this replay's"
+            ));
+        }
+        if raw.len > capacity || raw.next >= capacity {
+            return Err(format!(
+                "sub-buffer {z} holds {} transitions with next slot {}, capacity {capacity}",
+                raw.len, raw.next
+            ));
+        }
+        b.s.copy_from_slice(raw.s);
+        b.a.copy_from_slice(raw.a);
+        b.s_next.copy_from_slice(raw.s_next);
+        b.not_done.copy_from_slice(raw.not_done);
+        b.len = raw.len;
+        b.next = raw.next;
+        Ok(())
     }
 
     /// The states `s` stored in `D_z`, oldest first: len_of(z) × state_dim, row-major.

@@ -3,8 +3,11 @@
 //! The folder receives, each file written atomically:
 //!
 //! - `config.toml`: the fully resolved config (every key), written before training starts;
-//! - `metrics.csv`: one row per episode ([`MetricsRow::HEADER`](crate::MetricsRow::HEADER));
-//!   no timings, so that two runs of one config give the same bytes;
+//! - `metrics.csv`: one row per episode ([`MetricsRow::HEADER`](crate::MetricsRow::HEADER)),
+//!   appended and flushed at each episode's end (not atomic: a resume cuts it back to its
+//!   checkpoint's rows); no timings, so that two runs of one config give the same bytes;
+//! - `checkpoint/`: with `checkpoint_every = N`, everything a resume needs, replaced as a whole
+//!   every N steps ([`crate::checkpoint`]; [`resume_pretrain`] continues from it);
 //! - `visits.csv`: `skill,x,y`, states each skill visited (for the figure);
 //! - `result.json`: the [`RunResult`], the last file written, so its presence marks a finished
 //!   run.
@@ -14,9 +17,10 @@ use std::path::Path;
 use midl_envs::point_mass_wind::quadrant;
 use serde::{Deserialize, Serialize};
 
+use crate::checkpoint;
 use crate::output::RunDir;
-use crate::pretrain::{pretrain_then, PretrainOutcome};
-use crate::{ExperimentConfig, Result};
+use crate::pretrain::{MetricsRow, PretrainOutcome, Pretrainer};
+use crate::{Error, ExperimentConfig, Result};
 
 /// The summary of a finished run, written as `result.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -144,6 +148,15 @@ fn serde_plain<E: Serialize>(e: &E) -> String {
         .unwrap_or_default()
 }
 
+/// How far [`run_pretrain_with`] and [`resume_pretrain`] go: a test hook.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct RunControl {
+    /// Stop after this many environment steps (after the checkpoint of that step, if one is
+    /// due), leaving the folder as a kill between two steps would: what was written so far and
+    /// no `result.json`. `None` runs to the end. For the tests of resume.
+    pub stop_after: Option<usize>,
+}
+
 /// Validates `config`, builds every component, creates `out`, writes the resolved config,
 /// pretrains, and writes the metrics, the visited states and the result. Nothing is written when
 /// a setting is refused.
@@ -152,17 +165,186 @@ fn serde_plain<E: Serialize>(e: &E) -> String {
 /// A config error (before anything is written), a training failure, or an output file that
 /// cannot be written.
 pub fn run_pretrain(config: &ExperimentConfig, out: &Path) -> Result<RunResult> {
+    Ok(run_pretrain_with(config, out, RunControl::default())?
+        .expect("a run without a stop runs to the end"))
+}
+
+/// [`run_pretrain`] with a [`RunControl`]; `None` when the control stopped the run early.
+///
+/// `metrics.csv` is written as the run goes, one row at each episode's end; with
+/// `checkpoint_every = N` the folder `checkpoint/` is replaced every N steps
+/// ([`crate::checkpoint`]). A previous run's checkpoint and result in `out` are removed first.
+///
+/// # Errors
+/// As [`run_pretrain`].
+pub fn run_pretrain_with(
+    config: &ExperimentConfig,
+    out: &Path,
+    control: RunControl,
+) -> Result<Option<RunResult>> {
     config.validate()?;
     // The folder is created only once every component has accepted its settings.
-    let mut dir = None;
-    let outcome = pretrain_then(config, || {
-        let d = RunDir::create(out)?;
-        d.write("config.toml", config.to_toml().as_bytes())?;
-        dir = Some(d);
+    let run = Pretrainer::new(config)?;
+    let dir = RunDir::create(out)?;
+    for stale in [checkpoint::DIR, "checkpoint.old", "checkpoint.tmp"] {
+        let path = out.join(stale);
+        if path.exists() {
+            std::fs::remove_dir_all(&path).map_err(|source| Error::Io { path, source })?;
+        }
+    }
+    let result = out.join("result.json");
+    if result.exists() {
+        std::fs::remove_file(&result).map_err(|source| Error::Io {
+            path: result.clone(),
+            source,
+        })?;
+    }
+    dir.write("config.toml", config.to_toml().as_bytes())?;
+    let metrics = MetricsFile::create(&out.join("metrics.csv"))?;
+    drive(run, &dir, metrics, control)
+}
+
+/// Continues the killed run in `out` from `out/config.toml` and the newest complete checkpoint
+/// in `out` ([`crate::checkpoint::latest`]), or from the start if the run was killed before its
+/// first checkpoint. `metrics.csv` is first cut back to the checkpoint's rows, then appended
+/// to; the run ends as [`run_pretrain`] does. With one thread, the files are then the bytes an
+/// uninterrupted run writes (the timings of `result.json` aside). `None` when the control
+/// stopped the run early.
+///
+/// # Errors
+/// [`Error::Resume`] if `out` has no `config.toml` or already holds a `result.json`;
+/// [`Error::Checkpoint`] for a truncated or mismatched checkpoint, naming the file; then as
+/// [`run_pretrain`].
+pub fn resume_pretrain(out: &Path, control: RunControl) -> Result<Option<RunResult>> {
+    let resume = |reason: &str| Error::Resume {
+        path: out.to_owned(),
+        reason: reason.to_owned(),
+    };
+    let text = std::fs::read_to_string(out.join("config.toml"))
+        .map_err(|_| resume("it has no readable config.toml, so it is no run folder"))?;
+    if out.join("result.json").exists() {
+        return Err(resume("the run finished (result.json exists)"));
+    }
+    let config = ExperimentConfig::load(&text, &[])?;
+    let mut run = Pretrainer::new(&config)?;
+    let dir = RunDir::create(out)?;
+    let path = out.join("metrics.csv");
+    let metrics = match checkpoint::latest(out) {
+        Some(ck) => {
+            let bytes = run.restore_checkpoint(&ck)?;
+            MetricsFile::open_at(&path, bytes)?
+        }
+        None => MetricsFile::create(&path)?,
+    };
+    drive(run, &dir, metrics, control)
+}
+
+/// `metrics.csv`, appended to one row at a time.
+struct MetricsFile {
+    path: std::path::PathBuf,
+    file: std::fs::File,
+    /// Bytes written so far, header included.
+    bytes: u64,
+}
+
+impl MetricsFile {
+    fn io(&self) -> impl FnOnce(std::io::Error) -> Error + '_ {
+        |source| Error::Io {
+            path: self.path.clone(),
+            source,
+        }
+    }
+
+    /// A new file with the header alone.
+    fn create(path: &Path) -> Result<Self> {
+        let file = std::fs::File::create(path).map_err(|source| Error::Io {
+            path: path.to_owned(),
+            source,
+        })?;
+        let mut m = MetricsFile {
+            path: path.to_owned(),
+            file,
+            bytes: 0,
+        };
+        m.append_line(MetricsRow::HEADER)?;
+        Ok(m)
+    }
+
+    /// The existing file cut back to its first `bytes` bytes.
+    fn open_at(path: &Path, bytes: u64) -> Result<Self> {
+        use std::io::{Seek, SeekFrom};
+        let err = |source| Error::Io {
+            path: path.to_owned(),
+            source,
+        };
+        let mut file = std::fs::OpenOptions::new()
+            .write(true)
+            .open(path)
+            .map_err(err)?;
+        let len = file.metadata().map_err(err)?.len();
+        if len < bytes {
+            return Err(Error::Checkpoint {
+                path: path.to_owned(),
+                reason: format!(
+                    "it holds {len} bytes, fewer than the {bytes} of the checkpoint's rows"
+                ),
+            });
+        }
+        file.set_len(bytes).map_err(err)?;
+        file.seek(SeekFrom::End(0)).map_err(err)?;
+        Ok(MetricsFile {
+            path: path.to_owned(),
+            file,
+            bytes,
+        })
+    }
+
+    fn append_line(&mut self, line: &str) -> Result<()> {
+        use std::io::Write;
+        let mut text = String::with_capacity(line.len() + 1);
+        text.push_str(line);
+        text.push('\n');
+        self.file.write_all(text.as_bytes()).map_err(self.io())?;
+        self.file.flush().map_err(self.io())?;
+        self.bytes += text.len() as u64;
         Ok(())
-    })?;
-    let dir = dir.expect("pretraining calls `ready` before it returns");
-    dir.write("metrics.csv", outcome.metrics.to_csv().as_bytes())?;
+    }
+
+    fn sync(&self) -> Result<()> {
+        self.file.sync_data().map_err(self.io())
+    }
+}
+
+/// Runs `run` to its end (or the control's stop), appending each episode's row to `metrics`
+/// and writing the checkpoints, then the closing files.
+fn drive(
+    mut run: Pretrainer<'_>,
+    dir: &RunDir,
+    mut metrics: MetricsFile,
+    control: RunControl,
+) -> Result<Option<RunResult>> {
+    let every = run.config.checkpoint_every;
+    while !run.is_done() {
+        if run.step()? {
+            let row = run
+                .metrics
+                .rows
+                .last()
+                .expect("a finished episode has its row");
+            metrics.append_line(&row.to_csv())?;
+        }
+        let n = run.steps_done;
+        if every > 0 && n % every == 0 && !run.is_done() {
+            metrics.sync()?;
+            run.save_checkpoint(dir.path(), metrics.bytes)?;
+        }
+        if control.stop_after == Some(n) {
+            return Ok(None);
+        }
+    }
+    metrics.sync()?;
+    let config = run.config;
+    let outcome = run.finish();
     let mut visits = String::from("skill,x,y\n");
     for (z, x, y) in &outcome.visits {
         visits.push_str(&format!("{z},{x},{y}\n"));
@@ -171,7 +353,7 @@ pub fn run_pretrain(config: &ExperimentConfig, out: &Path) -> Result<RunResult> 
     let result = RunResult::new(config, &outcome);
     let json = serde_json::to_string_pretty(&result).expect("a run result serialises") + "\n";
     dir.write("result.json", json.as_bytes())?;
-    Ok(result)
+    Ok(Some(result))
 }
 
 #[cfg(test)]

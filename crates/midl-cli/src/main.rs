@@ -3,6 +3,7 @@
 //!
 //! ```text
 //! midl pretrain configs/toy.toml --set method=ump --set matching=shared --out runs/ump-0
+//! midl pretrain --resume runs/ump-0
 //! midl envs list
 //! midl envs rollout --env walker --task walk --seed 0 --actions a.csv --out traj.csv
 //! ```
@@ -12,7 +13,7 @@ use std::process::ExitCode;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use midl_agents::{run_pretrain, ExperimentConfig};
+use midl_agents::{resume_pretrain, run_pretrain, ExperimentConfig, RunControl};
 
 /// Mutual Information Dynamics Learning: reward-free pretraining of skills and a dynamics
 /// ensemble.
@@ -26,18 +27,24 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Pretrains without rewards (Algorithm 1) as the config says and writes config.toml,
-    /// metrics.csv, visits.csv and result.json into the output folder.
+    /// metrics.csv (as it goes), visits.csv and result.json into the output folder, and with
+    /// `checkpoint_every` > 0 a checkpoint/ folder; or continues a killed run with --resume.
     Pretrain {
         /// The run's TOML config (e.g. configs/toy.toml); missing keys take their defaults.
-        config: PathBuf,
+        #[arg(required_unless_present = "resume")]
+        config: Option<PathBuf>,
         /// Overrides a config key with a TOML value, e.g. `--set env.action_bound=0.5` or
         /// `--set 'env.winds=[[0.3,0.3],[-0.3,0.3],[-0.3,-0.3],[0.3,-0.3]]'`; may repeat.
         #[arg(long = "set", value_name = "KEY=VALUE")]
         sets: Vec<String>,
         /// The folder to write into; created if missing. Nothing is written if the config is
         /// invalid.
-        #[arg(long, value_name = "DIR")]
-        out: PathBuf,
+        #[arg(long, value_name = "DIR", required_unless_present = "resume")]
+        out: Option<PathBuf>,
+        /// Continues the killed run in DIR from its config.toml and newest checkpoint (from the
+        /// start if it was killed before its first), appending to its metrics.csv.
+        #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "sets", "out"])]
+        resume: Option<PathBuf>,
     },
     /// Lists the DeepMind Control environments or replays actions through one (needs the
     /// `mujoco` feature).
@@ -92,13 +99,30 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Pretrain { config, sets, out } => {
-            let text = std::fs::read_to_string(&config)
-                .with_context(|| format!("reading {}", config.display()))?;
-            let cfg = ExperimentConfig::load(&text, &sets)
-                .with_context(|| format!("config {}", config.display()))?;
-            let result = run_pretrain(&cfg, &out)
-                .with_context(|| format!("pretraining into {}", out.display()))?;
+        Command::Pretrain {
+            config,
+            sets,
+            out,
+            resume,
+        } => {
+            let (result, out) = match (resume, config, out) {
+                (Some(dir), _, _) => {
+                    let result = resume_pretrain(&dir, RunControl::default())
+                        .with_context(|| format!("resuming {}", dir.display()))?
+                        .context("the resumed run stopped early")?;
+                    (result, dir)
+                }
+                (None, Some(config), Some(out)) => {
+                    let text = std::fs::read_to_string(&config)
+                        .with_context(|| format!("reading {}", config.display()))?;
+                    let cfg = ExperimentConfig::load(&text, &sets)
+                        .with_context(|| format!("config {}", config.display()))?;
+                    let result = run_pretrain(&cfg, &out)
+                        .with_context(|| format!("pretraining into {}", out.display()))?;
+                    (result, out)
+                }
+                _ => anyhow::bail!("give a config and --out, or --resume DIR"),
+            };
             eprintln!(
                 "{} seed {}: {} steps in {:.2} s, {} of 4 winds recovered; wrote {}",
                 result.method,

@@ -1,5 +1,6 @@
 //! The `midl` binary end to end: bad configs are refused with the key named and nothing
-//! written; a good one writes every output file.
+//! written; a good one writes every output file; a run killed with SIGKILL and resumed ends
+//! with the bytes of one never interrupted.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -113,4 +114,102 @@ fn a_short_run_writes_every_output() {
     let result = std::fs::read_to_string(out.join("result.json")).unwrap();
     assert!(result.contains("\"method\": \"midl\""), "{result}");
     std::fs::remove_dir_all(out).unwrap();
+}
+
+/// A random number of milliseconds in `lo..hi`, from the standard library's random hasher keys.
+fn random_ms(lo: u64, hi: u64) -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+    h.write_u64(lo);
+    lo + h.finish() % (hi - lo)
+}
+
+#[test]
+fn a_run_killed_at_a_random_moment_resumes_to_the_same_bytes() {
+    let root = scratch("kill");
+    let sets = [
+        "steps=4000",
+        "checkpoint_every=250",
+        "pretrain.batch_size=32",
+        "seed=7",
+        "threads=1",
+    ];
+    let whole = root.join("whole");
+    let (ok, stderr) = pretrain(&toy_config(), &sets, &whole);
+    assert!(ok, "{stderr}");
+
+    // Kill the run with SIGKILL after a random delay; when the run was already over, try
+    // again with half the delay.
+    let killed = root.join("killed");
+    let mut delay = random_ms(100, 900);
+    let mut kills = 0;
+    while kills == 0 {
+        let _ = std::fs::remove_dir_all(&killed);
+        let mut cmd = midl();
+        cmd.arg("pretrain").arg(toy_config());
+        for s in sets {
+            cmd.arg("--set").arg(s);
+        }
+        let mut child = cmd
+            .arg("--out")
+            .arg(&killed)
+            .stderr(std::process::Stdio::null())
+            .spawn()
+            .expect("the midl binary runs");
+        std::thread::sleep(std::time::Duration::from_millis(delay));
+        if child.try_wait().unwrap().is_none() {
+            child.kill().unwrap(); // SIGKILL on Unix
+            kills += 1;
+        } else {
+            assert!(delay > 0, "the run ends before any kill");
+            delay /= 2;
+        }
+        child.wait().unwrap();
+    }
+    assert!(
+        !killed.join("result.json").exists(),
+        "killed after {delay} ms"
+    );
+
+    let output = midl()
+        .arg("pretrain")
+        .arg("--resume")
+        .arg(&killed)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "killed after {delay} ms: {stderr}");
+    for name in ["metrics.csv", "visits.csv", "config.toml"] {
+        let (a, b) = (
+            std::fs::read(whole.join(name)).unwrap(),
+            std::fs::read(killed.join(name)).unwrap(),
+        );
+        assert!(a == b, "{name} differs after a kill at {delay} ms");
+    }
+    // The learned winds, as result.json writes them (the timings after them differ).
+    let winds = |dir: &std::path::Path| {
+        let text = std::fs::read_to_string(dir.join("result.json")).unwrap();
+        let start = text
+            .find("\"learned_winds\"")
+            .expect("result.json has learned_winds");
+        let end = text
+            .find("\"member_of_wind\"")
+            .expect("result.json has member_of_wind");
+        text[start..end].to_owned()
+    };
+    assert_eq!(winds(&whole), winds(&killed), "killed after {delay} ms");
+    assert!(winds(&whole).contains('['), "{}", winds(&whole));
+
+    // A finished run is refused in one line.
+    let output = midl()
+        .arg("pretrain")
+        .arg("--resume")
+        .arg(&killed)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(!output.status.success());
+    assert!(stderr.contains("the run finished"), "{stderr}");
+    assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
+    std::fs::remove_dir_all(root).unwrap();
 }

@@ -52,6 +52,15 @@ pub trait Matching<T: Float = f32>: fmt::Debug + Send {
 
     /// The config name of the variant (`skill`, `em`, `ot`, `shared`).
     fn name(&self) -> &'static str;
+
+    /// The two Adam optimisers, members' then gate's, for checkpoints: their moments export
+    /// with [`Adam::export_state`] against [`Ensemble::store`], their step counts with
+    /// [`Adam::step_count`]. Nothing else of a variant outlives an update.
+    fn optimisers(&self) -> [&Adam<T>; 2];
+
+    /// The two Adam optimisers, members' then gate's, mutably, to restore a checkpoint with
+    /// [`Adam::import_state`].
+    fn optimisers_mut(&mut self) -> [&mut Adam<T>; 2];
 }
 
 /// What one [`Matching::update`] reports.
@@ -215,6 +224,16 @@ pub(crate) struct Trainer<T: Float> {
 }
 
 impl<T: Float> Trainer<T> {
+    /// The members' and the gate's optimisers (see [`Matching::optimisers`]).
+    pub fn optimisers(&self) -> [&Adam<T>; 2] {
+        [&self.member_opt, &self.gate_opt]
+    }
+
+    /// The members' and the gate's optimisers, mutably.
+    pub fn optimisers_mut(&mut self) -> [&mut Adam<T>; 2] {
+        [&mut self.member_opt, &mut self.gate_opt]
+    }
+
     pub fn new(ensemble: &Ensemble<T>, optim: &OptimConfig) -> Self {
         let store = ensemble.store();
         Self {

@@ -170,6 +170,14 @@ impl<T: Float> Matching<T> for Ot<T> {
     fn name(&self) -> &'static str {
         "ot"
     }
+
+    fn optimisers(&self) -> [&midl_core::optim::Adam<T>; 2] {
+        self.trainer.optimisers()
+    }
+
+    fn optimisers_mut(&mut self) -> [&mut midl_core::optim::Adam<T>; 2] {
+        self.trainer.optimisers_mut()
+    }
 }
 
 #[cfg(test)]

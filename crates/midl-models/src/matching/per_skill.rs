@@ -102,6 +102,14 @@ impl<T: Float> Matching<T> for PerSkill<T> {
     fn name(&self) -> &'static str {
         "skill"
     }
+
+    fn optimisers(&self) -> [&midl_core::optim::Adam<T>; 2] {
+        self.trainer.optimisers()
+    }
+
+    fn optimisers_mut(&mut self) -> [&mut midl_core::optim::Adam<T>; 2] {
+        self.trainer.optimisers_mut()
+    }
 }
 
 #[cfg(test)]

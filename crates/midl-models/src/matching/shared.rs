@@ -83,6 +83,14 @@ impl<T: Float> Matching<T> for Shared<T> {
     fn name(&self) -> &'static str {
         "shared"
     }
+
+    fn optimisers(&self) -> [&midl_core::optim::Adam<T>; 2] {
+        self.trainer.optimisers()
+    }
+
+    fn optimisers_mut(&mut self) -> [&mut midl_core::optim::Adam<T>; 2] {
+        self.trainer.optimisers_mut()
+    }
 }
 
 #[cfg(test)]

@@ -1,0 +1,175 @@
+//! Exact resume: with one thread and a fixed seed, a run stopped after any step and resumed from
+//! its folder ends with the bytes of a run never interrupted (`metrics.csv`, `visits.csv`) and
+//! the same result (learned winds included; only the timings differ).
+
+use std::path::{Path, PathBuf};
+
+use midl_agents::{
+    resume_pretrain, run_pretrain, run_pretrain_with, Error, ExperimentConfig, RunControl,
+    RunResult,
+};
+
+/// A fresh, not yet existing folder under the system's temporary folder.
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("midl-resume-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+/// 1000 steps (20 episodes of 50), a checkpoint every 300 steps: checkpoints fall inside
+/// episodes (300, 900) and at an episode's end (600).
+fn config(method: &[&str]) -> ExperimentConfig {
+    let mut sets: Vec<String> = [
+        "steps=1000",
+        "checkpoint_every=300",
+        "pretrain.batch_size=32",
+        "seed=5",
+        "threads=1",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    sets.extend(method.iter().map(|s| s.to_string()));
+    ExperimentConfig::load("", &sets).unwrap()
+}
+
+/// The result without its timings.
+fn untimed(mut r: RunResult) -> RunResult {
+    r.seconds = 0.0;
+    r.steps_per_second = 0.0;
+    r
+}
+
+fn read(dir: &Path, name: &str) -> Vec<u8> {
+    std::fs::read(dir.join(name)).unwrap_or_else(|e| panic!("{}: {e}", dir.join(name).display()))
+}
+
+fn stop_at(k: usize) -> RunControl {
+    RunControl {
+        stop_after: Some(k),
+    }
+}
+
+/// Runs `config` whole, then for each `k` stops a run after step `k`, resumes it, and checks
+/// the files and the result against the whole run.
+fn check_resume(name: &str, config: &ExperimentConfig, ks: &[usize]) {
+    let root = scratch(name);
+    let whole_dir = root.join("whole");
+    let whole = untimed(run_pretrain(config, &whole_dir).unwrap());
+    assert!(whole.learned_winds.is_some());
+    for &k in ks {
+        let dir = root.join(format!("k{k}"));
+        let stopped = run_pretrain_with(config, &dir, stop_at(k)).unwrap();
+        assert!(stopped.is_none(), "the run stops after step {k}");
+        assert!(!dir.join("result.json").exists());
+        assert_eq!(
+            dir.join("checkpoint").exists(),
+            k >= config.checkpoint_every,
+            "k = {k}"
+        );
+        let resumed = resume_pretrain(&dir, RunControl::default())
+            .unwrap()
+            .expect("the resumed run ends");
+        assert_eq!(
+            untimed(resumed),
+            whole,
+            "{name}: result after a stop at {k}"
+        );
+        for file in ["metrics.csv", "visits.csv", "config.toml"] {
+            assert!(
+                read(&dir, file) == read(&whole_dir, file),
+                "{name}: {file} differs after a stop at step {k}"
+            );
+        }
+    }
+    std::fs::remove_dir_all(root).unwrap();
+}
+
+#[test]
+fn midl_with_em_resumes_exactly_from_any_step() {
+    // Before the first checkpoint, right after one inside an episode, between two inside an
+    // episode, right after one at an episode's end, and after the last one.
+    check_resume(
+        "midl-em",
+        &config(&["method=midl", "matching=em"]),
+        &[137, 300, 470, 600, 999],
+    );
+}
+
+#[test]
+fn ump_with_shared_matching_resumes_exactly() {
+    check_resume(
+        "ump-shared",
+        &config(&["method=ump", "matching=shared"]),
+        &[120, 300, 650],
+    );
+}
+
+#[test]
+fn a_run_resumed_twice_and_a_kill_inside_a_checkpoint_write_change_nothing() {
+    let config = config(&["method=midl", "matching=ot"]);
+    let root = scratch("twice");
+    let whole_dir = root.join("whole");
+    let whole = untimed(run_pretrain(&config, &whole_dir).unwrap());
+    let dir = root.join("run");
+    assert!(run_pretrain_with(&config, &dir, stop_at(420))
+        .unwrap()
+        .is_none());
+    // A kill between the two renames of a checkpoint write leaves the previous checkpoint as
+    // `checkpoint.old` and a half-written `checkpoint.tmp`.
+    std::fs::rename(dir.join("checkpoint"), dir.join("checkpoint.old")).unwrap();
+    std::fs::create_dir(dir.join("checkpoint.tmp")).unwrap();
+    std::fs::write(dir.join("checkpoint.tmp/tensors.safetensors"), b"\x10\0\0").unwrap();
+    assert!(resume_pretrain(&dir, stop_at(777)).unwrap().is_none());
+    let resumed = resume_pretrain(&dir, RunControl::default())
+        .unwrap()
+        .unwrap();
+    assert_eq!(untimed(resumed), whole);
+    assert!(read(&dir, "metrics.csv") == read(&whole_dir, "metrics.csv"));
+    // A finished run is not resumed again.
+    let err = resume_pretrain(&dir, RunControl::default()).unwrap_err();
+    assert!(matches!(err, Error::Resume { .. }), "{err}");
+    std::fs::remove_dir_all(root).unwrap();
+}
+
+#[test]
+fn a_truncated_or_foreign_checkpoint_is_one_error_naming_the_file() {
+    let config = config(&["method=midl", "matching=em"]);
+    let root = scratch("corrupt");
+    let dir = root.join("run");
+    assert!(run_pretrain_with(&config, &dir, stop_at(310))
+        .unwrap()
+        .is_none());
+    let tensors = dir.join("checkpoint/tensors.safetensors");
+    let bytes = std::fs::read(&tensors).unwrap();
+    std::fs::write(&tensors, &bytes[..bytes.len() / 2]).unwrap();
+    let err = resume_pretrain(&dir, RunControl::default()).unwrap_err();
+    let text = format!("{err}");
+    assert!(text.contains("tensors.safetensors"), "{text}");
+
+    // A checkpoint of another config (here: another seed in config.toml) is refused.
+    std::fs::write(&tensors, &bytes).unwrap();
+    let other = ExperimentConfig {
+        seed: 6,
+        ..config.clone()
+    };
+    std::fs::write(dir.join("config.toml"), other.to_toml()).unwrap();
+    let err = resume_pretrain(&dir, RunControl::default()).unwrap_err();
+    let text = format!("{err}");
+    assert!(
+        text.contains("state.json") && text.contains("another config"),
+        "{text}"
+    );
+
+    // A truncated state file.
+    std::fs::write(dir.join("config.toml"), config.to_toml()).unwrap();
+    let state = dir.join("checkpoint/state.json");
+    let text = std::fs::read(&state).unwrap();
+    std::fs::write(&state, &text[..text.len() - 10]).unwrap();
+    let err = format!(
+        "{}",
+        resume_pretrain(&dir, RunControl::default()).unwrap_err()
+    );
+    assert!(err.contains("state.json"), "{err}");
+    std::fs::remove_dir_all(root).unwrap();
+}
