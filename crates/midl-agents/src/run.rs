@@ -155,6 +155,87 @@ pub struct RunControl {
     /// due), leaving the folder as a kill between two steps would: what was written so far and
     /// no `result.json`. `None` runs to the end. For the tests of resume.
     pub stop_after: Option<usize>,
+    /// Show a progress line on stderr (steps done, steps per second, the time left, the latest
+    /// episode's return), redrawn at most five times a second; only when stderr is a terminal,
+    /// so that logs and pipes get none. The `midl` binary turns it on.
+    pub progress: bool,
+}
+
+/// The progress line of [`RunControl::progress`].
+struct Progress {
+    start: std::time::Instant,
+    last_draw: std::time::Instant,
+    first_step: usize,
+    total: usize,
+    drawn: bool,
+}
+
+impl Progress {
+    /// A progress line if `on` and stderr is a terminal.
+    fn new(on: bool, first_step: usize, total: usize) -> Option<Self> {
+        use std::io::IsTerminal;
+        (on && std::io::stderr().is_terminal()).then(|| {
+            let now = std::time::Instant::now();
+            Progress {
+                start: now,
+                last_draw: now,
+                first_step,
+                total,
+                drawn: false,
+            }
+        })
+    }
+
+    /// Redraws the line if 0.2 s passed since the last time, or at the end.
+    fn update(&mut self, step: usize, last_return: Option<f64>) {
+        let now = std::time::Instant::now();
+        if step < self.total && now.duration_since(self.last_draw).as_secs_f64() < 0.2 {
+            return;
+        }
+        self.last_draw = now;
+        eprint!(
+            "\r{}   ",
+            progress_line(
+                step,
+                self.first_step,
+                self.total,
+                now.duration_since(self.start).as_secs_f64(),
+                last_return
+            )
+        );
+        self.drawn = true;
+    }
+
+    /// Ends the line.
+    fn finish(&self) {
+        if self.drawn {
+            eprintln!();
+        }
+    }
+}
+
+/// The text of the progress line at `step` of `total`, `seconds` after this process started at
+/// `first_step`.
+fn progress_line(
+    step: usize,
+    first_step: usize,
+    total: usize,
+    seconds: f64,
+    last_return: Option<f64>,
+) -> String {
+    let rate = (step - first_step) as f64 / seconds.max(1e-9);
+    let eta = if rate > 0.0 {
+        format!("{:.0} s", (total - step) as f64 / rate)
+    } else {
+        "?".to_owned()
+    };
+    let ret = last_return.map_or_else(|| "-".to_owned(), |r| format!("{r:.3}"));
+    let width = 30;
+    let filled = width * step / total.max(1);
+    let bar: String = (0..width)
+        .map(|i| if i < filled { '#' } else { '-' })
+        .collect();
+    format!("[{bar}] {step}/{total} steps, {rate:.0} steps/s, ETA {eta}, last return {ret}")
 }
 
 /// Validates `config`, builds every component, creates `out`, writes the resolved config,
@@ -324,6 +405,7 @@ fn drive(
     control: RunControl,
 ) -> Result<Option<RunResult>> {
     let every = run.config.checkpoint_every;
+    let mut progress = Progress::new(control.progress, run.steps_done, run.config.steps);
     while !run.is_done() {
         if run.step()? {
             let row = run
@@ -338,9 +420,15 @@ fn drive(
             metrics.sync()?;
             run.save_checkpoint(dir.path(), metrics.bytes)?;
         }
+        if let Some(p) = progress.as_mut() {
+            p.update(n, run.metrics.rows.last().map(|r| r.episode_return));
+        }
         if control.stop_after == Some(n) {
             return Ok(None);
         }
+    }
+    if let Some(p) = &progress {
+        p.finish();
     }
     metrics.sync()?;
     let config = run.config;
@@ -359,6 +447,17 @@ fn drive(
 #[cfg(test)]
 mod tests {
     use super::majority_quadrants;
+
+    #[test]
+    fn the_progress_line_shows_rate_eta_and_return() {
+        let line = super::progress_line(1500, 500, 5000, 2.0, Some(-1.25));
+        assert_eq!(
+            line,
+            "[#########---------------------] 1500/5000 steps, 500 steps/s, ETA 7 s, last return -1.250"
+        );
+        let line = super::progress_line(0, 0, 10, 0.0, None);
+        assert!(line.ends_with("0 steps/s, ETA ?, last return -"), "{line}");
+    }
 
     #[test]
     fn each_skill_gets_the_quadrant_of_most_of_its_states() {

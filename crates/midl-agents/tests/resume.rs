@@ -47,6 +47,7 @@ fn read(dir: &Path, name: &str) -> Vec<u8> {
 fn stop_at(k: usize) -> RunControl {
     RunControl {
         stop_after: Some(k),
+        ..RunControl::default()
     }
 }
 

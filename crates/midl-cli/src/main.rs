@@ -13,7 +13,13 @@ use std::process::ExitCode;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use midl_agents::{resume_pretrain, run_pretrain, ExperimentConfig, RunControl};
+use midl_agents::{resume_pretrain, run_pretrain_with, ExperimentConfig, RunControl};
+
+/// Runs go to their end with a progress line on stderr when it is a terminal.
+const PROGRESS: RunControl = RunControl {
+    stop_after: None,
+    progress: true,
+};
 
 /// Mutual Information Dynamics Learning: reward-free pretraining of skills and a dynamics
 /// ensemble.
@@ -107,7 +113,7 @@ fn run(cli: Cli) -> Result<()> {
         } => {
             let (result, out) = match (resume, config, out) {
                 (Some(dir), _, _) => {
-                    let result = resume_pretrain(&dir, RunControl::default())
+                    let result = resume_pretrain(&dir, PROGRESS)
                         .with_context(|| format!("resuming {}", dir.display()))?
                         .context("the resumed run stopped early")?;
                     (result, dir)
@@ -117,8 +123,9 @@ fn run(cli: Cli) -> Result<()> {
                         .with_context(|| format!("reading {}", config.display()))?;
                     let cfg = ExperimentConfig::load(&text, &sets)
                         .with_context(|| format!("config {}", config.display()))?;
-                    let result = run_pretrain(&cfg, &out)
-                        .with_context(|| format!("pretraining into {}", out.display()))?;
+                    let result = run_pretrain_with(&cfg, &out, PROGRESS)
+                        .with_context(|| format!("pretraining into {}", out.display()))?
+                        .context("the run stopped early")?;
                     (result, out)
                 }
                 _ => anyhow::bail!("give a config and --out, or --resume DIR"),
