@@ -172,7 +172,7 @@ struct Hand {
 
 /// The losses of reference §1.2 computed by hand in f64 from the parameters, for a model of
 /// one or more members with `skill` matching (sequences of the exploration skill `z' = K`
-/// rolled out by the gate's probabilities).
+/// rolled out by the gate's probabilities) or `em` (every sequence by the posterior).
 fn hand_losses(
     online: &ParamStore<f32>,
     target: &ParamStore<f32>,
@@ -212,25 +212,42 @@ fn hand_losses(
         let (t1, t2) = (q(target, "q1", &x), q(target, "q2", &x));
         // The gate's probabilities on the real latent transition (h⁻(s_t), a_t), and Eq. 28.
         let mut probs = vec![vec![1.0; k]; b];
+        let mut post = vec![vec![1.0; k]; b];
         if k > 1 {
             let zt = mlp(target, "encoder", 2, &obs(t));
             let x = cat(&zt, &act(t));
             let logits = mlp(online, "gate", 2, &x);
+            let c = -0.5 / (cfg.sigma * cfg.sigma);
             for i in 0..b {
                 let mx = logits[i].iter().cloned().fold(f64::NEG_INFINITY, f64::max);
                 let s: f64 = logits[i].iter().map(|l| (l - mx).exp()).sum();
+                let mut e = vec![0.0; k];
                 for m in 0..k {
                     probs[i][m] = (logits[i][m] - mx).exp() / s;
                     let f = member(m, &x[i..i + 1]).remove(0);
-                    let e: f64 = (0..l).map(|d| (f[d] - z_tgt[i][d]).powi(2)).sum();
-                    gate += probs[i][m] * e / (h * b) as f64;
+                    e[m] = (0..l).map(|d| (f[d] - z_tgt[i][d]).powi(2)).sum();
                     penalty += cfg.gate_logit_penalty * logits[i][m].powi(2) / (h * b) as f64;
+                }
+                // Eq. 30: p(k) ∝ q_θ(z'|z, a, k) q_ψ(k|z, a), with log q_θ = −e / 2σ² + const.
+                let joint: Vec<f64> = (0..k).map(|m| c * e[m] + probs[i][m].ln()).collect();
+                let jm = joint.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let js: f64 = joint.iter().map(|j| (j - jm).exp()).sum();
+                for m in 0..k {
+                    post[i][m] = (joint[m] - jm).exp() / js;
+                    gate += match cfg.matching {
+                        // Eq. 29 as written: KL(q_ψ ‖ p).
+                        MatchingConfig::Em => probs[i][m] * (probs[i][m].ln() - post[i][m].ln()),
+                        // Eq. 28.
+                        _ => probs[i][m] * e[m],
+                    } / (h * b) as f64;
                 }
             }
         }
         let mut next = vec![vec![0.0; l]; b];
         for i in 0..b {
-            let weights: Vec<f64> = if batch.skills[i] < k {
+            let weights: Vec<f64> = if cfg.matching == MatchingConfig::Em {
+                post[i].clone()
+            } else if batch.skills[i] < k {
                 (0..k)
                     .map(|m| f64::from(u8::from(m == batch.skills[i])))
                     .collect()
@@ -284,8 +301,16 @@ fn close(a: f64, b: f64, what: &str) {
 
 #[test]
 fn each_loss_matches_a_hand_computation() {
-    for k in [1, 2, 3] {
-        let cfg = tiny(k);
+    for (k, matching) in [
+        (1, MatchingConfig::Skill),
+        (2, MatchingConfig::Skill),
+        (3, MatchingConfig::Skill),
+        (3, MatchingConfig::Em),
+    ] {
+        let cfg = ToldConfig {
+            matching,
+            ..tiny(k)
+        };
         let mut told = Told::new(&cfg, 4, 2, &Seeds::new(1)).unwrap();
         // Random online and (different) target parameters, so that no head is zero.
         randomize(told.store_mut(), 10 + k as u64, 0.6);
