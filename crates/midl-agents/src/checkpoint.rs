@@ -379,10 +379,12 @@ impl Pretrainer<'_> {
         sync_dir(&tmp)?;
 
         let (dir, old) = (run.join(DIR), run.join(OLD_DIR));
-        if old.exists() {
-            fs::remove_dir_all(&old).map_err(io(&old))?;
-        }
+        // Without `checkpoint/` (a kill between the renames of the previous write), the
+        // complete `checkpoint.old/` stays until the new one is in place.
         if dir.exists() {
+            if old.exists() {
+                fs::remove_dir_all(&old).map_err(io(&old))?;
+            }
             fs::rename(&dir, &old).map_err(io(&dir))?;
         }
         fs::rename(&tmp, &dir).map_err(io(&dir))?;

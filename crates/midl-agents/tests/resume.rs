@@ -122,6 +122,8 @@ fn a_run_resumed_twice_and_a_kill_inside_a_checkpoint_write_change_nothing() {
     std::fs::create_dir(dir.join("checkpoint.tmp")).unwrap();
     std::fs::write(dir.join("checkpoint.tmp/tensors.safetensors"), b"\x10\0\0").unwrap();
     assert!(resume_pretrain(&dir, stop_at(777)).unwrap().is_none());
+    assert!(dir.join("checkpoint/state.json").is_file());
+    assert!(!dir.join("checkpoint.old").exists() && !dir.join("checkpoint.tmp").exists());
     let resumed = resume_pretrain(&dir, RunControl::default())
         .unwrap()
         .unwrap();

@@ -124,6 +124,23 @@ fn random_ms(lo: u64, hi: u64) -> u64 {
     lo + h.finish() % (hi - lo)
 }
 
+/// Spawns `cmd` and sends it SIGKILL after `ms` milliseconds; returns whether it was still
+/// running then (and so was killed).
+fn kill_after(mut cmd: Command, ms: u64) -> bool {
+    let mut child = cmd
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("the midl binary runs");
+    std::thread::sleep(std::time::Duration::from_millis(ms));
+    let running = child.try_wait().unwrap().is_none();
+    if running {
+        child.kill().unwrap(); // SIGKILL on Unix
+    }
+    let status = child.wait().unwrap();
+    assert!(running || status.success(), "midl failed: {status}");
+    running
+}
+
 #[test]
 fn a_run_killed_at_a_random_moment_resumes_to_the_same_bytes() {
     let root = scratch("kill");
@@ -142,49 +159,47 @@ fn a_run_killed_at_a_random_moment_resumes_to_the_same_bytes() {
     // again with half the delay.
     let killed = root.join("killed");
     let mut delay = random_ms(100, 900);
-    let mut kills = 0;
-    while kills == 0 {
+    loop {
         let _ = std::fs::remove_dir_all(&killed);
         let mut cmd = midl();
         cmd.arg("pretrain").arg(toy_config());
         for s in sets {
             cmd.arg("--set").arg(s);
         }
-        let mut child = cmd
-            .arg("--out")
-            .arg(&killed)
-            .stderr(std::process::Stdio::null())
-            .spawn()
-            .expect("the midl binary runs");
-        std::thread::sleep(std::time::Duration::from_millis(delay));
-        if child.try_wait().unwrap().is_none() {
-            child.kill().unwrap(); // SIGKILL on Unix
-            kills += 1;
-        } else {
-            assert!(delay > 0, "the run ends before any kill");
-            delay /= 2;
+        cmd.arg("--out").arg(&killed);
+        if kill_after(cmd, delay) {
+            break;
         }
-        child.wait().unwrap();
+        assert!(delay > 0, "the run ends before any kill");
+        delay /= 2;
     }
     assert!(
         !killed.join("result.json").exists(),
         "killed after {delay} ms"
     );
+    // Kill the resumed run too, at another random moment (it may also finish first).
+    let second = random_ms(50, 500);
+    let mut resume = midl();
+    resume.arg("pretrain").arg("--resume").arg(&killed);
+    let killed_twice = kill_after(resume, second);
+    let delays = format!("killed after {delay} ms, then after {second} ms ({killed_twice})");
 
-    let output = midl()
-        .arg("pretrain")
-        .arg("--resume")
-        .arg(&killed)
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(output.status.success(), "killed after {delay} ms: {stderr}");
+    if killed_twice {
+        let output = midl()
+            .arg("pretrain")
+            .arg("--resume")
+            .arg(&killed)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(output.status.success(), "{delays}: {stderr}");
+    }
     for name in ["metrics.csv", "visits.csv", "config.toml"] {
         let (a, b) = (
             std::fs::read(whole.join(name)).unwrap(),
             std::fs::read(killed.join(name)).unwrap(),
         );
-        assert!(a == b, "{name} differs after a kill at {delay} ms");
+        assert!(a == b, "{name} differs: {delays}");
     }
     // The learned winds, as result.json writes them (the timings after them differ).
     let winds = |dir: &std::path::Path| {
@@ -197,7 +212,7 @@ fn a_run_killed_at_a_random_moment_resumes_to_the_same_bytes() {
             .expect("result.json has member_of_wind");
         text[start..end].to_owned()
     };
-    assert_eq!(winds(&whole), winds(&killed), "killed after {delay} ms");
+    assert_eq!(winds(&whole), winds(&killed), "{delays}");
     assert!(winds(&whole).contains('['), "{}", winds(&whole));
 
     // A finished run is refused in one line.
