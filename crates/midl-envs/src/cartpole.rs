@@ -499,15 +499,7 @@ impl Env for Cartpole {
 
     fn set_state(&mut self, state: &[f64]) -> Result<()> {
         assert_eq!(state.len(), 4, "cartpole: state must have length 4");
-        for (index, &value) in state.iter().enumerate() {
-            if !value.is_finite() {
-                return Err(Error::InvalidState {
-                    index,
-                    value,
-                    reason: "must be finite".into(),
-                });
-            }
-        }
+        Error::check_finite_state(state)?;
         if self.config.rail == Rail::Inelastic && state[0].abs() > SLIDER_LIMIT {
             return Err(Error::InvalidState {
                 index: 0,

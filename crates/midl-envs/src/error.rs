@@ -67,4 +67,17 @@ impl Error {
             reason: reason.into(),
         }
     }
+
+    /// The first non-finite coordinate of a state given to `set_state`, as an
+    /// [`Error::InvalidState`]; `Ok` when every coordinate is finite.
+    pub fn check_finite_state(state: &[f64]) -> Result<()> {
+        match state.iter().position(|v| !v.is_finite()) {
+            Some(index) => Err(Error::InvalidState {
+                index,
+                value: state[index],
+                reason: "must be finite".into(),
+            }),
+            None => Ok(()),
+        }
+    }
 }

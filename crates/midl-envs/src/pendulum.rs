@@ -292,15 +292,7 @@ impl Env for Pendulum {
 
     fn set_state(&mut self, state: &[f64]) -> Result<()> {
         assert_eq!(state.len(), 2, "pendulum: state must have length 2");
-        for (index, &value) in state.iter().enumerate() {
-            if !value.is_finite() {
-                return Err(Error::InvalidState {
-                    index,
-                    value,
-                    reason: "must be finite".into(),
-                });
-            }
-        }
+        Error::check_finite_state(state)?;
         self.s = [state[0], state[1]];
         self.needs_reset = false;
         Ok(())

@@ -499,15 +499,7 @@ impl Env for Reacher {
 
     fn set_state(&mut self, state: &[f64]) -> Result<()> {
         assert_eq!(state.len(), 4, "reacher: state must have length 4");
-        for (index, &value) in state.iter().enumerate() {
-            if !value.is_finite() {
-                return Err(Error::InvalidState {
-                    index,
-                    value,
-                    reason: "must be finite".into(),
-                });
-            }
-        }
+        Error::check_finite_state(state)?;
         self.s = [state[0], state[1], state[2], state[3]];
         self.needs_reset = false;
         Ok(())
