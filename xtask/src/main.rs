@@ -21,8 +21,9 @@ usage: cargo xtask <command> [options]
 
 commands:
   bench [NAME...] [--threads N] [--quick] [--torch PYTHON]
-      Runs midl's criterion benchmarks (all of them, or the named ones: core, told, plan), prints the
-      median of every case in milliseconds and writes target/bench/<NAME>.json.
+      Runs midl's criterion benchmarks (all of them, or the named ones: core, told, plan, envs),
+      prints the median of every case in milliseconds and writes target/bench/<NAME>.json.
+      envs needs `cargo xtask setup-mujoco` first (without names it is skipped until then).
         --threads N      threads for midl (MIDL_THREADS) and for PyTorch (default 1)
         --quick          criterion's quick mode: few samples, for a smoke run
         --torch PYTHON   also runs the PyTorch reference (shared/bench/torch_<NAME>.py beside
@@ -57,6 +58,8 @@ struct BenchSpec {
     package: &'static str,
     /// The bench target (`--bench <target>`, the file `benches/<target>.rs`).
     target: &'static str,
+    /// Cargo features the bench target needs (`--features ...`).
+    features: &'static [&'static str],
     /// The criterion group (`c.benchmark_group(..)`) the cases live in: results are read from
     /// `<criterion dir>/<group>/<case>/new/estimates.json`.
     group: &'static str,
@@ -87,6 +90,7 @@ const BENCHES: &[BenchSpec] = &[
         name: "core",
         package: "midl-core",
         target: "core",
+        features: &[],
         group: "core",
         cases: &[
             "mlp_step_b512",
@@ -103,6 +107,7 @@ const BENCHES: &[BenchSpec] = &[
         name: "told",
         package: "midl-models",
         target: "told",
+        features: &[],
         group: "told",
         cases: &[
             "told_update",
@@ -123,8 +128,29 @@ const BENCHES: &[BenchSpec] = &[
         name: "plan",
         package: "midl-plan",
         target: "plan",
+        features: &[],
         group: "plan",
         cases: &["mppi_tdmpc_537x5x6_s50_a6", "cem_512x5x6_s50_a6"],
+        torch_script: None,
+        torch_args: &[],
+        torch_output: TorchOutput::FlatLastLine,
+    },
+    BenchSpec {
+        name: "envs",
+        package: "midl-envs",
+        target: "envs",
+        features: &["mujoco"],
+        group: "envs",
+        cases: &[
+            "walker_env",
+            "walker_raw",
+            "quadruped_env",
+            "quadruped_raw",
+            "humanoid_env",
+            "humanoid_raw",
+            "swimmer_env",
+            "swimmer_raw",
+        ],
         torch_script: None,
         torch_args: &[],
         torch_output: TorchOutput::FlatLastLine,
@@ -313,10 +339,21 @@ fn bench(args: &BenchArgs) -> Result<()> {
         .collect();
 
     for spec in specs {
+        if spec.features.contains(&"mujoco")
+            && args.names.is_empty()
+            && !root.join(".mujoco").join("SETUP_COMPLETE").is_file()
+        {
+            println!(
+                "skipping `{}`: it needs MuJoCo; run `cargo xtask setup-mujoco` first",
+                spec.name
+            );
+            continue;
+        }
         let started = SystemTime::now();
         let mut cmd = cargo();
         cmd.current_dir(&root)
             .args(["bench", "-p", spec.package, "--bench", spec.target])
+            .args(spec.features.iter().flat_map(|f| ["--features", f]))
             .env("MIDL_THREADS", args.threads.to_string())
             .env("CRITERION_HOME", &criterion_dir);
         if args.quick {
@@ -656,6 +693,7 @@ mod tests {
         name: "demo",
         package: "demo",
         target: "demo",
+        features: &[],
         group: "core",
         cases: &["b_case", "a_case"],
         torch_script: None,

@@ -124,6 +124,11 @@ impl Physics {
         })
     }
 
+    /// Physics steps per control step (dm_control's `n_sub_steps`, Gymnasium's `frame_skip`).
+    pub fn n_sub_steps(&self) -> usize {
+        self.n_sub_steps
+    }
+
     /// The model.
     pub fn model(&self) -> &MjModel {
         self.data.model()
