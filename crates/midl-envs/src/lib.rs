@@ -52,6 +52,7 @@ pub mod mujoco;
 pub mod pendulum;
 pub mod point_mass;
 pub mod point_mass_wind;
+mod reach;
 pub mod reacher;
 mod rigid;
 mod sample;

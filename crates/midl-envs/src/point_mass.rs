@@ -57,6 +57,7 @@ use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
 use crate::limit::SoftLimit;
+use crate::reach::{self, Task};
 use crate::sample::uniform;
 use crate::tolerance::{Sigmoid, Tolerance};
 use crate::{ActionRepeat, BoxSpec, Env, EnvSpec, Error, Result, StepOutcome, TimeLimit};
@@ -65,13 +66,7 @@ use crate::{ActionRepeat, BoxSpec, Env, EnvSpec, Error, Result, StepOutcome, Tim
 pub const NAME: &str = "point_mass";
 
 /// The tasks, in spec order; `reward_free` (reward 0) is the default.
-pub const TASKS: [&str; 5] = [
-    "reward_free",
-    "reach_top_left",
-    "reach_top_right",
-    "reach_bottom_left",
-    "reach_bottom_right",
-];
+pub const TASKS: [&str; 5] = reach::TASKS;
 
 /// Physics step in seconds (`point_mass.xml`, `timestep="0.02"`).
 pub const TIMESTEP: f64 = 0.02;
@@ -182,35 +177,6 @@ impl PointMassConfig {
     }
 }
 
-/// Which reward `step` returns: none, or the reach target with signs `(sx, sy)`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum Task {
-    RewardFree,
-    Reach { index: usize, signs: [f64; 2] },
-}
-
-impl Task {
-    fn from_name(name: &str) -> Option<Self> {
-        let signs = match name {
-            "reward_free" => return Some(Task::RewardFree),
-            "reach_top_left" => [-1.0, 1.0],
-            "reach_top_right" => [1.0, 1.0],
-            "reach_bottom_left" => [-1.0, -1.0],
-            "reach_bottom_right" => [1.0, -1.0],
-            _ => return None,
-        };
-        let index = TASKS.iter().position(|t| *t == name).expect("listed");
-        Some(Task::Reach { index, signs })
-    }
-
-    fn name(self) -> &'static str {
-        match self {
-            Task::RewardFree => TASKS[0],
-            Task::Reach { index, .. } => TASKS[index],
-        }
-    }
-}
-
 /// The point mass without a time limit (use [`PointMassConfig::make`] for episodes); the
 /// module docs give the model, the observation and the rewards.
 #[derive(Debug, Clone)]
@@ -268,13 +234,7 @@ impl PointMass {
 
     /// The current task's target position in m, `None` for `reward_free`.
     pub fn target(&self) -> Option<[f64; 2]> {
-        match self.task {
-            Task::RewardFree => None,
-            Task::Reach { signs, .. } => {
-                let o = self.config.target_offset;
-                Some([signs[0] * o, signs[1] * o])
-            }
-        }
+        self.task.target(self.config.target_offset)
     }
 
     /// One implicit-damping Euler step per axis with the walls' soft limit (module docs).

@@ -86,6 +86,7 @@ use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
 use crate::limit::SoftLimit;
+use crate::reach::{self, Task};
 use crate::rigid::{
     capsule_inertia, capsule_volume, sphere_inertia, sphere_volume, DEFAULT_DENSITY,
 };
@@ -97,13 +98,7 @@ use crate::{ActionRepeat, BoxSpec, Env, EnvSpec, Error, Result, StepOutcome, Tim
 pub const NAME: &str = "reacher";
 
 /// The tasks, in spec order; `reward_free` (reward 0) is the default.
-pub const TASKS: [&str; 5] = [
-    "reward_free",
-    "reach_top_left",
-    "reach_top_right",
-    "reach_bottom_left",
-    "reach_bottom_right",
-];
+pub const TASKS: [&str; 5] = reach::TASKS;
 
 /// Physics step in seconds (`reacher.xml`, `timestep="0.02"`).
 pub const TIMESTEP: f64 = 0.02;
@@ -245,35 +240,6 @@ impl ReacherConfig {
     }
 }
 
-/// Which reward `step` returns: none, or the reach target with signs `(sx, sy)`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum Task {
-    RewardFree,
-    Reach { index: usize, signs: [f64; 2] },
-}
-
-impl Task {
-    fn from_name(name: &str) -> Option<Self> {
-        let signs = match name {
-            "reward_free" => return Some(Task::RewardFree),
-            "reach_top_left" => [-1.0, 1.0],
-            "reach_top_right" => [1.0, 1.0],
-            "reach_bottom_left" => [-1.0, -1.0],
-            "reach_bottom_right" => [1.0, -1.0],
-            _ => return None,
-        };
-        let index = TASKS.iter().position(|t| *t == name).expect("listed");
-        Some(Task::Reach { index, signs })
-    }
-
-    fn name(self) -> &'static str {
-        match self {
-            Task::RewardFree => TASKS[0],
-            Task::Reach { index, .. } => TASKS[index],
-        }
-    }
-}
-
 /// The arm's inertial constants `α, β, δ` (module docs).
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Inertia {
@@ -393,13 +359,7 @@ impl Reacher {
 
     /// The current task's target position in m, `None` for `reward_free`.
     pub fn target(&self) -> Option<[f64; 2]> {
-        match self.task {
-            Task::RewardFree => None,
-            Task::Reach { signs, .. } => {
-                let o = self.config.target_offset;
-                Some([signs[0] * o, signs[1] * o])
-            }
-        }
+        self.task.target(self.config.target_offset)
     }
 
     /// Kinetic energy `½ q̇ᵀ M(q) q̇` in J, the arm's only energy.
