@@ -75,6 +75,7 @@ impl RunResult {
             .last()
             .map(|r| r.gate_accuracy)
             .filter(|a| a.is_finite());
+        let skill_quadrants = skill_quadrants(config, outcome);
         RunResult {
             method: config.method.name().to_owned(),
             matching: serde_plain(&config.matching),
@@ -96,19 +97,8 @@ impl RunResult {
             recovered: m.is_some_and(|m| m.recovered),
             gate_accuracy,
             transitions_per_skill: outcome.transitions_per_skill.clone(),
-            skill_quadrants: skill_quadrants(config, outcome),
-            distinct_skill_quadrants: {
-                let num_members = config.ensemble.num_members;
-                let mut held: Vec<usize> = skill_quadrants(config, outcome)
-                    .into_iter()
-                    .enumerate()
-                    .filter(|&(z, _)| z < num_members)
-                    .filter_map(|(_, q)| q)
-                    .collect();
-                held.sort_unstable();
-                held.dedup();
-                held.len()
-            },
+            distinct_skill_quadrants: distinct_quadrants(config, &skill_quadrants),
+            skill_quadrants,
             seconds: outcome.seconds,
             steps_per_second: config.steps as f64 / outcome.seconds.max(1e-12),
             threads: config.threads,
@@ -120,6 +110,21 @@ impl RunResult {
 /// [`RunResult::skill_quadrants`]).
 fn skill_quadrants(config: &ExperimentConfig, outcome: &PretrainOutcome) -> Vec<Option<usize>> {
     majority_quadrants(&config.skills(), &outcome.visits)
+}
+
+/// How many different quadrants the skills of `Z` hold, from `quadrants` (one per acting
+/// skill, in [`ExperimentConfig::skills`] order); `z'` is left out.
+fn distinct_quadrants(config: &ExperimentConfig, quadrants: &[Option<usize>]) -> usize {
+    let mut held: Vec<usize> = config
+        .skills()
+        .into_iter()
+        .zip(quadrants)
+        .filter(|&(z, _)| z < config.ensemble.num_members)
+        .filter_map(|(_, &q)| q)
+        .collect();
+    held.sort_unstable();
+    held.dedup();
+    held.len()
 }
 
 /// For each of `skills`, the quadrant holding most of its `visits` (`(skill, x, y)`), the lower
@@ -475,5 +480,23 @@ mod tests {
             "a tie goes to the lower quadrant; a skill without data has none"
         );
         assert_eq!(majority_quadrants(&[3], &visits), vec![None]);
+    }
+
+    #[test]
+    fn distinct_quadrants_count_the_skills_of_z_only() {
+        use super::distinct_quadrants;
+        use crate::{ExperimentConfig, Method};
+        let midl = ExperimentConfig::default();
+        let q = [Some(0), Some(2), Some(2), Some(3), Some(1)];
+        assert_eq!(distinct_quadrants(&midl, &q), 3, "z' (last) is left out");
+        let ump = ExperimentConfig {
+            method: Method::Ump,
+            ..ExperimentConfig::default()
+        };
+        assert_eq!(
+            distinct_quadrants(&ump, &[Some(1)]),
+            0,
+            "UMP acts with z' alone"
+        );
     }
 }
