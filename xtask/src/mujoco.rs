@@ -12,7 +12,8 @@
 //! - `lib/libmujoco.so.3.17.0` and the symlink `lib/libmujoco.so` that mujoco-rs's build script
 //!   looks for (`MUJOCO_DYNAMIC_LINK_DIR` in `.cargo/config.toml` points there);
 //! - `dm_control/suite/*.xml`, `dm_control/suite/common/*.xml` and `dm_control/third_party/kinova/`
-//!   (XMLs and meshes), keeping the wheel's layout so that includes and `meshdir` resolve
+//!   (XMLs and meshes) and `dm_control/entities/props/duplo/duplo2x4.xml` (the Duplo brick of
+//!   URLB's jaco reach), keeping the wheel's layout so that includes and `meshdir` resolve
 //!   (`MIDL_DM_CONTROL_DIR` points there);
 //! - `gymnasium/envs/mujoco/assets/swimmer.xml`, Gymnasium's Swimmer model, beside
 //!   `dm_control/` as the two packages sit in an installed Python environment;
@@ -123,7 +124,8 @@ with zipfile.ZipFile(dmc_wheel) as zf:
         suite = n.startswith("dm_control/suite/") and n.endswith(".xml") and (
             n.count("/") == 2 or n.startswith("dm_control/suite/common/"))
         kinova = n.startswith("dm_control/third_party/kinova/")
-        if suite or kinova:
+        duplo = n == "dm_control/entities/props/duplo/duplo2x4.xml"
+        if suite or kinova or duplo:
             put(zf, n, n); count += 1
         elif n.startswith("dm_control-1.0.50.dist-info/licenses/"):
             put(zf, n, "licenses/dm_control/" + n.split("/licenses/", 1)[1]); count += 1
@@ -135,7 +137,8 @@ with zipfile.ZipFile(gym_wheel) as zf:
             put(zf, n, "licenses/gymnasium/" + n.split("/licenses/", 1)[1]); count += 1
 for required in ["gymnasium/envs/mujoco/assets/swimmer.xml",
                  "dm_control/suite/walker.xml", "dm_control/suite/common/visual.xml",
-                 "dm_control/third_party/kinova/jaco_arm.xml"]:
+                 "dm_control/third_party/kinova/jaco_arm.xml",
+                 "dm_control/entities/props/duplo/duplo2x4.xml"]:
     if not os.path.isfile(os.path.join(dest, required)):
         sys.exit("the dm-control wheel has no " + required)
 with open(os.path.join(dest, "lib/libmujoco.so.3.17.0"), "rb") as f:
@@ -170,6 +173,9 @@ fn is_complete(dir: &Path) -> bool {
         && dir.join("lib").join(LIB_NAME).is_file()
         && dir.join("lib/libmujoco.so").is_file()
         && dir.join("dm_control/suite/walker.xml").is_file()
+        && dir
+            .join("dm_control/entities/props/duplo/duplo2x4.xml")
+            .is_file()
         && dir
             .join("gymnasium/envs/mujoco/assets/swimmer.xml")
             .is_file()
