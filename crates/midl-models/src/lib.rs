@@ -129,4 +129,4 @@ pub use reward::{
     Disagreement, DisagreementConfig, EuclidConfig, EuclidReward, IntrinsicReward, MidlReward,
     MidlRewardConfig, RewardConfig, RewardSettings,
 };
-pub use told::{SequenceBatch, Told, ToldConfig, ToldLosses, WorldModel};
+pub use told::{SequenceBatch, Told, ToldConfig, ToldLosses, TransitionScores, WorldModel};

@@ -830,3 +830,73 @@ fn configs_validate_and_read_from_toml() {
         .to_string();
     assert!(err.contains("batch row 2 has skill 5"), "{err}");
 }
+
+#[test]
+fn transition_scores_match_a_hand_computation() {
+    // Eq. 25's member log-densities, the gate's log-probabilities and Eq. 13's disagreement on
+    // the target encoder's latents, against f64 by hand, for a gated ensemble and for one member.
+    for k in [3usize, 1] {
+        let cfg = ToldConfig {
+            sigma: 0.7,
+            ..tiny(k)
+        };
+        let (obs_dim, act_dim, n) = (4, 2, 5);
+        let mut told = Told::new(&cfg, obs_dim, act_dim, &Seeds::new(3)).unwrap();
+        randomize(told.store_mut(), 11, 0.5);
+        // The target's encoder differs from the online one, so the test sees which is read.
+        randomize(told.target_store_mut(), 12, 0.5);
+        let batch = random_batch(1, n, obs_dim, act_dim, 5);
+        let obs = batch.obs.as_ref().subrows(0, n).to_owned();
+        let next = batch.obs.as_ref().subrows(n, n).to_owned();
+        let mut scores = midl_models::TransitionScores::default();
+        told.score_transitions(
+            obs.as_ref(),
+            batch.actions.as_ref(),
+            next.as_ref(),
+            &mut scores,
+        );
+
+        let target = told.target_store();
+        let z = mlp(target, "encoder", 2, &rows(&obs, 0, n));
+        let zn = mlp(target, "encoder", 2, &rows(&next, 0, n));
+        let za = cat(&z, &rows(&batch.actions, 0, n));
+        let store = told.store();
+        let preds: Vec<_> = (0..k)
+            .map(|m| {
+                let name = if k == 1 {
+                    "dynamics".to_string()
+                } else {
+                    format!("dynamics.{m}")
+                };
+                mlp(store, &name, 3, &za)
+            })
+            .collect();
+        let logits = (k > 1).then(|| mlp(store, "gate", 2, &za));
+        let l = cfg.latent_dim as f64;
+        let var = cfg.sigma * cfg.sigma;
+        for i in 0..n {
+            for m in 0..k {
+                let sq: f64 = (0..cfg.latent_dim)
+                    .map(|d| (preds[m][i][d] - zn[i][d]).powi(2))
+                    .sum();
+                let want = -0.5 * l * (2.0 * std::f64::consts::PI * var).ln() - sq / (2.0 * var);
+                close(scores.log_likelihood[(i, m)] as f64, want, "log-likelihood");
+                let lg = logits.as_ref().map_or(0.0, |g| {
+                    let lse = g[i].iter().map(|v| v.exp()).sum::<f64>().ln();
+                    g[i][m] - lse
+                });
+                close(scores.log_gate[(i, m)] as f64, lg, "log gate");
+            }
+            let dis: f64 = (0..cfg.latent_dim)
+                .map(|d| {
+                    if k == 1 {
+                        return 0.0;
+                    }
+                    let mean = preds.iter().map(|p| p[i][d]).sum::<f64>() / k as f64;
+                    preds.iter().map(|p| (p[i][d] - mean).powi(2)).sum::<f64>() / (k - 1) as f64
+                })
+                .sum();
+            close(scores.disagreement[i] as f64, dis, "disagreement");
+        }
+    }
+}

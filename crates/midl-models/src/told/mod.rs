@@ -78,6 +78,7 @@ mod batch;
 mod config;
 mod infer;
 mod q;
+mod score;
 mod update;
 mod world_model;
 
@@ -88,6 +89,7 @@ use midl_core::{Mat, ParamId, ParamStore};
 
 pub use batch::SequenceBatch;
 pub use config::ToldConfig;
+pub use score::TransitionScores;
 pub use world_model::WorldModel;
 
 use crate::Result;
@@ -139,6 +141,7 @@ pub struct Told {
     updates: u64,
     work: update::Work,
     infer: infer::Infer,
+    score: score::ScoreWork,
 }
 
 impl Told {
@@ -256,6 +259,7 @@ impl Told {
             updates: 0,
             work: update::Work::default(),
             infer: infer::Infer::default(),
+            score: score::ScoreWork::default(),
         })
     }
 
