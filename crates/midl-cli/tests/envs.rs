@@ -91,10 +91,10 @@ mod with_mujoco {
         let actions = dir.join("a.csv");
         std::fs::write(&actions, ACTIONS).unwrap();
         let parsed = mujoco::parse_actions_csv(ACTIONS, 6).unwrap();
-        let init = InitState {
-            qpos: vec![0.0, 0.1, 0.2, 0.3, -0.4, 0.1, 0.2, -0.3, 0.0],
-            qvel: vec![0.5, 0.0, -0.5, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0],
-        };
+        let init = InitState::new(
+            vec![0.0, 0.1, 0.2, 0.3, -0.4, 0.1, 0.2, -0.3, 0.0],
+            vec![0.5, 0.0, -0.5, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0],
+        );
         let state = dir.join("s.json");
         std::fs::write(
             &state,

@@ -39,8 +39,9 @@
 //! # Ok::<(), midl_envs::Error>(())
 //! ```
 //!
-//! Features: `mujoco` adds the module `mujoco`, DeepMind Control's walker, quadruped and humanoid and
-//! Gymnasium's Swimmer-v5 on MuJoCo 3.17.0 (run `cargo xtask setup-mujoco` first).
+//! Features: `mujoco` adds the module `mujoco`, DeepMind Control's walker, quadruped and humanoid,
+//! URLB's jaco reach and Gymnasium's Swimmer-v5 on MuJoCo 3.17.0 (run `cargo xtask setup-mujoco`
+//! first).
 
 pub mod cartpole;
 pub mod contract;

@@ -3,7 +3,7 @@
 #![cfg(feature = "mujoco")]
 
 use midl_envs::contract::check_env_contract;
-use midl_envs::mujoco::{self, InitState, MujocoError};
+use midl_envs::mujoco::{self, InitState, MujocoError, PropPose};
 use midl_envs::Env;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -111,16 +111,13 @@ fn every_task_can_be_made_and_unknown_names_are_refused() {
 fn a_bad_initial_state_is_refused_naming_it() {
     let mut env = mujoco::make("walker", "walk").unwrap();
     let mut obs = vec![0.0; 24];
-    let short = InitState {
-        qpos: vec![0.0; 8],
-        qvel: vec![0.0; 9],
-    };
+    let short = InitState::new(vec![0.0; 8], vec![0.0; 9]);
     let err = env.reset_to(&short, &mut obs).unwrap_err().to_string();
     assert!(err.contains("qpos must have 9 values"), "{err}");
-    let nan = InitState {
-        qpos: vec![0.0; 9],
-        qvel: vec![0.0, f64::NAN, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-    };
+    let nan = InitState::new(
+        vec![0.0; 9],
+        vec![0.0, f64::NAN, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+    );
     let err = env.reset_to(&nan, &mut obs).unwrap_err().to_string();
     assert!(err.contains("qvel[1]"), "{err}");
     let err = InitState::from_json(r#"{"qpos": [0.0], "qvell": []}"#)
@@ -200,10 +197,7 @@ fn quadruped_seeded_resets_are_deterministic_and_in_dm_controls_distribution() {
         if steps > 0.0 {
             let mut lower = qpos.clone();
             lower[2] = z - 0.01;
-            let init = InitState {
-                qpos: lower,
-                qvel: vec![0.0; qvel.len()],
-            };
+            let init = InitState::new(lower, vec![0.0; qvel.len()]);
             again.reset_to(&init, &mut other).unwrap();
             assert!(
                 again.physics().ncon() > 0,
@@ -301,4 +295,209 @@ fn swimmer_seeded_resets_are_deterministic_and_in_gymnasiums_distribution() {
         }
     }
     assert!(extremes[0] < -0.09 && extremes[1] > 0.09, "{extremes:?}");
+}
+
+const JACO_TASKS: [&str; 4] = [
+    "reach_top_left",
+    "reach_top_right",
+    "reach_bottom_left",
+    "reach_bottom_right",
+];
+
+#[test]
+fn jaco_meets_the_env_contract() {
+    check_env_contract(|| Box::new(mujoco::make("jaco", "reach_top_left").unwrap()));
+}
+
+#[test]
+fn jaco_spec_is_urlbs() {
+    let mut env = mujoco::make("jaco", "reach_bottom_right").unwrap();
+    let spec = env.spec();
+    assert_eq!(spec.name, "jaco");
+    assert_eq!((spec.observation.dim(), spec.action.dim()), (55, 9));
+    assert_eq!(spec.time_limit, Some(250));
+    assert_eq!(spec.tasks, JACO_TASKS);
+    let names = env.obs_names();
+    assert_eq!(names.len(), 55);
+    assert_eq!(names[0], "jaco_arm/joints_pos.joint_1.sin");
+    assert_eq!(names[12], "jaco_arm/joints_torque.joint_1");
+    assert_eq!(names[30], "jaco_arm/jaco_hand/pinch_site_pos.x");
+    assert_eq!(names[42], "duplo2x4/angular_velocity.x");
+    assert_eq!(names[54], "duplo2x4/position.z");
+    // The compiled model has dm_control's sizes: 6 arm joints, 3 fingers and the brick's
+    // free joint; 20 physics steps of 2 ms per 40 ms action.
+    let model = env.physics().model().ffi();
+    assert_eq!((model.nq, model.nv, model.nu, model.nbody), (16, 15, 9, 18));
+    assert_eq!((model.ngeom, model.nsite, model.nsensor), (62, 29, 11));
+    assert_eq!(env.physics().n_sub_steps(), 20);
+    let mut obs = vec![0.0; 55];
+    env.reset(&mut ChaCha8Rng::seed_from_u64(1), &mut obs)
+        .unwrap();
+    assert_eq!(env.physics().data_time(), 0.0);
+    env.step(&[0.0; 9], &mut obs).unwrap();
+    let time = env.physics().data_time();
+    assert!((time - 0.04).abs() < 1e-12, "time after one step: {time}");
+}
+
+/// The rotation matrix of the pinch site pointing down (dm_control's DOWN_QUATERNION).
+const DOWN: [f64; 9] = [0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, -1.0];
+
+#[test]
+fn jaco_seeded_resets_are_deterministic_and_in_urlbs_distribution() {
+    let targets = [[-0.09, 0.09], [0.09, 0.09], [-0.09, -0.09], [0.09, -0.09]];
+    let mut obs = vec![0.0; 55];
+    let mut other = obs.clone();
+    let mut closures = Vec::new();
+    let mut angles = Vec::new();
+    for (task, target) in JACO_TASKS.iter().zip(targets) {
+        let mut env = mujoco::make("jaco", task).unwrap();
+        let mut again = mujoco::make("jaco", task).unwrap();
+        for seed in 0..15 {
+            env.reset(&mut ChaCha8Rng::seed_from_u64(seed), &mut obs)
+                .unwrap();
+            again
+                .reset(&mut ChaCha8Rng::seed_from_u64(seed), &mut other)
+                .unwrap();
+            assert_eq!(obs, other, "{task} seed {seed}: two resets differ");
+            let physics = env.physics();
+            let (qpos, qvel) = (physics.qpos(), physics.qvel());
+            assert_eq!(physics.data_time(), 0.0, "{task} seed {seed}: the clock");
+            // The three fingers at one closure inside their range [0.15, 1.35].
+            assert!(
+                qpos[6] == qpos[7] && qpos[7] == qpos[8],
+                "{task} seed {seed}"
+            );
+            assert!((0.15..=1.35).contains(&qpos[6]), "{task} seed {seed}");
+            closures.push(qpos[6]);
+            // The arm at rest, its joints inside the sampling bounds.
+            assert!(qvel[..9].iter().all(|&v| v == 0.0), "{task} seed {seed}");
+            let tau = 2.0 * std::f64::consts::PI;
+            for (j, &q) in qpos[..6].iter().enumerate() {
+                let (lo, hi) = match j {
+                    1 => (0.820305, 5.46288),
+                    2 => (0.331613, 5.951573),
+                    _ => (0.0, tau),
+                };
+                assert!(
+                    lo - 1e-5 <= q && q <= hi + 1e-5,
+                    "{task} seed {seed}: q{j} = {q}"
+                );
+            }
+            // The pinch site inside the spawn box, pointing down (IK to 1e-14).
+            let tcp = &obs[30..33];
+            let inside = [(-0.1, 0.1), (-0.1, 0.1), (0.2, 0.4)];
+            for (k, (&p, (lo, hi))) in tcp.iter().zip(inside).enumerate() {
+                assert!(lo <= p && p <= hi, "{task} seed {seed}: tcp[{k}] = {p}");
+            }
+            for (k, (&r, d)) in obs[33..42].iter().zip(DOWN).enumerate() {
+                assert!((r - d).abs() < 1e-9, "{task} seed {seed}: rmat[{k}] = {r}");
+            }
+            // The brick settled at the task's place, turned about z only.
+            let brick = &qpos[9..16];
+            assert!(
+                (brick[0] - target[0]).abs() < 1e-3 && (brick[1] - target[1]).abs() < 1e-3,
+                "{task} seed {seed}: brick at {brick:?}"
+            );
+            assert!(
+                brick[2].abs() < 1e-3,
+                "{task} seed {seed}: brick z {}",
+                brick[2]
+            );
+            assert!(
+                brick[4].abs() < 1e-6 && brick[5].abs() < 1e-6,
+                "{task} seed {seed}: brick tilted {brick:?}"
+            );
+            assert!(
+                qvel[9..].iter().all(|v| v.abs() < 1e-3),
+                "{task} seed {seed}: brick moving {:?}",
+                &qvel[9..]
+            );
+            angles.push(2.0 * brick[6].atan2(brick[3]));
+            // The observation reads the same state.
+            assert_eq!(&obs[24..27], &qpos[6..9]);
+            // The brick's bounding-box site: 1.19 cm above its origin, turned about z only.
+            for (k, (&o, &p)) in obs[52..55].iter().zip(&brick[..3]).enumerate() {
+                let offset = if k == 2 { 0.0119 } else { 0.0 };
+                assert!(
+                    (o - p - offset).abs() < 1e-9,
+                    "{task} seed {seed}: position[{k}]"
+                );
+            }
+        }
+    }
+    // Uniform closures in [0, 1] and angles in [-pi, pi): both spread over their range.
+    let spread = |xs: &[f64]| {
+        let lo = xs.iter().copied().fold(f64::INFINITY, f64::min);
+        let hi = xs.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        hi - lo
+    };
+    assert!(spread(&closures) > 0.9, "closures {closures:?}");
+    assert!(spread(&angles) > 4.5, "angles {angles:?}");
+}
+
+#[test]
+fn jaco_starts_from_a_state_with_the_bricks_pose_given_apart() {
+    let mut env = mujoco::make("jaco", "reach_top_left").unwrap();
+    let mut obs = vec![0.0; 55];
+    env.reset(&mut ChaCha8Rng::seed_from_u64(4), &mut obs)
+        .unwrap();
+    let qpos = env.physics().qpos().to_vec();
+    let qvel = env.physics().qvel().to_vec();
+    let whole = InitState::new(qpos.clone(), qvel.clone());
+    let apart = InitState {
+        qpos: qpos[..9].to_vec(),
+        qvel: qvel.clone(),
+        prop: Some(PropPose {
+            pos: qpos[9..12].try_into().unwrap(),
+            quat: qpos[12..16].try_into().unwrap(),
+        }),
+    };
+    let mut a = vec![0.0; 55];
+    let mut b = vec![0.0; 55];
+    env.reset_to(&whole, &mut a).unwrap();
+    let from_whole = env.physics().qpos().to_vec();
+    env.reset_to(&apart, &mut b).unwrap();
+    assert_eq!(a, b);
+    assert_eq!(env.physics().qpos(), &from_whole[..]);
+    // The brick's position is what the observation reports (its bounding-box site is 1.19 cm
+    // above the body's origin, turned with it about z).
+    assert!((b[54] - (qpos[11] + 0.0119)).abs() < 1e-9, "{}", b[54]);
+
+    let err = |init: &InitState, env: &mut midl_envs::mujoco::DmcEnv| {
+        let mut obs = vec![0.0; env.obs_dim()];
+        env.reset_to(init, &mut obs).unwrap_err().to_string()
+    };
+    let mut long = apart.clone();
+    long.qpos = qpos.clone();
+    let e = err(&long, &mut env);
+    assert!(
+        e.contains("qpos must have 9 values besides the prop's pose"),
+        "{e}"
+    );
+    let mut tilted = apart.clone();
+    tilted.prop.as_mut().unwrap().quat = [1.0, 0.1, 0.0, 0.0];
+    let e = err(&tilted, &mut env);
+    assert!(
+        e.contains("prop.quat") && e.contains("unit quaternion"),
+        "{e}"
+    );
+    let mut nan = apart.clone();
+    nan.prop.as_mut().unwrap().pos[2] = f64::NAN;
+    let e = err(&nan, &mut env);
+    assert!(e.contains("prop.pos[2]"), "{e}");
+    let mut walker = mujoco::make("walker", "walk").unwrap();
+    let mut on_walker = InitState::new(vec![0.0; 9], vec![0.0; 9]);
+    on_walker.prop = apart.prop;
+    let e = err(&on_walker, &mut walker);
+    assert!(e.contains("walker has no prop"), "{e}");
+    let parsed = InitState::from_json(
+        r#"{"qpos": [0, 0, 0, 0, 0, 0, 0, 0, 0], "qvel": [], "prop": {"pos": [0, 0, 0], "quat": [1, 0, 0, 0]}}"#,
+    )
+    .unwrap();
+    assert_eq!(parsed.prop.unwrap().quat, [1.0, 0.0, 0.0, 0.0]);
+    let e =
+        InitState::from_json(r#"{"qpos": [], "qvel": [], "prop": {"pos": [0, 0, 0], "rot": []}}"#)
+            .unwrap_err()
+            .to_string();
+    assert!(e.contains("unknown field `rot`"), "{e}");
 }

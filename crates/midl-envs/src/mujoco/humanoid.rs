@@ -112,7 +112,7 @@ impl Domain for Humanoid {
         names
     }
 
-    fn initialize_episode(&self, physics: &mut Physics, rng: &mut dyn RngCore) {
+    fn initialize_episode(&self, physics: &mut Physics, rng: &mut dyn RngCore, _task: usize) {
         // dm_control: randomise and run mj_forward until nothing penetrates.
         loop {
             physics.randomize_limited_and_rotational_joints(rng);

@@ -9,6 +9,7 @@
 //! same actions gives dm_control's observations and rewards (the golden tests check it).
 //!
 //! Domains: [`walker`] (stand, walk, run, flip), [`quadruped`] (walk, run, stand, jump),
+//! [`jaco`] (URLB's reach_top_left, reach_top_right, reach_bottom_left, reach_bottom_right),
 //! [`humanoid`] (stand, walk, run), and Gymnasium's Swimmer-v5 as [`swimmer`] (forward). Each domain documents its observation layout.
 //! Actions are in `[-1, 1]` per coordinate and mapped affinely onto the actuators' control
 //! ranges, as URLB's `action_scale` wrapper does; the episode is truncated at dm_control's
@@ -28,6 +29,7 @@
 //! ```
 
 pub mod humanoid;
+pub mod jaco;
 mod physics;
 pub mod quadruped;
 mod rollout;
@@ -37,7 +39,7 @@ pub mod walker;
 use rand::RngCore;
 
 pub use physics::{assets_dir, Physics, StepScheme, ASSETS_ENV};
-pub use rollout::{parse_actions_csv, rollout, InitState, Trajectory};
+pub use rollout::{parse_actions_csv, rollout, InitState, PropPose, Trajectory};
 
 use crate::{BoxSpec, Env, EnvSpec, Error, Result, StepOutcome};
 
@@ -122,7 +124,13 @@ impl DomainInfo {
 
 /// Every domain there is, in the order `midl envs list` prints them.
 pub fn domains() -> &'static [DomainInfo] {
-    &[walker::INFO, quadruped::INFO, humanoid::INFO, swimmer::INFO]
+    &[
+        walker::INFO,
+        quadruped::INFO,
+        jaco::INFO,
+        humanoid::INFO,
+        swimmer::INFO,
+    ]
 }
 
 /// A domain's task logic: what dm_control's `Task` subclass does, on top of the physics.
@@ -131,12 +139,18 @@ trait Domain: Send + std::fmt::Debug {
     fn info(&self) -> &'static DomainInfo;
     /// A name per observation coordinate, in order.
     fn obs_names(&self) -> Vec<String>;
-    /// Sets the initial state after `mj_resetData` (dm_control's `initialize_episode`).
-    fn initialize_episode(&self, physics: &mut Physics, rng: &mut dyn RngCore);
+    /// Sets the initial state of task `task` (an index into `info().tasks`) after
+    /// `mj_resetData` (dm_control's `initialize_episode`).
+    fn initialize_episode(&self, physics: &mut Physics, rng: &mut dyn RngCore, task: usize);
     /// Writes the flat observation (obs_dim).
     fn observe(&self, physics: &Physics, obs: &mut [f64]);
     /// The reward of task `task` (an index into `info().tasks`) in the current state.
     fn reward(&self, physics: &Physics, task: usize) -> f64;
+    /// Where the prop's free joint starts in qpos, for a domain with a prop (jaco's brick)
+    /// whose pose an initial state may give separately.
+    fn prop_qpos(&self) -> Option<usize> {
+        None
+    }
 }
 
 /// A DeepMind Control environment: a domain's physics and task logic behind [`Env`].
@@ -171,12 +185,14 @@ pub fn make(domain: &str, task: &str) -> std::result::Result<DmcEnv, MujocoError
             })?;
     let model = match info.name {
         "quadruped" => quadruped::model()?,
+        "jaco" => jaco::model()?,
         _ => physics::load_model(info.model)?,
     };
     let mut physics = Physics::new(&model, info.control_timestep)?;
     let logic: Box<dyn Domain> = match info.name {
         "walker" => Box::new(walker::Walker::new(&physics)),
         "quadruped" => Box::new(quadruped::Quadruped::new(&physics)),
+        "jaco" => Box::new(jaco::Jaco::new(&physics)),
         "humanoid" => Box::new(humanoid::Humanoid::new(&physics)),
         "swimmer" => Box::new(swimmer::Swimmer::new(&mut physics)),
         other => unreachable!("domain `{other}` is listed but not built"),
@@ -243,15 +259,15 @@ impl DmcEnv {
     }
 
     /// Starts an episode from a given physics state instead of a random one, as dm_control's
-    /// `reset_context` leaves it: the data reset, then qpos and qvel set, then `mj_forward`.
-    /// Writes the observation.
+    /// `reset_context` leaves it: the data reset, then qpos (with the prop's pose, if given
+    /// separately) and qvel set, then `mj_forward`. Writes the observation.
     ///
     /// obs: (observation dim).
     pub fn reset_to(&mut self, init: &InitState, obs: &mut [f64]) -> Result<()> {
         let model = self.physics.model().ffi();
         let (nq, nv) = (model.nq as usize, model.nv as usize);
-        init.check(nq, nv)?;
-        self.physics.reset_to(&init.qpos, &init.qvel);
+        let qpos = init.full_qpos(nq, nv, self.domain.info().name, self.domain.prop_qpos())?;
+        self.physics.reset_to(&qpos, &init.qvel);
         self.start_episode(obs);
         Ok(())
     }
@@ -280,7 +296,8 @@ impl Env for DmcEnv {
 
     fn reset(&mut self, rng: &mut dyn RngCore, obs: &mut [f64]) -> Result<()> {
         self.physics.reset_data();
-        self.domain.initialize_episode(&mut self.physics, rng);
+        self.domain
+            .initialize_episode(&mut self.physics, rng, self.task);
         self.physics.after_reset();
         self.start_episode(obs);
         Ok(())

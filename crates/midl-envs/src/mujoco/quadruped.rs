@@ -204,7 +204,7 @@ impl Domain for Quadruped {
         names
     }
 
-    fn initialize_episode(&self, physics: &mut Physics, rng: &mut dyn RngCore) {
+    fn initialize_episode(&self, physics: &mut Physics, rng: &mut dyn RngCore, _task: usize) {
         let mut q = [0.0; 4];
         for v in q.iter_mut() {
             *v = standard_normal(rng);

@@ -74,7 +74,7 @@ impl Domain for Swimmer {
         names
     }
 
-    fn initialize_episode(&self, physics: &mut Physics, rng: &mut dyn RngCore) {
+    fn initialize_episode(&self, physics: &mut Physics, rng: &mut dyn RngCore, _task: usize) {
         let (lo, hi) = (-RESET_NOISE_SCALE, RESET_NOISE_SCALE);
         // mj_resetData has just put qpos at qpos0 (Gymnasium's `init_qpos`) and qvel at 0.
         for q in physics.data.qpos_mut() {

@@ -126,7 +126,7 @@ impl Domain for Walker {
         names
     }
 
-    fn initialize_episode(&self, physics: &mut Physics, rng: &mut dyn RngCore) {
+    fn initialize_episode(&self, physics: &mut Physics, rng: &mut dyn RngCore, _task: usize) {
         physics.randomize_limited_and_rotational_joints(rng);
     }
 

@@ -8,7 +8,7 @@ Not needed by the tests, which only read the JSON files it writes. Run it from a
 It builds a throwaway virtual environment in a temporary folder, installs the pinned
 mujoco==3.17.0, dm-control==1.0.50 and gymnasium==1.4.0 from the Python package registry into
 it, re-runs itself there, and writes one `<domain>_<task>.json` per task next to this file
-(Swimmer-v5 as `swimmer_forward.json`).
+(Swimmer-v5 as `swimmer_forward.json`, URLB's jaco reach as `jaco_<task>.json`).
 
 Each file holds a few short trajectories. A trajectory starts from a physics state (qpos,
 qvel), set the way dm_control's `reset_context` leaves it (data reset, qpos and qvel set,
@@ -17,6 +17,12 @@ reward and the flat observation (dm_control's observation dict in order). The fi
 trajectory's state is dm_control's own seeded reset; the others are states reached by random
 actions, so that the tests also cover moving states. midl's seeding differs from
 dm_control's, which is why the state is carried rather than the seed.
+
+URLB's jaco reach is no package: `jaco_task` assembles it from dm_control's composer parts as
+URLB's `custom_dmc_tasks/jaco.py` does (rl-facts §2.3). Its initial state (the finger closure,
+the IK-placed arm, the settled brick) is carried the same way: `qpos` holds the robot's 9 joint
+positions, `prop` the brick's pose (`pos`, `quat` of its free joint) and `qvel` all 15
+velocities (the brick's linear and angular velocity last).
 """
 
 import json
@@ -103,6 +109,140 @@ TASKS = {
     ("humanoid", "walk"): (("humanoid", "walk"), None),
     ("humanoid", "run"): (("humanoid", "run"), None),
 }
+
+
+JACO_TASKS = {"reach_top_left": (-0.09, 0.09), "reach_top_right": (0.09, 0.09),
+              "reach_bottom_left": (-0.09, -0.09), "reach_bottom_right": (0.09, -0.09)}
+# A jaco episode has 250 steps. "near": the pinch site put by IK 7 cm above the brick, so that
+# the rewards are far from 0 (random actions from a random start rarely come close).
+JACO_WARMUPS = [None, 100, 200, "near"]
+
+
+def jaco_task(task):
+    """URLB's reach task with the Duplo target (use_site=False) and PERFECT_FEATURES."""
+    from dm_control import composer
+    from dm_control.composer import initializers
+    from dm_control.composer.variation import distributions
+    from dm_control.entities import props
+    from dm_control.manipulation.shared import (arenas, cameras, constants, observations,
+                                                robots, workspaces)
+    from dm_control.utils import rewards
+    import numpy as np
+    settings = observations.PERFECT_FEATURES
+    x, y = JACO_TASKS[task]
+    z = 0.001  # _PROP_Z_OFFSET
+
+    class Reach(composer.Task):
+        def __init__(self):
+            self._arena = arenas.Standard()
+            self._arm = robots.make_arm(obs_settings=settings)
+            self._hand = robots.make_hand(obs_settings=settings)
+            self._prop = props.Duplo(observable_options=observations.make_options(
+                settings, observations.FREEPROP_OBSERVABLES))
+            self._arm.attach(self._hand)
+            self._arena.attach_offset(self._arm, offset=robots.ARM_OFFSET)
+            self.control_timestep = constants.CONTROL_TIMESTEP
+            tcp_box = ((-0.1, -0.1, 0.2), (0.1, 0.1, 0.4))
+            self._tcp = initializers.ToolCenterPointInitializer(
+                self._hand, self._arm, position=distributions.Uniform(*tcp_box),
+                quaternion=workspaces.DOWN_QUATERNION)
+            self._observables = cameras.add_camera_observables(
+                self._arena, settings, cameras.FRONT_CLOSE)
+            workspaces.add_target_site(body=self._prop.mjcf_model.worldbody, radius=0.05,
+                                       visible=False, rgba=constants.RED, name="target_site")
+            self._target = self._arena.add_free_entity(self._prop)
+            self._placer = initializers.PropPlacer(
+                props=[self._prop], position=distributions.Uniform((x, y, z), (x, y, z)),
+                quaternion=workspaces.uniform_z_rotation, settle_physics=True)
+            world = self._arena.mjcf_model.worldbody
+            workspaces.add_bbox_site(body=world, lower=tcp_box[0], upper=tcp_box[1],
+                                     rgba=constants.GREEN, name="tcp_spawn_area")
+            workspaces.add_bbox_site(body=world, lower=(-0.1, -0.1, z), upper=(0.1, 0.1, z),
+                                     rgba=constants.BLUE, name="target_spawn_area")
+
+        @property
+        def root_entity(self):
+            return self._arena
+
+        @property
+        def task_observables(self):
+            return self._observables
+
+        def get_reward(self, physics):
+            hand = physics.bind(self._hand.tool_center_point).xpos
+            target = physics.bind(self._target).xpos
+            return rewards.tolerance(np.linalg.norm(hand - target), bounds=(0, 0.05),
+                                     margin=0.05)
+
+        def initialize_episode(self, physics, random_state):
+            self._hand.set_grasp(physics, close_factors=random_state.uniform())
+            self._tcp(physics, random_state)
+            self._placer(physics, random_state)
+
+    return Reach()
+
+
+def generate_jaco():
+    """URLB's jaco reach: a composer Environment with time limit 10 s, as URLB's `make`."""
+    from dm_control import composer
+    import numpy as np
+    for index, task in enumerate(JACO_TASKS):
+        trajectories = []
+        for k, warmup in enumerate(JACO_WARMUPS):
+            seed = 7000 + 10 * index + k
+            env = composer.Environment(jaco_task(task), time_limit=10.0, random_state=seed)
+            rng = np.random.RandomState(seed + 7)
+            spec = env.action_spec()
+            scale = (spec.maximum - spec.minimum) / 2.0
+            shift = spec.minimum + scale
+            env.reset()
+            if k == 0:
+                # The episode length: steps until the time limit ends it.
+                steps = 0
+                while not env.step(shift).last():
+                    steps += 1
+                assert steps + 1 == 250, steps
+                env.reset()
+            if warmup == "near":
+                from dm_control.manipulation.shared import workspaces
+                brick = env.physics.data.qpos[9:12]
+                reach = env.task
+                assert reach._arm.set_site_to_xpos(
+                    env.physics, rng, reach._hand.tool_center_point,
+                    np.array([brick[0], brick[1], 0.07]), workspaces.DOWN_QUATERNION)
+            elif warmup is not None:
+                for _ in range(warmup):
+                    env.step(shift + scale * rng.uniform(-1, 1, spec.shape))
+            qpos = env.physics.data.qpos.copy()
+            qvel = env.physics.data.qvel.copy()
+            # Composer recompiles the model at every reset, so `env.physics` is read anew.
+            env.reset()
+            physics = env.physics
+            with physics.reset_context():
+                physics.data.qpos[:] = qpos
+                physics.data.qvel[:] = qvel
+            env._observation_updater.reset(env._physics_proxy, env._random_state)
+            initial_obs = flat(env._observation_updater.get_observation())
+            actions, rewards_, observations = [], [], []
+            for _ in range(STEPS):
+                a = rng.uniform(-1, 1, spec.shape)
+                ts = env.step(shift + scale * a)
+                actions.append(a.tolist())
+                rewards_.append(float(ts.reward))
+                observations.append(flat(ts.observation).tolist())
+            trajectories.append({
+                "qpos": qpos[:9].tolist(), "qvel": qvel.tolist(),
+                "prop": {"pos": qpos[9:12].tolist(), "quat": qpos[12:16].tolist()},
+                "initial_obs": initial_obs.tolist(), "actions": actions,
+                "rewards": rewards_, "obs": observations,
+            })
+        out = {"domain": "jaco", "task": task, "mujoco": "3.17.0", "dm_control": "1.0.50",
+               "trajectories": trajectories}
+        path = os.path.join(HERE, f"jaco_{task}.json")
+        with open(path, "w") as f:
+            json.dump(out, f, separators=(",", ":"))
+            f.write("\n")
+        print("wrote", os.path.basename(path))
 
 
 def generate():
@@ -203,5 +343,7 @@ if __name__ == "__main__":
         generate()
         if not sys.argv[1:] or "swimmer" in sys.argv[1:]:
             generate_swimmer()
+        if not sys.argv[1:] or "jaco" in sys.argv[1:]:
+            generate_jaco()
     else:
         bootstrap()
