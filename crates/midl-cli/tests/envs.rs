@@ -133,6 +133,120 @@ mod with_mujoco {
     }
 
     #[test]
+    fn a_jaco_rollout_starts_from_the_bricks_pose_given_in_the_state() {
+        let dir = scratch("jaco");
+        // A seeded reset's state, written with the brick's pose apart from the robot's qpos.
+        let mut env = mujoco::make("jaco", "reach_top_left").unwrap();
+        mujoco::rollout(&mut env, 5, None, &[]).unwrap();
+        let qpos = env.physics().qpos().to_vec();
+        let qvel = env.physics().qvel().to_vec();
+        let state = dir.join("s.json");
+        std::fs::write(
+            &state,
+            format!(
+                r#"{{"qpos": {:?}, "qvel": {:?}, "prop": {{"pos": {:?}, "quat": {:?}}}}}"#,
+                &qpos[..9],
+                qvel,
+                &qpos[9..12],
+                &qpos[12..16]
+            ),
+        )
+        .unwrap();
+        let rows = "0.5,-0.25,1,-1,0,0.125,1,1,1\n-0.75,0.5,0.25,1,-0.5,0,-1,0,1\n";
+        let actions = dir.join("a.csv");
+        std::fs::write(&actions, rows).unwrap();
+        let out = dir.join("out.csv");
+        let (ok, _, err) = run(&[
+            "envs",
+            "rollout",
+            "--env",
+            "jaco",
+            "--task",
+            "reach_top_left",
+            "--init-state",
+            s(&state),
+            "--actions",
+            s(&actions),
+            "--out",
+            s(&out),
+        ]);
+        assert!(ok, "{err}");
+        let (header, got) = read_csv(&out);
+        assert_eq!(header.len(), 2 + 55);
+        // The library's rollout from the whole qpos, the brick's pose included.
+        let whole = InitState::new(qpos.clone(), qvel.clone());
+        let parsed = mujoco::parse_actions_csv(rows, 9).unwrap();
+        let expected = mujoco::rollout(&mut env, 0, Some(&whole), &parsed).unwrap();
+        assert_eq!(got.len(), 2);
+        for (t, row) in got.iter().enumerate() {
+            assert_eq!(row[1], expected.rewards[t], "step {t}");
+            assert_eq!(&row[2..], &expected.obs[t * 55..(t + 1) * 55], "step {t}");
+        }
+        // The brick's position (its bounding-box site, 1.19 cm above its origin) is where
+        // the state put it.
+        assert!(
+            (got[0][2 + 52] - qpos[9]).abs() < 1e-3,
+            "{:?}",
+            &got[0][54..57]
+        );
+
+        // A prop for a domain without one, and a prop quaternion that is not a unit one.
+        let walker_state = dir.join("w.json");
+        std::fs::write(
+            &walker_state,
+            r#"{"qpos": [0,0,0,0,0,0,0,0,0], "qvel": [0,0,0,0,0,0,0,0,0], "prop": {"pos": [0,0,0], "quat": [1,0,0,0]}}"#,
+        )
+        .unwrap();
+        let bent = dir.join("q.json");
+        std::fs::write(
+            &bent,
+            format!(
+                r#"{{"qpos": {:?}, "qvel": {:?}, "prop": {{"pos": [0, 0, 0], "quat": [2, 0, 0, 0]}}}}"#,
+                &qpos[..9],
+                qvel
+            ),
+        )
+        .unwrap();
+        let walker_actions = dir.join("wa.csv");
+        std::fs::write(&walker_actions, ACTIONS).unwrap();
+        for (domain, task, state, acts, expected) in [
+            (
+                "walker",
+                "walk",
+                &walker_state,
+                &walker_actions,
+                "walker has no prop",
+            ),
+            (
+                "jaco",
+                "reach_top_left",
+                &bent,
+                &actions,
+                "must be a unit quaternion",
+            ),
+        ] {
+            let bad_out = dir.join("bad.csv");
+            let (ok, _, err) = run(&[
+                "envs",
+                "rollout",
+                "--env",
+                domain,
+                "--task",
+                task,
+                "--init-state",
+                s(state),
+                "--actions",
+                s(acts),
+                "--out",
+                s(&bad_out),
+            ]);
+            assert!(!ok && err.contains(expected), "{domain}: {err}");
+            assert_eq!(err.trim().lines().count(), 1, "{err}");
+            assert!(!bad_out.exists());
+        }
+    }
+
+    #[test]
     fn bad_input_is_one_sentence_and_writes_nothing() {
         let dir = scratch("bad");
         let good = dir.join("good.csv");
