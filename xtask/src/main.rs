@@ -14,6 +14,7 @@ use anyhow::{bail, ensure, Context, Result};
 use serde_json::Value;
 
 mod mujoco;
+mod native;
 mod reproduce;
 
 const USAGE: &str = "\
@@ -37,6 +38,13 @@ commands:
       at a time (default 2); writes results/toy/summary.md and results/toy/toy.png, and one
       folder per run under results/toy/runs/.
         --paper-only     only the five method rows, not the changed-wind rows
+  reproduce native [--scale smoke|small] [--seeds N] [--jobs J]
+      Pretrains MIDL and UMP without rewards on every native domain (pendulum, cartpole,
+      reacher, point_mass) on the TD-MPC backbone, finetunes each on every task of its domain,
+      and trains the Oracle (TD-MPC from scratch) with the same finetuning budget; writes
+      results/native/summary.md (Table 3's layout) and results/native/curves.png. `small`
+      (default: 3 seeds, 15k pretraining and 10k finetuning steps) takes about an hour on two
+      cores; `smoke` (1 seed, 2k and 2k) a few minutes.
   setup-mujoco
       Downloads the pinned mujoco 3.17.0, dm-control 1.0.50 and gymnasium 1.4.0 wheels with pip
       (by hash) and unpacks the MuJoCo library, dm_control's model files and Gymnasium's
@@ -162,6 +170,7 @@ const BENCHES: &[BenchSpec] = &[
 enum Cmd {
     Bench(BenchArgs),
     Reproduce(reproduce::Args),
+    ReproduceNative(native::Args),
     SetupMujoco,
     Ci,
     Help,
@@ -197,6 +206,7 @@ fn main() {
         Cmd::Bench(args) => bench(&args),
         Cmd::Ci => ci(),
         Cmd::Reproduce(args) => reproduce::reproduce(&args),
+        Cmd::ReproduceNative(args) => native::reproduce(&args),
         Cmd::SetupMujoco => mujoco::setup(&repo_root(), "python3"),
     };
     if let Err(err) = result {
@@ -217,6 +227,9 @@ fn parse_args(args: &[String]) -> Result<Cmd> {
             Ok(Cmd::Ci)
         }
         "bench" => parse_bench_args(rest),
+        "reproduce" if rest.first().map(String::as_str) == Some("native") => {
+            native::parse_args(&rest[1..]).map(Cmd::ReproduceNative)
+        }
         "reproduce" => reproduce::parse_args(rest).map(Cmd::Reproduce),
         "setup-mujoco" => Ok(if mujoco::parse_args(rest)? {
             Cmd::Help

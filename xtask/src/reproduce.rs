@@ -37,11 +37,11 @@ pub struct Args {
 /// Parses the arguments after `reproduce`.
 pub fn parse_args(args: &[String]) -> Result<Args> {
     let Some((what, rest)) = args.split_first() else {
-        bail!("`reproduce` needs an experiment: toy");
+        bail!("`reproduce` needs an experiment: toy or native");
     };
     ensure!(
         what == "toy",
-        "unknown experiment `{what}` for `reproduce` (known: toy)"
+        "unknown experiment `{what}` for `reproduce` (known: toy, native)"
     );
     let mut parsed = Args {
         seeds: 10,
@@ -296,7 +296,7 @@ pub fn reproduce(args: &Args) -> Result<()> {
 
 /// Runs the commands, at most `jobs` at a time; fails on the first one that fails, with its
 /// stderr.
-fn run_pool(mut cmds: Vec<(String, &mut Command)>, jobs: usize) -> Result<()> {
+pub(crate) fn run_pool(mut cmds: Vec<(String, &mut Command)>, jobs: usize) -> Result<()> {
     cmds.reverse();
     let mut running: Vec<(String, Child)> = Vec::new();
     while !cmds.is_empty() || !running.is_empty() {

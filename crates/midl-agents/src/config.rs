@@ -139,6 +139,9 @@ impl Default for PretrainConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ExperimentConfig {
+    /// The world-model backbone: `state` here, the ensemble on raw states (`told` configs are
+    /// [`crate::latent::LatentConfig`]s). Default `state`.
+    pub backbone: crate::latent::Backbone,
     /// `ump`, `euclid` or `midl`. Default `midl`.
     pub method: Method,
     /// How members and gate learn from the data: `skill` (F.2), `em` (G.1), `ot` (G.2) or
@@ -198,6 +201,7 @@ pub const TOY_ACTION_BOUND: f64 = 0.5;
 impl Default for ExperimentConfig {
     fn default() -> Self {
         ExperimentConfig {
+            backbone: crate::latent::Backbone::State,
             method: Method::Midl,
             matching: MatchingConfig::Em,
             seed: 0,
@@ -251,6 +255,12 @@ impl ExperimentConfig {
     /// Checks every value against its documented range and the keys against each other; the
     /// error names the key.
     pub fn validate(&self) -> Result<()> {
+        if self.backbone != crate::latent::Backbone::State {
+            return Err(Error::config(
+                "backbone",
+                "a TD-MPC (`told`) config is a latent run's, read by `LatentConfig`",
+            ));
+        }
         let positive = |key: &str, v: usize| {
             if v == 0 {
                 Err(Error::config(key, "must be at least 1"))

@@ -92,6 +92,7 @@ pub mod config;
 pub mod ddpg;
 mod error;
 pub mod eval;
+pub mod latent;
 pub mod layered;
 mod output;
 pub mod pretrain;

@@ -167,7 +167,7 @@ pub struct RunControl {
 }
 
 /// The progress line of [`RunControl::progress`].
-struct Progress {
+pub(crate) struct Progress {
     start: std::time::Instant,
     last_draw: std::time::Instant,
     first_step: usize,
@@ -177,7 +177,7 @@ struct Progress {
 
 impl Progress {
     /// A progress line if `on` and stderr is a terminal.
-    fn new(on: bool, first_step: usize, total: usize) -> Option<Self> {
+    pub(crate) fn new(on: bool, first_step: usize, total: usize) -> Option<Self> {
         use std::io::IsTerminal;
         (on && std::io::stderr().is_terminal()).then(|| {
             let now = std::time::Instant::now();
@@ -192,7 +192,7 @@ impl Progress {
     }
 
     /// Redraws the line if 0.2 s passed since the last time, or at the end.
-    fn update(&mut self, step: usize, last_return: Option<f64>) {
+    pub(crate) fn update(&mut self, step: usize, last_return: Option<f64>) {
         let now = std::time::Instant::now();
         if step < self.total && now.duration_since(self.last_draw).as_secs_f64() < 0.2 {
             return;
@@ -212,7 +212,7 @@ impl Progress {
     }
 
     /// Ends the line.
-    fn finish(&self) {
+    pub(crate) fn finish(&self) {
         if self.drawn {
             eprintln!();
         }

@@ -4,6 +4,9 @@
 //! ```text
 //! midl pretrain configs/toy.toml --set method=ump --set matching=shared --out runs/ump-0
 //! midl pretrain --resume runs/ump-0
+//! midl pretrain configs/cartpole.toml --out runs/cartpole-midl-0
+//! midl finetune configs/cartpole.toml --set env.task=swingup --from runs/cartpole-midl-0 --out runs/ft-0
+//! midl finetune configs/cartpole.toml --set env.task=swingup --out runs/oracle-0
 //! midl envs list
 //! midl envs rollout --env walker --task walk --seed 0 --actions a.csv --out traj.csv
 //! ```
@@ -13,7 +16,10 @@ use std::process::ExitCode;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
+use midl_agents::latent::Backbone;
 use midl_agents::{resume_pretrain, run_pretrain_with, ExperimentConfig, RunControl};
+
+mod latent;
 
 /// Runs go to their end with a progress line on stderr when it is a terminal.
 const PROGRESS: RunControl = RunControl {
@@ -51,6 +57,24 @@ enum Command {
         /// start if it was killed before its first), appending to its metrics.csv.
         #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "sets", "out"])]
         resume: Option<PathBuf>,
+    },
+    /// Finetunes on a task reward (Algorithm 2) from a pretraining folder of a `backbone =
+    /// "told"` config, or without --from trains the Oracle (TD-MPC from scratch); writes
+    /// config.toml, metrics.csv (as it goes), model.safetensors, target.safetensors and
+    /// result.json (with the final evaluation returns) into the output folder.
+    Finetune {
+        /// The run's TOML config with `backbone = "told"` (e.g. configs/cartpole.toml).
+        config: PathBuf,
+        /// Overrides a config key with a TOML value, e.g. `--set env.task=swingup`; may repeat.
+        #[arg(long = "set", value_name = "KEY=VALUE")]
+        sets: Vec<String>,
+        /// The pretraining run to start from (its TOLD settings replace the config's).
+        #[arg(long, value_name = "DIR")]
+        from: Option<PathBuf>,
+        /// The folder to write into; created if missing. Nothing is written if the config is
+        /// invalid.
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
     },
     /// Lists the DeepMind Control environments or replays actions through one (needs the
     /// `mujoco` feature).
@@ -121,6 +145,12 @@ fn run(cli: Cli) -> Result<()> {
                 (None, Some(config), Some(out)) => {
                     let text = std::fs::read_to_string(&config)
                         .with_context(|| format!("reading {}", config.display()))?;
+                    let backbone = latent::backbone_of(&text, &sets)
+                        .with_context(|| format!("config {}", config.display()))?;
+                    if backbone == Backbone::Told {
+                        return latent::pretrain(&text, &sets, &out, PROGRESS)
+                            .with_context(|| format!("config {}", config.display()));
+                    }
                     let cfg = ExperimentConfig::load(&text, &sets)
                         .with_context(|| format!("config {}", config.display()))?;
                     let result = run_pretrain_with(&cfg, &out, PROGRESS)
@@ -140,6 +170,17 @@ fn run(cli: Cli) -> Result<()> {
                 out.display()
             );
             Ok(())
+        }
+        Command::Finetune {
+            config,
+            sets,
+            from,
+            out,
+        } => {
+            let text = std::fs::read_to_string(&config)
+                .with_context(|| format!("reading {}", config.display()))?;
+            latent::finetune(&text, &sets, from.as_deref(), &out, PROGRESS)
+                .with_context(|| format!("config {}", config.display()))
         }
         Command::Envs { command } => envs(command),
     }

@@ -1,0 +1,525 @@
+//! `cargo xtask reproduce native [--scale smoke|small] [--seeds N] [--jobs J]`: pretraining and
+//! finetuning on the TD-MPC backbone for every native domain of midl-envs, in the layout of the
+//! paper's Table 3.
+//!
+//! It builds the release `midl` binary, then in two passes, `--jobs` processes at a time:
+//! 1. `midl pretrain configs/native.toml` (reward-free) for MIDL and UMP on each domain and seed,
+//!    into `results/native/runs/pre-<domain>-<method>-s<seed>`;
+//! 2. `midl finetune` on every task of the domain from each pretraining folder, and the Oracle
+//!    (`midl finetune` without `--from`: TD-MPC from scratch) with the same finetuning budget,
+//!    into `results/native/runs/ft-<domain>-<task>-<method>-s<seed>`.
+//!
+//! It then reads every `result.json` and `metrics.csv` and writes
+//! `results/native/summary.md` (each task's final evaluation return, mean ± standard error over
+//! seeds, and each domain's total; the budgets and the wall time) and
+//! `results/native/curves.png` (training-episode returns against environment steps, mean over
+//! seeds, one panel per task).
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::fs;
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::Instant;
+
+use anyhow::{bail, ensure, Context, Result};
+use plotters::prelude::*;
+use serde_json::Value;
+
+use crate::reproduce::run_pool;
+use crate::{cargo, repo_root, run, target_dir, write_atomic};
+
+/// The domains and their downstream tasks.
+const DOMAINS: [(&str, &[&str]); 4] = [
+    ("pendulum", &["swingup"]),
+    ("cartpole", &["balance", "swingup"]),
+    (
+        "reacher",
+        &[
+            "reach_top_left",
+            "reach_top_right",
+            "reach_bottom_left",
+            "reach_bottom_right",
+        ],
+    ),
+    (
+        "point_mass",
+        &[
+            "reach_top_left",
+            "reach_top_right",
+            "reach_bottom_left",
+            "reach_bottom_right",
+        ],
+    ),
+];
+
+/// The methods of the table, in column order; the Oracle has no pretraining.
+const METHODS: [&str; 3] = ["midl", "ump", "oracle"];
+
+/// A budget: `smoke` checks the pipeline in minutes, `small` fits about an hour on two cores.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Scale {
+    name: &'static str,
+    pretrain_steps: usize,
+    finetune_steps: usize,
+    seed_steps: usize,
+    eval_episodes: usize,
+    seeds: u64,
+}
+
+const SMOKE: Scale = Scale {
+    name: "smoke",
+    pretrain_steps: 2000,
+    finetune_steps: 2000,
+    seed_steps: 1000,
+    eval_episodes: 1,
+    seeds: 1,
+};
+
+const SMALL: Scale = Scale {
+    name: "small",
+    pretrain_steps: 15_000,
+    finetune_steps: 10_000,
+    seed_steps: 1000,
+    eval_episodes: 2,
+    seeds: 3,
+};
+
+/// The options of `cargo xtask reproduce native`.
+#[derive(Debug, PartialEq)]
+pub struct Args {
+    scale: Scale,
+    seeds: u64,
+    jobs: usize,
+}
+
+/// Parses the arguments after `reproduce native`.
+pub fn parse_args(rest: &[String]) -> Result<Args> {
+    let mut scale = SMALL;
+    let mut seeds = None;
+    let mut jobs = 2;
+    let mut it = rest.iter();
+    while let Some(arg) = it.next() {
+        let (flag, inline) = match arg.split_once('=') {
+            Some((f, v)) if f.starts_with("--") => (f, Some(v.to_owned())),
+            _ => (arg.as_str(), None),
+        };
+        let mut value = || {
+            inline
+                .clone()
+                .or_else(|| it.next().cloned())
+                .with_context(|| format!("`{flag}` needs a value"))
+        };
+        match flag {
+            "--scale" => {
+                scale = match value()?.as_str() {
+                    "smoke" => SMOKE,
+                    "small" => SMALL,
+                    other => bail!("unknown scale `{other}` (known: smoke, small)"),
+                }
+            }
+            "--seeds" => {
+                let raw = value()?;
+                seeds = Some(match raw.parse::<u64>() {
+                    Ok(n) if n >= 1 => n,
+                    _ => bail!("`--seeds` must be a whole number of at least 1, got `{raw}`"),
+                });
+            }
+            "--jobs" => {
+                let raw = value()?;
+                jobs = match raw.parse::<usize>() {
+                    Ok(n) if n >= 1 => n,
+                    _ => bail!("`--jobs` must be a whole number of at least 1, got `{raw}`"),
+                };
+            }
+            _ => bail!("unknown option `{arg}` for `reproduce native`"),
+        }
+    }
+    Ok(Args {
+        scale,
+        seeds: seeds.unwrap_or(scale.seeds),
+        jobs,
+    })
+}
+
+/// One finished finetuning run.
+#[derive(Debug, Clone)]
+struct Finetuned {
+    eval_return: f64,
+    /// (environment step, training-episode return).
+    curve: Vec<(f64, f64)>,
+    seconds: f64,
+}
+
+fn fresh(dir: &Path) -> Result<()> {
+    if dir.exists() {
+        fs::remove_dir_all(dir)
+            .with_context(|| format!("removing the old run {}", dir.display()))?;
+    }
+    Ok(())
+}
+
+fn midl_cmd(midl: &Path, root: &Path, verb: &str, sets: &[String], dir: &Path) -> Command {
+    let mut cmd = Command::new(midl);
+    cmd.current_dir(root).arg(verb).arg("configs/native.toml");
+    for s in sets {
+        cmd.arg("--set").arg(s);
+    }
+    cmd.arg("--out")
+        .arg(dir)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+    cmd
+}
+
+/// Runs the reproduction (see the [module docs](self)).
+pub fn reproduce(args: &Args) -> Result<()> {
+    let root = repo_root();
+    run(cargo()
+        .args([
+            "build",
+            "--release",
+            "--locked",
+            "-p",
+            "midl-cli",
+            "--bin",
+            "midl",
+        ])
+        .current_dir(&root))?;
+    let midl = target_dir(&root)?
+        .join("release")
+        .join(format!("midl{}", std::env::consts::EXE_SUFFIX));
+    ensure!(
+        midl.is_file(),
+        "the build did not produce {}",
+        midl.display()
+    );
+    let s = args.scale;
+    let out = root.join("results").join("native");
+    let runs = out.join("runs");
+    let started = Instant::now();
+    let load = fs::read_to_string("/proc/loadavg")
+        .ok()
+        .and_then(|t| t.split_whitespace().next().map(str::to_owned));
+
+    let common = |seed: u64, domain: &str| {
+        vec![
+            format!("seed={seed}"),
+            format!("env.domain={domain}"),
+            format!("train.seed_steps={}", s.seed_steps),
+            format!("train.eval_episodes={}", s.eval_episodes),
+        ]
+    };
+    let pre_dir =
+        |domain: &str, method: &str, seed: u64| runs.join(format!("pre-{domain}-{method}-s{seed}"));
+    let mut pre = Vec::new();
+    for (domain, _) in DOMAINS {
+        for method in ["midl", "ump"] {
+            for seed in 0..args.seeds {
+                let dir = pre_dir(domain, method, seed);
+                fresh(&dir)?;
+                let mut sets = common(seed, domain);
+                sets.extend([
+                    format!("method={method}"),
+                    "env.task=reward_free".into(),
+                    format!("steps={}", s.pretrain_steps),
+                ]);
+                let cmd = midl_cmd(&midl, &root, "pretrain", &sets, &dir);
+                pre.push((format!("pretrain {domain} {method} seed {seed}"), cmd));
+            }
+        }
+    }
+    eprintln!(
+        "pass 1: {} pretraining runs, {} at a time",
+        pre.len(),
+        args.jobs
+    );
+    run_pool(
+        pre.iter_mut().map(|(w, c)| (w.clone(), c)).collect(),
+        args.jobs,
+    )?;
+    let pretrain_seconds = started.elapsed().as_secs_f64();
+
+    let mut ft = Vec::new();
+    for (domain, tasks) in DOMAINS {
+        for task in tasks {
+            for method in METHODS {
+                for seed in 0..args.seeds {
+                    let dir = runs.join(format!("ft-{domain}-{task}-{method}-s{seed}"));
+                    fresh(&dir)?;
+                    let mut sets = common(seed, domain);
+                    sets.extend([
+                        format!("env.task={task}"),
+                        format!("steps={}", s.finetune_steps),
+                    ]);
+                    let mut cmd = midl_cmd(&midl, &root, "finetune", &sets, &dir);
+                    if method != "oracle" {
+                        cmd.arg("--from").arg(pre_dir(domain, method, seed));
+                    }
+                    ft.push(((domain, *task, method, seed), dir, cmd));
+                }
+            }
+        }
+    }
+    eprintln!(
+        "pass 2: {} finetuning runs, {} at a time",
+        ft.len(),
+        args.jobs
+    );
+    run_pool(
+        ft.iter_mut()
+            .map(|((d, t, m, seed), _, c)| (format!("finetune {d} {t} {m} seed {seed}"), c))
+            .collect(),
+        args.jobs,
+    )?;
+    let wall = started.elapsed().as_secs_f64();
+
+    let mut results: BTreeMap<(&str, &str, &str), Vec<Finetuned>> = BTreeMap::new();
+    for ((domain, task, method, _), dir, _) in &ft {
+        results
+            .entry((domain, task, method))
+            .or_default()
+            .push(read_finetuned(dir)?);
+    }
+    let summary = summary_md(args, &results, wall, pretrain_seconds, load.as_deref());
+    fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    write_atomic(&out.join("summary.md"), &summary)?;
+    let tmp = out.join(".curves.tmp.png");
+    draw_curves(&tmp, &results, s.finetune_steps as f64)?;
+    let png = out.join("curves.png");
+    fs::rename(&tmp, &png).with_context(|| format!("renaming {}", tmp.display()))?;
+    eprintln!(
+        "wrote {} and {} ({} runs in {wall:.0} s)",
+        out.join("summary.md").display(),
+        png.display(),
+        pre.len() + ft.len()
+    );
+    Ok(())
+}
+
+fn read_finetuned(dir: &Path) -> Result<Finetuned> {
+    let path = dir.join("result.json");
+    let text = fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let v: Value =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+    let eval_return = v["eval_return"]
+        .as_f64()
+        .with_context(|| format!("{} has no eval_return", path.display()))?;
+    let seconds = v["seconds"].as_f64().unwrap_or(f64::NAN);
+    let path = dir.join("metrics.csv");
+    let text = fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    let mut curve = Vec::new();
+    for line in text.lines().skip(1) {
+        let cols: Vec<&str> = line.split(',').collect();
+        let (Some(step), Some(ret)) = (cols.first(), cols.get(3)) else {
+            bail!("{}: a row without step and return", path.display());
+        };
+        curve.push((
+            step.parse()
+                .with_context(|| format!("{}: bad step", path.display()))?,
+            ret.parse()
+                .with_context(|| format!("{}: bad return", path.display()))?,
+        ));
+    }
+    Ok(Finetuned {
+        eval_return,
+        curve,
+        seconds,
+    })
+}
+
+/// Mean and standard error (sample standard deviation over √n; 0 for one value).
+fn mean_se(v: &[f64]) -> (f64, f64) {
+    let n = v.len() as f64;
+    let mean = v.iter().sum::<f64>() / n;
+    if v.len() < 2 {
+        return (mean, 0.0);
+    }
+    let var = v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0);
+    (mean, (var / n).sqrt())
+}
+
+fn summary_md(
+    args: &Args,
+    results: &BTreeMap<(&str, &str, &str), Vec<Finetuned>>,
+    wall: f64,
+    pretrain_seconds: f64,
+    load: Option<&str>,
+) -> String {
+    let s = args.scale;
+    let mut md = String::new();
+    let _ = writeln!(
+        md,
+        "# Native domains: pretraining and finetuning on TD-MPC (`--scale {}`)\n",
+        s.name
+    );
+    let _ =
+        writeln!(
+        md,
+        "Generated by `cargo xtask reproduce native --scale {}`{}. Each cell is the return of the \
+         final evaluation (mean of {} episodes planned without exploration noise, 1000 environment \
+         steps each, per-step rewards in [0, 1]), mean ± standard error over {} seeds. MIDL and \
+         UMP finetune from their own reward-free pretraining (Algorithm 1, {} environment steps); \
+         the Oracle is TD-MPC from scratch on the task reward; all three finetune for {} \
+         environment steps, the first {} with uniformly random actions. Action repeat 8, TOLD at \
+         the `small` sizes (latent 32, encoder 64, MLPs 128, 4 members for MIDL and UMP, 1 for the \
+         Oracle), batch 128, MPPI with 256 samples × 4 iterations (`configs/native.toml`, \
+         midl-agents' `latent` module docs).\n",
+        s.name,
+        if args.seeds != s.seeds { format!(" --seeds {}", args.seeds) } else { String::new() },
+        s.eval_episodes,
+        args.seeds,
+        s.pretrain_steps,
+        s.finetune_steps,
+        s.seed_steps,
+    );
+    let _ = writeln!(
+        md,
+        "| Domain | Task | MIDL | UMP | Oracle |\n|---|---|---|---|---|"
+    );
+    let cell = |v: &[f64]| {
+        let (m, se) = mean_se(v);
+        format!("{m:.0} ± {se:.0}")
+    };
+    let mut wins = [0usize; 3];
+    let mut tasks = 0;
+    for (domain, ts) in DOMAINS {
+        // Per-seed domain totals, so the total's standard error is over seeds too.
+        let mut totals = vec![vec![0.0; args.seeds as usize]; 3];
+        for task in ts {
+            let mut row = format!("| {domain} | {task} |");
+            let mut means = [0.0; 3];
+            for (m, method) in METHODS.iter().enumerate() {
+                let v: Vec<f64> = results
+                    .get(&(domain, *task, *method))
+                    .map(|r| r.iter().map(|f| f.eval_return).collect())
+                    .unwrap_or_default();
+                for (t, x) in totals[m].iter_mut().zip(&v) {
+                    *t += x;
+                }
+                means[m] = mean_se(&v).0;
+                let _ = write!(row, " {} |", cell(&v));
+            }
+            // A task counts for a method only when its mean is above both others'.
+            if let Some(best) = (0..3).find(|&a| (0..3).all(|b| b == a || means[a] > means[b])) {
+                wins[best] += 1;
+            }
+            tasks += 1;
+            let _ = writeln!(md, "{row}");
+        }
+        let _ = writeln!(
+            md,
+            "| **{domain}** | **total** | **{}** | **{}** | **{}** |",
+            cell(&totals[0]),
+            cell(&totals[1]),
+            cell(&totals[2])
+        );
+    }
+    let secs: Vec<f64> = results.values().flatten().map(|f| f.seconds).collect();
+    let (ft_mean, _) = mean_se(&secs);
+    let _ = writeln!(
+        md,
+        "\nHighest mean per task (ties count for none): MIDL {} of {tasks}, UMP {}, Oracle {}. This is the experiment's \
+         outcome at this budget, reported as it came out; it is far below the paper's (2M \
+         pretraining and 100k finetuning steps on URLB).\n",
+        wins[0], wins[1], wins[2]
+    );
+    let _ = writeln!(
+        md,
+        "Wall time: {wall:.0} s in all ({pretrain_seconds:.0} s for the pretraining pass), {} \
+         processes at a time on this machine{}; one finetuning run took {ft_mean:.0} s on average.\n",
+        args.jobs,
+        load.map(|l| format!(" (load average {l} at the start)")).unwrap_or_default()
+    );
+    let _ = writeln!(
+        md,
+        "`curves.png`: one panel per task, in the table's order, left to right; each line is the \
+         training-episode return against environment steps (0 to {}; y from 0 to 1000), mean \
+         over seeds: MIDL blue, UMP orange, Oracle green. Training episodes plan with exploration \
+         noise, so they sit below the evaluation returns.",
+        s.finetune_steps
+    );
+    md
+}
+
+fn draw_curves(
+    path: &Path,
+    results: &BTreeMap<(&str, &str, &str), Vec<Finetuned>>,
+    max_step: f64,
+) -> Result<()> {
+    let colours = [
+        RGBColor(31, 119, 180),
+        RGBColor(255, 127, 14),
+        RGBColor(44, 160, 44),
+    ];
+    let panels: Vec<(&str, &str)> = DOMAINS
+        .iter()
+        .flat_map(|(d, ts)| ts.iter().map(move |t| (*d, *t)))
+        .collect();
+    let cols = 4;
+    let rows = panels.len().div_ceil(cols);
+    let root = BitMapBackend::new(path, (300 * cols as u32, 220 * rows as u32)).into_drawing_area();
+    let err = |e: String| anyhow::anyhow!("drawing {}: {e}", path.display());
+    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+    let areas = root.split_evenly((rows, cols));
+    for ((domain, task), area) in panels.iter().zip(&areas) {
+        let mut chart = ChartBuilder::on(area)
+            .margin(12)
+            .build_cartesian_2d(0.0..max_step, 0.0..1000.0)
+            .map_err(|e| err(e.to_string()))?;
+        chart
+            .configure_mesh()
+            .disable_x_mesh()
+            .disable_y_mesh()
+            .x_labels(0)
+            .y_labels(0)
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+        for (m, method) in METHODS.iter().enumerate() {
+            let Some(runs) = results.get(&(*domain, *task, *method)) else {
+                continue;
+            };
+            let n = runs.iter().map(|r| r.curve.len()).min().unwrap_or(0);
+            let line: Vec<(f64, f64)> = (0..n)
+                .map(|i| {
+                    let x = runs[0].curve[i].0;
+                    let y = runs.iter().map(|r| r.curve[i].1).sum::<f64>() / runs.len() as f64;
+                    (x, y)
+                })
+                .collect();
+            chart
+                .draw_series(LineSeries::new(line, colours[m].stroke_width(2)))
+                .map_err(|e| err(e.to_string()))?;
+        }
+    }
+    root.present().map_err(|e| err(e.to_string()))?;
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn args(list: &[&str]) -> Vec<String> {
+        list.iter().map(|s| s.to_string()).collect()
+    }
+
+    #[test]
+    fn parses_scale_seeds_and_jobs() {
+        let a = parse_args(&args(&["--scale", "smoke"])).unwrap();
+        assert_eq!((a.scale, a.seeds, a.jobs), (SMOKE, 1, 2));
+        let a = parse_args(&args(&["--scale=small", "--seeds", "2", "--jobs=1"])).unwrap();
+        assert_eq!((a.scale, a.seeds, a.jobs), (SMALL, 2, 1));
+        let e = parse_args(&args(&["--scale", "huge"])).unwrap_err();
+        assert!(e.to_string().contains("unknown scale `huge`"), "{e}");
+        assert!(parse_args(&args(&["--seeds", "0"])).is_err());
+    }
+
+    #[test]
+    fn mean_and_standard_error() {
+        let (m, se) = mean_se(&[1.0, 2.0, 3.0]);
+        assert!((m - 2.0).abs() < 1e-12);
+        assert!((se - (1.0f64 / 3.0).sqrt()).abs() < 1e-12);
+        assert_eq!(mean_se(&[5.0]), (5.0, 0.0));
+    }
+}
