@@ -157,3 +157,119 @@ fn humanoid_matches_dm_control() {
 fn swimmer_matches_gymnasium() {
     assert_eq!(replay("swimmer", "forward"), 60, "swimmer: steps compared");
 }
+
+/// The jaco model that midl assembles with MjSpec against the one dm_control's composer
+/// compiles (`model` of `jaco_reach_top_left.json`): equal sizes and options, and equal numbers
+/// in every physics array compared; every body where composer puts it in the first
+/// trajectory's initial state.
+#[test]
+fn jaco_model_is_the_one_composer_compiles() {
+    let text = std::fs::read_to_string(golden_dir().join("jaco_reach_top_left.json")).unwrap();
+    let golden: Value = serde_json::from_str(&text).unwrap();
+    let facts = &golden["model"];
+    let mut env = mujoco::make("jaco", "reach_top_left").unwrap();
+    let m = env.physics().model();
+    let raw = m.ffi();
+    let sizes = [
+        ("nq", raw.nq),
+        ("nv", raw.nv),
+        ("nu", raw.nu),
+        ("nbody", raw.nbody),
+        ("ngeom", raw.ngeom),
+        ("nsite", raw.nsite),
+        ("nsensor", raw.nsensor),
+        ("nsensordata", raw.nsensordata),
+        ("njnt", raw.njnt),
+    ];
+    for (name, ours) in sizes {
+        assert_eq!(facts[name].as_i64(), Some(i64::from(ours)), "{name}");
+    }
+    let opt = m.opt();
+    assert_eq!(facts["timestep"].as_f64(), Some(opt.timestep));
+    assert_eq!(
+        facts["disableflags"].as_i64(),
+        Some(i64::from(opt.disableflags))
+    );
+    assert_eq!(
+        facts["noslip_iterations"].as_i64(),
+        Some(i64::from(opt.noslip_iterations))
+    );
+    assert_eq!(facts["cone"].as_i64(), Some(i64::from(opt.cone)));
+    let flat3 = |v: &[[f64; 3]]| v.iter().flatten().copied().collect::<Vec<f64>>();
+    let ints = |v: &[i32]| v.iter().map(|&x| f64::from(x)).collect::<Vec<f64>>();
+    let arrays: Vec<(&str, Vec<f64>)> = vec![
+        ("body_parentid", ints(m.body_parentid())),
+        ("body_mass", m.body_mass().to_vec()),
+        ("body_pos", flat3(m.body_pos())),
+        (
+            "body_quat",
+            m.body_quat().iter().flatten().copied().collect(),
+        ),
+        ("body_inertia", flat3(m.body_inertia())),
+        ("geom_bodyid", ints(m.geom_bodyid())),
+        (
+            "geom_type",
+            m.geom_type().iter().map(|&t| t as i32 as f64).collect(),
+        ),
+        ("geom_size", flat3(m.geom_size())),
+        ("geom_friction", flat3(m.geom_friction())),
+        (
+            "geom_solref",
+            m.geom_solref().iter().flatten().copied().collect(),
+        ),
+        (
+            "geom_solimp",
+            m.geom_solimp().iter().flatten().copied().collect(),
+        ),
+        ("geom_contype", ints(m.geom_contype())),
+        ("geom_conaffinity", ints(m.geom_conaffinity())),
+        (
+            "jnt_range",
+            m.jnt_range().iter().flatten().copied().collect(),
+        ),
+        ("dof_armature", m.dof_armature().to_vec()),
+        ("dof_damping", m.dof_damping().to_vec()),
+        ("dof_frictionloss", m.dof_frictionloss().to_vec()),
+        (
+            "actuator_ctrlrange",
+            m.actuator_ctrlrange().iter().flatten().copied().collect(),
+        ),
+        (
+            "actuator_forcerange",
+            m.actuator_forcerange().iter().flatten().copied().collect(),
+        ),
+        (
+            "actuator_gainprm",
+            m.actuator_gainprm().iter().flatten().copied().collect(),
+        ),
+        (
+            "actuator_biasprm",
+            m.actuator_biasprm().iter().flatten().copied().collect(),
+        ),
+    ];
+    for (name, ours) in arrays {
+        assert_eq!(floats(&facts[name]), ours, "{name}");
+    }
+    // Every body's world position in the first trajectory's initial state.
+    let traj = &golden["trajectories"][0];
+    let prop = &traj["prop"];
+    let init = InitState {
+        qpos: floats(&traj["qpos"]),
+        qvel: floats(&traj["qvel"]),
+        prop: Some(PropPose {
+            pos: floats(&prop["pos"]).try_into().unwrap(),
+            quat: floats(&prop["quat"]).try_into().unwrap(),
+        }),
+    };
+    let mut obs = vec![0.0; env.obs_dim()];
+    env.reset_to(&init, &mut obs).unwrap();
+    let xpos = flat3(env.physics().xpos());
+    for (i, (&a, &b)) in xpos.iter().zip(&floats(&facts["xpos"])).enumerate() {
+        assert!(
+            (a - b).abs() <= 1e-12,
+            "xpos[{}][{}]: {a} vs {b}",
+            i / 3,
+            i % 3
+        );
+    }
+}

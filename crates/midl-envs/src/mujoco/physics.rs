@@ -154,6 +154,11 @@ impl Physics {
         self.data.qvel()
     }
 
+    /// Every body's world position in the current state, in body order (the world first).
+    pub fn xpos(&self) -> &[[f64; 3]] {
+        self.data.xpos()
+    }
+
     /// Each joint's range `(low, high)` as compiled (radians for hinges), in joint order.
     pub fn joint_ranges(&self) -> Vec<(f64, f64)> {
         self.model()

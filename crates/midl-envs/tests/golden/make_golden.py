@@ -182,6 +182,28 @@ def jaco_task(task):
     return Reach()
 
 
+def jaco_model_facts(physics):
+    """What midl's MjSpec-built jaco model must share with the one composer compiles: sizes,
+    options, the body tree with masses and inertias, geoms, joints, actuators, and every body's
+    world position in the first trajectory's initial state (after mj_forward)."""
+    import numpy as np
+    m, d = physics.model, physics.data
+    facts = {k: int(getattr(m, k)) for k in
+             ["nq", "nv", "nu", "nbody", "ngeom", "nsite", "nsensor", "nsensordata", "njnt"]}
+    facts["timestep"] = float(m.opt.timestep)
+    facts["disableflags"] = int(m.opt.disableflags)
+    facts["noslip_iterations"] = int(m.opt.noslip_iterations)
+    facts["cone"] = int(m.opt.cone)
+    for k in ["body_parentid", "body_mass", "body_pos", "body_quat", "body_inertia", "geom_bodyid",
+              "geom_type", "geom_size", "geom_friction", "geom_solref", "geom_solimp",
+              "geom_contype", "geom_conaffinity", "jnt_range", "dof_armature", "dof_damping",
+              "dof_frictionloss", "actuator_ctrlrange", "actuator_forcerange",
+              "actuator_gainprm", "actuator_biasprm"]:
+        facts[k] = np.asarray(getattr(m, k), dtype=np.float64).ravel().tolist()
+    facts["xpos"] = np.asarray(d.xpos).ravel().tolist()
+    return facts
+
+
 def generate_jaco():
     """URLB's jaco reach: a composer Environment with time limit 10 s, as URLB's `make`."""
     from dm_control import composer
@@ -223,6 +245,8 @@ def generate_jaco():
                 physics.data.qvel[:] = qvel
             env._observation_updater.reset(env._physics_proxy, env._random_state)
             initial_obs = flat(env._observation_updater.get_observation())
+            if index == 0 and k == 0:
+                model = jaco_model_facts(physics)
             actions, rewards_, observations = [], [], []
             for _ in range(STEPS):
                 a = rng.uniform(-1, 1, spec.shape)
@@ -238,6 +262,8 @@ def generate_jaco():
             })
         out = {"domain": "jaco", "task": task, "mujoco": "3.17.0", "dm_control": "1.0.50",
                "trajectories": trajectories}
+        if index == 0:
+            out["model"] = model
         path = os.path.join(HERE, f"jaco_{task}.json")
         with open(path, "w") as f:
             json.dump(out, f, separators=(",", ":"))
