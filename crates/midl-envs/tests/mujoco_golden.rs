@@ -182,7 +182,7 @@ fn jaco_model_is_the_one_composer_compiles() {
         ("njnt", raw.njnt),
     ];
     for (name, ours) in sizes {
-        assert_eq!(facts[name].as_i64(), Some(i64::from(ours)), "{name}");
+        assert_eq!(facts[name].as_i64(), Some(ours), "{name}");
     }
     let opt = m.opt();
     assert_eq!(facts["timestep"].as_f64(), Some(opt.timestep));
