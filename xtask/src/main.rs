@@ -24,7 +24,10 @@ commands:
   bench [NAME...] [--threads N] [--quick] [--torch PYTHON]
       Runs midl's criterion benchmarks (all of them, or the named ones: core, told, plan, envs),
       prints the median of every case in milliseconds and writes target/bench/<NAME>.json.
-      envs needs `cargo xtask setup-mujoco` first (without names it is skipped until then).
+      envs needs `cargo xtask setup-mujoco` first (without names it is skipped until then);
+      with MIDL_DM_CONTROL_PYTHON naming a Python that has dm-control 1.0.50 and mujoco 3.17.0
+      (and gymnasium 1.4.0), it also times the reference's own `env.step` per domain
+      (<domain>_dm_control, swimmer_gymnasium) in the same run.
         --threads N      threads for midl (MIDL_THREADS) and for PyTorch (default 1)
         --quick          criterion's quick mode: few samples, for a smoke run
         --torch PYTHON   also runs the PyTorch reference (shared/bench/torch_<NAME>.py beside
@@ -154,6 +157,8 @@ const BENCHES: &[BenchSpec] = &[
             "walker_raw",
             "quadruped_env",
             "quadruped_raw",
+            "jaco_env",
+            "jaco_raw",
             "humanoid_env",
             "humanoid_raw",
             "swimmer_env",
