@@ -44,7 +44,16 @@
 //! The prop's pose is part of the physics state: `qpos[9..16]` is the brick's free joint
 //! (position, then quaternion w, x, y, z) and `qvel[9..15]` its velocity (linear, angular).
 //! Because a task only moves where the brick is put at a reset, switching tasks mid-episode
-//! changes nothing until the next reset.
+//! changes nothing until the next reset. An initial state for `midl envs rollout --init-state`
+//! may give the brick's pose apart (`InitState::prop`); the golden trajectories do.
+//!
+//! What is not dm_control's, and how the tests deal with it: the random draws (midl's seeded
+//! generator, not NumPy's; the golden trajectories therefore carry their initial states rather
+//! than seeds), the IK's linear solve (Gaussian elimination where dm_control calls NumPy's
+//! `lstsq`; the same solution wherever JᵀJ is invertible, and a failed attempt where it is not),
+//! and a failed initialisation: dm_control raises after one, midl starts the whole
+//! initialisation over, up to 100 times. Composer's per-episode recompilation (which redraws the
+//! Duplo stud radius, fixed without variation) is not repeated, as it changes no number.
 
 use std::f64::consts::PI;
 use std::path::{Path, PathBuf};
