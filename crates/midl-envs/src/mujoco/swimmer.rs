@@ -11,7 +11,7 @@
 //!   (`exclude_current_positions_from_observation=True`).
 //! - Initial state: `mj_resetData`, then qpos = qpos0 + U(-0.1, 0.1) and qvel = U(-0.1, 0.1)
 //!   per coordinate (`reset_noise_scale` 0.1), then `mj_forward`.
-//! - Reward (task `forward`): (x after − x before)/0.04 − 1e-4·Σ action², x = qpos[0]
+//! - Reward (task `forward`): (x after − x before)/0.04 − 1e-4·Σ action², x = `qpos[0]`
 //!   (`forward_reward_weight` 1, `ctrl_cost_weight` 1e-4). Never terminates.
 
 use rand::RngCore;
