@@ -44,13 +44,13 @@ use crate::{Error, Result};
 /// The checkpoint folder inside a run's folder.
 pub const DIR: &str = "checkpoint";
 /// Where a checkpoint is written before it replaces [`DIR`].
-const TMP_DIR: &str = "checkpoint.tmp";
+pub(crate) const TMP_DIR: &str = "checkpoint.tmp";
 /// Where the previous checkpoint waits while the new one is renamed into place.
-const OLD_DIR: &str = "checkpoint.old";
+pub(crate) const OLD_DIR: &str = "checkpoint.old";
 /// The tensors of a checkpoint.
-const TENSORS: &str = "tensors.safetensors";
+pub(crate) const TENSORS: &str = "tensors.safetensors";
 /// The counters, streams and bookkeeping of a checkpoint.
-const STATE: &str = "state.json";
+pub(crate) const STATE: &str = "state.json";
 /// The version of the layout; a checkpoint of another version is refused.
 const FORMAT: u32 = 1;
 
@@ -101,21 +101,21 @@ pub fn latest(run: &Path) -> Option<PathBuf> {
         .find(|p| p.join(STATE).is_file())
 }
 
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
+pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
     move |source| Error::Io {
         path: path.to_owned(),
         source,
     }
 }
 
-fn bad(path: &Path, reason: impl Into<String>) -> Error {
+pub(crate) fn bad(path: &Path, reason: impl Into<String>) -> Error {
     Error::Checkpoint {
         path: path.to_owned(),
         reason: reason.into(),
     }
 }
 
-fn bits(x: &[f64]) -> Vec<u64> {
+pub(crate) fn bits(x: &[f64]) -> Vec<u64> {
     x.iter().map(|v| v.to_bits()).collect()
 }
 
@@ -158,12 +158,12 @@ fn row_from_bits(b: &[u64; 13]) -> MetricsRow {
 }
 
 /// A `rows × cols` matrix of `data`, row-major.
-fn mat_of(data: &[f32], rows: usize, cols: usize) -> Mat<f32> {
+pub(crate) fn mat_of(data: &[f32], rows: usize, cols: usize) -> Mat<f32> {
     Mat::from_fn(rows, cols, |i, j| data[i * cols + j])
 }
 
 /// Adds every parameter of `store` under `prefix.`.
-fn push_store(out: &mut Vec<(String, Mat<f32>)>, prefix: &str, store: &ParamStore<f32>) {
+pub(crate) fn push_store(out: &mut Vec<(String, Mat<f32>)>, prefix: &str, store: &ParamStore<f32>) {
     for id in store.ids() {
         out.push((
             format!("{prefix}.{}", store.name(id)),
@@ -179,13 +179,13 @@ fn push_batch(out: &mut Vec<(String, Mat<f32>)>, prefix: &str, b: &Batch) {
 }
 
 /// The tensors of a checkpoint file being restored, taken out one by one by name and shape.
-struct Reader<'p> {
-    path: &'p Path,
-    tensors: Tensors<f32>,
+pub(crate) struct Reader<'p> {
+    pub(crate) path: &'p Path,
+    pub(crate) tensors: Tensors<f32>,
 }
 
 impl Reader<'_> {
-    fn take(&mut self, name: &str, shape: (usize, usize)) -> Result<Mat<f32>> {
+    pub(crate) fn take(&mut self, name: &str, shape: (usize, usize)) -> Result<Mat<f32>> {
         let m = self
             .tensors
             .remove(name)
@@ -205,7 +205,7 @@ impl Reader<'_> {
         Ok(m)
     }
 
-    fn take_vec(&mut self, name: &str, rows: usize, cols: usize) -> Result<Vec<f32>> {
+    pub(crate) fn take_vec(&mut self, name: &str, rows: usize, cols: usize) -> Result<Vec<f32>> {
         let m = self.take(name, (rows, cols))?;
         let mut out = Vec::with_capacity(rows * cols);
         for i in 0..rows {
@@ -216,7 +216,7 @@ impl Reader<'_> {
         Ok(out)
     }
 
-    fn store(&mut self, prefix: &str, store: &mut ParamStore<f32>) -> Result<()> {
+    pub(crate) fn store(&mut self, prefix: &str, store: &mut ParamStore<f32>) -> Result<()> {
         let ids: Vec<_> = store.ids().collect();
         for id in ids {
             let v = store.value(id);
@@ -226,7 +226,7 @@ impl Reader<'_> {
         Ok(())
     }
 
-    fn adam(
+    pub(crate) fn adam(
         &mut self,
         prefix: &str,
         adam: &mut Adam<f32>,
@@ -252,7 +252,7 @@ impl Reader<'_> {
         Ok(())
     }
 
-    fn finish(self) -> Result<()> {
+    pub(crate) fn finish(self) -> Result<()> {
         match self.tensors.keys().next() {
             Some(name) => Err(bad(
                 self.path,
@@ -264,7 +264,7 @@ impl Reader<'_> {
 }
 
 /// Fsyncs a folder, so that the renames and files inside it are on disk.
-fn sync_dir(path: &Path) -> Result<()> {
+pub(crate) fn sync_dir(path: &Path) -> Result<()> {
     fs::File::open(path)
         .and_then(|f| f.sync_all())
         .map_err(io(path))

@@ -4,7 +4,9 @@
 use std::path::Path;
 
 use anyhow::{Context, Result};
-use midl_agents::latent::{run_latent_finetune, run_latent_pretrain, Backbone, LatentConfig};
+use midl_agents::latent::{
+    resume_latent, run_latent_finetune, run_latent_pretrain, Backbone, LatentConfig, LatentResult,
+};
 use midl_agents::RunControl;
 
 /// The backbone a config text asks for with the overrides applied: its top-level `backbone`
@@ -34,17 +36,36 @@ pub fn pretrain(text: &str, sets: &[String], out: &Path, control: RunControl) ->
     let result = run_latent_pretrain(&cfg, out, control)
         .with_context(|| format!("pretraining into {}", out.display()))?
         .context("the run stopped early")?;
+    report(&result, out);
+    Ok(())
+}
+
+/// `midl pretrain|finetune --resume DIR` of a latent run.
+pub fn resume(dir: &Path, control: RunControl) -> Result<()> {
+    let result = resume_latent(dir, control)
+        .with_context(|| format!("resuming {}", dir.display()))?
+        .context("the resumed run stopped early")?;
+    report(&result, dir);
+    Ok(())
+}
+
+/// The line a finished run prints.
+fn report(result: &LatentResult, out: &Path) {
+    let eval = result
+        .eval_return
+        .map(|r| format!(", evaluation return {r:.1}"))
+        .unwrap_or_default();
     eprintln!(
-        "{} {} seed {}: {} steps, {} episodes in {:.1} s; wrote {}",
+        "{} {} {} seed {}: {} steps, {} episodes in {:.1} s{eval}; wrote {}",
         result.method,
         result.domain,
+        result.task,
         result.seed,
         result.steps,
         result.episodes,
         result.seconds,
         out.display()
     );
-    Ok(())
 }
 
 /// `midl finetune`: from a pretraining folder, or the Oracle without one.
@@ -59,16 +80,6 @@ pub fn finetune(
     let result = run_latent_finetune(&cfg, from, out, control)
         .with_context(|| format!("finetuning into {}", out.display()))?
         .context("the run stopped early")?;
-    eprintln!(
-        "{} {} {} seed {}: {} steps in {:.1} s, evaluation return {:.1}; wrote {}",
-        result.method,
-        result.domain,
-        result.task,
-        result.seed,
-        result.steps,
-        result.seconds,
-        result.eval_return.unwrap_or(f64::NAN),
-        out.display()
-    );
+    report(&result, out);
     Ok(())
 }

@@ -64,7 +64,8 @@ enum Command {
     /// result.json (with the final evaluation returns) into the output folder.
     Finetune {
         /// The run's TOML config with `backbone = "told"` (e.g. configs/cartpole.toml).
-        config: PathBuf,
+        #[arg(required_unless_present = "resume")]
+        config: Option<PathBuf>,
         /// Overrides a config key with a TOML value, e.g. `--set env.task=swingup`; may repeat.
         #[arg(long = "set", value_name = "KEY=VALUE")]
         sets: Vec<String>,
@@ -73,8 +74,12 @@ enum Command {
         from: Option<PathBuf>,
         /// The folder to write into; created if missing. Nothing is written if the config is
         /// invalid.
-        #[arg(long, value_name = "DIR")]
-        out: PathBuf,
+        #[arg(long, value_name = "DIR", required_unless_present = "resume")]
+        out: Option<PathBuf>,
+        /// Continues the killed finetuning run in DIR from its newest checkpoint (from the
+        /// start if it was killed before its first), appending to its metrics.csv.
+        #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "sets", "from", "out"])]
+        resume: Option<PathBuf>,
     },
     /// Lists the DeepMind Control environments or replays actions through one (needs the
     /// `mujoco` feature).
@@ -136,6 +141,9 @@ fn run(cli: Cli) -> Result<()> {
             resume,
         } => {
             let (result, out) = match (resume, config, out) {
+                (Some(dir), _, _) if dir.join("launch.json").is_file() => {
+                    return latent::resume(&dir, PROGRESS);
+                }
                 (Some(dir), _, _) => {
                     let result = resume_pretrain(&dir, PROGRESS)
                         .with_context(|| format!("resuming {}", dir.display()))?
@@ -176,12 +184,17 @@ fn run(cli: Cli) -> Result<()> {
             sets,
             from,
             out,
-        } => {
-            let text = std::fs::read_to_string(&config)
-                .with_context(|| format!("reading {}", config.display()))?;
-            latent::finetune(&text, &sets, from.as_deref(), &out, PROGRESS)
-                .with_context(|| format!("config {}", config.display()))
-        }
+            resume,
+        } => match (resume, config, out) {
+            (Some(dir), _, _) => latent::resume(&dir, PROGRESS),
+            (None, Some(config), Some(out)) => {
+                let text = std::fs::read_to_string(&config)
+                    .with_context(|| format!("reading {}", config.display()))?;
+                latent::finetune(&text, &sets, from.as_deref(), &out, PROGRESS)
+                    .with_context(|| format!("config {}", config.display()))
+            }
+            _ => anyhow::bail!("give a config and --out, or --resume DIR"),
+        },
         Command::Envs { command } => envs(command),
     }
 }

@@ -228,3 +228,101 @@ fn a_run_killed_at_a_random_moment_resumes_to_the_same_bytes() {
     assert_eq!(stderr.trim().lines().count(), 1, "{stderr}");
     std::fs::remove_dir_all(root).unwrap();
 }
+
+#[test]
+fn a_killed_latent_finetuning_run_resumes_to_the_same_bytes() {
+    // The TD-MPC backbone: pretrain UMP briefly, then finetune with checkpoints; kill the
+    // finetuning run at a random moment, resume it, and compare with an uninterrupted run.
+    let root = scratch("latent-kill");
+    let config = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/cartpole.toml");
+    let tiny = [
+        "env.episode_length=200",
+        "env.action_repeat=4",
+        "told.latent_dim=8",
+        "told.enc_dim=16",
+        "told.mlp_dim=16",
+        "told.gate.hidden=[8]",
+        "train.batch_size=16",
+        "train.seed_steps=200",
+        "train.replay_capacity=4000",
+        "train.eval_episodes=1",
+        "plan.num_samples=32",
+        "plan.num_elites=8",
+        "plan.iterations=2",
+        "threads=1",
+    ];
+    let pre = root.join("pre");
+    let mut sets: Vec<&str> = tiny.to_vec();
+    sets.extend(["method=ump", "steps=400"]);
+    let (ok, stderr) = pretrain(&config, &sets, &pre);
+    assert!(ok, "{stderr}");
+
+    let finetune = |out: &std::path::Path| {
+        let mut cmd = midl();
+        cmd.arg("finetune").arg(&config);
+        for s in tiny.iter().chain(&[
+            "steps=4000",
+            "checkpoint_every=400",
+            "env.task=swingup",
+            "seed=3",
+        ]) {
+            cmd.arg("--set").arg(s);
+        }
+        cmd.arg("--from").arg(&pre).arg("--out").arg(out);
+        cmd
+    };
+    let whole = root.join("whole");
+    let output = finetune(&whole).output().unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let killed = root.join("killed");
+    let mut delay = random_ms(100, 1500);
+    loop {
+        let _ = std::fs::remove_dir_all(&killed);
+        if kill_after(finetune(&killed), delay) {
+            break;
+        }
+        assert!(delay > 0, "the run ends before any kill");
+        delay /= 2;
+    }
+    let output = midl()
+        .arg("finetune")
+        .arg("--resume")
+        .arg(&killed)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(output.status.success(), "killed after {delay} ms: {stderr}");
+    for name in ["metrics.csv", "model.safetensors", "config.toml"] {
+        let (a, b) = (
+            std::fs::read(whole.join(name)).unwrap(),
+            std::fs::read(killed.join(name)).unwrap(),
+        );
+        assert!(a == b, "{name} differs after a kill at {delay} ms");
+    }
+    // The evaluation returns, as result.json writes them (the timings after them differ).
+    let returns = |dir: &std::path::Path| {
+        let text = std::fs::read_to_string(dir.join("result.json")).unwrap();
+        let start = text
+            .find("\"eval_returns\"")
+            .expect("result.json has eval_returns");
+        let end = start + text[start..].find(']').expect("a list");
+        text[start..end].to_owned()
+    };
+    assert_eq!(returns(&whole), returns(&killed));
+    let output = midl()
+        .arg("finetune")
+        .arg("--resume")
+        .arg(&killed)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        !output.status.success() && stderr.contains("the run finished"),
+        "{stderr}"
+    );
+    std::fs::remove_dir_all(root).unwrap();
+}

@@ -218,7 +218,8 @@ pub struct LatentConfig {
     pub seed: u64,
     /// Environment steps of the run (action repeats included); at least 1. Default 20 000.
     pub steps: usize,
-    /// Checkpoints of a latent run are not written yet: 0 is the only accepted value.
+    /// A checkpoint (everything `--resume` needs) at the end of the first episode at least this
+    /// many environment steps after the previous one; 0 for none. Default 0.
     pub checkpoint_every: usize,
     /// Threads for midl-core's matrix products; at least 1. Default 1 (reproducible bit for
     /// bit).
@@ -322,12 +323,6 @@ impl LatentConfig {
             self.pretrain.agent_update_every,
         )?;
         positive("pretrain.agent_batch_size", self.pretrain.agent_batch_size)?;
-        if self.checkpoint_every != 0 {
-            return Err(Error::config(
-                "checkpoint_every",
-                "checkpoints of TD-MPC runs are not implemented yet; only 0 is accepted",
-            ));
-        }
         if self.train.replay_capacity <= self.told.horizon {
             return Err(Error::config(
                 "train.replay_capacity",

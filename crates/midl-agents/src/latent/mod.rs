@@ -37,10 +37,10 @@
 //! # What is simplified, and why
 //!
 //! - Uniform replay instead of TD-MPC's prioritised windows (α 0.6, β 0.4).
-//! - No checkpoints yet: `checkpoint_every` must be 0 for latent runs.
 //! - The defaults are sized for two CPU cores ([`LatentConfig::default`]: TOLD small, batch
 //!   128, MPPI 256 samples × 4 iterations, 1000 seed steps, schedules over 5000 agent steps).
 
+mod checkpoint;
 mod config;
 mod replay;
 mod run;
@@ -51,5 +51,5 @@ pub use config::{
     DOMAINS,
 };
 pub use replay::SequenceReplay;
-pub use run::{run_latent_finetune, run_latent_pretrain, LatentResult};
+pub use run::{resume_latent, run_latent_finetune, run_latent_pretrain, LatentResult};
 pub use train::{LatentRow, LatentTrainer, Phase};

@@ -188,7 +188,7 @@ impl SequenceReplay {
     /// `not_done` (0 after a terminal state).
     pub fn sample_transitions(&self, rng: &mut Rng, batch: &mut Batch, not_done: &mut [f32]) {
         let (o, a) = (self.obs_dim, self.action_dim);
-        for i in 0..batch.len() {
+        for (i, nd) in not_done.iter_mut().enumerate().take(batch.len()) {
             let s = self.slot(below(rng, self.len));
             for j in 0..o {
                 batch.s[(i, j)] = self.obs[s * o + j];
@@ -198,8 +198,75 @@ impl SequenceReplay {
                 batch.a[(i, j)] = self.actions[s * a + j];
             }
             batch.z[i] = self.skills[s];
-            not_done[i] = if self.terminated[s] { 0.0 } else { 1.0 };
+            *nd = if self.terminated[s] { 0.0 } else { 1.0 };
         }
+    }
+}
+
+/// Everything of a [`SequenceReplay`] a checkpoint holds.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct RawReplay {
+    pub obs: Vec<f32>,
+    pub next_obs: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub skills: Vec<usize>,
+    pub episodes: Vec<u64>,
+    pub terminated: Vec<bool>,
+    /// `len, next, run, longest_run`.
+    pub counters: [usize; 4],
+}
+
+impl SequenceReplay {
+    /// `(capacity, obs_dim, action_dim)`.
+    pub(crate) fn dims(&self) -> (usize, usize, usize) {
+        (self.capacity, self.obs_dim, self.action_dim)
+    }
+
+    /// A copy of the whole ring and its counters, for a checkpoint.
+    pub(crate) fn raw(&self) -> RawReplay {
+        RawReplay {
+            obs: self.obs.clone(),
+            next_obs: self.next_obs.clone(),
+            actions: self.actions.clone(),
+            rewards: self.rewards.clone(),
+            skills: self.skills.clone(),
+            episodes: self.episodes.clone(),
+            terminated: self.terminated.clone(),
+            counters: [self.len, self.next, self.run, self.longest_run],
+        }
+    }
+
+    /// Restores what [`raw`](Self::raw) gave, or says why it does not fit this replay.
+    pub(crate) fn restore_raw(&mut self, raw: RawReplay) -> std::result::Result<(), String> {
+        let c = self.capacity;
+        let [len, next, run, longest] = raw.counters;
+        let fits = raw.obs.len() == self.obs.len()
+            && raw.next_obs.len() == self.next_obs.len()
+            && raw.actions.len() == self.actions.len()
+            && [
+                raw.rewards.len(),
+                raw.skills.len(),
+                raw.episodes.len(),
+                raw.terminated.len(),
+            ]
+            .iter()
+            .all(|&n| n == c)
+            && len <= c
+            && next < c
+            && run <= longest;
+        if !fits {
+            return Err("the replay's sizes or counters do not fit this run".into());
+        }
+        self.obs = raw.obs;
+        self.next_obs = raw.next_obs;
+        self.actions = raw.actions;
+        self.rewards = raw.rewards;
+        self.skills = raw.skills;
+        self.episodes = raw.episodes;
+        self.terminated = raw.terminated;
+        (self.len, self.next, self.run, self.longest_run) = (len, next, run, longest);
+        Ok(())
     }
 }
 
@@ -242,7 +309,7 @@ mod tests {
             for t in 0..=h {
                 assert_eq!(batch.obs[(t * b + i, 0)], s0 + t as f32);
                 assert_eq!(
-                    (batch.obs[(t * b + i, 0)] as usize - 1 * (t == h) as usize) / 7,
+                    (batch.obs[(t * b + i, 0)] as usize - usize::from(t == h)) / 7,
                     ep
                 );
             }

@@ -6,6 +6,7 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+use crate::checkpoint::DIR as CHECKPOINT_DIR;
 use midl_core::checkpoint;
 use midl_core::rng::Seeds;
 use midl_models::{Told, ToldConfig};
@@ -49,34 +50,88 @@ pub struct LatentResult {
 struct Metrics {
     path: PathBuf,
     file: std::fs::File,
+    /// Bytes written so far, header included.
+    bytes: u64,
 }
 
 impl Metrics {
+    fn err(&self) -> impl FnOnce(std::io::Error) -> Error + '_ {
+        |source| Error::Io {
+            path: self.path.clone(),
+            source,
+        }
+    }
+
     fn create(path: PathBuf) -> Result<Self> {
-        let mut file = std::fs::File::create(&path).map_err(|source| Error::Io {
+        let file = std::fs::File::create(&path).map_err(|source| Error::Io {
             path: path.clone(),
             source,
         })?;
-        writeln!(file, "{}", LatentRow::HEADER).map_err(|source| Error::Io {
+        let mut m = Metrics {
+            path,
+            file,
+            bytes: 0,
+        };
+        m.line(LatentRow::HEADER)?;
+        Ok(m)
+    }
+
+    /// The existing file cut back to its first `bytes` bytes (a checkpoint's rows).
+    fn open_at(path: PathBuf, bytes: u64) -> Result<Self> {
+        use std::io::{Seek, SeekFrom};
+        let err = |source| Error::Io {
             path: path.clone(),
             source,
-        })?;
-        Ok(Metrics { path, file })
+        };
+        let mut file = std::fs::OpenOptions::new()
+            .write(true)
+            .open(&path)
+            .map_err(err)?;
+        let len = file.metadata().map_err(err)?.len();
+        if len < bytes {
+            return Err(Error::Checkpoint {
+                path: path.clone(),
+                reason: format!(
+                    "it holds {len} bytes, fewer than the {bytes} of the checkpoint's rows"
+                ),
+            });
+        }
+        file.set_len(bytes).map_err(err)?;
+        file.seek(SeekFrom::End(0)).map_err(err)?;
+        Ok(Metrics { path, file, bytes })
+    }
+
+    fn line(&mut self, text: &str) -> Result<()> {
+        let line = format!("{text}\n");
+        self.file.write_all(line.as_bytes()).map_err(self.err())?;
+        self.bytes += line.len() as u64;
+        Ok(())
     }
 
     fn append(&mut self, row: &LatentRow) -> Result<()> {
-        writeln!(self.file, "{}", row.to_csv()).map_err(|source| Error::Io {
-            path: self.path.clone(),
-            source,
-        })
+        self.line(&row.to_csv())
     }
 }
 
-/// Runs `trainer` to the end, writing rows as episodes end.
-fn drive(trainer: &mut LatentTrainer, metrics: &mut Metrics, control: RunControl) -> Result<bool> {
+/// `launch.json`: what a resume needs to restart a run killed before its first checkpoint.
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Launch {
+    phase: String,
+    pretrained_from: Option<String>,
+}
+
+/// Runs `trainer` to the end (or `control`'s stop), writing rows as episodes end and
+/// checkpoints as they fall due; `false` when stopped early.
+fn drive(
+    trainer: &mut LatentTrainer,
+    dir: &RunDir,
+    metrics: &mut Metrics,
+    control: RunControl,
+) -> Result<bool> {
     let total = trainer.total_steps();
-    let mut progress = crate::run::Progress::new(control.progress, 0, total);
-    let mut last_return = None;
+    let mut progress = crate::run::Progress::new(control.progress, trainer.env_steps(), total);
+    let mut last_return = trainer.rows().last().map(|r| r.episode_return);
     loop {
         if let Some(stop) = control.stop_after {
             if trainer.env_steps() >= stop {
@@ -88,6 +143,9 @@ fn drive(trainer: &mut LatentTrainer, metrics: &mut Metrics, control: RunControl
             last_return = Some(row.episode_return);
             if trainer.is_done() {
                 break;
+            }
+            if trainer.checkpoint_due() {
+                trainer.save_checkpoint(dir.path(), metrics.bytes)?;
             }
         }
         if let Some(p) = &mut progress {
@@ -102,8 +160,16 @@ fn drive(trainer: &mut LatentTrainer, metrics: &mut Metrics, control: RunControl
 }
 
 /// Creates the folder once everything accepted its settings, and writes the resolved config.
-fn prepare(config: &LatentConfig, out: &Path) -> Result<(RunDir, Metrics)> {
+fn prepare(config: &LatentConfig, launch: &Launch, out: &Path) -> Result<(RunDir, Metrics)> {
     let dir = RunDir::create(out)?;
+    for stale in [CHECKPOINT_DIR, "checkpoint.old", "checkpoint.tmp"] {
+        let path = out.join(stale);
+        if path.exists() {
+            std::fs::remove_dir_all(&path).map_err(|source| Error::Io { path, source })?;
+        }
+    }
+    let json = serde_json::to_string_pretty(launch).expect("a launch record serialises");
+    dir.write("launch.json", json.as_bytes())?;
     let result = out.join("result.json");
     if result.exists() {
         std::fs::remove_file(&result).map_err(|source| Error::Io {
@@ -153,23 +219,46 @@ pub fn run_latent_pretrain(
         action_dim,
         &Seeds::new(config.seed).child("told"),
     )?;
-    let mut trainer = LatentTrainer::new(&config, Phase::Pretrain, config.method, told)?;
-    let (dir, mut metrics) = prepare(&config, out)?;
-    if !drive(&mut trainer, &mut metrics, control)? {
+    let trainer = LatentTrainer::new(&config, Phase::Pretrain, config.method, told)?;
+    let launch = Launch {
+        phase: "pretrain".into(),
+        pretrained_from: None,
+    };
+    let (dir, metrics) = prepare(&config, &launch, out)?;
+    complete(trainer, &config, &launch, dir, metrics, control)
+}
+
+/// Drives `trainer` to its end and writes what a finished run writes: for finetuning the
+/// evaluation episodes first; then the model files and `result.json`.
+fn complete(
+    mut trainer: LatentTrainer,
+    config: &LatentConfig,
+    launch: &Launch,
+    dir: RunDir,
+    mut metrics: Metrics,
+    control: RunControl,
+) -> Result<Option<LatentResult>> {
+    if !drive(&mut trainer, &dir, &mut metrics, control)? {
         return Ok(None);
     }
+    let eval_returns = match trainer.phase() {
+        Phase::Finetune => trainer.evaluate(config.train.eval_episodes)?,
+        Phase::Pretrain => Vec::new(),
+    };
     save_model(trainer.told(), &dir)?;
+    let eval_return = (!eval_returns.is_empty())
+        .then(|| eval_returns.iter().sum::<f64>() / eval_returns.len() as f64);
     let result = LatentResult {
-        phase: "pretrain".into(),
+        phase: launch.phase.clone(),
         method: config.method.name().into(),
         domain: config.env.domain.clone(),
         task: config.env.task.clone(),
         seed: config.seed,
         steps: trainer.env_steps(),
         episodes: trainer.rows().len(),
-        pretrained_from: None,
-        eval_returns: Vec::new(),
-        eval_return: None,
+        pretrained_from: launch.pretrained_from.clone(),
+        eval_returns,
+        eval_return,
         seconds: trainer.seconds(),
     };
     write_result(&dir, &result)?;
@@ -268,27 +357,77 @@ pub fn run_latent_finetune(
             Told::new(&config.told, obs_dim, action_dim, &seeds)?
         }
     };
-    let mut trainer = LatentTrainer::new(&config, Phase::Finetune, config.method, told)?;
-    let (dir, mut metrics) = prepare(&config, out)?;
-    if !drive(&mut trainer, &mut metrics, control)? {
-        return Ok(None);
-    }
-    let eval_returns = trainer.evaluate(config.train.eval_episodes)?;
-    save_model(trainer.told(), &dir)?;
-    let eval_return = eval_returns.iter().sum::<f64>() / eval_returns.len() as f64;
-    let result = LatentResult {
+    let trainer = LatentTrainer::new(&config, Phase::Finetune, config.method, told)?;
+    let launch = Launch {
         phase: "finetune".into(),
-        method: config.method.name().into(),
-        domain: config.env.domain.clone(),
-        task: config.env.task.clone(),
-        seed: config.seed,
-        steps: trainer.env_steps(),
-        episodes: trainer.rows().len(),
         pretrained_from: from.map(|p| p.display().to_string()),
-        eval_returns,
-        eval_return: Some(eval_return),
-        seconds: trainer.seconds(),
     };
-    write_result(&dir, &result)?;
-    Ok(Some(result))
+    let (dir, metrics) = prepare(&config, &launch, out)?;
+    complete(trainer, &config, &launch, dir, metrics, control)
+}
+
+/// Continues the killed latent run in `out` from its `config.toml`, `launch.json` and newest
+/// complete checkpoint, or from the start if it was killed before its first checkpoint.
+/// `metrics.csv` is first cut back to the checkpoint's rows, then appended to; with one thread
+/// the files end as the bytes of a run never interrupted (the timings of `result.json` aside).
+/// `Ok(None)` when `control` stopped it early.
+///
+/// # Errors
+/// [`Error::Resume`] for a folder without `config.toml` or `launch.json`, or one whose run
+/// finished; [`Error::Checkpoint`] for a truncated or mismatched checkpoint, naming the file;
+/// then as the run itself.
+pub fn resume_latent(out: &Path, control: RunControl) -> Result<Option<LatentResult>> {
+    let resume = |reason: &str| Error::Resume {
+        path: out.to_owned(),
+        reason: reason.to_owned(),
+    };
+    let read = |name: &str| {
+        std::fs::read_to_string(out.join(name)).map_err(|_| {
+            resume(&format!(
+                "it has no readable {name}, so it is no latent run's folder"
+            ))
+        })
+    };
+    let config = LatentConfig::load(&read("config.toml")?, &[])?;
+    if out.join("result.json").exists() {
+        return Err(resume("the run finished (result.json exists)"));
+    }
+    let launch: Launch =
+        serde_json::from_str(&read("launch.json")?).map_err(|e| Error::Checkpoint {
+            path: out.join("launch.json"),
+            reason: format!("not a latent run's launch record: {e}"),
+        })?;
+    let phase = match launch.phase.as_str() {
+        "pretrain" => Phase::Pretrain,
+        "finetune" => Phase::Finetune,
+        other => {
+            return Err(Error::Checkpoint {
+                path: out.join("launch.json"),
+                reason: format!("unknown phase `{other}`"),
+            })
+        }
+    };
+    let Some(ckpt) = crate::checkpoint::latest(out) else {
+        return match phase {
+            Phase::Pretrain => run_latent_pretrain(&config, out, control),
+            Phase::Finetune => run_latent_finetune(
+                &config,
+                launch.pretrained_from.as_deref().map(Path::new),
+                out,
+                control,
+            ),
+        };
+    };
+    let (obs_dim, action_dim) = obs_action_dims(&config)?;
+    let told = Told::new(
+        &config.told,
+        obs_dim,
+        action_dim,
+        &Seeds::new(config.seed).child("told"),
+    )?;
+    let mut trainer = LatentTrainer::new(&config, phase, config.method, told)?;
+    let bytes = trainer.restore_checkpoint(&ckpt)?;
+    let dir = RunDir::create(out)?;
+    let metrics = Metrics::open_at(out.join("metrics.csv"), bytes)?;
+    complete(trainer, &config, &launch, dir, metrics, control)
 }

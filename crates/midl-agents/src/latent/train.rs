@@ -88,19 +88,39 @@ const NAN_LOSSES: ToldLosses = ToldLosses {
 
 /// The named random streams of a latent run, each forked from the run's seed.
 #[derive(Debug)]
-struct Streams {
-    env: Rng,
-    act: Rng,
-    skill: Rng,
-    replay: Rng,
-    update: Rng,
-    plan: Rng,
-    relabel: Rng,
-    agent: Rng,
-    eval: Rng,
+pub(super) struct Streams {
+    pub(super) env: Rng,
+    pub(super) act: Rng,
+    pub(super) skill: Rng,
+    pub(super) replay: Rng,
+    pub(super) update: Rng,
+    pub(super) plan: Rng,
+    pub(super) relabel: Rng,
+    pub(super) agent: Rng,
+    pub(super) eval: Rng,
 }
 
 impl Streams {
+    /// The streams' names, in [`all_mut`](Self::all_mut)'s order.
+    pub(super) const NAMES: [&'static str; 9] = [
+        "env", "act", "skill", "replay", "update", "plan", "relabel", "agent", "eval",
+    ];
+
+    /// Every stream, in [`NAMES`](Self::NAMES)' order.
+    pub(super) fn all_mut(&mut self) -> [&mut Rng; 9] {
+        [
+            &mut self.env,
+            &mut self.act,
+            &mut self.skill,
+            &mut self.replay,
+            &mut self.update,
+            &mut self.plan,
+            &mut self.relabel,
+            &mut self.agent,
+            &mut self.eval,
+        ]
+    }
+
     fn new(seeds: &Seeds) -> Self {
         let f = |name| seeds.fork(name, 0);
         Streams {
@@ -121,44 +141,48 @@ impl Streams {
 /// [`is_done`](Self::is_done)). See the [module docs](super) for what each phase does.
 #[derive(Debug)]
 pub struct LatentTrainer {
-    phase: Phase,
-    method: LatentMethod,
-    config: LatentConfig,
-    env: Box<dyn Env>,
-    told: Told,
+    pub(super) phase: Phase,
+    pub(super) method: LatentMethod,
+    pub(super) config: LatentConfig,
+    pub(super) env: Box<dyn Env>,
+    pub(super) told: Told,
     /// MIDL's skill policies `π(a|s, z)`, `z ∈ Z` (pretraining only).
-    agent: Option<Ddpg>,
-    planner: Option<Mppi>,
-    replay: SequenceReplay,
-    rng: Streams,
+    pub(super) agent: Option<Ddpg>,
+    pub(super) planner: Option<Mppi>,
+    pub(super) replay: SequenceReplay,
+    pub(super) rng: Streams,
     /// The skills an episode can draw: `Z ∪ {z'}` for MIDL, `{z'}` for UMP (`z' = |Z|`).
-    skills: Vec<usize>,
+    pub(super) skills: Vec<usize>,
     // The agent's state.
-    obs: Vec<f64>,
-    next_obs: Vec<f64>,
-    action: Vec<f64>,
-    action32: Vec<f32>,
-    latent: Mat<f32>,
-    latent_vec: Vec<f32>,
-    obs_row: Mat<f32>,
-    action_row: Mat<f32>,
-    skill: usize,
-    env_steps: usize,
-    agent_steps: u64,
-    episodes: usize,
-    episode_return: f64,
-    intrinsic_sum: f64,
-    intrinsic_count: usize,
-    last_losses: ToldLosses,
-    last_skill_reward: f64,
+    pub(super) obs: Vec<f64>,
+    pub(super) next_obs: Vec<f64>,
+    pub(super) action: Vec<f64>,
+    pub(super) action32: Vec<f32>,
+    pub(super) latent: Mat<f32>,
+    pub(super) latent_vec: Vec<f32>,
+    pub(super) obs_row: Mat<f32>,
+    pub(super) action_row: Mat<f32>,
+    pub(super) skill: usize,
+    pub(super) env_steps: usize,
+    pub(super) agent_steps: u64,
+    pub(super) episodes: usize,
+    pub(super) episode_return: f64,
+    pub(super) intrinsic_sum: f64,
+    pub(super) intrinsic_count: usize,
+    pub(super) last_losses: ToldLosses,
+    pub(super) last_skill_reward: f64,
     // Update buffers.
-    seq: SequenceBatch,
-    scores: TransitionScores,
-    transitions: Batch,
-    not_done: Vec<f32>,
-    skill_rewards: Vec<f32>,
-    rows: Vec<LatentRow>,
-    started: Instant,
+    pub(super) seq: SequenceBatch,
+    pub(super) scores: TransitionScores,
+    pub(super) transitions: Batch,
+    pub(super) not_done: Vec<f32>,
+    pub(super) skill_rewards: Vec<f32>,
+    pub(super) rows: Vec<LatentRow>,
+    pub(super) started: Instant,
+    /// Seconds of the run before a resume.
+    pub(super) prior_seconds: f64,
+    /// The environment step of the last checkpoint (0 before the first).
+    pub(super) checkpointed_at: usize,
 }
 
 impl LatentTrainer {
@@ -261,6 +285,8 @@ impl LatentTrainer {
             skill_rewards: vec![0.0; nb],
             rows: Vec::new(),
             started: Instant::now(),
+            prior_seconds: 0.0,
+            checkpointed_at: 0,
         })
         .and_then(|mut t| {
             t.begin_episode()?;
@@ -299,9 +325,16 @@ impl LatentTrainer {
         self.told
     }
 
-    /// Seconds since the loop was built.
+    /// Seconds of training so far (those before a resume included).
     pub fn seconds(&self) -> f64 {
-        self.started.elapsed().as_secs_f64()
+        self.prior_seconds + self.started.elapsed().as_secs_f64()
+    }
+
+    /// Whether a checkpoint is due now: checkpoints are on, the episode just ended (the next
+    /// one reset), and `checkpoint_every` steps passed since the last.
+    pub(crate) fn checkpoint_due(&self) -> bool {
+        let every = self.config.checkpoint_every;
+        every > 0 && !self.is_done() && self.env_steps - self.checkpointed_at >= every
     }
 
     fn begin_episode(&mut self) -> Result<()> {

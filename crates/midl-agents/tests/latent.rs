@@ -1,0 +1,225 @@
+//! Runs on the TD-MPC backbone: bad configs refused by key with nothing written, pretraining then
+//! finetuning with the pretrained parts carried over and the task heads fresh, exact resume of
+//! both phases, and the Oracle learning a task.
+
+use std::path::{Path, PathBuf};
+
+use midl_agents::latent::{
+    resume_latent, run_latent_finetune, run_latent_pretrain, LatentConfig, LatentResult,
+};
+use midl_agents::{Error, RunControl};
+use midl_core::checkpoint;
+use midl_core::rng::Seeds;
+use midl_core::ParamStore;
+use midl_models::Told;
+
+/// A fresh, not yet existing folder under the system's temporary folder.
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("midl-latent-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+/// Tiny sizes: cart-pole episodes of 200 steps at action repeat 4 (50 agent steps), TOLD with
+/// widths 8–16, batch 16, MPPI with 32 samples × 2 iterations.
+const TINY: &[&str] = &[
+    "backbone=told",
+    "env.episode_length=200",
+    "env.action_repeat=4",
+    "told.latent_dim=8",
+    "told.enc_dim=16",
+    "told.mlp_dim=16",
+    "told.gate.hidden=[8]",
+    "train.batch_size=16",
+    "train.seed_steps=200",
+    "train.replay_capacity=2000",
+    "train.eval_episodes=1",
+    "pretrain.agent.hidden_dim=16",
+    "pretrain.agent_batch_size=16",
+    "plan.num_samples=32",
+    "plan.num_elites=8",
+    "plan.iterations=2",
+    "threads=1",
+];
+
+fn config(extra: &[&str]) -> LatentConfig {
+    let sets: Vec<String> = TINY.iter().chain(extra).map(|s| s.to_string()).collect();
+    LatentConfig::load("", &sets).unwrap_or_else(|e| panic!("{e}"))
+}
+
+fn read(dir: &Path, name: &str) -> Vec<u8> {
+    std::fs::read(dir.join(name)).unwrap_or_else(|e| panic!("{}: {e}", dir.join(name).display()))
+}
+
+fn untimed(mut r: LatentResult) -> LatentResult {
+    r.seconds = 0.0;
+    r
+}
+
+fn stop_at(k: usize) -> RunControl {
+    RunControl {
+        stop_after: Some(k),
+        ..RunControl::default()
+    }
+}
+
+#[test]
+fn bad_configs_are_refused_by_key_and_nothing_is_written() {
+    let cases: &[(&[&str], &str)] = &[
+        (&["train.batch=4"], "train.batch"),
+        (&["env.domain=walker"], "env.domain"),
+        (&["env.domain=reacher", "env.task=swingup"], "env.task"),
+        (&["steps=0"], "steps"),
+        (&["pretrain.beta=-1"], "pretrain.beta"),
+        (&["told.horizon=60"], "env.episode_length"),
+        (&["train.replay_capacity=60"], "train.replay_capacity"),
+        (&["backbone=state"], "backbone"),
+    ];
+    for (sets, key) in cases {
+        let sets: Vec<String> = TINY.iter().chain(*sets).map(|s| s.to_string()).collect();
+        let err = LatentConfig::load("", &sets).expect_err(key);
+        assert!(
+            err.to_string().contains(key),
+            "{sets:?}: the error `{err}` does not name `{key}`"
+        );
+    }
+    // Refusals that only the run sees: MIDL with one member, the Oracle asked to pretrain.
+    let out = scratch("refused");
+    for sets in [&["told.num_members=1"][..], &["method=oracle"][..]] {
+        let err = run_latent_pretrain(&config(sets), &out, RunControl::default()).unwrap_err();
+        assert!(matches!(err, Error::InvalidConfig { .. }), "{err}");
+        assert!(
+            !out.exists(),
+            "{sets:?}: the refused run wrote {}",
+            out.display()
+        );
+    }
+    // A finetuning run from a folder that is not a pretraining run's.
+    let err = run_latent_finetune(
+        &config(&[]),
+        Some(&out),
+        &out.join("ft"),
+        RunControl::default(),
+    )
+    .unwrap_err();
+    assert!(err.to_string().contains("config.toml"), "{err}");
+    assert!(!out.exists());
+}
+
+fn load_store(told: &mut Told, dir: &Path) -> (ParamStore<f32>, ParamStore<f32>) {
+    checkpoint::load(told.store_mut(), dir.join("model.safetensors")).unwrap();
+    checkpoint::load(told.target_store_mut(), dir.join("target.safetensors")).unwrap();
+    (told.store().clone(), told.target_store().clone())
+}
+
+fn is_task_head(name: &str) -> bool {
+    ["reward.", "q1.", "q2."]
+        .iter()
+        .any(|p| name.starts_with(p))
+}
+
+#[test]
+fn finetuning_keeps_the_pretrained_parts_and_starts_fresh_task_heads() {
+    let root = scratch("carry");
+    let pre = config(&["steps=600", "seed=3"]);
+    let result = run_latent_pretrain(&pre, &root.join("pre"), RunControl::default())
+        .unwrap()
+        .unwrap();
+    assert_eq!(
+        (result.phase.as_str(), result.method.as_str()),
+        ("pretrain", "midl")
+    );
+    assert_eq!((result.steps, result.episodes), (600, 3));
+    let metrics = String::from_utf8(read(&root.join("pre"), "metrics.csv")).unwrap();
+    assert_eq!(metrics.lines().count(), 4, "{metrics}");
+    // Fewer steps than the seed steps: the finetuning run never updates, so its model is what
+    // finetuning started from.
+    let ft = config(&["steps=200", "seed=9", "env.task=swingup"]);
+    let r = run_latent_finetune(
+        &ft,
+        Some(&root.join("pre")),
+        &root.join("ft"),
+        RunControl::default(),
+    )
+    .unwrap()
+    .unwrap();
+    assert_eq!((r.phase.as_str(), r.method.as_str()), ("finetune", "midl"));
+    assert_eq!(r.eval_returns.len(), 1);
+    assert!(r.eval_return.unwrap().is_finite());
+
+    let cfg = pre.told_for(pre.method);
+    let mut a = Told::new(&cfg, 5, 1, &Seeds::new(0)).unwrap();
+    let (pre_online, pre_target) = load_store(&mut a, &root.join("pre"));
+    let (ft_online, ft_target) = load_store(&mut a, &root.join("ft"));
+    let fresh = Told::new(&cfg, 5, 1, &Seeds::new(9).child("told")).unwrap();
+    for (pre, ft, fresh) in [
+        (&pre_online, &ft_online, fresh.store()),
+        (&pre_target, &ft_target, fresh.target_store()),
+    ] {
+        for id in ft.ids() {
+            let name = ft.name(id);
+            let want = if is_task_head(name) {
+                fresh.value(fresh.id(name).unwrap())
+            } else {
+                pre.value(pre.id(name).unwrap())
+            };
+            assert!(
+                ft.value(id) == want,
+                "{name} is not what finetuning starts from"
+            );
+        }
+    }
+    // The pretrained heads did learn (the intrinsic reward), so fresh heads are a change.
+    let id = pre_online.id("reward.4.weight").unwrap();
+    assert!(pre_online.value(id) != fresh.store().value(id));
+}
+
+/// Runs whole, then stopped at each `k` and resumed: `metrics.csv`, the model files and the
+/// result (timings aside) must be the same bytes.
+fn check_resume(name: &str, run: &dyn Fn(&Path, RunControl) -> Option<LatentResult>, ks: &[usize]) {
+    let root = scratch(name);
+    let whole = untimed(run(&root.join("whole"), RunControl::default()).unwrap());
+    for &k in ks {
+        let dir = root.join(format!("stop{k}"));
+        assert!(
+            run(&dir, stop_at(k)).is_none(),
+            "the run did not stop at {k}"
+        );
+        assert!(!dir.join("result.json").exists());
+        let resumed = untimed(resume_latent(&dir, RunControl::default()).unwrap().unwrap());
+        assert_eq!(resumed, whole, "stopped at {k}");
+        for file in ["metrics.csv", "model.safetensors", "target.safetensors"] {
+            assert!(
+                read(&dir, file) == read(&root.join("whole"), file),
+                "{file} differs after a stop at step {k}"
+            );
+        }
+    }
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn a_stopped_pretraining_run_resumes_to_the_same_bytes() {
+    // MIDL (TOLD and the skill policies), a checkpoint at the end of episodes 2 and 4; stops
+    // before the first checkpoint, right after one, and inside an episode.
+    let cfg = config(&["steps=1000", "seed=4", "checkpoint_every=300"]);
+    let run = |dir: &Path, c| run_latent_pretrain(&cfg, dir, c).unwrap();
+    check_resume("pre", &run, &[120, 400, 730]);
+}
+
+#[test]
+fn a_stopped_finetuning_run_resumes_to_the_same_bytes() {
+    let root = scratch("ft-from");
+    let pre = config(&["steps=400", "seed=1", "method=ump"]);
+    run_latent_pretrain(&pre, &root, RunControl::default()).unwrap();
+    let cfg = config(&[
+        "steps=800",
+        "seed=2",
+        "checkpoint_every=250",
+        "env.task=balance",
+    ]);
+    let run = |dir: &Path, c| run_latent_finetune(&cfg, Some(&root), dir, c).unwrap();
+    check_resume("ft", &run, &[300, 620]);
+    let oracle = |dir: &Path, c| run_latent_finetune(&cfg, None, dir, c).unwrap();
+    check_resume("oracle", &oracle, &[500]);
+}
