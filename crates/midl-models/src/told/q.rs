@@ -24,6 +24,12 @@ pub(crate) struct QWorkspace {
     h1: Mat<f32>,
     h2: Mat<f32>,
     out: Mat<f32>,
+    /// The first layer's bias, the layer norm's gain and bias, the second layer's bias, as
+    /// contiguous vectors (a `(1, d)` parameter's entries are a column stride apart).
+    b0: Vec<f32>,
+    gain: Vec<f32>,
+    shift: Vec<f32>,
+    b3: Vec<f32>,
 }
 
 impl Default for QWorkspace {
@@ -32,7 +38,19 @@ impl Default for QWorkspace {
             h1: Mat::new(),
             h2: Mat::new(),
             out: Mat::new(),
+            b0: Vec::new(),
+            gain: Vec::new(),
+            shift: Vec::new(),
+            b3: Vec::new(),
         }
+    }
+}
+
+/// Copies the `(1, d)` row `v` into `out`, resized to `d` (no allocation once sized).
+fn row_into(v: &Mat<f32>, out: &mut Vec<f32>) {
+    out.resize(v.ncols(), 0.0);
+    for (j, o) in out.iter_mut().enumerate() {
+        *o = v[(0, j)];
     }
 }
 
@@ -116,23 +134,22 @@ impl QNet {
             1.0,
             par,
         );
-        let (b0, g, s) = (
-            store.value(self.l0.bias),
-            store.value(self.norm.gain),
-            store.value(self.norm.bias),
-        );
+        row_into(store.value(self.l0.bias), &mut ws.b0);
+        row_into(store.value(self.norm.gain), &mut ws.gain);
+        row_into(store.value(self.norm.bias), &mut ws.shift);
+        row_into(store.value(self.l3.bias), &mut ws.b3);
         let eps = self.norm.eps as f32;
         let inv_d = 1.0 / d as f32;
         for r in 0..n {
             let h = ws.h1.col_as_slice_mut(r);
-            for (j, x) in h.iter_mut().enumerate() {
-                *x += b0[(0, j)];
+            for (x, &b) in h.iter_mut().zip(&ws.b0) {
+                *x += b;
             }
             let mean = h.iter().sum::<f32>() * inv_d;
             let var = h.iter().map(|x| (x - mean) * (x - mean)).sum::<f32>() * inv_d;
             let rstd = 1.0 / (var + eps).sqrt();
-            for (j, x) in h.iter_mut().enumerate() {
-                *x = (*x - mean) * rstd * g[(0, j)] + s[(0, j)];
+            for ((x, &g), &s) in h.iter_mut().zip(&ws.gain).zip(&ws.shift) {
+                *x = (*x - mean) * rstd * g + s;
             }
             unary_forward_inplace(Unary::Tanh, h);
         }
@@ -145,11 +162,10 @@ impl QNet {
             1.0,
             par,
         );
-        let b3 = store.value(self.l3.bias);
         for r in 0..n {
             let h = ws.h2.col_as_slice_mut(r);
-            for (j, x) in h.iter_mut().enumerate() {
-                *x += b3[(0, j)];
+            for (x, &b) in h.iter_mut().zip(&ws.b3) {
+                *x += b;
             }
             unary_forward_inplace(Unary::Elu(1.0), h);
         }
