@@ -109,7 +109,9 @@ enum EnvsCommand {
         )]
         seed: Option<u64>,
         /// Starts from this physics state instead: JSON `{"qpos": [...], "qvel": [...]}`, the
-        /// rest of the physics state reset as dm_control's reset_context leaves it.
+        /// rest of the physics state reset as dm_control's reset_context leaves it. For jaco,
+        /// the brick's pose may be given apart, `"prop": {"pos": [x, y, z], "quat": [w, x, y,
+        /// z]}`, with qpos then holding the robot's 9 joints (qvel always has all 15).
         #[arg(long, value_name = "FILE")]
         init_state: Option<PathBuf>,
         /// The actions: CSV without a header, one action per row, each value in [-1, 1].
@@ -250,11 +252,18 @@ fn envs(command: EnvsCommand) -> Result<()> {
 /// The table `midl envs list` prints: one row per domain and task.
 #[cfg(feature = "mujoco")]
 fn list_text() -> String {
-    let mut text = String::from("domain     task         obs  action  steps\n");
-    for info in midl_envs::mujoco::domains() {
+    let domains = midl_envs::mujoco::domains();
+    let width = domains
+        .iter()
+        .flat_map(|d| d.tasks.iter().map(|t| t.len()))
+        .chain(["task".len()])
+        .max()
+        .unwrap_or(4);
+    let mut text = format!("domain     {:<width$} obs  action  steps\n", "task");
+    for info in domains {
         for task in info.tasks {
             text.push_str(&format!(
-                "{:<10} {:<12} {:>3}  {:>6}  {:>5}\n",
+                "{:<10} {:<width$} {:>3}  {:>6}  {:>5}\n",
                 info.name,
                 task,
                 info.obs_dim,

@@ -67,6 +67,20 @@ mod with_mujoco {
             .split_whitespace()
             .collect();
         assert_eq!(walk, ["walker", "walk", "24", "6", "1000"]);
+        let jaco: Vec<&str> = lines
+            .iter()
+            .find(|l| l.contains("reach_bottom_right"))
+            .unwrap()
+            .split_whitespace()
+            .collect();
+        assert_eq!(jaco, ["jaco", "reach_bottom_right", "55", "9", "250"]);
+        // The columns line up: every row's observation size ends where the header's `obs`
+        // does.
+        let end = lines[0].find("obs").unwrap() + 3;
+        for line in &lines[1..] {
+            assert!(line[..end].ends_with(char::is_numeric), "{line}");
+            assert_eq!(line.as_bytes()[end], b' ', "{line}");
+        }
     }
 
     /// Parses the rollout CSV into (header, rows of numbers).
