@@ -9,7 +9,13 @@
 //! parameter, optimiser state, replay buffer, random stream and counter, replaced atomically as
 //! a whole), and [`resume_pretrain`] continues a killed run from its folder; with one thread
 //! and a fixed seed the resumed run writes the bytes of one never interrupted
-//! (`tests/resume.rs`). Finetuning (Algorithm 2) is not here yet.
+//! (`tests/resume.rs`).
+//!
+//! On the TD-MPC backbone ([`latent`], configs with `backbone = "told"`), the same crate runs
+//! reward-free pretraining by Algorithm 1 with TOLD's gated latent ensemble, finetuning by
+//! Algorithm 2 (MPPI over the pretrained ensemble, guided by `π(·|z')`) and the Oracle (TD-MPC
+//! from scratch) on midl-envs' native domains, with checkpoints and exact resume
+//! (`tests/latent.rs`).
 //!
 //! ```
 //! use midl_agents::{pretrain, ExperimentConfig};

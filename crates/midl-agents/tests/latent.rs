@@ -223,3 +223,72 @@ fn a_stopped_finetuning_run_resumes_to_the_same_bytes() {
     let oracle = |dir: &Path, c| run_latent_finetune(&cfg, None, dir, c).unwrap();
     check_resume("oracle", &oracle, &[500]);
 }
+
+/// The return of uniformly random actions on `config`'s task, averaged over `episodes`.
+fn random_return(config: &LatentConfig, episodes: usize) -> f64 {
+    let mut env = config.env.make().unwrap();
+    let mut rng = Seeds::new(99).fork("random", 0);
+    let (mut obs, mut a) = (vec![0.0; env.obs_dim()], vec![0.0; env.action_dim()]);
+    let mut total = 0.0;
+    for _ in 0..episodes {
+        env.reset(&mut rng, &mut obs).unwrap();
+        loop {
+            for x in &mut a {
+                *x = midl_core::rng::uniform(&mut rng, -1.0, 1.0);
+            }
+            let o = env.step(&a, &mut obs).unwrap();
+            total += o.reward;
+            if o.done() {
+                break;
+            }
+        }
+    }
+    total / episodes as f64
+}
+
+#[test]
+fn the_oracle_learns_to_balance_the_cartpole() {
+    // TD-MPC from scratch on cart-pole balance (1000-step episodes, action repeat 8): after
+    // 4000 environment steps (the first 1000 random) its planner without noise must hold the
+    // pole clearly better than random actions do. Returns vary much between seeds at this
+    // budget (measured here: 512, 670, 353 for seeds 0–2, random actions 262), so the test
+    // asserts the mean of three seeds, with a margin for other CPUs' rounding.
+    let cfg = |seed: u64| {
+        let seed = format!("seed={seed}");
+        config(&[
+            "env.episode_length=1000",
+            "env.action_repeat=8",
+            "env.task=balance",
+            "steps=4000",
+            &seed,
+            "train.seed_steps=1000",
+            "train.batch_size=64",
+            "train.eval_episodes=2",
+            "told.latent_dim=16",
+            "told.enc_dim=32",
+            "told.mlp_dim=64",
+            "plan.num_samples=128",
+            "plan.num_elites=16",
+            "plan.iterations=3",
+            "schedules.horizon.duration=300",
+            "schedules.std.duration=300",
+        ])
+    };
+    let random = random_return(&cfg(0), 3);
+    let out = scratch("oracle");
+    let learned: Vec<f64> = (0..3)
+        .map(|seed| {
+            let r = run_latent_finetune(&cfg(seed), None, &out, RunControl::default())
+                .unwrap()
+                .unwrap();
+            r.eval_return.unwrap()
+        })
+        .collect();
+    let mean = learned.iter().sum::<f64>() / 3.0;
+    eprintln!("cart-pole balance: random actions {random:.1}, the Oracle {learned:.1?}");
+    assert!(
+        mean > random + 150.0,
+        "the Oracle returns {learned:.1?} (mean {mean:.1}), random actions {random:.1}"
+    );
+    let _ = std::fs::remove_dir_all(&out);
+}
