@@ -8,7 +8,7 @@
 //!   and target critic (`actor.*`, `critic.*`, `critic_target.*`) with their Adam states
 //!   (`actor_opt.*`, `critic_opt.*`), every replay sub-buffer whole (`replay.{z}.s`, `.a`,
 //!   `.s_next`, `.not_done`), the current episode's transitions (`episode.*`) and the latest
-//!   update batch (`batch.*`);
+//!   update batch (`batch.*`); for EUCLID the discriminator (`reward.*`, `reward_opt.*`);
 //! - `state.json`: the resolved config it belongs to, the step and episode counters, every
 //!   random stream's position ([`RngState`]), the environment's state (`Env::state`, the time
 //!   limit's step count included), the current observation, the acting skill and the episode's
@@ -22,8 +22,8 @@
 //! renames, `checkpoint.old/` complete: [`latest`] picks whichever exists, and a leftover
 //! `checkpoint.tmp/` is never read. A truncated or mismatched file is one error naming it.
 //!
-//! EUCLID's reward learns a discriminator whose state midl-models does not export yet, so
-//! checkpoints are refused for `method = "euclid"` (config validation says so).
+//! A reward that learns (EUCLID's skill discriminator) adds its parameters and Adam state
+//! (`reward.*`, `reward_opt.*`) and its optimiser's step count.
 
 use std::collections::BTreeMap;
 use std::fs;
@@ -52,7 +52,7 @@ pub(crate) const TENSORS: &str = "tensors.safetensors";
 /// The counters, streams and bookkeeping of a checkpoint.
 pub(crate) const STATE: &str = "state.json";
 /// The version of the layout; a checkpoint of another version is refused.
-const FORMAT: u32 = 1;
+const FORMAT: u32 = 2;
 
 /// `state.json`: everything of a checkpoint that is not a tensor.
 #[derive(Debug, Serialize, Deserialize)]
@@ -80,6 +80,9 @@ struct LoopState {
     batch_z: Vec<usize>,
     /// Step counts of the members', gate's, actor's and critic's Adam.
     optimiser_steps: [u64; 4],
+    /// Step count of the reward's own optimiser (EUCLID's discriminator), 0 for rewards that
+    /// learn nothing.
+    reward_steps: u64,
     last_updated: bool,
     /// member loss, gate loss, log-likelihood, batch reward as `f64` bits.
     last_f64: [u64; 4],
@@ -294,6 +297,12 @@ impl Pretrainer<'_> {
             "gate_opt",
             &gate_opt.export_state(self.ensemble.store()),
         );
+        let mut reward_steps = 0;
+        if let Some((store, adam)) = self.reward.learned_state_mut() {
+            reward_steps = adam.step_count();
+            push_store(&mut tensors, "reward", store);
+            push_store(&mut tensors, "reward_opt", &adam.export_state(store));
+        }
         let agent = self.agent.learned_state_mut();
         let agent_steps = [agent.actor_opt.step_count(), agent.critic_opt.step_count()];
         push_store(&mut tensors, "actor", agent.actor);
@@ -356,6 +365,7 @@ impl Pretrainer<'_> {
                 agent_steps[0],
                 agent_steps[1],
             ],
+            reward_steps,
             last_updated: last.updated,
             last_f64: [
                 last.matching.member_loss,
@@ -450,6 +460,10 @@ impl Pretrainer<'_> {
             let [member_opt, gate_opt] = self.matching.optimisers_mut();
             r.adam("member_opt", member_opt, self.ensemble.store(), ms)?;
             r.adam("gate_opt", gate_opt, self.ensemble.store(), gs)?;
+        }
+        if let Some((store, adam)) = self.reward.learned_state_mut() {
+            r.store("reward", store)?;
+            r.adam("reward_opt", adam, store, st.reward_steps)?;
         }
         let agent = self.agent.learned_state_mut();
         r.store("actor", agent.actor)?;

@@ -158,8 +158,7 @@ pub struct ExperimentConfig {
     pub steps: usize,
     /// Environment steps between two checkpoints of the run folder (`checkpoint/`, everything a
     /// `--resume` needs; see [`crate::checkpoint`]); 0 for none. Default 0: the toy takes about
-    /// a second. Not accepted with `method = "euclid"`, whose discriminator checkpoints do not
-    /// hold yet.
+    /// a second.
     pub checkpoint_every: usize,
     /// Threads for midl-core's matrix products; at least 1. Default 1, with which a run is
     /// reproducible bit for bit.
@@ -270,12 +269,6 @@ impl ExperimentConfig {
         };
         positive("steps", self.steps)?;
         positive("threads", self.threads)?;
-        if self.checkpoint_every != 0 && self.method == Method::Euclid {
-            return Err(Error::config(
-                "checkpoint_every",
-                "checkpoints do not hold EUCLID's discriminator yet; use 0 with method = \"euclid\"",
-            ));
-        }
         if self.method == Method::Ump && self.matching == MatchingConfig::Skill {
             return Err(Error::config(
                 "matching",
@@ -402,11 +395,6 @@ mod tests {
             ),
             ("", &["steps=0"], "steps"),
             ("", &["seed=-3"], "seed"),
-            (
-                "",
-                &["method=euclid", "checkpoint_every=100"],
-                "checkpoint_every",
-            ),
         ];
         for (text, sets, key) in cases {
             let err = load(text, sets).unwrap_err();

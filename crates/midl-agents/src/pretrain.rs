@@ -203,7 +203,7 @@ pub(crate) struct Pretrainer<'c> {
     true_winds: [[f64; 2]; 4],
     pub ensemble: Ensemble,
     pub matching: Box<dyn Matching>,
-    reward: Box<dyn IntrinsicReward>,
+    pub(crate) reward: Box<dyn IntrinsicReward>,
     skills: Vec<usize>,
     num_skills: usize,
     pub agent: Ddpg,

@@ -107,6 +107,16 @@ fn ump_with_shared_matching_resumes_exactly() {
 }
 
 #[test]
+fn euclid_with_its_discriminator_resumes_exactly() {
+    // EUCLID's reward learns a skill discriminator: the checkpoint must carry it and its Adam.
+    check_resume(
+        "euclid",
+        &config(&["method=euclid", "matching=skill"]),
+        &[450, 620],
+    );
+}
+
+#[test]
 fn a_run_resumed_twice_and_a_kill_inside_a_checkpoint_write_change_nothing() {
     let config = config(&["method=midl", "matching=ot"]);
     let root = scratch("twice");

@@ -189,6 +189,10 @@ impl<T: Float> IntrinsicReward<T> for EuclidReward<T> {
 
     /// One step of the discriminator on `−mean log q_φ(z|x)` over the rows of skills in `Z`
     /// (rows of `z'` have no label to predict).
+    fn learned_state_mut(&mut self) -> Option<(&mut ParamStore<T>, &mut Adam<T>)> {
+        Some((&mut self.store, &mut self.adam))
+    }
+
     fn update(&mut self, batch: &Batch<T>) -> Result<Option<f64>> {
         let k = self.num_skills;
         let n = batch.len();

@@ -20,6 +20,9 @@ pub use disagreement::{Disagreement, DisagreementConfig};
 pub use euclid::{EuclidConfig, EuclidReward};
 pub use midl::{MidlReward, MidlRewardConfig};
 
+use midl_core::optim::Adam;
+use midl_core::ParamStore;
+
 use crate::{Batch, Ensemble, Result};
 
 /// An intrinsic reward for every transition of a batch.
@@ -43,6 +46,13 @@ pub trait IntrinsicReward<T: Float = f32>: fmt::Debug + Send {
 
     /// The config name of the reward (`midl`, `disagreement`, `euclid`).
     fn name(&self) -> &'static str;
+
+    /// What the reward learns, for checkpoints: its parameters and their optimiser (EUCLID's
+    /// discriminator), or `None` for rewards that learn nothing (the default). Everything else
+    /// a reward holds is scratch that the next call overwrites.
+    fn learned_state_mut(&mut self) -> Option<(&mut ParamStore<T>, &mut Adam<T>)> {
+        None
+    }
 }
 
 /// The reward, by name: `reward = "midl"`, `"disagreement"` or `"euclid"`.
