@@ -16,6 +16,7 @@ pub mod checkpoint;
 pub mod dist;
 mod error;
 mod float;
+pub mod gemm;
 pub mod kernels;
 pub mod nn;
 pub mod optim;

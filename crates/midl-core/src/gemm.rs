@@ -1,0 +1,718 @@
+//! Matrix products: `dst = α·lhs·rhs` or `dst += α·lhs·rhs`, faer's [`matmul`] with an
+//! AVX-512 `f32` kernel of midl's own behind it.
+//!
+//! [`matmul`] takes faer's arguments and means what faer's does, for any strides (transposed
+//! and reversed views included). In `f32`, on a CPU with AVX-512F, for products big enough to
+//! pay off ([`uses_own_kernel`]), it runs the kernel below; otherwise (`f64`, no AVX-512, small
+//! products) it calls faer unchanged.
+//!
+//! # The kernel
+//!
+//! The design is BLIS's (Van Zee and van de Geijn, "BLIS: A Framework for Rapidly
+//! Instantiating BLAS Functionality", ACM TOMS 41(3), 2015; the loop nest of their Fig. 2 and
+//! the blocking analysis of Low et al., "Analytical Modeling Is Enough for High-Performance
+//! BLIS", ACM TOMS 43(2), 2016):
+//!
+//! - the product is cut into `NC` columns of the result, `KC` steps of the inner dimension and
+//!   `MC` rows; each `KC × NC` block of `rhs` is copied ("packed") into panels of [`NR`]
+//!   columns stored row by row, each `MC × KC` block of `lhs` into panels of [`MR`] rows
+//!   stored column by column, zero-padded to whole panels;
+//! - a microkernel multiplies one `MR × KC` panel by one `KC × NR` panel in `2·NR` zmm
+//!   accumulators (two registers of 16 floats per column): per step of `k`, two loads of the
+//!   `lhs` panel and `NR` broadcasts of the `rhs` panel feed `2·NR` FMAs;
+//! - `KC` is chosen so that one `rhs` panel (`KC·NR` floats) stays in L1 while the `lhs`
+//!   panels stream from L2, where the packed `MC × KC` block lives.
+//!
+//! # Threads and reproducibility
+//!
+//! With `Par::Rayon(n)`, the result's columns (or rows, when it has few columns) are split
+//! into `n` ranges of whole panels; the calling thread computes one, and `n − 1` persistent
+//! worker threads of this module (started on first use, then parked between products) the
+//! others. Each thread packs into its own thread-local buffers, which grow to the largest
+//! product seen and are then reused, so a call allocates nothing after the first of its size.
+//!
+//! Every element of the result is summed in the same order whatever the thread count and the
+//! layout (the `k` loop runs upwards in `KC` blocks, one FMA chain per block, each block added
+//! to the result in turn): the same inputs give the same bits on every call and with any
+//! number of threads. The results differ from faer's only by rounding.
+//!
+//! # Toolchain
+//!
+//! The AVX-512 intrinsics of `core::arch` are stable since Rust 1.89, later than the
+//! workspace's declared `rust-version` (1.85): this module needs 1.89, hence the allowed
+//! `incompatible_msrv` lint below (raising the workspace's `rust-version` is the lead's call, as
+//! it turns on newer lints elsewhere).
+
+#![allow(clippy::incompatible_msrv)]
+
+use core::any::TypeId;
+use std::cell::{Cell, RefCell};
+use std::sync::{Arc, Condvar, Mutex, TryLockError};
+
+use faer::{Accum, MatMut, MatRef, Par};
+
+use crate::Float;
+
+/// Rows of a microkernel tile: two zmm registers of 16 floats.
+pub const MR: usize = 32;
+/// Columns of a microkernel tile: `2·NR = 24` accumulators, plus two registers for the `lhs`
+/// column and one broadcast, out of the 32 zmm registers.
+pub const NR: usize = 12;
+/// Inner-dimension block: one `rhs` panel (`KC·NR` floats, 12 KiB) stays in the 48 KiB L1
+/// next to the streamed `lhs` panels (`KC·MR` floats, 32 KiB each).
+const KC: usize = 256;
+/// Row block: the packed `MC × KC` block of `lhs` (512 KiB) lives in the 2 MiB L2.
+const MC: usize = 640;
+/// Column block: the packed `KC × NC` block of `rhs` (2 MiB) lives in L2 and the shared L3.
+const NC: usize = 2048;
+
+/// Fewest multiply-adds (`m·k·n`) for which the own kernel is used: below it faer's small
+/// kernels, which skip packing, are as fast or faster.
+const MIN_WORK: usize = 64 * 64 * 64;
+/// Fewest multiply-adds per thread before a product is split over threads: waking a worker
+/// costs some microseconds.
+const MIN_WORK_PER_THREAD: usize = 1 << 21;
+
+/// `dst = α·lhs·rhs` with [`Accum::Replace`], `dst += α·lhs·rhs` with [`Accum::Add`], as faer's
+/// `faer::linalg::matmul::matmul`: `lhs (m, k)`, `rhs (k, n)`, `dst (m, n)`, any strides.
+///
+/// Uses the AVX-512 kernel of this module where [`uses_own_kernel`] says so, faer otherwise.
+/// With `Accum::Replace`, `dst` is only written (NaN there does not leak into the result).
+///
+/// # Panics
+///
+/// If the shapes do not match.
+#[track_caller]
+pub fn matmul<T: Float>(
+    dst: MatMut<'_, T>,
+    accum: Accum,
+    lhs: MatRef<'_, T>,
+    rhs: MatRef<'_, T>,
+    alpha: T,
+    par: Par,
+) {
+    let (m, k, n) = (lhs.nrows(), lhs.ncols(), rhs.ncols());
+    assert!(
+        rhs.nrows() == k && dst.nrows() == m && dst.ncols() == n,
+        "matmul: shapes do not match (dst {}x{}, lhs {m}x{k}, rhs {}x{n})",
+        dst.nrows(),
+        dst.ncols(),
+        rhs.nrows()
+    );
+    if !uses_own_kernel::<T>(m, k, n) {
+        faer::linalg::matmul::matmul(dst, accum, lhs, rhs, alpha, par);
+        return;
+    }
+    let threads = match par {
+        Par::Seq => 1,
+        Par::Rayon(n) => n.get(),
+    };
+    let view = |x: MatRef<'_, T>| View {
+        ptr: x.as_ptr() as *const f32,
+        rs: x.row_stride(),
+        cs: x.col_stride(),
+    };
+    let out = ViewMut {
+        ptr: dst.as_ptr_mut() as *mut f32,
+        rs: dst.row_stride(),
+        cs: dst.col_stride(),
+    };
+    let problem = Problem {
+        m,
+        n,
+        k,
+        a: view(lhs),
+        b: view(rhs),
+        c: out,
+        alpha: alpha.to_f64() as f32,
+        accumulate: matches!(accum, Accum::Add),
+    };
+    // The microkernel writes whole columns of a tile: give it a column-major result, computing
+    // `dstᵀ = rhsᵀ·lhsᵀ` when `dst` is stored row by row.
+    let problem = if problem.c.rs != 1 && problem.c.cs == 1 {
+        problem.transposed()
+    } else {
+        problem
+    };
+    // SAFETY: `T` is `f32` (checked by `uses_own_kernel`), so the views' pointers and strides
+    // describe valid `f32` matrices of the shapes in `problem`, borrowed (and `dst` borrowed
+    // mutably) for this call; the CPU has AVX-512F, also checked there.
+    unsafe { run(&problem, threads) };
+}
+
+/// Whether [`matmul`] runs its own kernel for a `(m, k) · (k, n)` product of `T`: `T` is
+/// `f32`, the CPU has AVX-512F and the product has at least `64³` multiply-adds, with no
+/// dimension below 8 (there faer's small-matrix kernels win).
+pub fn uses_own_kernel<T: 'static>(m: usize, k: usize, n: usize) -> bool {
+    TypeId::of::<T>() == TypeId::of::<f32>()
+        && m >= 8
+        && n >= 8
+        && k >= 8
+        && m.saturating_mul(k).saturating_mul(n) >= MIN_WORK
+        && has_avx512()
+}
+
+/// Whether the CPU has AVX-512F (detected once by the standard library, then cached).
+fn has_avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+// -------------------------------------------------------------------- problem description
+
+/// A read-only `f32` matrix: element `(i, j)` at `ptr + i·rs + j·cs`.
+#[derive(Clone, Copy, Debug)]
+struct View {
+    ptr: *const f32,
+    rs: isize,
+    cs: isize,
+}
+
+/// A writable `f32` matrix, as [`View`].
+#[derive(Clone, Copy, Debug)]
+struct ViewMut {
+    ptr: *mut f32,
+    rs: isize,
+    cs: isize,
+}
+
+/// `c (+)= α·a·b` with `a (m, k)`, `b (k, n)`, `c (m, n)`.
+#[derive(Clone, Copy, Debug)]
+struct Problem {
+    m: usize,
+    n: usize,
+    k: usize,
+    a: View,
+    b: View,
+    c: ViewMut,
+    alpha: f32,
+    /// `c += ..` rather than `c = ..`.
+    accumulate: bool,
+}
+
+// SAFETY: a `Problem` is only shared between the threads of one `run`, which write disjoint
+// ranges of `c` and only read `a` and `b`; `run` returns after every thread is done.
+unsafe impl Send for Problem {}
+// SAFETY: as above.
+unsafe impl Sync for Problem {}
+
+impl Problem {
+    /// The same product as `cᵀ = bᵀ·aᵀ`.
+    fn transposed(self) -> Self {
+        let t = |v: View| View {
+            ptr: v.ptr,
+            rs: v.cs,
+            cs: v.rs,
+        };
+        Problem {
+            m: self.n,
+            n: self.m,
+            k: self.k,
+            a: t(self.b),
+            b: t(self.a),
+            c: ViewMut {
+                ptr: self.c.ptr,
+                rs: self.c.cs,
+                cs: self.c.rs,
+            },
+            ..self
+        }
+    }
+
+    /// The sub-product of rows `i0..i0 + m` and columns `j0..j0 + n` of `c`.
+    fn block(&self, i0: usize, m: usize, j0: usize, n: usize) -> Self {
+        let (i0, j0) = (i0 as isize, j0 as isize);
+        Problem {
+            m,
+            n,
+            // `wrapping_offset`: the pointers are only dereferenced within the matrices.
+            a: View {
+                ptr: self.a.ptr.wrapping_offset(i0 * self.a.rs),
+                ..self.a
+            },
+            b: View {
+                ptr: self.b.ptr.wrapping_offset(j0 * self.b.cs),
+                ..self.b
+            },
+            c: ViewMut {
+                ptr: self.c.ptr.wrapping_offset(i0 * self.c.rs + j0 * self.c.cs),
+                ..self.c
+            },
+            ..*self
+        }
+    }
+}
+
+// -------------------------------------------------------------------- threads
+
+/// Splits `p` over `threads` threads (fewer when the product is small) and computes it.
+///
+/// # Safety
+///
+/// `p` describes valid matrices (with `c` writable and not overlapping `a` or `b`) and the CPU
+/// has AVX-512F.
+unsafe fn run(p: &Problem, threads: usize) {
+    let work = p.m * p.n * p.k;
+    let by_cols = p.n >= p.m;
+    let (len, unit) = if by_cols { (p.n, NR) } else { (p.m, MR) };
+    let units = len.div_ceil(unit);
+    let threads = threads
+        .min(units)
+        .min((work / MIN_WORK_PER_THREAD).max(1))
+        .max(1);
+    if threads == 1 {
+        // SAFETY: passed on from the caller.
+        unsafe { sequential(p) };
+        return;
+    }
+    // Thread `t` takes units `units·t/threads .. units·(t+1)/threads`.
+    let part = |t: usize| {
+        let lo = (units * t / threads * unit).min(len);
+        let hi = (units * (t + 1) / threads * unit).min(len);
+        let sub = if by_cols {
+            p.block(0, p.m, lo, hi - lo)
+        } else {
+            p.block(lo, hi - lo, 0, p.n)
+        };
+        if hi > lo {
+            // SAFETY: `sub` is a block of `p`, so valid as `p` is; the blocks of different `t`
+            // write disjoint parts of `c`.
+            unsafe { sequential(&sub) };
+        }
+    };
+    parallel(threads, &part);
+}
+
+/// A job for a worker: `f(index)`, with `f`'s lifetime erased.
+#[derive(Clone, Copy)]
+struct Task {
+    f: *const (dyn Fn(usize) + Sync),
+    index: usize,
+}
+
+// SAFETY: `f` is `Sync`, and `parallel` keeps it alive until every worker is done with it.
+unsafe impl Send for Task {}
+
+/// What a worker's slot holds.
+#[derive(Clone, Copy)]
+enum Slot {
+    /// Nothing to do.
+    Idle,
+    /// A task posted and not yet finished.
+    Run(Task),
+    /// The last task finished (`true` if it panicked).
+    Done(bool),
+}
+
+/// A worker's mailbox: the slot and the condition variable both sides wait on.
+struct Mailbox {
+    slot: Mutex<Slot>,
+    cv: Condvar,
+}
+
+/// The persistent workers; locked by the one `parallel` call that uses them.
+struct Pool {
+    workers: Vec<Arc<Mailbox>>,
+}
+
+static POOL: Mutex<Pool> = Mutex::new(Pool {
+    workers: Vec::new(),
+});
+
+fn worker_loop(mb: &Mailbox) {
+    loop {
+        let task = {
+            let mut slot = mb.slot.lock().unwrap_or_else(|e| e.into_inner());
+            loop {
+                if let Slot::Run(t) = *slot {
+                    break t;
+                }
+                slot = mb.cv.wait(slot).unwrap_or_else(|e| e.into_inner());
+            }
+        };
+        let panicked = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+            // SAFETY: `parallel` keeps `f` alive until this task reports `Done`.
+            unsafe { (*task.f)(task.index) }
+        }))
+        .is_err();
+        *mb.slot.lock().unwrap_or_else(|e| e.into_inner()) = Slot::Done(panicked);
+        mb.cv.notify_all();
+    }
+}
+
+/// Runs `f(0)`, …, `f(threads − 1)`, `f(0)` on the calling thread and the others on the pool's
+/// workers, and returns when all are done. If another call holds the pool, runs them all here.
+fn parallel(threads: usize, f: &(dyn Fn(usize) + Sync)) {
+    let mut pool = match POOL.try_lock() {
+        Ok(p) => p,
+        Err(TryLockError::Poisoned(p)) => p.into_inner(),
+        Err(TryLockError::WouldBlock) => {
+            (0..threads).for_each(f);
+            return;
+        }
+    };
+    while pool.workers.len() < threads - 1 {
+        let mb = Arc::new(Mailbox {
+            slot: Mutex::new(Slot::Idle),
+            cv: Condvar::new(),
+        });
+        let theirs = Arc::clone(&mb);
+        let spawned = std::thread::Builder::new()
+            .name(format!("midl-gemm-{}", pool.workers.len() + 1))
+            .spawn(move || worker_loop(&theirs));
+        if spawned.is_err() {
+            break;
+        }
+        pool.workers.push(mb);
+    }
+    let helpers = pool.workers.len().min(threads - 1);
+    // SAFETY: the lifetime is erased only for the workers' copies; `Wait` below (also when
+    // `f(0)` panics) blocks until every worker has reported `Done`, before `f` goes away.
+    let f_static: *const (dyn Fn(usize) + Sync + 'static) = unsafe {
+        core::mem::transmute::<*const (dyn Fn(usize) + Sync + '_), *const (dyn Fn(usize) + Sync)>(
+            f as *const _,
+        )
+    };
+    for (i, mb) in pool.workers[..helpers].iter().enumerate() {
+        *mb.slot.lock().unwrap_or_else(|e| e.into_inner()) = Slot::Run(Task {
+            f: f_static,
+            index: i + 1,
+        });
+        mb.cv.notify_all();
+    }
+
+    /// Waits on drop (also while `f(0)` unwinds) until every posted task is done, and records
+    /// whether one panicked.
+    struct Wait<'a> {
+        workers: &'a [Arc<Mailbox>],
+        panicked: &'a Cell<bool>,
+    }
+    impl Drop for Wait<'_> {
+        fn drop(&mut self) {
+            for mb in self.workers {
+                let mut slot = mb.slot.lock().unwrap_or_else(|e| e.into_inner());
+                loop {
+                    if let Slot::Done(p) = *slot {
+                        self.panicked.set(self.panicked.get() | p);
+                        *slot = Slot::Idle;
+                        break;
+                    }
+                    slot = mb.cv.wait(slot).unwrap_or_else(|e| e.into_inner());
+                }
+            }
+        }
+    }
+    let panicked = Cell::new(false);
+    {
+        let _wait = Wait {
+            workers: &pool.workers[..helpers],
+            panicked: &panicked,
+        };
+        f(0);
+        // Parts the pool has no worker for (a thread could not be started) run here.
+        (helpers + 1..threads).for_each(f);
+    }
+    assert!(!panicked.get(), "matmul: a worker thread panicked");
+}
+
+// -------------------------------------------------------------------- packing buffers
+
+/// A thread's packing buffers: `Vec`s that grow to the largest product seen.
+#[derive(Default)]
+struct Buffers {
+    a: Vec<f32>,
+    b: Vec<f32>,
+}
+
+thread_local! {
+    static BUFFERS: RefCell<Buffers> = RefCell::new(Buffers::default());
+}
+
+/// A pointer into `v` aligned to 64 bytes with room for `len` floats (grows `v` if needed).
+fn aligned(v: &mut Vec<f32>, len: usize) -> *mut f32 {
+    let need = len + 16;
+    if v.len() < need {
+        v.resize(need, 0.0);
+    }
+    let p = v.as_mut_ptr();
+    let off = p.align_offset(64).min(15);
+    p.wrapping_add(off)
+}
+
+// -------------------------------------------------------------------- the loop nest
+
+/// The BLIS loop nest on one thread.
+///
+/// # Safety
+///
+/// As for [`run`].
+unsafe fn sequential(p: &Problem) {
+    // Blocks of equal size (whole panels), so that no block is a short remainder: `1056`
+    // steps are five blocks of 212, not four of 256 and one of 32. The `k` blocking depends on
+    // `k` alone, so every element is summed in the same order whatever `m` and `n` are.
+    let kc_step = balanced(p.k, KC, 1);
+    let mc_step = balanced(p.m, MC, MR);
+    let nc_step = balanced(p.n, NC, NR);
+    BUFFERS.with(|bufs| {
+        let mut bufs = bufs.borrow_mut();
+        let bufs = &mut *bufs;
+        let pa = aligned(&mut bufs.a, mc_step.div_ceil(MR) * MR * kc_step);
+        let pb = aligned(&mut bufs.b, nc_step.div_ceil(NR) * NR * kc_step);
+        for jc in (0..p.n).step_by(nc_step) {
+            let nc = nc_step.min(p.n - jc);
+            for pc in (0..p.k).step_by(kc_step) {
+                let kc = kc_step.min(p.k - pc);
+                // SAFETY: the block lies within `b`, and `pb` has room for
+                // `nc.div_ceil(NR)·NR·kc` floats.
+                unsafe { pack_b(p.b, pc, kc, jc, nc, pb) };
+                let accumulate = p.accumulate || pc > 0;
+                for ic in (0..p.m).step_by(mc_step) {
+                    let mc = mc_step.min(p.m - ic);
+                    // SAFETY: as for `pack_b`, with `pa`.
+                    unsafe { pack_a(p.a, ic, mc, pc, kc, pa) };
+                    for jr in (0..nc).step_by(NR) {
+                        let nr = NR.min(nc - jr);
+                        let bp = pb.wrapping_add(jr * kc);
+                        for ir in (0..mc).step_by(MR) {
+                            let mr = MR.min(mc - ir);
+                            let ap = pa.wrapping_add(ir * kc);
+                            let (i, j) = ((ic + ir) as isize, (jc + jr) as isize);
+                            let c = p.c.ptr.wrapping_offset(i * p.c.rs + j * p.c.cs);
+                            let tile = Tile {
+                                c,
+                                rs: p.c.rs,
+                                cs: p.c.cs,
+                                mr,
+                                nr,
+                                alpha: p.alpha,
+                                accumulate,
+                            };
+                            // SAFETY: `ap` and `bp` hold whole packed panels of `kc` steps,
+                            // and the tile's `mr × nr` elements lie within `c`; the caller
+                            // checked AVX-512F.
+                            unsafe { kernel(kc, ap, bp, &tile) };
+                        }
+                    }
+                }
+            }
+        }
+    });
+}
+
+/// The step that cuts `len` into `len.div_ceil(max)` blocks of nearly equal size, each a
+/// multiple of `unit` (but the last).
+fn balanced(len: usize, max: usize, unit: usize) -> usize {
+    let blocks = len.div_ceil(max).max(1);
+    len.div_ceil(blocks).div_ceil(unit) * unit
+}
+
+/// Packs `a[i0..i0 + mc, p0..p0 + kc]` into panels of `MR` rows: panel `r`, step `p`, row `i`
+/// at `dst[r·MR·kc + p·MR + i]`, rows past `mc` zero.
+///
+/// # Safety
+///
+/// The block lies within `a`; `dst` has room for `mc.div_ceil(MR)·MR·kc` floats.
+unsafe fn pack_a(a: View, i0: usize, mc: usize, p0: usize, kc: usize, dst: *mut f32) {
+    for r in 0..mc.div_ceil(MR) {
+        let rows = MR.min(mc - r * MR);
+        let panel = dst.wrapping_add(r * MR * kc);
+        let base = a
+            .ptr
+            .wrapping_offset((i0 + r * MR) as isize * a.rs + p0 as isize * a.cs);
+        // SAFETY: every read is of an element of the block, every write within the panel.
+        unsafe {
+            if a.rs == 1 {
+                if rows == MR {
+                    // A constant length: the copy compiles to two vector moves.
+                    for p in 0..kc {
+                        let src = base.offset(p as isize * a.cs);
+                        core::ptr::copy_nonoverlapping(src, panel.add(p * MR), MR);
+                    }
+                } else {
+                    for p in 0..kc {
+                        let src = base.offset(p as isize * a.cs);
+                        let out = panel.add(p * MR);
+                        core::ptr::copy_nonoverlapping(src, out, rows);
+                        core::ptr::write_bytes(out.add(rows), 0, MR - rows);
+                    }
+                }
+            } else if rows == MR {
+                // Step by step through all `MR` rows at once, writing contiguously (as in
+                // `pack_b`).
+                let mut src = [core::ptr::null::<f32>(); MR];
+                for (i, s) in src.iter_mut().enumerate() {
+                    *s = base.offset(i as isize * a.rs);
+                }
+                for p in 0..kc {
+                    let out = panel.add(p * MR);
+                    let off = p as isize * a.cs;
+                    for (i, s) in src.iter().enumerate() {
+                        *out.add(i) = *s.offset(off);
+                    }
+                }
+            } else {
+                for p in 0..kc {
+                    let out = panel.add(p * MR);
+                    for i in 0..MR {
+                        *out.add(i) = if i < rows {
+                            *base.offset(i as isize * a.rs + p as isize * a.cs)
+                        } else {
+                            0.0
+                        };
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// Packs `b[p0..p0 + kc, j0..j0 + nc]` into panels of `NR` columns: panel `s`, step `p`,
+/// column `j` at `dst[s·NR·kc + p·NR + j]`, columns past `nc` zero.
+///
+/// # Safety
+///
+/// The block lies within `b`; `dst` has room for `nc.div_ceil(NR)·NR·kc` floats.
+unsafe fn pack_b(b: View, p0: usize, kc: usize, j0: usize, nc: usize, dst: *mut f32) {
+    for s in 0..nc.div_ceil(NR) {
+        let cols = NR.min(nc - s * NR);
+        let panel = dst.wrapping_add(s * NR * kc);
+        let base = b
+            .ptr
+            .wrapping_offset(p0 as isize * b.rs + (j0 + s * NR) as isize * b.cs);
+        // SAFETY: every read is of an element of the block, every write within the panel.
+        unsafe {
+            if b.cs == 1 && cols == NR {
+                // A constant length: the copy compiles to vector moves.
+                for p in 0..kc {
+                    let src = base.offset(p as isize * b.rs);
+                    core::ptr::copy_nonoverlapping(src, panel.add(p * NR), NR);
+                }
+            } else if cols == NR {
+                // Step by step through all `NR` columns at once: `NR` read streams in flight
+                // and contiguous writes (column by column, each short column's cache misses
+                // would come one after another).
+                let mut src = [core::ptr::null::<f32>(); NR];
+                for (j, s) in src.iter_mut().enumerate() {
+                    *s = base.offset(j as isize * b.cs);
+                }
+                for p in 0..kc {
+                    let out = panel.add(p * NR);
+                    let off = p as isize * b.rs;
+                    for (j, s) in src.iter().enumerate() {
+                        *out.add(j) = *s.offset(off);
+                    }
+                }
+            } else {
+                for p in 0..kc {
+                    let out = panel.add(p * NR);
+                    for j in 0..NR {
+                        *out.add(j) = if j < cols {
+                            *base.offset(p as isize * b.rs + j as isize * b.cs)
+                        } else {
+                            0.0
+                        };
+                    }
+                }
+            }
+        }
+    }
+}
+
+// -------------------------------------------------------------------- the microkernel
+
+/// Where a microkernel's `MR × NR` result goes: the top-left `mr × nr` part of it is added
+/// (times `alpha`) to, or written over, the elements at `c + i·rs + j·cs`.
+#[derive(Debug)]
+struct Tile {
+    c: *mut f32,
+    rs: isize,
+    cs: isize,
+    mr: usize,
+    nr: usize,
+    alpha: f32,
+    accumulate: bool,
+}
+
+/// One tile: `Σ_p a[p, ..] ⊗ b[p, ..]` over `kc` steps of a packed `lhs` panel (`MR` floats a
+/// step) and a packed `rhs` panel (`NR` floats a step), stored through `tile`.
+///
+/// # Safety
+///
+/// `a` holds `kc·MR` floats and `b` `kc·NR`; the `mr × nr` elements of `tile` are valid for
+/// reads and writes; the CPU has AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn kernel(kc: usize, a: *const f32, b: *const f32, tile: &Tile) {
+    use core::arch::x86_64::*;
+    let mut acc = [[_mm512_setzero_ps(); 2]; NR];
+    for p in 0..kc {
+        // SAFETY: step `p < kc` of each panel is in bounds.
+        unsafe {
+            let ap = a.add(p * MR);
+            let a0 = _mm512_loadu_ps(ap);
+            let a1 = _mm512_loadu_ps(ap.add(16));
+            let bp = b.add(p * NR);
+            for (j, acc) in acc.iter_mut().enumerate() {
+                let bj = _mm512_set1_ps(*bp.add(j));
+                acc[0] = _mm512_fmadd_ps(a0, bj, acc[0]);
+                acc[1] = _mm512_fmadd_ps(a1, bj, acc[1]);
+            }
+        }
+    }
+    let alpha = _mm512_set1_ps(tile.alpha);
+    if tile.rs == 1 && tile.mr == MR && tile.nr == NR {
+        for (j, acc) in acc.iter().enumerate() {
+            // SAFETY: column `j` of the tile is `MR` contiguous valid floats.
+            unsafe {
+                let col = tile.c.offset(j as isize * tile.cs);
+                let (lo, hi) = if tile.accumulate {
+                    (
+                        _mm512_fmadd_ps(acc[0], alpha, _mm512_loadu_ps(col)),
+                        _mm512_fmadd_ps(acc[1], alpha, _mm512_loadu_ps(col.add(16))),
+                    )
+                } else {
+                    (_mm512_mul_ps(acc[0], alpha), _mm512_mul_ps(acc[1], alpha))
+                };
+                _mm512_storeu_ps(col, lo);
+                _mm512_storeu_ps(col.add(16), hi);
+            }
+        }
+        return;
+    }
+    // A partial tile or a strided result: through a buffer, element by element, with the same
+    // arithmetic as above (one rounding of `acc·α`, then one of the fused add).
+    let mut buf = [0.0f32; MR * NR];
+    for (j, acc) in acc.iter().enumerate() {
+        // SAFETY: `buf` has room for column `j`.
+        unsafe {
+            _mm512_storeu_ps(buf.as_mut_ptr().add(j * MR), acc[0]);
+            _mm512_storeu_ps(buf.as_mut_ptr().add(j * MR + 16), acc[1]);
+        }
+    }
+    for j in 0..tile.nr {
+        for i in 0..tile.mr {
+            let v = buf[j * MR + i];
+            // SAFETY: `(i, j)` is within the tile's valid `mr × nr` elements.
+            unsafe {
+                let c = tile.c.offset(i as isize * tile.rs + j as isize * tile.cs);
+                *c = if tile.accumulate {
+                    v.mul_add(tile.alpha, *c)
+                } else {
+                    v * tile.alpha
+                };
+            }
+        }
+    }
+}
+
+/// Never called: [`uses_own_kernel`] is false off x86-64.
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn kernel(_: usize, _: *const f32, _: *const f32, _: &Tile) {
+    unreachable!("the AVX-512 kernel exists on x86-64 only")
+}

@@ -1,0 +1,367 @@
+//! `midl_core::gemm::matmul` against a naive `f64` product: random shapes (odd, tiny, and
+//! across the kernel's block sizes), every layout of every operand (column-major, row-major,
+//! both strides non-unit, rows reversed), `Accum::Add`, `alpha ≠ 1`, one and two threads; the
+//! elements around each view stay untouched; results are bitwise reproducible.
+
+use std::num::NonZeroUsize;
+
+use faer::Accum;
+use midl_core::gemm::{self, matmul};
+use midl_core::{MatMut, MatRef, Par};
+use proptest::prelude::*;
+
+/// How an operand is laid out in its buffer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Layout {
+    /// Columns contiguous, with a gap of 3 between them.
+    Col,
+    /// Rows contiguous (a transposed view), with a gap of 2 between them.
+    Row,
+    /// Row stride 2, column stride `2·rows + 1`: neither is 1.
+    Strided,
+    /// Column-major with the rows reversed (row stride −1).
+    Reversed,
+}
+
+const LAYOUTS: [Layout; 4] = [Layout::Col, Layout::Row, Layout::Strided, Layout::Reversed];
+
+/// A `rows × cols` matrix inside a larger buffer whose other elements are a sentinel.
+#[derive(Debug)]
+struct Stored {
+    buf: Vec<f32>,
+    offset: usize,
+    rows: usize,
+    cols: usize,
+    rs: isize,
+    cs: isize,
+}
+
+/// What the buffer holds outside the matrix, checked afterwards.
+const SENTINEL: f32 = 12345.0;
+
+impl Stored {
+    fn new(rows: usize, cols: usize, layout: Layout, values: &mut impl FnMut() -> f32) -> Self {
+        let (rs, cs, offset, len) = match layout {
+            Layout::Col => (1, rows as isize + 3, 0, (rows + 3) * cols.max(1)),
+            Layout::Row => (cols as isize + 2, 1, 0, (cols + 2) * rows.max(1)),
+            Layout::Strided => (
+                2,
+                2 * rows as isize + 1,
+                0,
+                (2 * rows + 1) * cols.max(1) + 1,
+            ),
+            Layout::Reversed => (-1, rows as isize, rows.saturating_sub(1), rows * cols + 1),
+        };
+        let mut s = Stored {
+            buf: vec![SENTINEL; len + 4],
+            offset,
+            rows,
+            cols,
+            rs,
+            cs,
+        };
+        for j in 0..cols {
+            for i in 0..rows {
+                let at = s.index(i, j);
+                s.buf[at] = values();
+            }
+        }
+        s
+    }
+
+    fn index(&self, i: usize, j: usize) -> usize {
+        (self.offset as isize + i as isize * self.rs + j as isize * self.cs) as usize
+    }
+
+    fn get(&self, i: usize, j: usize) -> f32 {
+        self.buf[self.index(i, j)]
+    }
+
+    fn view(&self) -> MatRef<'_, f32> {
+        // SAFETY: every `(i, j)` of the view maps into `buf` (see `new`), which outlives it.
+        unsafe {
+            MatRef::from_raw_parts(
+                self.buf.as_ptr().add(self.offset),
+                self.rows,
+                self.cols,
+                self.rs,
+                self.cs,
+            )
+        }
+    }
+
+    fn view_mut(&mut self) -> MatMut<'_, f32> {
+        // SAFETY: as for `view`, and the elements of the view are distinct.
+        unsafe {
+            MatMut::from_raw_parts_mut(
+                self.buf.as_mut_ptr().add(self.offset),
+                self.rows,
+                self.cols,
+                self.rs,
+                self.cs,
+            )
+        }
+    }
+
+    /// Whether every element outside the matrix still holds the sentinel.
+    fn outside_untouched(&self) -> bool {
+        let mut inside = vec![false; self.buf.len()];
+        for j in 0..self.cols {
+            for i in 0..self.rows {
+                inside[self.index(i, j)] = true;
+            }
+        }
+        self.buf
+            .iter()
+            .zip(&inside)
+            .all(|(&v, &ins)| ins || v == SENTINEL)
+    }
+}
+
+/// A small deterministic generator of values in `[-1, 1)`.
+fn values(seed: u64) -> impl FnMut() -> f32 {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    move || {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        ((s >> 40) as f32) / (1u64 << 23) as f32 - 1.0
+    }
+}
+
+fn par(threads: usize) -> Par {
+    match threads {
+        1 => Par::Seq,
+        n => Par::Rayon(NonZeroUsize::new(n).expect("n > 1")),
+    }
+}
+
+/// One product checked against `f64`: the error of each element within `(k + 4)·ε` times the
+/// sum of the magnitudes of its terms (the standard bound for a sum of `k` products, Higham,
+/// "Accuracy and Stability of Numerical Algorithms", 2nd ed., §3.1, plus the scaling and the
+/// final addition), and the buffer outside `dst` untouched.
+#[allow(clippy::too_many_arguments)]
+fn check(
+    m: usize,
+    k: usize,
+    n: usize,
+    layouts: [Layout; 3],
+    accum: Accum,
+    alpha: f32,
+    threads: usize,
+    seed: u64,
+) -> Result<(), TestCaseError> {
+    let mut v = values(seed);
+    let a = Stored::new(m, k, layouts[0], &mut v);
+    let b = Stored::new(k, n, layouts[1], &mut v);
+    let mut c = Stored::new(m, n, layouts[2], &mut v);
+    let before: Vec<f32> = (0..m * n).map(|x| c.get(x % m, x / m)).collect();
+    matmul(c.view_mut(), accum, a.view(), b.view(), alpha, par(threads));
+    let eps = f32::EPSILON as f64;
+    let add = matches!(accum, Accum::Add);
+    for j in 0..n {
+        for i in 0..m {
+            let (mut s, mut mag) = (0.0f64, 0.0f64);
+            for p in 0..k {
+                let t = a.get(i, p) as f64 * b.get(p, j) as f64;
+                s += t;
+                mag += t.abs();
+            }
+            let c0 = if add { before[j * m + i] as f64 } else { 0.0 };
+            let want = c0 + alpha as f64 * s;
+            let bound =
+                (k as f64 + 4.0) * eps * (alpha.abs() as f64 * mag + c0.abs()) + f64::MIN_POSITIVE;
+            let got = c.get(i, j) as f64;
+            prop_assert!(
+                (got - want).abs() <= bound,
+                "{m}x{k}x{n} {layouts:?} {accum:?} alpha {alpha} threads {threads}: \
+                 ({i}, {j}) = {got}, want {want} (bound {bound:e})"
+            );
+        }
+    }
+    prop_assert!(
+        c.outside_untouched(),
+        "{m}x{k}x{n} {layouts:?}: wrote outside dst"
+    );
+    Ok(())
+}
+
+fn layout() -> impl Strategy<Value = Layout> {
+    prop::sample::select(LAYOUTS.to_vec())
+}
+
+fn accum() -> impl Strategy<Value = Accum> {
+    prop_oneof![Just(Accum::Replace), Just(Accum::Add)]
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 160, ..ProptestConfig::default() })]
+
+    /// Shapes where faer's path and the own kernel both occur, with odd edges.
+    #[test]
+    fn matches_f64_on_random_shapes(
+        m in 1usize..150,
+        k in 1usize..300,
+        n in 1usize..150,
+        layouts in [layout(), layout(), layout()],
+        accum in accum(),
+        alpha in prop_oneof![Just(1.0f32), -2.0f32..2.0],
+        threads in 1usize..=2,
+        seed in any::<u64>(),
+    ) {
+        check(m, k, n, layouts, accum, alpha, threads, seed)?;
+    }
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 24, ..ProptestConfig::default() })]
+
+    /// Shapes that always take the own kernel (where the CPU has AVX-512F).
+    #[test]
+    fn matches_f64_on_kernel_shapes(
+        m in 40usize..200,
+        k in 180usize..600,
+        n in 40usize..200,
+        layouts in [layout(), layout(), layout()],
+        accum in accum(),
+        alpha in -2.0f32..2.0,
+        threads in 1usize..=2,
+        seed in any::<u64>(),
+    ) {
+        prop_assert!(gemm::uses_own_kernel::<f32>(m, k, n) || !std::arch::is_x86_feature_detected!("avx512f"));
+        check(m, k, n, layouts, accum, alpha, threads, seed)?;
+    }
+}
+
+#[test]
+fn every_layout_combination_at_block_edges() {
+    // Partial tiles on both sides (33 = MR + 1, 13 = NR + 1), more than one KC block (257).
+    let mut case = 0;
+    for la in LAYOUTS {
+        for lb in LAYOUTS {
+            for lc in LAYOUTS {
+                for accum in [Accum::Replace, Accum::Add] {
+                    case += 1;
+                    let threads = 1 + case % 2;
+                    check(65, 257, 61, [la, lb, lc], accum, 0.75, threads, case as u64)
+                        .unwrap_or_else(|e| panic!("{e}"));
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn large_shapes_cross_every_block() {
+    // Beyond MC = 512 rows, KC = 256 steps and NC = 2048 columns, with partial tiles.
+    let l = [Layout::Col, Layout::Col, Layout::Col];
+    check(545, 70, 33, l, Accum::Add, 1.5, 2, 1).unwrap_or_else(|e| panic!("{e}"));
+    check(40, 520, 45, l, Accum::Replace, 1.0, 1, 2).unwrap_or_else(|e| panic!("{e}"));
+    check(9, 30, 2061, l, Accum::Replace, -1.0, 2, 3).unwrap_or_else(|e| panic!("{e}"));
+    let t = [Layout::Row, Layout::Row, Layout::Row];
+    check(37, 600, 530, t, Accum::Add, 0.5, 2, 4).unwrap_or_else(|e| panic!("{e}"));
+}
+
+#[test]
+fn replace_ignores_what_dst_held() {
+    // NaN in `dst` must not reach the result with `Accum::Replace`.
+    let mut v = values(7);
+    let a = Stored::new(64, 128, Layout::Col, &mut v);
+    let b = Stored::new(128, 64, Layout::Col, &mut v);
+    for threads in [1, 2] {
+        let mut c = Stored::new(64, 64, Layout::Col, &mut || f32::NAN);
+        matmul(
+            c.view_mut(),
+            Accum::Replace,
+            a.view(),
+            b.view(),
+            1.0,
+            par(threads),
+        );
+        assert!((0..64).all(|j| (0..64).all(|i| c.get(i, j).is_finite())));
+    }
+}
+
+/// The bits of `dst` after one product.
+fn bits(m: usize, k: usize, n: usize, layouts: [Layout; 3], threads: usize, seed: u64) -> Vec<u32> {
+    let mut v = values(seed);
+    let a = Stored::new(m, k, layouts[0], &mut v);
+    let b = Stored::new(k, n, layouts[1], &mut v);
+    let mut v = values(seed + 1);
+    let mut c = Stored::new(m, n, layouts[2], &mut v);
+    matmul(
+        c.view_mut(),
+        Accum::Add,
+        a.view(),
+        b.view(),
+        0.5,
+        par(threads),
+    );
+    (0..n)
+        .flat_map(|j| (0..m).map(move |i| (i, j)))
+        .map(|(i, j)| c.get(i, j).to_bits())
+        .collect()
+}
+
+#[test]
+fn bitwise_reproducible_across_calls_threads_and_layouts() {
+    for (m, k, n) in [(100, 700, 90), (300, 64, 40), (64, 1024, 256)] {
+        let col = [Layout::Col; 3];
+        let want = bits(m, k, n, col, 1, 11);
+        assert_eq!(bits(m, k, n, col, 1, 11), want, "{m}x{k}x{n}: second call");
+        assert_eq!(bits(m, k, n, col, 2, 11), want, "{m}x{k}x{n}: two threads");
+        let row = [Layout::Row, Layout::Strided, Layout::Row];
+        assert_eq!(
+            bits(m, k, n, row, 1, 11),
+            want,
+            "{m}x{k}x{n}: other layouts"
+        );
+        assert_eq!(
+            bits(m, k, n, row, 2, 11),
+            want,
+            "{m}x{k}x{n}: other layouts, two threads"
+        );
+    }
+}
+
+#[test]
+fn f64_goes_to_faer_unchanged() {
+    assert!(!gemm::uses_own_kernel::<f64>(512, 512, 512));
+    let a = faer::Mat::<f64>::from_fn(70, 90, |i, j| (i as f64 - j as f64) / 7.0);
+    let b = faer::Mat::<f64>::from_fn(90, 80, |i, j| (i * j % 5) as f64 - 2.0);
+    let mut got = faer::Mat::<f64>::zeros(70, 80);
+    let mut want = faer::Mat::<f64>::zeros(70, 80);
+    matmul(
+        got.as_mut(),
+        Accum::Replace,
+        a.as_ref(),
+        b.as_ref(),
+        1.5,
+        Par::Seq,
+    );
+    faer::linalg::matmul::matmul(
+        want.as_mut(),
+        Accum::Replace,
+        a.as_ref(),
+        b.as_ref(),
+        1.5,
+        Par::Seq,
+    );
+    assert_eq!(got, want);
+}
+
+#[test]
+#[should_panic(expected = "matmul: shapes do not match")]
+fn mismatched_shapes_panic() {
+    let a = faer::Mat::<f32>::zeros(4, 5);
+    let b = faer::Mat::<f32>::zeros(6, 3);
+    let mut c = faer::Mat::<f32>::zeros(4, 3);
+    matmul(
+        c.as_mut(),
+        Accum::Replace,
+        a.as_ref(),
+        b.as_ref(),
+        1.0,
+        Par::Seq,
+    );
+}
