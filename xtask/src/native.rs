@@ -22,12 +22,12 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Instant;
 
-use anyhow::{bail, ensure, Context, Result};
+use anyhow::{bail, Context, Result};
 use plotters::prelude::*;
 use serde_json::Value;
 
-use crate::reproduce::run_pool;
-use crate::{cargo, repo_root, run, target_dir, write_atomic};
+use crate::reproduce::{build_midl, run_pool};
+use crate::{repo_root, write_atomic};
 
 /// The domains and their downstream tasks.
 const DOMAINS: [(&str, &[&str]); 4] = [
@@ -175,25 +175,7 @@ fn midl_cmd(midl: &Path, root: &Path, verb: &str, sets: &[String], dir: &Path) -
 /// Runs the reproduction (see the [module docs](self)).
 pub fn reproduce(args: &Args) -> Result<()> {
     let root = repo_root();
-    run(cargo()
-        .args([
-            "build",
-            "--release",
-            "--locked",
-            "-p",
-            "midl-cli",
-            "--bin",
-            "midl",
-        ])
-        .current_dir(&root))?;
-    let midl = target_dir(&root)?
-        .join("release")
-        .join(format!("midl{}", std::env::consts::EXE_SUFFIX));
-    ensure!(
-        midl.is_file(),
-        "the build did not produce {}",
-        midl.display()
-    );
+    let midl = build_midl(&root)?;
     let s = args.scale;
     let out = root.join("results").join("native");
     let runs = out.join("runs");

@@ -209,25 +209,7 @@ struct RunOutcome {
 /// Runs the toy reproduction (see the [module docs](self)).
 pub fn reproduce(args: &Args) -> Result<()> {
     let root = repo_root();
-    run(cargo()
-        .args([
-            "build",
-            "--release",
-            "--locked",
-            "-p",
-            "midl-cli",
-            "--bin",
-            "midl",
-        ])
-        .current_dir(&root))?;
-    let midl = target_dir(&root)?
-        .join("release")
-        .join(format!("midl{}", std::env::consts::EXE_SUFFIX));
-    ensure!(
-        midl.is_file(),
-        "the build did not produce {}",
-        midl.display()
-    );
+    let midl = build_midl(&root)?;
 
     let out = root.join("results").join("toy");
     let runs = out.join("runs");
@@ -292,6 +274,30 @@ pub fn reproduce(args: &Args) -> Result<()> {
         jobs.len()
     );
     Ok(())
+}
+
+/// Builds the release `midl` binary of the workspace at `root` and returns its path.
+pub(crate) fn build_midl(root: &Path) -> Result<PathBuf> {
+    run(cargo()
+        .args([
+            "build",
+            "--release",
+            "--locked",
+            "-p",
+            "midl-cli",
+            "--bin",
+            "midl",
+        ])
+        .current_dir(root))?;
+    let midl = target_dir(root)?
+        .join("release")
+        .join(format!("midl{}", std::env::consts::EXE_SUFFIX));
+    ensure!(
+        midl.is_file(),
+        "the build did not produce {}",
+        midl.display()
+    );
+    Ok(midl)
 }
 
 /// Runs the commands, at most `jobs` at a time; fails on the first one that fails, with its

@@ -44,9 +44,9 @@ use crate::{Error, Result};
 /// The checkpoint folder inside a run's folder.
 pub const DIR: &str = "checkpoint";
 /// Where a checkpoint is written before it replaces [`DIR`].
-pub(crate) const TMP_DIR: &str = "checkpoint.tmp";
+const TMP_DIR: &str = "checkpoint.tmp";
 /// Where the previous checkpoint waits while the new one is renamed into place.
-pub(crate) const OLD_DIR: &str = "checkpoint.old";
+const OLD_DIR: &str = "checkpoint.old";
 /// The tensors of a checkpoint.
 pub(crate) const TENSORS: &str = "tensors.safetensors";
 /// The counters, streams and bookkeeping of a checkpoint.
@@ -273,16 +273,53 @@ pub(crate) fn sync_dir(path: &Path) -> Result<()> {
         .map_err(io(path))
 }
 
+/// An empty `run/checkpoint.tmp/` to write a checkpoint into (a leftover one removed).
+pub(crate) fn begin_write(run: &Path) -> Result<PathBuf> {
+    let tmp = run.join(TMP_DIR);
+    if tmp.exists() {
+        fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+    }
+    fs::create_dir(&tmp).map_err(io(&tmp))?;
+    Ok(tmp)
+}
+
+/// Writes the tensors and `state.json` into `tmp` (from [`begin_write`]) and puts it in place
+/// of `run/checkpoint/` as the module docs describe.
+pub(crate) fn finish_write(
+    run: &Path,
+    tmp: &Path,
+    tensors: &[(String, Mat<f32>)],
+    state: &[u8],
+) -> Result<()> {
+    let refs: Vec<(&str, _)> = tensors
+        .iter()
+        .map(|(n, m)| (n.as_str(), m.as_ref()))
+        .collect();
+    save_tensors(tmp.join(TENSORS), &refs, &Metadata::new())?;
+    crate::RunDir::create(tmp)?.write(STATE, state)?;
+    sync_dir(tmp)?;
+    let (dir, old) = (run.join(DIR), run.join(OLD_DIR));
+    // Without `checkpoint/` (a kill between the renames of the previous write), the
+    // complete `checkpoint.old/` stays until the new one is in place.
+    if dir.exists() {
+        if old.exists() {
+            fs::remove_dir_all(&old).map_err(io(&old))?;
+        }
+        fs::rename(&dir, &old).map_err(io(&dir))?;
+    }
+    fs::rename(tmp, &dir).map_err(io(&dir))?;
+    sync_dir(run)?;
+    if old.exists() {
+        fs::remove_dir_all(&old).map_err(io(&old))?;
+    }
+    Ok(())
+}
+
 impl Pretrainer<'_> {
     /// Writes the run's checkpoint into the run folder `run` atomically (see the module docs);
     /// `metrics_bytes` is the length of `metrics.csv` with every row so far.
     pub(crate) fn save_checkpoint(&mut self, run: &Path, metrics_bytes: u64) -> Result<()> {
-        let tmp = run.join(TMP_DIR);
-        if tmp.exists() {
-            fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
-        }
-        fs::create_dir(&tmp).map_err(io(&tmp))?;
-
+        let tmp = begin_write(run)?;
         let mut tensors: Vec<(String, Mat<f32>)> = Vec::new();
         push_store(&mut tensors, "ensemble", self.ensemble.store());
         let [member_opt, gate_opt] = self.matching.optimisers();
@@ -331,12 +368,6 @@ impl Pretrainer<'_> {
         }
         push_batch(&mut tensors, "episode", &self.episode.batch);
         push_batch(&mut tensors, "batch", &self.batch);
-        let refs: Vec<(&str, _)> = tensors
-            .iter()
-            .map(|(n, m)| (n.as_str(), m.as_ref()))
-            .collect();
-        save_tensors(tmp.join(TENSORS), &refs, &Metadata::new())?;
-
         let mut env_state = vec![0.0; self.env.state_dim()];
         self.env.state(&mut env_state);
         let rng = Streams::NAMES
@@ -385,24 +416,7 @@ impl Pretrainer<'_> {
             seconds: self.seconds().to_bits(),
         };
         let json = serde_json::to_vec(&state).expect("a checkpoint state serialises");
-        crate::RunDir::create(&tmp)?.write(STATE, &json)?;
-        sync_dir(&tmp)?;
-
-        let (dir, old) = (run.join(DIR), run.join(OLD_DIR));
-        // Without `checkpoint/` (a kill between the renames of the previous write), the
-        // complete `checkpoint.old/` stays until the new one is in place.
-        if dir.exists() {
-            if old.exists() {
-                fs::remove_dir_all(&old).map_err(io(&old))?;
-            }
-            fs::rename(&dir, &old).map_err(io(&dir))?;
-        }
-        fs::rename(&tmp, &dir).map_err(io(&dir))?;
-        sync_dir(run)?;
-        if old.exists() {
-            fs::remove_dir_all(&old).map_err(io(&old))?;
-        }
-        Ok(())
+        finish_write(run, &tmp, &tensors, &json)
     }
 
     /// Restores the run from the checkpoint folder `dir` (one [`latest`] found); returns the

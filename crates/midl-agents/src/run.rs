@@ -286,7 +286,7 @@ pub fn run_pretrain_with(
         })?;
     }
     dir.write("config.toml", config.to_toml().as_bytes())?;
-    let metrics = MetricsFile::create(&out.join("metrics.csv"))?;
+    let metrics = MetricsFile::create(&out.join("metrics.csv"), MetricsRow::HEADER)?;
     drive(run, &dir, metrics, control)
 }
 
@@ -320,17 +320,17 @@ pub fn resume_pretrain(out: &Path, control: RunControl) -> Result<Option<RunResu
             let bytes = run.restore_checkpoint(&ck)?;
             MetricsFile::open_at(&path, bytes)?
         }
-        None => MetricsFile::create(&path)?,
+        None => MetricsFile::create(&path, MetricsRow::HEADER)?,
     };
     drive(run, &dir, metrics, control)
 }
 
-/// `metrics.csv`, appended to one row at a time.
-struct MetricsFile {
+/// `metrics.csv`, appended to one row at a time (the toy's and the latent runs').
+pub(crate) struct MetricsFile {
     path: std::path::PathBuf,
     file: std::fs::File,
     /// Bytes written so far, header included.
-    bytes: u64,
+    pub(crate) bytes: u64,
 }
 
 impl MetricsFile {
@@ -341,8 +341,8 @@ impl MetricsFile {
         }
     }
 
-    /// A new file with the header alone.
-    fn create(path: &Path) -> Result<Self> {
+    /// A new file with the header `header` alone.
+    pub(crate) fn create(path: &Path, header: &str) -> Result<Self> {
         let file = std::fs::File::create(path).map_err(|source| Error::Io {
             path: path.to_owned(),
             source,
@@ -352,12 +352,12 @@ impl MetricsFile {
             file,
             bytes: 0,
         };
-        m.append_line(MetricsRow::HEADER)?;
+        m.append_line(header)?;
         Ok(m)
     }
 
     /// The existing file cut back to its first `bytes` bytes.
-    fn open_at(path: &Path, bytes: u64) -> Result<Self> {
+    pub(crate) fn open_at(path: &Path, bytes: u64) -> Result<Self> {
         use std::io::{Seek, SeekFrom};
         let err = |source| Error::Io {
             path: path.to_owned(),
@@ -385,7 +385,7 @@ impl MetricsFile {
         })
     }
 
-    fn append_line(&mut self, line: &str) -> Result<()> {
+    pub(crate) fn append_line(&mut self, line: &str) -> Result<()> {
         use std::io::Write;
         let mut text = String::with_capacity(line.len() + 1);
         text.push_str(line);
@@ -396,7 +396,7 @@ impl MetricsFile {
         Ok(())
     }
 
-    fn sync(&self) -> Result<()> {
+    pub(crate) fn sync(&self) -> Result<()> {
         self.file.sync_data().map_err(self.io())
     }
 }

@@ -20,7 +20,7 @@ use std::collections::BTreeMap;
 use std::fs;
 use std::path::Path;
 
-use midl_core::checkpoint::{load_tensors, save_tensors, Metadata};
+use midl_core::checkpoint::load_tensors;
 use midl_core::rng::RngState;
 use midl_core::Mat;
 use midl_models::ToldLosses;
@@ -29,7 +29,7 @@ use serde::{Deserialize, Serialize};
 use super::replay::RawReplay;
 use super::train::{LatentRow, LatentTrainer, Phase, Streams};
 use crate::checkpoint::{
-    bad, bits, io, mat_of, push_store, sync_dir, Reader, DIR, OLD_DIR, STATE, TENSORS, TMP_DIR,
+    bad, begin_write, bits, finish_write, io, mat_of, push_store, Reader, STATE, TENSORS,
 };
 use crate::Result;
 
@@ -138,11 +138,7 @@ impl LatentTrainer {
     /// Writes the checkpoint into the run folder `run` atomically; `metrics_bytes` is the length
     /// of `metrics.csv` with every row so far.
     pub(crate) fn save_checkpoint(&mut self, run: &Path, metrics_bytes: u64) -> Result<()> {
-        let tmp = run.join(TMP_DIR);
-        if tmp.exists() {
-            fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
-        }
-        fs::create_dir(&tmp).map_err(io(&tmp))?;
+        let tmp = begin_write(run)?;
         self.checkpointed_at = self.env_steps;
 
         let mut tensors: Vec<(String, Mat<f32>)> = Vec::new();
@@ -184,12 +180,6 @@ impl LatentTrainer {
         tensors.push(("replay.next_obs".into(), mat_of(&raw.next_obs, cap, o)));
         tensors.push(("replay.actions".into(), mat_of(&raw.actions, cap, ad)));
         tensors.push(("replay.rewards".into(), mat_of(&raw.rewards, 1, cap)));
-        let refs: Vec<(&str, _)> = tensors
-            .iter()
-            .map(|(n, m)| (n.as_str(), m.as_ref()))
-            .collect();
-        save_tensors(tmp.join(TENSORS), &refs, &Metadata::new())?;
-
         let mut env_state = vec![0.0; self.env.state_dim()];
         self.env.state(&mut env_state);
         let rng = Streams::NAMES
@@ -222,22 +212,7 @@ impl LatentTrainer {
             seconds: self.seconds().to_bits(),
         };
         let json = serde_json::to_vec(&state).expect("a checkpoint state serialises");
-        crate::RunDir::create(&tmp)?.write(STATE, &json)?;
-        sync_dir(&tmp)?;
-
-        let (dir, old) = (run.join(DIR), run.join(OLD_DIR));
-        if dir.exists() {
-            if old.exists() {
-                fs::remove_dir_all(&old).map_err(io(&old))?;
-            }
-            fs::rename(&dir, &old).map_err(io(&dir))?;
-        }
-        fs::rename(&tmp, &dir).map_err(io(&dir))?;
-        sync_dir(run)?;
-        if old.exists() {
-            fs::remove_dir_all(&old).map_err(io(&old))?;
-        }
-        Ok(())
+        finish_write(run, &tmp, &tensors, &json)
     }
 
     /// Restores the run from the checkpoint folder `dir`; returns the byte length of

@@ -3,8 +3,7 @@
 //! the run goes), `model.safetensors` and `target.safetensors` (TOLD's online and target
 //! parameters, PyTorch names) and `result.json`.
 
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use crate::checkpoint::DIR as CHECKPOINT_DIR;
 use midl_core::checkpoint;
@@ -15,7 +14,7 @@ use serde::{Deserialize, Serialize};
 use super::config::{LatentConfig, LatentMethod};
 use super::train::{LatentRow, LatentTrainer, Phase};
 use crate::output::RunDir;
-use crate::run::RunControl;
+use crate::run::{MetricsFile, RunControl};
 use crate::{Error, Result};
 
 /// What `result.json` of a latent run holds.
@@ -46,73 +45,6 @@ pub struct LatentResult {
     pub seconds: f64,
 }
 
-/// The metrics file, appended to as episodes end.
-struct Metrics {
-    path: PathBuf,
-    file: std::fs::File,
-    /// Bytes written so far, header included.
-    bytes: u64,
-}
-
-impl Metrics {
-    fn err(&self) -> impl FnOnce(std::io::Error) -> Error + '_ {
-        |source| Error::Io {
-            path: self.path.clone(),
-            source,
-        }
-    }
-
-    fn create(path: PathBuf) -> Result<Self> {
-        let file = std::fs::File::create(&path).map_err(|source| Error::Io {
-            path: path.clone(),
-            source,
-        })?;
-        let mut m = Metrics {
-            path,
-            file,
-            bytes: 0,
-        };
-        m.line(LatentRow::HEADER)?;
-        Ok(m)
-    }
-
-    /// The existing file cut back to its first `bytes` bytes (a checkpoint's rows).
-    fn open_at(path: PathBuf, bytes: u64) -> Result<Self> {
-        use std::io::{Seek, SeekFrom};
-        let err = |source| Error::Io {
-            path: path.clone(),
-            source,
-        };
-        let mut file = std::fs::OpenOptions::new()
-            .write(true)
-            .open(&path)
-            .map_err(err)?;
-        let len = file.metadata().map_err(err)?.len();
-        if len < bytes {
-            return Err(Error::Checkpoint {
-                path: path.clone(),
-                reason: format!(
-                    "it holds {len} bytes, fewer than the {bytes} of the checkpoint's rows"
-                ),
-            });
-        }
-        file.set_len(bytes).map_err(err)?;
-        file.seek(SeekFrom::End(0)).map_err(err)?;
-        Ok(Metrics { path, file, bytes })
-    }
-
-    fn line(&mut self, text: &str) -> Result<()> {
-        let line = format!("{text}\n");
-        self.file.write_all(line.as_bytes()).map_err(self.err())?;
-        self.bytes += line.len() as u64;
-        Ok(())
-    }
-
-    fn append(&mut self, row: &LatentRow) -> Result<()> {
-        self.line(&row.to_csv())
-    }
-}
-
 /// `launch.json`: what a resume needs to restart a run killed before its first checkpoint.
 #[derive(Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -126,7 +58,7 @@ struct Launch {
 fn drive(
     trainer: &mut LatentTrainer,
     dir: &RunDir,
-    metrics: &mut Metrics,
+    metrics: &mut MetricsFile,
     control: RunControl,
 ) -> Result<bool> {
     let total = trainer.total_steps();
@@ -139,12 +71,13 @@ fn drive(
             }
         }
         if let Some(row) = trainer.step()? {
-            metrics.append(&row)?;
+            metrics.append_line(&row.to_csv())?;
             last_return = Some(row.episode_return);
             if trainer.is_done() {
                 break;
             }
             if trainer.checkpoint_due() {
+                metrics.sync()?;
                 trainer.save_checkpoint(dir.path(), metrics.bytes)?;
             }
         }
@@ -160,7 +93,7 @@ fn drive(
 }
 
 /// Creates the folder once everything accepted its settings, and writes the resolved config.
-fn prepare(config: &LatentConfig, launch: &Launch, out: &Path) -> Result<(RunDir, Metrics)> {
+fn prepare(config: &LatentConfig, launch: &Launch, out: &Path) -> Result<(RunDir, MetricsFile)> {
     let dir = RunDir::create(out)?;
     for stale in [CHECKPOINT_DIR, "checkpoint.old", "checkpoint.tmp"] {
         let path = out.join(stale);
@@ -178,7 +111,7 @@ fn prepare(config: &LatentConfig, launch: &Launch, out: &Path) -> Result<(RunDir
         })?;
     }
     dir.write("config.toml", config.to_toml().as_bytes())?;
-    let metrics = Metrics::create(out.join("metrics.csv"))?;
+    let metrics = MetricsFile::create(&out.join("metrics.csv"), LatentRow::HEADER)?;
     Ok((dir, metrics))
 }
 
@@ -235,7 +168,7 @@ fn complete(
     config: &LatentConfig,
     launch: &Launch,
     dir: RunDir,
-    mut metrics: Metrics,
+    mut metrics: MetricsFile,
     control: RunControl,
 ) -> Result<Option<LatentResult>> {
     if !drive(&mut trainer, &dir, &mut metrics, control)? {
@@ -428,6 +361,6 @@ pub fn resume_latent(out: &Path, control: RunControl) -> Result<Option<LatentRes
     let mut trainer = LatentTrainer::new(&config, phase, config.method, told)?;
     let bytes = trainer.restore_checkpoint(&ckpt)?;
     let dir = RunDir::create(out)?;
-    let metrics = Metrics::open_at(out.join("metrics.csv"), bytes)?;
+    let metrics = MetricsFile::open_at(&out.join("metrics.csv"), bytes)?;
     complete(trainer, &config, &launch, dir, metrics, control)
 }

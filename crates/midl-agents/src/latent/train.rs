@@ -394,32 +394,45 @@ impl LatentTrainer {
             }
             Phase::Finetune => {
                 let obs = std::mem::take(&mut self.obs);
-                self.encode_obs(&obs);
+                let planned = self.plan(&obs, Mode::Train);
                 self.obs = obs;
-                let planner = self.planner.as_mut().expect("finetuning plans");
-                self.config
-                    .schedules
-                    .apply(planner, self.agent_steps)
-                    .map_err(|e| Error::config("schedules", e.to_string()))?;
-                for (j, z) in self.latent_vec.iter_mut().enumerate() {
-                    *z = self.latent[(0, j)];
-                }
-                planner
-                    .plan(
-                        &self.latent_vec,
-                        &mut self.told,
-                        &mut self.rng.plan,
-                        Mode::Train,
-                        &mut self.action32,
-                    )
-                    .map_err(|e| Error::config("plan", e.to_string()))?;
-                for (dst, &a) in self.action.iter_mut().zip(&self.action32) {
-                    *dst = f64::from(a);
-                }
+                planned?;
             }
         }
         if self.action.iter().any(|a| !a.is_finite()) {
             return Err(Error::NonFinite { what: "action" });
+        }
+        Ok(())
+    }
+
+    /// Plans from `obs` by MPPI over TOLD (TD-MPC's schedules at the current agent step)
+    /// into `self.action`: in [`Mode::Train`] with exploration noise from the `plan` stream,
+    /// in [`Mode::Eval`] without, from the `eval` stream.
+    fn plan(&mut self, obs: &[f64], mode: Mode) -> Result<()> {
+        self.encode_obs(obs);
+        let planner = self.planner.as_mut().expect("finetuning plans");
+        self.config
+            .schedules
+            .apply(planner, self.agent_steps)
+            .map_err(|e| Error::config("schedules", e.to_string()))?;
+        for (j, z) in self.latent_vec.iter_mut().enumerate() {
+            *z = self.latent[(0, j)];
+        }
+        let rng = match mode {
+            Mode::Train => &mut self.rng.plan,
+            Mode::Eval => &mut self.rng.eval,
+        };
+        planner
+            .plan(
+                &self.latent_vec,
+                &mut self.told,
+                rng,
+                mode,
+                &mut self.action32,
+            )
+            .map_err(|e| Error::config("plan", e.to_string()))?;
+        for (dst, &a) in self.action.iter_mut().zip(&self.action32) {
+            *dst = f64::from(a);
         }
         Ok(())
     }
@@ -607,31 +620,10 @@ impl LatentTrainer {
         let mut next = vec![0.0; self.obs.len()];
         for _ in 0..episodes {
             env.reset(&mut self.rng.eval, &mut obs)?;
-            let planner = self.planner.as_mut().expect("finetuning plans");
-            planner.reset();
+            self.planner.as_mut().expect("finetuning plans").reset();
             let mut ret = 0.0;
             loop {
-                self.encode_obs(&obs);
-                let planner = self.planner.as_mut().expect("finetuning plans");
-                self.config
-                    .schedules
-                    .apply(planner, self.agent_steps)
-                    .map_err(|e| Error::config("schedules", e.to_string()))?;
-                for (j, z) in self.latent_vec.iter_mut().enumerate() {
-                    *z = self.latent[(0, j)];
-                }
-                planner
-                    .plan(
-                        &self.latent_vec,
-                        &mut self.told,
-                        &mut self.rng.eval,
-                        Mode::Eval,
-                        &mut self.action32,
-                    )
-                    .map_err(|e| Error::config("plan", e.to_string()))?;
-                for (dst, &a) in self.action.iter_mut().zip(&self.action32) {
-                    *dst = f64::from(a);
-                }
+                self.plan(&obs, Mode::Eval)?;
                 let outcome = env.step(&self.action, &mut next)?;
                 ret += outcome.reward;
                 std::mem::swap(&mut obs, &mut next);
