@@ -45,7 +45,6 @@ use faer::linalg::householder::{
     apply_block_householder_sequence_on_the_left_in_place_scratch,
     apply_block_householder_sequence_on_the_left_in_place_with_conj,
 };
-use faer::linalg::matmul::matmul;
 use faer::linalg::qr::no_pivoting::factor::{
     qr_in_place, qr_in_place_scratch, recommended_block_size,
 };
@@ -53,6 +52,7 @@ use faer::{Accum, Conj, Mat, MatRef, Par};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
+use crate::gemm::matmul;
 use crate::kernels::{unary_forward, Unary};
 use crate::rng::{fill_normal, uniform};
 use crate::{Float, ParamId, ParamStore, Tape, Var};

@@ -23,9 +23,9 @@
 //! assert_eq!(tape.grad(x).unwrap()[(1, 2)], 6.0);
 //! ```
 
-use faer::linalg::matmul::matmul;
 use faer::{Accum, Mat, MatMut, MatRef};
 
+use crate::gemm::{self, matmul};
 use crate::kernels::{self, unary_backward_into, unary_forward, vectorized, Unary};
 use crate::{Float, ParamId, ParamStore};
 
@@ -1152,9 +1152,11 @@ impl<T: Float> Default for ProductScratch<T> {
     }
 }
 
-/// `dst = lhs · rhs` (or `dst += ..` with `Accum::Add`), with faer.
+/// `dst = lhs · rhs` (or `dst += ..` with `Accum::Add`), with [`gemm::matmul`].
 ///
-/// faer's kernel reads the right operand in place, column by column; stored row by row (a
+/// Where that runs midl's own kernel (`f32` on AVX-512, [`gemm::uses_own_kernel`]), it packs
+/// its operands whatever their layout, and the product goes straight to it. Otherwise faer
+/// computes it, and faer's kernel reads the right operand in place, column by column; stored row by row (a
 /// transposed view, as `x·Wᵀ` has), each step down a column jumps a whole row, and with rows
 /// of 2ᵏ floats those loads fall into one L1 cache set: the product runs 2–4× slower (measured
 /// at 128–512 × 1024 × 1024). Where that layout comes in at a size where it matters, one
@@ -1170,6 +1172,10 @@ fn product<T: Float>(
 ) {
     let par = crate::par();
     let (m, k, n) = (lhs.nrows(), lhs.ncols(), rhs.ncols());
+    if gemm::uses_own_kernel::<T>(m, k, n) {
+        matmul(dst, accum, lhs, rhs, T::ONE, par);
+        return;
+    }
     let row_major = |x: MatRef<'_, T>| x.col_stride() == 1 && x.row_stride() != 1;
     let col_major = |x: MatRef<'_, T>| x.row_stride() == 1;
     if !row_major(rhs) || !col_major(dst.as_ref()) || m < 16 || k < 128 || n < 128 {
@@ -1482,7 +1488,14 @@ mod tests {
                 let rhs = bt.transpose();
                 for accum in [Accum::Replace, Accum::Add] {
                     let mut want = mat(m, n, 5);
-                    matmul(want.as_mut(), accum, lhs, rhs, 1.0, faer::Par::Seq);
+                    faer::linalg::matmul::matmul(
+                        want.as_mut(),
+                        accum,
+                        lhs,
+                        rhs,
+                        1.0,
+                        faer::Par::Seq,
+                    );
                     let mut got = mat(m, n, 5);
                     product(
                         got.as_mut(),
