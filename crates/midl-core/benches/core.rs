@@ -5,12 +5,14 @@
 //! that the PyTorch reference (`torch_core.py` in the shared bench folder) prints. Throughput is
 //! the number of matmul FLOPs per call, so criterion's "elem/s" reads as FLOP/s.
 //!
-//! `MIDL_THREADS` (default 1) sets the threads faer may use.
+//! `MIDL_THREADS` (default 1) sets the threads midl's products may use. The `faer_matmul_*`
+//! cases time faer's own product at the shapes of `matmul_*` (which run midl's `gemm`).
 //!
 //! Before a case is timed, the bench checks that its second call allocates nothing on the
 //! calling thread (what the tape, `Mlp` and `Adam` promise) and stops with an error otherwise.
 //! With more than one thread it only reports the count: faer's parallel products allocate a few
-//! job records per call in its thread pool (about five per product, measured).
+//! job records per call in its thread pool (about five per product, measured); midl's own
+//! kernel allocates nothing on any thread (`tests/gemm_alloc.rs`).
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -18,8 +20,8 @@ use std::hint::black_box;
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
-use faer::linalg::matmul::matmul;
 use faer::Accum;
+use midl_core::gemm::matmul;
 use midl_core::nn::{Init, Mlp, MlpConfig, MlpWorkspace};
 use midl_core::optim::{Adam, AdamConfig};
 use midl_core::rng::{fill_normal, Seeds};
@@ -230,26 +232,26 @@ fn bench_core(c: &mut Criterion) {
         group.bench_function("mlp_forward_b537", |b| b.iter(&mut forward));
     }
 
-    // Plain products.
+    // Plain products, midl's (`gemm::matmul`) and, for comparison, faer's own.
     for (m, k, n) in [(512, 1056, 1024), (512, 1024, 1024)] {
         let (a, bm) = (randn(m, k, &mut rng), randn(k, n, &mut rng));
         let mut out = Mat::<f32>::zeros(m, n);
         group.throughput(Throughput::Elements(2 * (m * k * n) as u64));
-        let mut product = || {
-            let par = midl_core::par();
-            matmul(
-                out.as_mut(),
-                Accum::Replace,
-                a.as_ref(),
-                bm.as_ref(),
-                1.0,
-                par,
-            );
-            out[(0, 0)]
-        };
-        let case = format!("matmul_{m}x{k}x{n}");
-        assert_steady(&case, &mut product);
-        group.bench_function(case, |b| b.iter(&mut product));
+        for faer_only in [false, true] {
+            let mut product = || {
+                let par = midl_core::par();
+                let (dst, lhs, rhs) = (out.as_mut(), a.as_ref(), bm.as_ref());
+                if faer_only {
+                    faer::linalg::matmul::matmul(dst, Accum::Replace, lhs, rhs, 1.0, par);
+                } else {
+                    matmul(dst, Accum::Replace, lhs, rhs, 1.0, par);
+                }
+                out[(0, 0)]
+            };
+            let case = format!("{}matmul_{m}x{k}x{n}", if faer_only { "faer_" } else { "" });
+            assert_steady(&case, &mut product);
+            group.bench_function(case, |b| b.iter(&mut product));
+        }
     }
     group.finish();
 }

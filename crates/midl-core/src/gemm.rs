@@ -47,7 +47,9 @@
 
 use core::any::TypeId;
 use std::cell::{Cell, RefCell};
+use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::{Arc, Condvar, Mutex, TryLockError};
+use std::time::{Duration, Instant};
 
 use faer::{Accum, MatMut, MatRef, Par};
 
@@ -55,9 +57,13 @@ use crate::Float;
 
 /// Rows of a microkernel tile: two zmm registers of 16 floats.
 pub const MR: usize = 32;
-/// Columns of a microkernel tile: `2·NR = 24` accumulators, plus two registers for the `lhs`
-/// column and one broadcast, out of the 32 zmm registers.
+/// Columns of a microkernel tile, as a rule: `2·NR = 24` accumulators, plus two registers for
+/// the `lhs` column and one broadcast, out of the 32 zmm registers. Where 12 columns would
+/// leave more than 4% of the result's columns as padding, the tile is 14, 10 or 8 columns wide
+/// instead, whichever pads least ([`tile_width`]): `n = 50` takes 10, `n = 56` takes 14.
 pub const NR: usize = 12;
+/// The widest tile: 28 accumulators.
+const NR_MAX: usize = 14;
 /// Inner-dimension block: one `rhs` panel (`KC·NR` floats, 12 KiB) stays in the 48 KiB L1
 /// next to the streamed `lhs` panels (`KC·MR` floats, 32 KiB each).
 const KC: usize = 256;
@@ -71,7 +77,7 @@ const NC: usize = 2048;
 const MIN_WORK: usize = 64 * 64 * 64;
 /// Fewest multiply-adds per thread before a product is split over threads: waking a worker
 /// costs some microseconds.
-const MIN_WORK_PER_THREAD: usize = 1 << 21;
+const MIN_WORK_PER_THREAD: usize = 1 << 22;
 
 /// `dst = α·lhs·rhs` with [`Accum::Replace`], `dst += α·lhs·rhs` with [`Accum::Add`], as faer's
 /// `faer::linalg::matmul::matmul`: `lhs (m, k)`, `rhs (k, n)`, `dst (m, n)`, any strides.
@@ -258,9 +264,38 @@ impl Problem {
 /// `p` describes valid matrices (with `c` writable and not overlapping `a` or `b`) and the CPU
 /// has AVX-512F.
 unsafe fn run(p: &Problem, threads: usize) {
+    // SAFETY (all four): passed on from the caller.
+    match tile_width(p.n) {
+        14 => unsafe { run_with::<14>(p, threads) },
+        10 => unsafe { run_with::<10>(p, threads) },
+        8 => unsafe { run_with::<8>(p, threads) },
+        _ => unsafe { run_with::<NR>(p, threads) },
+    }
+}
+
+/// The tile width for a result of `n` columns: [`NR`], unless its last panel would leave more
+/// than 4% of the columns as padding; then the width of 14, 10 and 8 that pads least (the
+/// wider one on a tie).
+pub fn tile_width(n: usize) -> usize {
+    let padded = |w: usize| n.div_ceil(w) * w;
+    if (padded(NR) - n) * 25 <= n {
+        return NR;
+    }
+    [14, NR, 10, 8]
+        .into_iter()
+        .min_by_key(|&w| padded(w))
+        .expect("four widths")
+}
+
+/// [`run`] with tiles of `N` columns.
+///
+/// # Safety
+///
+/// As for [`run`].
+unsafe fn run_with<const N: usize>(p: &Problem, threads: usize) {
     let work = p.m * p.n * p.k;
     let by_cols = p.n >= p.m;
-    let (len, unit) = if by_cols { (p.n, NR) } else { (p.m, MR) };
+    let (len, unit) = if by_cols { (p.n, N) } else { (p.m, MR) };
     let units = len.div_ceil(unit);
     let threads = threads
         .min(units)
@@ -268,7 +303,7 @@ unsafe fn run(p: &Problem, threads: usize) {
         .max(1);
     if threads == 1 {
         // SAFETY: passed on from the caller.
-        unsafe { sequential(p) };
+        unsafe { sequential::<N>(p) };
         return;
     }
     // Thread `t` takes units `units·t/threads .. units·(t+1)/threads`.
@@ -283,7 +318,7 @@ unsafe fn run(p: &Problem, threads: usize) {
         if hi > lo {
             // SAFETY: `sub` is a block of `p`, so valid as `p` is; the blocks of different `t`
             // write disjoint parts of `c`.
-            unsafe { sequential(&sub) };
+            unsafe { sequential::<N>(&sub) };
         }
     };
     parallel(threads, &part);
@@ -314,6 +349,41 @@ enum Slot {
 struct Mailbox {
     slot: Mutex<Slot>,
     cv: Condvar,
+    /// Bumped after each change of `slot`, so that the other side can spin on it for a
+    /// little while before sleeping on `cv` (a wake-up through the condition variable takes
+    /// tens of microseconds, the length of a small product).
+    changes: AtomicU32,
+}
+
+/// How long a thread spins waiting for its partner before it sleeps.
+const SPIN: Duration = Duration::from_micros(50);
+
+impl Mailbox {
+    /// Sets the slot and wakes the other side; returns the change count this change set.
+    fn post(&self, value: Slot) -> u32 {
+        let mut slot = self.slot.lock().unwrap_or_else(|e| e.into_inner());
+        *slot = value;
+        let seen = self.changes.fetch_add(1, Ordering::Release).wrapping_add(1);
+        drop(slot);
+        self.cv.notify_all();
+        seen
+    }
+
+    /// Waits until `take` accepts the slot's value (spinning for [`SPIN`] after a change seen
+    /// at `seen`, then sleeping), and returns what it returned.
+    fn wait_for<R>(&self, seen: u32, mut take: impl FnMut(&mut Slot) -> Option<R>) -> R {
+        let start = Instant::now();
+        while self.changes.load(Ordering::Acquire) == seen && start.elapsed() < SPIN {
+            core::hint::spin_loop();
+        }
+        let mut slot = self.slot.lock().unwrap_or_else(|e| e.into_inner());
+        loop {
+            if let Some(r) = take(&mut slot) {
+                return r;
+            }
+            slot = self.cv.wait(slot).unwrap_or_else(|e| e.into_inner());
+        }
+    }
 }
 
 /// The persistent workers; locked by the one `parallel` call that uses them.
@@ -327,22 +397,17 @@ static POOL: Mutex<Pool> = Mutex::new(Pool {
 
 fn worker_loop(mb: &Mailbox) {
     loop {
-        let task = {
-            let mut slot = mb.slot.lock().unwrap_or_else(|e| e.into_inner());
-            loop {
-                if let Slot::Run(t) = *slot {
-                    break t;
-                }
-                slot = mb.cv.wait(slot).unwrap_or_else(|e| e.into_inner());
-            }
-        };
+        let seen = mb.changes.load(Ordering::Acquire);
+        let task = mb.wait_for(seen, |slot| match *slot {
+            Slot::Run(t) => Some(t),
+            _ => None,
+        });
         let panicked = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
             // SAFETY: `parallel` keeps `f` alive until this task reports `Done`.
             unsafe { (*task.f)(task.index) }
         }))
         .is_err();
-        *mb.slot.lock().unwrap_or_else(|e| e.into_inner()) = Slot::Done(panicked);
-        mb.cv.notify_all();
+        mb.post(Slot::Done(panicked));
     }
 }
 
@@ -361,6 +426,7 @@ fn parallel(threads: usize, f: &(dyn Fn(usize) + Sync)) {
         let mb = Arc::new(Mailbox {
             slot: Mutex::new(Slot::Idle),
             cv: Condvar::new(),
+            changes: AtomicU32::new(0),
         });
         let theirs = Arc::clone(&mb);
         let spawned = std::thread::Builder::new()
@@ -379,32 +445,38 @@ fn parallel(threads: usize, f: &(dyn Fn(usize) + Sync)) {
             f as *const _,
         )
     };
+    let mut posted = [u32::MAX; 8];
     for (i, mb) in pool.workers[..helpers].iter().enumerate() {
-        *mb.slot.lock().unwrap_or_else(|e| e.into_inner()) = Slot::Run(Task {
+        let seen = mb.post(Slot::Run(Task {
             f: f_static,
             index: i + 1,
-        });
-        mb.cv.notify_all();
+        }));
+        if let Some(p) = posted.get_mut(i) {
+            *p = seen;
+        }
     }
 
     /// Waits on drop (also while `f(0)` unwinds) until every posted task is done, and records
     /// whether one panicked.
     struct Wait<'a> {
         workers: &'a [Arc<Mailbox>],
+        /// Each worker's change count after its task was posted (the first eight; the others
+        /// are not spun on).
+        posted: [u32; 8],
         panicked: &'a Cell<bool>,
     }
     impl Drop for Wait<'_> {
         fn drop(&mut self) {
-            for mb in self.workers {
-                let mut slot = mb.slot.lock().unwrap_or_else(|e| e.into_inner());
-                loop {
-                    if let Slot::Done(p) = *slot {
-                        self.panicked.set(self.panicked.get() | p);
+            for (i, mb) in self.workers.iter().enumerate() {
+                let seen = self.posted.get(i).copied().unwrap_or(u32::MAX);
+                let p = mb.wait_for(seen, |slot| match *slot {
+                    Slot::Done(p) => {
                         *slot = Slot::Idle;
-                        break;
+                        Some(p)
                     }
-                    slot = mb.cv.wait(slot).unwrap_or_else(|e| e.into_inner());
-                }
+                    _ => None,
+                });
+                self.panicked.set(self.panicked.get() | p);
             }
         }
     }
@@ -412,6 +484,7 @@ fn parallel(threads: usize, f: &(dyn Fn(usize) + Sync)) {
     {
         let _wait = Wait {
             workers: &pool.workers[..helpers],
+            posted,
             panicked: &panicked,
         };
         f(0);
@@ -452,32 +525,32 @@ fn aligned(v: &mut Vec<f32>, len: usize) -> *mut f32 {
 /// # Safety
 ///
 /// As for [`run`].
-unsafe fn sequential(p: &Problem) {
+unsafe fn sequential<const N: usize>(p: &Problem) {
     // Blocks of equal size (whole panels), so that no block is a short remainder: `1056`
     // steps are five blocks of 212, not four of 256 and one of 32. The `k` blocking depends on
     // `k` alone, so every element is summed in the same order whatever `m` and `n` are.
     let kc_step = balanced(p.k, KC, 1);
     let mc_step = balanced(p.m, MC, MR);
-    let nc_step = balanced(p.n, NC, NR);
+    let nc_step = balanced(p.n, NC, N);
     BUFFERS.with(|bufs| {
         let mut bufs = bufs.borrow_mut();
         let bufs = &mut *bufs;
         let pa = aligned(&mut bufs.a, mc_step.div_ceil(MR) * MR * kc_step);
-        let pb = aligned(&mut bufs.b, nc_step.div_ceil(NR) * NR * kc_step);
+        let pb = aligned(&mut bufs.b, nc_step.div_ceil(N) * N * kc_step);
         for jc in (0..p.n).step_by(nc_step) {
             let nc = nc_step.min(p.n - jc);
             for pc in (0..p.k).step_by(kc_step) {
                 let kc = kc_step.min(p.k - pc);
                 // SAFETY: the block lies within `b`, and `pb` has room for
-                // `nc.div_ceil(NR)·NR·kc` floats.
-                unsafe { pack_b(p.b, pc, kc, jc, nc, pb) };
+                // `nc.div_ceil(N)·N·kc` floats.
+                unsafe { pack_b::<N>(p.b, pc, kc, jc, nc, pb) };
                 let accumulate = p.accumulate || pc > 0;
                 for ic in (0..p.m).step_by(mc_step) {
                     let mc = mc_step.min(p.m - ic);
                     // SAFETY: as for `pack_b`, with `pa`.
                     unsafe { pack_a(p.a, ic, mc, pc, kc, pa) };
-                    for jr in (0..nc).step_by(NR) {
-                        let nr = NR.min(nc - jr);
+                    for jr in (0..nc).step_by(N) {
+                        let nr = N.min(nc - jr);
                         let bp = pb.wrapping_add(jr * kc);
                         for ir in (0..mc).step_by(MR) {
                             let mr = MR.min(mc - ir);
@@ -496,7 +569,7 @@ unsafe fn sequential(p: &Problem) {
                             // SAFETY: `ap` and `bp` hold whole packed panels of `kc` steps,
                             // and the tile's `mr × nr` elements lie within `c`; the caller
                             // checked AVX-512F.
-                            unsafe { kernel(kc, ap, bp, &tile) };
+                            unsafe { kernel::<N>(kc, ap, bp, &tile) };
                         }
                     }
                 }
@@ -519,49 +592,118 @@ fn balanced(len: usize, max: usize, unit: usize) -> usize {
 ///
 /// The block lies within `a`; `dst` has room for `mc.div_ceil(MR)·MR·kc` floats.
 unsafe fn pack_a(a: View, i0: usize, mc: usize, p0: usize, kc: usize, dst: *mut f32) {
-    for r in 0..mc.div_ceil(MR) {
-        let rows = MR.min(mc - r * MR);
-        let panel = dst.wrapping_add(r * MR * kc);
-        let base = a
-            .ptr
-            .wrapping_offset((i0 + r * MR) as isize * a.rs + p0 as isize * a.cs);
-        // SAFETY: every read is of an element of the block, every write within the panel.
-        unsafe {
-            if a.rs == 1 {
-                if rows == MR {
-                    // A constant length: the copy compiles to two vector moves.
-                    for p in 0..kc {
-                        let src = base.offset(p as isize * a.cs);
-                        core::ptr::copy_nonoverlapping(src, panel.add(p * MR), MR);
-                    }
-                } else {
-                    for p in 0..kc {
-                        let src = base.offset(p as isize * a.cs);
-                        let out = panel.add(p * MR);
-                        core::ptr::copy_nonoverlapping(src, out, rows);
-                        core::ptr::write_bytes(out.add(rows), 0, MR - rows);
+    let src = a
+        .ptr
+        .wrapping_offset(i0 as isize * a.rs + p0 as isize * a.cs);
+    // SAFETY: passed on from the caller, with lanes = rows and steps = columns.
+    unsafe { pack::<MR>(src, a.rs, a.cs, mc, kc, dst) }
+}
+
+/// Packs `b[p0..p0 + kc, j0..j0 + nc]` into panels of `N` columns: panel `s`, step `p`,
+/// column `j` at `dst[s·N·kc + p·N + j]`, columns past `nc` zero.
+///
+/// # Safety
+///
+/// The block lies within `b`; `dst` has room for `nc.div_ceil(N)·N·kc` floats.
+unsafe fn pack_b<const N: usize>(
+    b: View,
+    p0: usize,
+    kc: usize,
+    j0: usize,
+    nc: usize,
+    dst: *mut f32,
+) {
+    let src = b
+        .ptr
+        .wrapping_offset(p0 as isize * b.rs + j0 as isize * b.cs);
+    // SAFETY: passed on from the caller, with lanes = columns and steps = rows.
+    unsafe { pack::<N>(src, b.cs, b.rs, nc, kc, dst) }
+}
+
+/// Packs `lanes` lanes of `kc` steps, element `(l, p)` at `src + l·ls + p·ss`, into panels of
+/// `W` lanes: panel `s`, step `p`, lane `l` at `dst[s·W·kc + p·W + l]`, lanes past `lanes`
+/// zero.
+///
+/// The loops follow the layout, so that each cache line read is used whole while it is in L1:
+/// with contiguous lanes, eight steps at a time across all panels (a panel's `W` lanes are a
+/// part of a line, the next panel reads the rest); with contiguous steps, sixteen steps (one
+/// line) of each lane in turn.
+///
+/// # Safety
+///
+/// Every `(l, p)` with `l < lanes`, `p < kc` is a valid element; `dst` has room for
+/// `lanes.div_ceil(W)·W·kc` floats.
+unsafe fn pack<const W: usize>(
+    src: *const f32,
+    ls: isize,
+    ss: isize,
+    lanes: usize,
+    kc: usize,
+    dst: *mut f32,
+) {
+    let panels = lanes.div_ceil(W);
+    // SAFETY: every read is of a valid `(l, p)`, every write within `dst`'s panels.
+    unsafe {
+        if ls == 1 {
+            for pb in (0..kc).step_by(8) {
+                let pe = (pb + 8).min(kc);
+                for s in 0..panels {
+                    let n = W.min(lanes - s * W);
+                    let panel = dst.add(s * W * kc);
+                    for p in pb..pe {
+                        let from = src.offset(p as isize * ss + (s * W) as isize);
+                        let to = panel.add(p * W);
+                        if n == W {
+                            // A constant length: the copy compiles to vector moves.
+                            core::ptr::copy_nonoverlapping(from, to, W);
+                        } else {
+                            core::ptr::copy_nonoverlapping(from, to, n);
+                            core::ptr::write_bytes(to.add(n), 0, W - n);
+                        }
                     }
                 }
-            } else if rows == MR {
-                // Step by step through all `MR` rows at once, writing contiguously (as in
-                // `pack_b`).
-                let mut src = [core::ptr::null::<f32>(); MR];
-                for (i, s) in src.iter_mut().enumerate() {
-                    *s = base.offset(i as isize * a.rs);
+            }
+        } else if ss == 1 && gather_reach(ls) {
+            // Steps contiguous: one gather per (up to) 16 lanes and step.
+            for s in 0..panels {
+                let n = W.min(lanes - s * W);
+                let panel = dst.add(s * W * kc);
+                for v in 0..W.div_ceil(16) {
+                    let first = s * W + v * 16;
+                    let width = (W - v * 16).min(16);
+                    let live = n.saturating_sub(v * 16).min(width);
+                    let from = src.offset(first as isize * ls);
+                    gather_steps(from, ls, live, width, kc, panel.add(v * 16), W);
                 }
+            }
+        } else if ss == 1 {
+            for s in 0..panels {
+                let n = W.min(lanes - s * W);
+                let panel = dst.add(s * W * kc);
+                for pb in (0..kc).step_by(16) {
+                    let pe = (pb + 16).min(kc);
+                    for l in 0..W {
+                        if l < n {
+                            let from = src.offset((s * W + l) as isize * ls);
+                            for p in pb..pe {
+                                *panel.add(p * W + l) = *from.add(p);
+                            }
+                        } else {
+                            for p in pb..pe {
+                                *panel.add(p * W + l) = 0.0;
+                            }
+                        }
+                    }
+                }
+            }
+        } else {
+            for s in 0..panels {
+                let n = W.min(lanes - s * W);
+                let panel = dst.add(s * W * kc);
                 for p in 0..kc {
-                    let out = panel.add(p * MR);
-                    let off = p as isize * a.cs;
-                    for (i, s) in src.iter().enumerate() {
-                        *out.add(i) = *s.offset(off);
-                    }
-                }
-            } else {
-                for p in 0..kc {
-                    let out = panel.add(p * MR);
-                    for i in 0..MR {
-                        *out.add(i) = if i < rows {
-                            *base.offset(i as isize * a.rs + p as isize * a.cs)
+                    for l in 0..W {
+                        *panel.add(p * W + l) = if l < n {
+                            *src.offset((s * W + l) as isize * ls + p as isize * ss)
                         } else {
                             0.0
                         };
@@ -572,61 +714,68 @@ unsafe fn pack_a(a: View, i0: usize, mc: usize, p0: usize, kc: usize, dst: *mut 
     }
 }
 
-/// Packs `b[p0..p0 + kc, j0..j0 + nc]` into panels of `NR` columns: panel `s`, step `p`,
-/// column `j` at `dst[s·NR·kc + p·NR + j]`, columns past `nc` zero.
+/// Whether 16 lanes `ls` floats apart are within reach of one gather's 32-bit offsets.
+fn gather_reach(ls: isize) -> bool {
+    ls.unsigned_abs() < (i32::MAX as usize) / (4 * 16)
+}
+
+/// For `p < kc` and `l < width ≤ 16`: `out[p·stride + l] = from[l·ls + p]` for the `live`
+/// first lanes, zero for the others.
 ///
 /// # Safety
 ///
-/// The block lies within `b`; `dst` has room for `nc.div_ceil(NR)·NR·kc` floats.
-unsafe fn pack_b(b: View, p0: usize, kc: usize, j0: usize, nc: usize, dst: *mut f32) {
-    for s in 0..nc.div_ceil(NR) {
-        let cols = NR.min(nc - s * NR);
-        let panel = dst.wrapping_add(s * NR * kc);
-        let base = b
-            .ptr
-            .wrapping_offset(p0 as isize * b.rs + (j0 + s * NR) as isize * b.cs);
-        // SAFETY: every read is of an element of the block, every write within the panel.
+/// Every `from[l·ls + p]` with `l < live`, `p < kc` is valid, `out[p·stride + l]` writable for
+/// `l < width`; [`gather_reach`] holds for `ls`; the CPU has AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn gather_steps(
+    from: *const f32,
+    ls: isize,
+    live: usize,
+    width: usize,
+    kc: usize,
+    out: *mut f32,
+    stride: usize,
+) {
+    use core::arch::x86_64::*;
+    let ls = ls as i32;
+    let idx = _mm512_mullo_epi32(
+        _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
+        _mm512_set1_epi32(ls),
+    );
+    let lanes = |n: usize| ((1u32 << n) - 1) as __mmask16;
+    let (mask, store) = (lanes(live), lanes(width));
+    for p in 0..kc {
+        // SAFETY: the masked-in lanes read valid elements; the store is within `out`'s row.
         unsafe {
-            if b.cs == 1 && cols == NR {
-                // A constant length: the copy compiles to vector moves.
-                for p in 0..kc {
-                    let src = base.offset(p as isize * b.rs);
-                    core::ptr::copy_nonoverlapping(src, panel.add(p * NR), NR);
-                }
-            } else if cols == NR {
-                // Step by step through all `NR` columns at once: `NR` read streams in flight
-                // and contiguous writes (column by column, each short column's cache misses
-                // would come one after another).
-                let mut src = [core::ptr::null::<f32>(); NR];
-                for (j, s) in src.iter_mut().enumerate() {
-                    *s = base.offset(j as isize * b.cs);
-                }
-                for p in 0..kc {
-                    let out = panel.add(p * NR);
-                    let off = p as isize * b.rs;
-                    for (j, s) in src.iter().enumerate() {
-                        *out.add(j) = *s.offset(off);
-                    }
-                }
-            } else {
-                for p in 0..kc {
-                    let out = panel.add(p * NR);
-                    for j in 0..NR {
-                        *out.add(j) = if j < cols {
-                            *base.offset(p as isize * b.rs + j as isize * b.cs)
-                        } else {
-                            0.0
-                        };
-                    }
-                }
-            }
+            let v = _mm512_mask_i32gather_ps::<4>(
+                _mm512_setzero_ps(),
+                mask,
+                idx,
+                from.add(p),
+            );
+            _mm512_mask_storeu_ps(out.add(p * stride), store, v);
         }
     }
+}
+
+/// Never called: [`uses_own_kernel`] is false off x86-64.
+#[cfg(not(target_arch = "x86_64"))]
+unsafe fn gather_steps(
+    _: *const f32,
+    _: isize,
+    _: usize,
+    _: usize,
+    _: usize,
+    _: *mut f32,
+    _: usize,
+) {
+    unreachable!("AVX-512 exists on x86-64 only")
 }
 
 // -------------------------------------------------------------------- the microkernel
 
-/// Where a microkernel's `MR × NR` result goes: the top-left `mr × nr` part of it is added
+/// Where a microkernel's `MR × N` result goes: the top-left `mr × nr` part of it is added
 /// (times `alpha`) to, or written over, the elements at `c + i·rs + j·cs`.
 #[derive(Debug)]
 struct Tile {
@@ -640,24 +789,34 @@ struct Tile {
 }
 
 /// One tile: `Σ_p a[p, ..] ⊗ b[p, ..]` over `kc` steps of a packed `lhs` panel (`MR` floats a
-/// step) and a packed `rhs` panel (`NR` floats a step), stored through `tile`.
+/// step) and a packed `rhs` panel (`N ≤ 14` floats a step), stored through `tile`.
 ///
 /// # Safety
 ///
-/// `a` holds `kc·MR` floats and `b` `kc·NR`; the `mr × nr` elements of `tile` are valid for
+/// `a` holds `kc·MR` floats and `b` `kc·N`; the `mr × nr` elements of `tile` are valid for
 /// reads and writes; the CPU has AVX-512F.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn kernel(kc: usize, a: *const f32, b: *const f32, tile: &Tile) {
+unsafe fn kernel<const N: usize>(kc: usize, a: *const f32, b: *const f32, tile: &Tile) {
     use core::arch::x86_64::*;
-    let mut acc = [[_mm512_setzero_ps(); 2]; NR];
+    const { assert!(N <= NR_MAX) };
+    // Start loading the result's tile now, so that it is in L1 when the sums are stored.
+    for j in 0..tile.nr {
+        for i in [0, tile.mr - 1] {
+            let c = tile
+                .c
+                .wrapping_offset(i as isize * tile.rs + j as isize * tile.cs);
+            _mm_prefetch::<_MM_HINT_T0>(c as *const i8);
+        }
+    }
+    let mut acc = [[_mm512_setzero_ps(); 2]; N];
     for p in 0..kc {
         // SAFETY: step `p < kc` of each panel is in bounds.
         unsafe {
             let ap = a.add(p * MR);
             let a0 = _mm512_loadu_ps(ap);
             let a1 = _mm512_loadu_ps(ap.add(16));
-            let bp = b.add(p * NR);
+            let bp = b.add(p * N);
             for (j, acc) in acc.iter_mut().enumerate() {
                 let bj = _mm512_set1_ps(*bp.add(j));
                 acc[0] = _mm512_fmadd_ps(a0, bj, acc[0]);
@@ -666,7 +825,7 @@ unsafe fn kernel(kc: usize, a: *const f32, b: *const f32, tile: &Tile) {
         }
     }
     let alpha = _mm512_set1_ps(tile.alpha);
-    if tile.rs == 1 && tile.mr == MR && tile.nr == NR {
+    if tile.rs == 1 && tile.mr == MR && tile.nr == N {
         for (j, acc) in acc.iter().enumerate() {
             // SAFETY: column `j` of the tile is `MR` contiguous valid floats.
             unsafe {
@@ -687,7 +846,7 @@ unsafe fn kernel(kc: usize, a: *const f32, b: *const f32, tile: &Tile) {
     }
     // A partial tile or a strided result: through a buffer, element by element, with the same
     // arithmetic as above (one rounding of `acc·α`, then one of the fused add).
-    let mut buf = [0.0f32; MR * NR];
+    let mut buf = [0.0f32; MR * NR_MAX];
     for (j, acc) in acc.iter().enumerate() {
         // SAFETY: `buf` has room for column `j`.
         unsafe {
@@ -713,6 +872,6 @@ unsafe fn kernel(kc: usize, a: *const f32, b: *const f32, tile: &Tile) {
 
 /// Never called: [`uses_own_kernel`] is false off x86-64.
 #[cfg(not(target_arch = "x86_64"))]
-unsafe fn kernel(_: usize, _: *const f32, _: *const f32, _: &Tile) {
+unsafe fn kernel<const N: usize>(_: usize, _: *const f32, _: *const f32, _: &Tile) {
     unreachable!("the AVX-512 kernel exists on x86-64 only")
 }

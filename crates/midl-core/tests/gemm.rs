@@ -263,6 +263,27 @@ fn large_shapes_cross_every_block() {
 }
 
 #[test]
+fn every_tile_width() {
+    // 12 columns as a rule; 14, 10 or 8 where 12 would pad more than 4%.
+    let widths: Vec<usize> = [1024, 50, 56, 40, 60, 13]
+        .iter()
+        .map(|&n| gemm::tile_width(n))
+        .collect();
+    assert_eq!(widths, [12, 10, 14, 10, 12, 14]);
+    for (n, seed) in [(50, 1), (56, 2), (40, 3), (13, 4), (16, 5)] {
+        for layouts in [
+            [Layout::Col; 3],
+            [Layout::Row, Layout::Col, Layout::Strided],
+        ] {
+            for threads in [1, 2] {
+                check(300, 260, n, layouts, Accum::Add, -0.5, threads, seed)
+                    .unwrap_or_else(|e| panic!("{e}"));
+            }
+        }
+    }
+}
+
+#[test]
 fn replace_ignores_what_dst_held() {
     // NaN in `dst` must not reach the result with `Accum::Replace`.
     let mut v = values(7);
@@ -305,7 +326,12 @@ fn bits(m: usize, k: usize, n: usize, layouts: [Layout; 3], threads: usize, seed
 
 #[test]
 fn bitwise_reproducible_across_calls_threads_and_layouts() {
-    for (m, k, n) in [(100, 700, 90), (300, 64, 40), (64, 1024, 256)] {
+    for (m, k, n) in [
+        (100, 700, 90),
+        (300, 64, 40),
+        (64, 1024, 256),
+        (200, 300, 50),
+    ] {
         let col = [Layout::Col; 3];
         let want = bits(m, k, n, col, 1, 11);
         assert_eq!(bits(m, k, n, col, 1, 11), want, "{m}x{k}x{n}: second call");
