@@ -133,9 +133,15 @@ pub fn matmul<T: Float>(
         alpha: alpha.to_f64() as f32,
         accumulate: matches!(accum, Accum::Add),
     };
-    // The microkernel writes whole columns of a tile: give it a column-major result, computing
-    // `dstᵀ = rhsᵀ·lhsᵀ` when `dst` is stored row by row.
+    // The microkernel writes whole columns of a tile fastest: give it a column-major result,
+    // computing `dstᵀ = rhsᵀ·lhsᵀ` when `dst` is stored row by row. A column-major result is
+    // transposed too where that pads the tiles much less (`m = 50` rows pad to 64, `n = 50`
+    // columns fit five tiles of 10); its tiles are then stored row by row.
     let problem = if problem.c.rs != 1 && problem.c.cs == 1 {
+        problem.transposed()
+    } else if problem.c.rs == 1
+        && padded_area(problem.n, problem.m) * 10 < padded_area(problem.m, problem.n) * 9
+    {
         problem.transposed()
     } else {
         problem
@@ -144,6 +150,12 @@ pub fn matmul<T: Float>(
     // describe valid `f32` matrices of the shapes in `problem`, borrowed (and `dst` borrowed
     // mutably) for this call; the CPU has AVX-512F, also checked there.
     unsafe { run(&problem, threads) };
+}
+
+/// The number of result elements the tiles of an `m × n` result cover, padding included.
+fn padded_area(m: usize, n: usize) -> usize {
+    let w = tile_width(n);
+    m.div_ceil(MR) * MR * n.div_ceil(w) * w
 }
 
 /// Whether [`matmul`] runs its own kernel for a `(m, k) · (k, n)` product of `T`: `T` is
@@ -748,12 +760,7 @@ unsafe fn gather_steps(
     for p in 0..kc {
         // SAFETY: the masked-in lanes read valid elements; the store is within `out`'s row.
         unsafe {
-            let v = _mm512_mask_i32gather_ps::<4>(
-                _mm512_setzero_ps(),
-                mask,
-                idx,
-                from.add(p),
-            );
+            let v = _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), mask, idx, from.add(p));
             _mm512_mask_storeu_ps(out.add(p * stride), store, v);
         }
     }
@@ -853,6 +860,34 @@ unsafe fn kernel<const N: usize>(kc: usize, a: *const f32, b: *const f32, tile: 
             _mm512_storeu_ps(buf.as_mut_ptr().add(j * MR), acc[0]);
             _mm512_storeu_ps(buf.as_mut_ptr().add(j * MR + 16), acc[1]);
         }
+    }
+    if tile.cs == 1 {
+        // Rows contiguous (a transposed problem): gather each row of the tile from `buf`.
+        let idx = _mm512_mullo_epi32(
+            _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
+            _mm512_set1_epi32(MR as i32),
+        );
+        let mask = ((1u32 << tile.nr) - 1) as __mmask16;
+        for i in 0..tile.mr {
+            // SAFETY: the gather reads `buf[j·MR + i]` for `j < nr ≤ 14`; the row's `nr`
+            // elements are valid.
+            unsafe {
+                let v = _mm512_mask_i32gather_ps::<4>(
+                    _mm512_setzero_ps(),
+                    mask,
+                    idx,
+                    buf.as_ptr().add(i),
+                );
+                let row = tile.c.offset(i as isize * tile.rs);
+                let out = if tile.accumulate {
+                    _mm512_fmadd_ps(v, alpha, _mm512_maskz_loadu_ps(mask, row))
+                } else {
+                    _mm512_mul_ps(v, alpha)
+                };
+                _mm512_mask_storeu_ps(row, mask, out);
+            }
+        }
+        return;
     }
     for j in 0..tile.nr {
         for i in 0..tile.mr {

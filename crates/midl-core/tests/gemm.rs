@@ -331,6 +331,7 @@ fn bitwise_reproducible_across_calls_threads_and_layouts() {
         (300, 64, 40),
         (64, 1024, 256),
         (200, 300, 50),
+        (50, 400, 300),
     ] {
         let col = [Layout::Col; 3];
         let want = bits(m, k, n, col, 1, 11);
