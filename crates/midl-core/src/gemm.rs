@@ -137,11 +137,10 @@ pub fn matmul<T: Float>(
     // computing `dstᵀ = rhsᵀ·lhsᵀ` when `dst` is stored row by row. A column-major result is
     // transposed too where that pads the tiles much less (`m = 50` rows pad to 64, `n = 50`
     // columns fit five tiles of 10); its tiles are then stored row by row.
-    let problem = if problem.c.rs != 1 && problem.c.cs == 1 {
-        problem.transposed()
-    } else if problem.c.rs == 1
-        && padded_area(problem.n, problem.m) * 10 < padded_area(problem.m, problem.n) * 9
-    {
+    let row_major = problem.c.rs != 1 && problem.c.cs == 1;
+    let pads_less = problem.c.rs == 1
+        && padded_area(problem.n, problem.m) * 10 < padded_area(problem.m, problem.n) * 9;
+    let problem = if row_major || pads_less {
         problem.transposed()
     } else {
         problem
