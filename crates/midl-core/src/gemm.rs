@@ -14,27 +14,31 @@
 //! BLIS", ACM TOMS 43(2), 2016):
 //!
 //! - the product is cut into `NC` columns of the result, `KC` steps of the inner dimension and
-//!   `MC` rows; each `KC × NC` block of `rhs` is copied ("packed") into panels of [`NR`]
-//!   columns stored row by row, each `MC × KC` block of `lhs` into panels of [`MR`] rows
-//!   stored column by column, zero-padded to whole panels;
+//!   `MC` rows, all three in blocks of nearly equal size; each `KC × NC` block of `rhs` is
+//!   copied ("packed") into panels of `NR` columns ([`NR`] = 12 as a rule, see
+//!   [`tile_width`]) stored row by row, each `MC × KC` block of `lhs` into panels of [`MR`]
+//!   rows stored column by column, zero-padded to whole panels;
 //! - a microkernel multiplies one `MR × KC` panel by one `KC × NR` panel in `2·NR` zmm
 //!   accumulators (two registers of 16 floats per column): per step of `k`, two loads of the
 //!   `lhs` panel and `NR` broadcasts of the `rhs` panel feed `2·NR` FMAs;
 //! - `KC` is chosen so that one `rhs` panel (`KC·NR` floats) stays in L1 while the `lhs`
-//!   panels stream from L2, where the packed `MC × KC` block lives.
+//!   panels stream from L2, where the packed `MC × KC` block lives;
+//! - a result stored row by row is computed as `dstᵀ = rhsᵀ·lhsᵀ`, and so is a column-major
+//!   one whose tiles would pad much less that way (50 rows).
 //!
 //! # Threads and reproducibility
 //!
 //! With `Par::Rayon(n)`, the result's columns (or rows, when it has few columns) are split
 //! into `n` ranges of whole panels; the calling thread computes one, and `n − 1` persistent
-//! worker threads of this module (started on first use, then parked between products) the
-//! others. Each thread packs into its own thread-local buffers, which grow to the largest
+//! worker threads of this module (started on first use; between products they spin for
+//! 50 µs, then sleep on a condition variable) the others. Each thread packs into its own thread-local buffers, which grow to the largest
 //! product seen and are then reused, so a call allocates nothing after the first of its size.
 //!
-//! Every element of the result is summed in the same order whatever the thread count and the
-//! layout (the `k` loop runs upwards in `KC` blocks, one FMA chain per block, each block added
-//! to the result in turn): the same inputs give the same bits on every call and with any
-//! number of threads. The results differ from faer's only by rounding.
+//! On this kernel, every element of the result is summed in the same order whatever the
+//! thread count and the layouts (the `k` loop runs upwards in `KC` blocks that depend on `k`
+//! alone, one FMA chain per block, each block added to the result in turn): the same inputs
+//! give the same bits on every call, with any number of threads and any strides. The results
+//! differ from faer's only by rounding.
 //!
 //! # Toolchain
 //!
@@ -67,7 +71,8 @@ const NR_MAX: usize = 14;
 /// Inner-dimension block: one `rhs` panel (`KC·NR` floats, 12 KiB) stays in the 48 KiB L1
 /// next to the streamed `lhs` panels (`KC·MR` floats, 32 KiB each).
 const KC: usize = 256;
-/// Row block: the packed `MC × KC` block of `lhs` (512 KiB) lives in the 2 MiB L2.
+/// Row block: the packed `MC × KC` block of `lhs` (640 KiB) lives in the 2 MiB L2; 640 keeps
+/// a planning batch of 537 rows in one block.
 const MC: usize = 640;
 /// Column block: the packed `KC × NC` block of `rhs` (2 MiB) lives in L2 and the shared L3.
 const NC: usize = 2048;
