@@ -1,8 +1,8 @@
 //! TD-MPC's Q function (reference §1.1, `helper.q`): `[z, a] -> Linear(mlp_dim) -> LayerNorm
 //! -> Tanh -> Linear(mlp_dim) -> ELU -> Linear(1)`, its last layer starting at zero.
 
-use faer::linalg::matmul::matmul;
 use faer::Accum;
+use midl_core::gemm::matmul;
 use midl_core::kernels::{unary_forward_inplace, Unary};
 use midl_core::nn::{Init, LayerNorm, Linear};
 use midl_core::{Mat, MatRef, ParamId, ParamStore, Tape, Var};
