@@ -41,13 +41,14 @@ commands:
       at a time (default 2); writes results/toy/summary.md and results/toy/toy.png, and one
       folder per run under results/toy/runs/.
         --paper-only     only the five method rows, not the changed-wind rows
-  reproduce native [--scale smoke|small] [--seeds N] [--jobs J]
+  reproduce native [--scale smoke|small] [--seeds N] [--jobs J] [--summary-only]
       Pretrains MIDL and UMP without rewards on every native domain (pendulum, cartpole,
       reacher, point_mass) on the TD-MPC backbone, finetunes each on every task of its domain,
       and trains the Oracle (TD-MPC from scratch) with the same finetuning budget; writes
       results/native/summary.md (Table 3's layout) and results/native/curves.png. `small`
       (default: 3 seeds, 15k pretraining and 10k finetuning steps) takes about an hour on two
       cores; `smoke` (1 seed, 2k and 2k) a few minutes.
+        --summary-only   rewrites the summary and figure from the run folders of an earlier run
   setup-mujoco
       Downloads the pinned mujoco 3.17.0, dm-control 1.0.50 and gymnasium 1.4.0 wheels with pip
       (by hash) and unpacks the MuJoCo library, dm_control's model files and Gymnasium's

@@ -22,7 +22,7 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::Instant;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, ensure, Context, Result};
 use plotters::prelude::*;
 use serde_json::Value;
 
@@ -91,6 +91,8 @@ pub struct Args {
     scale: Scale,
     seeds: u64,
     jobs: usize,
+    /// Only re-read the run folders of an earlier run and rewrite the summary and the figure.
+    summary_only: bool,
 }
 
 /// Parses the arguments after `reproduce native`.
@@ -98,6 +100,7 @@ pub fn parse_args(rest: &[String]) -> Result<Args> {
     let mut scale = SMALL;
     let mut seeds = None;
     let mut jobs = 2;
+    let mut summary_only = false;
     let mut it = rest.iter();
     while let Some(arg) = it.next() {
         let (flag, inline) = match arg.split_once('=') {
@@ -132,6 +135,7 @@ pub fn parse_args(rest: &[String]) -> Result<Args> {
                     _ => bail!("`--jobs` must be a whole number of at least 1, got `{raw}`"),
                 };
             }
+            "--summary-only" => summary_only = true,
             _ => bail!("unknown option `{arg}` for `reproduce native`"),
         }
     }
@@ -139,6 +143,7 @@ pub fn parse_args(rest: &[String]) -> Result<Args> {
         scale,
         seeds: seeds.unwrap_or(scale.seeds),
         jobs,
+        summary_only,
     })
 }
 
@@ -146,6 +151,9 @@ pub fn parse_args(rest: &[String]) -> Result<Args> {
 #[derive(Debug, Clone)]
 struct Finetuned {
     eval_return: f64,
+    /// Mean training-episode return over the episodes that end within the first half of the
+    /// finetuning budget.
+    early_return: f64,
     /// (environment step, training-episode return).
     curve: Vec<(f64, f64)>,
     seconds: f64,
@@ -175,7 +183,11 @@ fn midl_cmd(midl: &Path, root: &Path, verb: &str, sets: &[String], dir: &Path) -
 /// Runs the reproduction (see the [module docs](self)).
 pub fn reproduce(args: &Args) -> Result<()> {
     let root = repo_root();
-    let midl = build_midl(&root)?;
+    let midl = if args.summary_only {
+        std::path::PathBuf::new()
+    } else {
+        build_midl(&root)?
+    };
     let s = args.scale;
     let out = root.join("results").join("native");
     let runs = out.join("runs");
@@ -199,7 +211,11 @@ pub fn reproduce(args: &Args) -> Result<()> {
         for method in ["midl", "ump"] {
             for seed in 0..args.seeds {
                 let dir = pre_dir(domain, method, seed);
-                fresh(&dir)?;
+                if !args.summary_only {
+                    if !args.summary_only {
+                        fresh(&dir)?;
+                    }
+                }
                 let mut sets = common(seed, domain);
                 sets.extend([
                     format!("method={method}"),
@@ -211,24 +227,17 @@ pub fn reproduce(args: &Args) -> Result<()> {
             }
         }
     }
-    eprintln!(
-        "pass 1: {} pretraining runs, {} at a time",
-        pre.len(),
-        args.jobs
-    );
-    run_pool(
-        pre.iter_mut().map(|(w, c)| (w.clone(), c)).collect(),
-        args.jobs,
-    )?;
-    let pretrain_seconds = started.elapsed().as_secs_f64();
-
     let mut ft = Vec::new();
     for (domain, tasks) in DOMAINS {
         for task in tasks {
             for method in METHODS {
                 for seed in 0..args.seeds {
                     let dir = runs.join(format!("ft-{domain}-{task}-{method}-s{seed}"));
-                    fresh(&dir)?;
+                    if !args.summary_only {
+                        if !args.summary_only {
+                            fresh(&dir)?;
+                        }
+                    }
                     let mut sets = common(seed, domain);
                     sets.extend([
                         format!("env.task={task}"),
@@ -243,25 +252,53 @@ pub fn reproduce(args: &Args) -> Result<()> {
             }
         }
     }
-    eprintln!(
-        "pass 2: {} finetuning runs, {} at a time",
-        ft.len(),
-        args.jobs
-    );
-    run_pool(
-        ft.iter_mut()
-            .map(|((d, t, m, seed), _, c)| (format!("finetune {d} {t} {m} seed {seed}"), c))
-            .collect(),
-        args.jobs,
-    )?;
-    let wall = started.elapsed().as_secs_f64();
+    let timing_path = runs.join("timing.json");
+    let timing = if args.summary_only {
+        let text = fs::read_to_string(&timing_path)
+            .with_context(|| format!("reading {} (from the full run)", timing_path.display()))?;
+        serde_json::from_str::<Value>(&text)
+            .with_context(|| format!("parsing {}", timing_path.display()))?
+    } else {
+        eprintln!(
+            "pass 1: {} pretraining runs, {} at a time",
+            pre.len(),
+            args.jobs
+        );
+        run_pool(
+            pre.iter_mut().map(|(w, c)| (w.clone(), c)).collect(),
+            args.jobs,
+        )?;
+        let pretrain_seconds = started.elapsed().as_secs_f64();
+        eprintln!(
+            "pass 2: {} finetuning runs, {} at a time",
+            ft.len(),
+            args.jobs
+        );
+        run_pool(
+            ft.iter_mut()
+                .map(|((d, t, m, seed), _, c)| (format!("finetune {d} {t} {m} seed {seed}"), c))
+                .collect(),
+            args.jobs,
+        )?;
+        let wall = started.elapsed().as_secs_f64();
+        let timing = serde_json::json!({
+            "wall_seconds": wall,
+            "pretrain_seconds": pretrain_seconds,
+            "load_average": load,
+        });
+        write_atomic(&timing_path, &timing.to_string())?;
+        timing
+    };
+    let wall = timing["wall_seconds"].as_f64().unwrap_or(f64::NAN);
+    let pretrain_seconds = timing["pretrain_seconds"].as_f64().unwrap_or(f64::NAN);
+    let load = timing["load_average"].as_str().map(str::to_owned);
 
     let mut results: BTreeMap<(&str, &str, &str), Vec<Finetuned>> = BTreeMap::new();
     for ((domain, task, method, _), dir, _) in &ft {
         results
             .entry((domain, task, method))
             .or_default()
-            .push(read_finetuned(dir)?);
+            .push(read_finetuned(dir, s.finetune_steps as f64 / 2.0)?);
     }
     let summary = summary_md(args, &results, wall, pretrain_seconds, load.as_deref());
     fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
@@ -279,7 +316,7 @@ pub fn reproduce(args: &Args) -> Result<()> {
     Ok(())
 }
 
-fn read_finetuned(dir: &Path) -> Result<Finetuned> {
+fn read_finetuned(dir: &Path, half: f64) -> Result<Finetuned> {
     let path = dir.join("result.json");
     let text = fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
     let v: Value =
@@ -303,8 +340,19 @@ fn read_finetuned(dir: &Path) -> Result<Finetuned> {
                 .with_context(|| format!("{}: bad return", path.display()))?,
         ));
     }
+    let early: Vec<f64> = curve
+        .iter()
+        .filter(|(x, _)| *x <= half)
+        .map(|p| p.1)
+        .collect();
+    ensure!(
+        !early.is_empty(),
+        "{}: no episode in the first half",
+        path.display()
+    );
     Ok(Finetuned {
         eval_return,
+        early_return: early.iter().sum::<f64>() / early.len() as f64,
         curve,
         seconds,
     })
@@ -408,6 +456,41 @@ fn summary_md(
     );
     let _ = writeln!(
         md,
+        "Early finetuning, the same runs: mean training-episode return (with exploration noise) \
+         over the episodes that end within the first {} environment steps, mean ± standard error \
+         over seeds. This is where a pretrained model can help most at equal finetuning budget.\n",
+        s.finetune_steps / 2
+    );
+    let _ = writeln!(
+        md,
+        "| Domain | Task | MIDL | UMP | Oracle |\n|---|---|---|---|---|"
+    );
+    let mut early_wins = [0usize; 3];
+    for (domain, ts) in DOMAINS {
+        for task in ts {
+            let mut row = format!("| {domain} | {task} |");
+            let mut means = [0.0; 3];
+            for (m, method) in METHODS.iter().enumerate() {
+                let v: Vec<f64> = results
+                    .get(&(domain, *task, *method))
+                    .map(|r| r.iter().map(|f| f.early_return).collect())
+                    .unwrap_or_default();
+                means[m] = mean_se(&v).0;
+                let _ = write!(row, " {} |", cell(&v));
+            }
+            if let Some(best) = (0..3).find(|&a| (0..3).all(|b| b == a || means[a] > means[b])) {
+                early_wins[best] += 1;
+            }
+            let _ = writeln!(md, "{row}");
+        }
+    }
+    let _ = writeln!(
+        md,
+        "\nHighest early mean per task (ties count for none): MIDL {} of {tasks}, UMP {}, Oracle {}.\n",
+        early_wins[0], early_wins[1], early_wins[2]
+    );
+    let _ = writeln!(
+        md,
         "Wall time: {wall:.0} s in all ({pretrain_seconds:.0} s for the pretraining pass), {} \
          processes at a time on this machine{}; one finetuning run took {ft_mean:.0} s on average.\n",
         args.jobs,
@@ -489,9 +572,22 @@ mod tests {
     #[test]
     fn parses_scale_seeds_and_jobs() {
         let a = parse_args(&args(&["--scale", "smoke"])).unwrap();
-        assert_eq!((a.scale, a.seeds, a.jobs), (SMOKE, 1, 2));
-        let a = parse_args(&args(&["--scale=small", "--seeds", "2", "--jobs=1"])).unwrap();
-        assert_eq!((a.scale, a.seeds, a.jobs), (SMALL, 2, 1));
+        assert_eq!(
+            (a.scale, a.seeds, a.jobs, a.summary_only),
+            (SMOKE, 1, 2, false)
+        );
+        let a = parse_args(&args(&[
+            "--scale=small",
+            "--seeds",
+            "2",
+            "--jobs=1",
+            "--summary-only",
+        ]))
+        .unwrap();
+        assert_eq!(
+            (a.scale, a.seeds, a.jobs, a.summary_only),
+            (SMALL, 2, 1, true)
+        );
         let e = parse_args(&args(&["--scale", "huge"])).unwrap_err();
         assert!(e.to_string().contains("unknown scale `huge`"), "{e}");
         assert!(parse_args(&args(&["--seeds", "0"])).is_err());
