@@ -212,9 +212,7 @@ pub fn reproduce(args: &Args) -> Result<()> {
             for seed in 0..args.seeds {
                 let dir = pre_dir(domain, method, seed);
                 if !args.summary_only {
-                    if !args.summary_only {
-                        fresh(&dir)?;
-                    }
+                    fresh(&dir)?;
                 }
                 let mut sets = common(seed, domain);
                 sets.extend([
@@ -234,9 +232,7 @@ pub fn reproduce(args: &Args) -> Result<()> {
                 for seed in 0..args.seeds {
                     let dir = runs.join(format!("ft-{domain}-{task}-{method}-s{seed}"));
                     if !args.summary_only {
-                        if !args.summary_only {
-                            fresh(&dir)?;
-                        }
+                        fresh(&dir)?;
                     }
                     let mut sets = common(seed, domain);
                     sets.extend([
