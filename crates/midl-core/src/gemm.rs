@@ -4,8 +4,8 @@
 //! [`matmul`] takes faer's arguments and means what faer's does, for any strides (transposed
 //! and reversed views included). In `f32`, on a CPU with AVX-512F, for products big enough to
 //! pay off ([`uses_own_kernel`]), it runs the kernel below; otherwise (`f64`, no AVX-512, small
-//! products, and one-thread products of column-major matrices, where faer is as fast) it calls
-//! faer unchanged.
+//! products, and products of column-major matrices, where faer is as fast) it calls faer
+//! unchanged.
 //!
 //! # The kernel
 //!
@@ -35,9 +35,8 @@
 //! 50 µs, then sleep on a condition variable) the others. Each thread packs into its own thread-local buffers, which grow to the largest
 //! product seen and are then reused, so a call allocates nothing after the first of its size.
 //!
-//! With one thread, [`matmul`] picks its route (faer or this kernel) from the shapes and
-//! layouts alone, and both are deterministic: the same inputs give the same bits on every
-//! call. On this kernel, every element of the result is summed in the same order whatever the
+//! [`matmul`] picks its route (faer or this kernel) from the shapes and layouts alone; with
+//! one thread both are deterministic: the same inputs give the same bits on every call. On this kernel, every element of the result is summed in the same order whatever the
 //! thread count and the layouts (the `k` loop runs upwards in `KC` blocks that depend on `k`
 //! alone, one FMA chain per block, each block added to the result in turn): the same bits
 //! with any number of threads and any strides. The results differ from faer's only by
@@ -91,8 +90,8 @@ const MIN_WORK_PER_THREAD: usize = 1 << 22;
 /// `faer::linalg::matmul::matmul`: `lhs (m, k)`, `rhs (k, n)`, `dst (m, n)`, any strides.
 ///
 /// Uses the AVX-512 kernel of this module where [`uses_own_kernel`] says so, faer otherwise;
-/// faer also where `par` is `Par::Seq` and all three matrices are column-major (unit row
-/// stride), the layout where faer's kernel is at least as fast.
+/// faer also where all three matrices are column-major (unit row stride), the layout where
+/// faer's kernel is at least as fast.
 /// With `Accum::Replace`, `dst` is only written (NaN there does not leak into the result).
 ///
 /// # Panics
@@ -115,13 +114,10 @@ pub fn matmul<T: Float>(
         dst.ncols(),
         rhs.nrows()
     );
-    // On one thread with every operand column-major, faer's kernel is as fast or faster
-    // (measured: equal at 512 × 1024 × 1024, faer up to 1.5× faster at 128 × 1024 × 1024,
-    // where packing the right operand weighs most); its parallel split is not.
-    let faer_is_as_fast = matches!(par, Par::Seq)
-        && lhs.row_stride() == 1
-        && rhs.row_stride() == 1
-        && dst.row_stride() == 1;
+    // With every operand column-major, faer's kernel is as fast or faster (measured side by
+    // side: equal at 512 × 1024 × 1024 on one thread, 2–9% faster on two, up to 1.5× faster at
+    // 128 × 1024 × 1024 on one thread, where packing the right operand weighs most).
+    let faer_is_as_fast = lhs.row_stride() == 1 && rhs.row_stride() == 1 && dst.row_stride() == 1;
     if faer_is_as_fast || !uses_own_kernel::<T>(m, k, n) {
         faer::linalg::matmul::matmul(dst, accum, lhs, rhs, alpha, par);
         return;
