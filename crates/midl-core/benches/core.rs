@@ -5,8 +5,9 @@
 //! that the PyTorch reference (`torch_core.py` in the shared bench folder) prints. Throughput is
 //! the number of matmul FLOPs per call, so criterion's "elem/s" reads as FLOP/s.
 //!
-//! `MIDL_THREADS` (default 1) sets the threads midl's products may use. The `faer_matmul_*`
-//! cases time faer's own product at the shapes of `matmul_*` (which run midl's `gemm`).
+//! `MIDL_THREADS` (default 1) sets the threads midl's products may use. The `matmul_*` cases
+//! call midl's `gemm::matmul`, which hands these column-major products to faer (as fast there);
+//! the `faer_matmul_*` cases call faer directly, as a check that the routing costs nothing.
 //!
 //! Before a case is timed, the bench checks that its second call allocates nothing on the
 //! calling thread (what the tape, `Mlp` and `Adam` promise) and stops with an error otherwise.
