@@ -249,17 +249,18 @@ fn random_return(config: &LatentConfig, episodes: usize) -> f64 {
 #[test]
 fn the_oracle_learns_to_balance_the_cartpole() {
     // TD-MPC from scratch on cart-pole balance (1000-step episodes, action repeat 8): after
-    // 4000 environment steps (the first 1000 random) its planner without noise must hold the
-    // pole clearly better than random actions do. Returns vary much between seeds at this
-    // budget (measured here: 512, 670, 353 for seeds 0–2, random actions 262), so the test
-    // asserts the mean of three seeds, with a margin for other CPUs' rounding.
+    // 8000 environment steps (the first 1000 random) its planner without noise must hold the
+    // pole clearly better than random actions do. Returns vary between seeds and with the
+    // products' rounding (at 4000 steps, seeds 0-2 gave 512, 670, 353 with faer's products and
+    // 346, 362, 412 with midl's own kernel), so the test trains longer (730, 641, 661 here;
+    // random actions 262) and asserts the mean of three seeds with a wide margin.
     let cfg = |seed: u64| {
         let seed = format!("seed={seed}");
         config(&[
             "env.episode_length=1000",
             "env.action_repeat=8",
             "env.task=balance",
-            "steps=4000",
+            "steps=8000",
             &seed,
             "train.seed_steps=1000",
             "train.batch_size=64",
@@ -287,7 +288,7 @@ fn the_oracle_learns_to_balance_the_cartpole() {
     let mean = learned.iter().sum::<f64>() / 3.0;
     eprintln!("cart-pole balance: random actions {random:.1}, the Oracle {learned:.1?}");
     assert!(
-        mean > random + 150.0,
+        mean > random + 250.0,
         "the Oracle returns {learned:.1?} (mean {mean:.1}), random actions {random:.1}"
     );
     let _ = std::fs::remove_dir_all(&out);
