@@ -323,7 +323,7 @@ impl<'c> Pretrainer<'c> {
         };
         let p = &self.config.pretrain;
         let bound = self.config.env.action_bound;
-        if self.episode_steps > 0 && self.episode_steps % p.skill_every == 0 {
+        if self.episode_steps > 0 && self.episode_steps.is_multiple_of(p.skill_every) {
             self.z = self.skills[below(&mut self.rng.skill, self.skills.len())];
         }
         let z = self.z;
@@ -350,7 +350,7 @@ impl<'c> Pretrainer<'c> {
             .push(z, &self.obs, &self.action, &self.next_obs);
         self.episode_steps += 1;
 
-        if self.replay.len() >= p.batch_size && (step + 1) % p.update_every == 0 {
+        if self.replay.len() >= p.batch_size && (step + 1).is_multiple_of(p.update_every) {
             let (batch, last) = (&mut self.batch, &mut self.last);
             self.replay
                 .sample(&mut self.rng.replay, batch, &mut self.not_done);

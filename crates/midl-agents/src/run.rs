@@ -421,7 +421,7 @@ fn drive(
             metrics.append_line(&row.to_csv())?;
         }
         let n = run.steps_done;
-        if every > 0 && n % every == 0 && !run.is_done() {
+        if every > 0 && n.is_multiple_of(every) && !run.is_done() {
             metrics.sync()?;
             run.save_checkpoint(dir.path(), metrics.bytes)?;
         }

@@ -44,12 +44,8 @@
 //!
 //! # Toolchain
 //!
-//! The AVX-512 intrinsics of `core::arch` are stable since Rust 1.89, later than the
-//! workspace's declared `rust-version` (1.85): this module needs 1.89, hence the allowed
-//! `incompatible_msrv` lint below (raising the workspace's `rust-version` is the lead's call, as
-//! it turns on newer lints elsewhere).
-
-#![allow(clippy::incompatible_msrv)]
+//! The AVX-512 intrinsics of `core::arch` are stable since Rust 1.89, the workspace's
+//! `rust-version`.
 
 use core::any::TypeId;
 use std::cell::{Cell, RefCell};

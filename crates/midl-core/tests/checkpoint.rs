@@ -44,7 +44,7 @@ fn model<T: Float>(seed: u32) -> ParamStore<T> {
     ];
     let value = |i: usize, j: usize, c: usize| {
         let k = i * 7 + j * 3 + c + seed as usize;
-        if k % 5 == 0 {
+        if k.is_multiple_of(5) {
             special[k / 5 % special.len()]
         } else {
             T::of((k as f64).sin() * 10.0)

@@ -277,7 +277,11 @@ impl Population {
             }
             weight *= discount;
         }
-        let last = if self.horizon % 2 == 0 { &*cur } else { &*next };
+        let last = if self.horizon.is_multiple_of(2) {
+            &*cur
+        } else {
+            &*next
+        };
         let z = MatRef::from_column_major_slice(&last[..rows * sd], rows, sd);
         let terminal = &mut self.terminal[..rows];
         if model.terminal_value(z, terminal)? {

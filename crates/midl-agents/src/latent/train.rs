@@ -567,7 +567,9 @@ impl LatentTrainer {
                 self.update_told().map_err(at(step))?;
             }
             if self.agent.is_some()
-                && self.agent_steps % self.config.pretrain.agent_update_every as u64 == 0
+                && self
+                    .agent_steps
+                    .is_multiple_of(self.config.pretrain.agent_update_every as u64)
             {
                 self.update_skills().map_err(at(step))?;
             }

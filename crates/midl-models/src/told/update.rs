@@ -564,7 +564,10 @@ impl Told {
         }
 
         // ---------------------------------------------------------------- 5. EMA
-        if self.updates % self.cfg.target_update_every as u64 == 0 {
+        if self
+            .updates
+            .is_multiple_of(self.cfg.target_update_every as u64)
+        {
             ema(target, store, self.cfg.tau);
         }
         self.updates += 1;
