@@ -273,6 +273,79 @@ pub(crate) fn sync_dir(path: &Path) -> Result<()> {
         .map_err(io(path))
 }
 
+/// Reads `dir/state.json` as `S`, refusing a file that is not one or whose layout version
+/// (`format`) is not `expected`; returns it with its path for later errors.
+pub(crate) fn read_state<S: serde::de::DeserializeOwned>(
+    dir: &Path,
+    format: fn(&S) -> u32,
+    expected: u32,
+) -> Result<(S, PathBuf)> {
+    let path = dir.join(STATE);
+    let text = fs::read(&path).map_err(io(&path))?;
+    let st: S = serde_json::from_slice(&text)
+        .map_err(|e| bad(&path, format!("not a complete checkpoint state: {e}")))?;
+    if format(&st) != expected {
+        return Err(bad(
+            &path,
+            format!(
+                "checkpoint format {} (this midl reads {expected})",
+                format(&st)
+            ),
+        ));
+    }
+    Ok((st, path))
+}
+
+/// Every stream's position by name, for `state.json`.
+pub(crate) fn capture_streams<'a>(
+    names: &[&str],
+    streams: impl IntoIterator<Item = &'a mut midl_core::rng::Rng>,
+) -> BTreeMap<String, RngState> {
+    names
+        .iter()
+        .zip(streams)
+        .map(|(n, r)| (n.to_string(), RngState::capture(r)))
+        .collect()
+}
+
+/// Puts every stream back where `saved` says; a missing one is an error naming it and `path`.
+pub(crate) fn restore_streams<'a>(
+    names: &[&str],
+    streams: impl IntoIterator<Item = &'a mut midl_core::rng::Rng>,
+    saved: &BTreeMap<String, RngState>,
+    path: &Path,
+) -> Result<()> {
+    for (name, rng) in names.iter().zip(streams) {
+        let s = saved
+            .get(*name)
+            .ok_or_else(|| bad(path, format!("random stream `{name}` is missing")))?;
+        *rng = s.restore();
+    }
+    Ok(())
+}
+
+/// The environment's state and the current observation as `f64` bits, for `state.json`.
+pub(crate) fn capture_env(env: &dyn Env, obs: &[f64]) -> (Vec<u64>, Vec<u64>) {
+    let mut state = vec![0.0; env.state_dim()];
+    env.state(&mut state);
+    (bits(&state), bits(obs))
+}
+
+/// Restores what [`capture_env`] gave: the environment's state and the observation.
+pub(crate) fn restore_env(
+    env: &mut dyn Env,
+    obs: &mut [f64],
+    state_bits: &[u64],
+    obs_bits: &[u64],
+) -> Result<()> {
+    let state: Vec<f64> = state_bits.iter().map(|&b| f64::from_bits(b)).collect();
+    env.set_state(&state)?;
+    for (o, &b) in obs.iter_mut().zip(obs_bits) {
+        *o = f64::from_bits(b);
+    }
+    Ok(())
+}
+
 /// An empty `run/checkpoint.tmp/` to write a checkpoint into (a leftover one removed).
 pub(crate) fn begin_write(run: &Path) -> Result<PathBuf> {
     let tmp = run.join(TMP_DIR);
@@ -368,13 +441,8 @@ impl Pretrainer<'_> {
         }
         push_batch(&mut tensors, "episode", &self.episode.batch);
         push_batch(&mut tensors, "batch", &self.batch);
-        let mut env_state = vec![0.0; self.env.state_dim()];
-        self.env.state(&mut env_state);
-        let rng = Streams::NAMES
-            .iter()
-            .zip(self.rng.all_mut())
-            .map(|(n, r)| (n.to_string(), RngState::capture(r)))
-            .collect();
+        let (env_state, obs) = capture_env(&self.env, &self.obs);
+        let rng = capture_streams(&Streams::NAMES, self.rng.all_mut());
         let last = &self.last;
         let state = LoopState {
             format: FORMAT,
@@ -385,8 +453,8 @@ impl Pretrainer<'_> {
             z: self.z,
             episode_skill: self.episode_skill,
             rng,
-            env_state: bits(&env_state),
-            obs: bits(&self.obs),
+            env_state,
+            obs,
             replay,
             episode_z: self.episode.batch.z[..self.episode.len].to_vec(),
             batch_z: self.batch.z.clone(),
@@ -423,16 +491,7 @@ impl Pretrainer<'_> {
     /// byte length of `metrics.csv` at the checkpoint. The run must have been built from the
     /// config the checkpoint was written with.
     pub(crate) fn restore_checkpoint(&mut self, dir: &Path) -> Result<u64> {
-        let state_path = dir.join(STATE);
-        let text = fs::read(&state_path).map_err(io(&state_path))?;
-        let st: LoopState = serde_json::from_slice(&text)
-            .map_err(|e| bad(&state_path, format!("not a complete checkpoint state: {e}")))?;
-        if st.format != FORMAT {
-            return Err(bad(
-                &state_path,
-                format!("checkpoint format {} (this midl reads {FORMAT})", st.format),
-            ));
-        }
+        let (st, state_path) = read_state(dir, |st: &LoopState| st.format, FORMAT)?;
         if st.config != self.config.to_toml() {
             return Err(bad(
                 &state_path,
@@ -510,19 +569,8 @@ impl Pretrainer<'_> {
         r.batch("batch", &mut self.batch)?;
         r.finish()?;
 
-        let env_state: Vec<f64> = st.env_state.iter().map(|&b| f64::from_bits(b)).collect();
-        self.env.set_state(&env_state)?;
-        for (o, &b) in self.obs.iter_mut().zip(&st.obs) {
-            *o = f64::from_bits(b);
-        }
-        let streams = self.rng.all_mut();
-        for (name, rng) in Streams::NAMES.iter().zip(streams) {
-            let s = st
-                .rng
-                .get(*name)
-                .ok_or_else(|| bad(&state_path, format!("random stream `{name}` is missing")))?;
-            *rng = s.restore();
-        }
+        restore_env(&mut self.env, &mut self.obs, &st.env_state, &st.obs)?;
+        restore_streams(&Streams::NAMES, self.rng.all_mut(), &st.rng, &state_path)?;
         self.episode.len = st.episode_z.len();
         self.episode.batch.z[..st.episode_z.len()].copy_from_slice(&st.episode_z);
         self.batch.z.copy_from_slice(&st.batch_z);

@@ -17,7 +17,6 @@
 //!   `metrics.csv` that holds them; every float as its IEEE-754 bits.
 
 use std::collections::BTreeMap;
-use std::fs;
 use std::path::Path;
 
 use midl_core::checkpoint::load_tensors;
@@ -29,7 +28,8 @@ use serde::{Deserialize, Serialize};
 use super::replay::RawReplay;
 use super::train::{LatentRow, LatentTrainer, Phase, Streams};
 use crate::checkpoint::{
-    bad, begin_write, bits, finish_write, io, mat_of, push_store, Reader, STATE, TENSORS,
+    bad, begin_write, capture_env, capture_streams, finish_write, mat_of, push_store, read_state,
+    restore_env, restore_streams, Reader, TENSORS,
 };
 use crate::Result;
 
@@ -180,13 +180,8 @@ impl LatentTrainer {
         tensors.push(("replay.next_obs".into(), mat_of(&raw.next_obs, cap, o)));
         tensors.push(("replay.actions".into(), mat_of(&raw.actions, cap, ad)));
         tensors.push(("replay.rewards".into(), mat_of(&raw.rewards, 1, cap)));
-        let mut env_state = vec![0.0; self.env.state_dim()];
-        self.env.state(&mut env_state);
-        let rng = Streams::NAMES
-            .iter()
-            .zip(self.rng.all_mut())
-            .map(|(n, r)| (n.to_string(), RngState::capture(r)))
-            .collect();
+        let (env_state, obs) = capture_env(self.env.as_ref(), &self.obs);
+        let rng = capture_streams(&Streams::NAMES, self.rng.all_mut());
         let state = LatentState {
             format: FORMAT,
             config: self.config.to_toml(),
@@ -197,8 +192,8 @@ impl LatentTrainer {
             skill: self.skill,
             checkpointed_at: self.checkpointed_at,
             rng,
-            env_state: bits(&env_state),
-            obs: bits(&self.obs),
+            env_state,
+            obs,
             replay_skills: raw.skills,
             replay_episodes: raw.episodes,
             replay_terminated: raw.terminated,
@@ -219,16 +214,7 @@ impl LatentTrainer {
     /// `metrics.csv` at the checkpoint. The trainer must have been built from the config and
     /// phase the checkpoint was written with.
     pub(crate) fn restore_checkpoint(&mut self, dir: &Path) -> Result<u64> {
-        let state_path = dir.join(STATE);
-        let text = fs::read(&state_path).map_err(io(&state_path))?;
-        let st: LatentState = serde_json::from_slice(&text)
-            .map_err(|e| bad(&state_path, format!("not a complete checkpoint state: {e}")))?;
-        if st.format != FORMAT {
-            return Err(bad(
-                &state_path,
-                format!("checkpoint format {} (this midl reads {FORMAT})", st.format),
-            ));
-        }
+        let (st, state_path) = read_state(dir, |st: &LatentState| st.format, FORMAT)?;
         if st.config != self.config.to_toml() || st.phase != phase_name(self.phase) {
             return Err(bad(
                 &state_path,
@@ -289,18 +275,8 @@ impl LatentTrainer {
             .map_err(|reason| bad(&tensor_path, reason))?;
         r.finish()?;
 
-        let env_state: Vec<f64> = st.env_state.iter().map(|&b| f64::from_bits(b)).collect();
-        self.env.set_state(&env_state)?;
-        for (o, &b) in self.obs.iter_mut().zip(&st.obs) {
-            *o = f64::from_bits(b);
-        }
-        for (name, rng) in Streams::NAMES.iter().zip(self.rng.all_mut()) {
-            let s = st
-                .rng
-                .get(*name)
-                .ok_or_else(|| bad(&state_path, format!("random stream `{name}` is missing")))?;
-            *rng = s.restore();
-        }
+        restore_env(self.env.as_mut(), &mut self.obs, &st.env_state, &st.obs)?;
+        restore_streams(&Streams::NAMES, self.rng.all_mut(), &st.rng, &state_path)?;
         if let Some(p) = &mut self.planner {
             midl_plan::Planner::reset(p);
         }
