@@ -141,6 +141,20 @@ fn kill_after(mut cmd: Command, ms: u64) -> bool {
     running
 }
 
+/// Runs `make()` into the fresh folder `out` and kills it after `delay` ms; when the run was
+/// already over, removes `out` and tries again with half the delay. Returns the delay that
+/// killed it.
+fn kill_while_running(out: &std::path::Path, mut delay: u64, make: impl Fn() -> Command) -> u64 {
+    loop {
+        let _ = std::fs::remove_dir_all(out);
+        if kill_after(make(), delay) {
+            return delay;
+        }
+        assert!(delay > 0, "the run ends before any kill");
+        delay /= 2;
+    }
+}
+
 #[test]
 fn a_run_killed_at_a_random_moment_resumes_to_the_same_bytes() {
     let root = scratch("kill");
@@ -158,21 +172,15 @@ fn a_run_killed_at_a_random_moment_resumes_to_the_same_bytes() {
     // Kill the run with SIGKILL after a random delay; when the run was already over, try
     // again with half the delay.
     let killed = root.join("killed");
-    let mut delay = random_ms(100, 900);
-    loop {
-        let _ = std::fs::remove_dir_all(&killed);
+    let delay = kill_while_running(&killed, random_ms(100, 900), || {
         let mut cmd = midl();
         cmd.arg("pretrain").arg(toy_config());
         for s in sets {
             cmd.arg("--set").arg(s);
         }
         cmd.arg("--out").arg(&killed);
-        if kill_after(cmd, delay) {
-            break;
-        }
-        assert!(delay > 0, "the run ends before any kill");
-        delay /= 2;
-    }
+        cmd
+    });
     assert!(
         !killed.join("result.json").exists(),
         "killed after {delay} ms"
@@ -279,15 +287,7 @@ fn a_killed_latent_finetuning_run_resumes_to_the_same_bytes() {
         String::from_utf8_lossy(&output.stderr)
     );
     let killed = root.join("killed");
-    let mut delay = random_ms(100, 1500);
-    loop {
-        let _ = std::fs::remove_dir_all(&killed);
-        if kill_after(finetune(&killed), delay) {
-            break;
-        }
-        assert!(delay > 0, "the run ends before any kill");
-        delay /= 2;
-    }
+    let delay = kill_while_running(&killed, random_ms(100, 1500), || finetune(&killed));
     let output = midl()
         .arg("finetune")
         .arg("--resume")
