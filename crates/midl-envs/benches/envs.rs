@@ -7,13 +7,14 @@
 //! episode end (1000 control steps; jaco's 250). `<domain>_env` goes through `Env::step` and
 //! `Env::reset` of `mujoco::make(domain, task)`: the action mapped onto the control ranges,
 //! dm_control's sub-steps, the observation and the reward, and the domain's own initial-state
-//! sampling (jaco's inverse kinematics and brick settling included). `<domain>_raw` does only
-//! MuJoCo's part: the same number of `mj_step` calls per control step on the same model, random
-//! controls inside the control ranges, and at the same points `mj_resetData` followed by the
-//! qpos and qvel of one `Env::reset` (so that raw stepping runs from the same kind of state,
-//! not from `qpos0`, which for jaco lies outside joint 2's range). The random draws are the same
-//! kind in both (one uniform per action coordinate), so the difference is the task logic
-//! around the physics.
+//! sampling (jaco's inverse kinematics and brick settling included), from the same seed in every
+//! call. `<domain>_raw` does only MuJoCo's part of that very run, replayed: before timing, one
+//! run of the `_env` case records the physics state after each reset and the controls of each
+//! step; the raw case then does `mj_resetData`, sets the recorded qpos and qvel at the same
+//! points, and per control step writes the recorded controls and calls `mj_step` as many times
+//! as the Env's sub-steps. Both cases compute the same trajectory (checked before timing: the
+//! final qpos agree), so the physics' cost, which depends on the contacts along the way, is the
+//! same in both, and the difference is the task logic around the physics.
 //!
 //! `<domain>_dm_control` (`swimmer_gymnasium` for Swimmer-v5) runs where
 //! `MIDL_DM_CONTROL_PYTHON` names a Python interpreter with dm-control 1.0.50 and mujoco 3.17.0
@@ -32,6 +33,8 @@ use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use midl_envs::{mujoco, Env};
+use mujoco_rs::prelude::MjData;
+use mujoco_rs::wrappers::mj_model::traits::ModelType;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -162,6 +165,68 @@ impl Drop for Reference {
     }
 }
 
+/// One `_env` run's physics: the state after each reset and the controls of each step.
+#[derive(Default)]
+struct Recording {
+    /// (qpos, qvel) after each `Env::reset`.
+    starts: Vec<(Vec<f64>, Vec<f64>)>,
+    /// The controls of each step, one after the other.
+    ctrls: Vec<f64>,
+}
+
+/// `STEPS` control steps through the Env from seed 0, random actions, a reset at every episode
+/// end; records the physics into `record` if given. Returns an observation coordinate.
+fn env_run(
+    env: &mut mujoco::DmcEnv,
+    episode: usize,
+    obs: &mut [f64],
+    action: &mut [f64],
+    mut record: Option<&mut Recording>,
+) -> f64 {
+    let mut rng = ChaCha8Rng::seed_from_u64(0);
+    for t in 0..STEPS {
+        if t % episode == 0 {
+            env.reset(&mut rng, obs).unwrap();
+            if let Some(r) = record.as_deref_mut() {
+                let p = env.physics();
+                r.starts.push((p.qpos().to_vec(), p.qvel().to_vec()));
+            }
+        }
+        action
+            .iter_mut()
+            .for_each(|a| *a = rng.random_range(-1.0..1.0));
+        env.step(action, obs).unwrap();
+        if let Some(r) = record.as_deref_mut() {
+            r.ctrls.extend_from_slice(env.physics().ctrl());
+        }
+    }
+    obs[0]
+}
+
+/// The recorded run replayed with MuJoCo alone; returns the final qpos.
+fn raw_run<'d, M: ModelType>(
+    data: &'d mut MjData<M>,
+    n_sub: usize,
+    episode: usize,
+    rec: &Recording,
+) -> &'d [f64] {
+    let nu = data.ctrl().len();
+    for t in 0..STEPS {
+        if t % episode == 0 {
+            let (qpos, qvel) = &rec.starts[t / episode];
+            data.reset();
+            data.qpos_mut().copy_from_slice(qpos);
+            data.qvel_mut().copy_from_slice(qvel);
+        }
+        data.ctrl_mut()
+            .copy_from_slice(&rec.ctrls[t * nu..(t + 1) * nu]);
+        for _ in 0..n_sub {
+            data.step();
+        }
+    }
+    data.qpos()
+}
+
 fn bench(c: &mut Criterion) {
     let python = std::env::var(PYTHON_ENV).ok().filter(|p| !p.is_empty());
     if python.is_none() {
@@ -180,56 +245,35 @@ fn bench(c: &mut Criterion) {
             .spec()
             .time_limit
             .expect("every DMC task has a time limit");
-        let mut rng = ChaCha8Rng::seed_from_u64(0);
         let mut obs = vec![0.0; env.obs_dim()];
         let mut action = vec![0.0; env.action_dim()];
+        let mut recording = Recording::default();
+        env_run(
+            &mut env,
+            episode,
+            &mut obs,
+            &mut action,
+            Some(&mut recording),
+        );
+        let env_final = env.physics().qpos().to_vec();
         group.bench_function(format!("{name}_env"), |b| {
-            b.iter(|| {
-                env.reset(&mut rng, &mut obs).unwrap();
-                for t in 0..STEPS {
-                    if t > 0 && t % episode == 0 {
-                        env.reset(&mut rng, &mut obs).unwrap();
-                    }
-                    action
-                        .iter_mut()
-                        .for_each(|a| *a = rng.random_range(-1.0..1.0));
-                    env.step(&action, &mut obs).unwrap();
-                }
-                obs[0]
-            })
+            b.iter(|| env_run(&mut env, episode, &mut obs, &mut action, None))
         });
 
-        env.reset(&mut ChaCha8Rng::seed_from_u64(1), &mut obs)
-            .unwrap();
         let physics = env.physics();
-        let (qpos0, qvel0) = (physics.qpos().to_vec(), physics.qvel().to_vec());
         let n_sub = physics.n_sub_steps();
         let model = physics.model().clone();
-        let ranges: Vec<[f64; 2]> = model.actuator_ctrlrange().to_vec();
         let mut data = model.make_data();
-        macro_rules! restart {
-            ($data:expr) => {{
-                $data.reset();
-                $data.qpos_mut().copy_from_slice(&qpos0);
-                $data.qvel_mut().copy_from_slice(&qvel0);
-            }};
-        }
+        let raw_final = raw_run(&mut data, n_sub, episode, &recording);
+        assert!(
+            raw_final
+                .iter()
+                .zip(&env_final)
+                .all(|(r, e)| (r - e).abs() <= 1e-9 * (1.0 + e.abs())),
+            "{name}: raw stepping of the recorded run does not end where the Env did"
+        );
         group.bench_function(format!("{name}_raw"), |b| {
-            b.iter(|| {
-                restart!(data);
-                for t in 0..STEPS {
-                    if t > 0 && t % episode == 0 {
-                        restart!(data);
-                    }
-                    for (u, r) in data.ctrl_mut().iter_mut().zip(&ranges) {
-                        *u = r[0] + (r[1] - r[0]) * rng.random::<f64>();
-                    }
-                    for _ in 0..n_sub {
-                        data.step();
-                    }
-                }
-                data.qpos()[0]
-            })
+            b.iter(|| raw_run(&mut data, n_sub, episode, &recording)[0])
         });
 
         if let Some(python) = &python {

@@ -154,6 +154,11 @@ impl Physics {
         self.data.qvel()
     }
 
+    /// The controls of the last step (in the actuators' own units, inside their ranges).
+    pub fn ctrl(&self) -> &[f64] {
+        self.data.ctrl()
+    }
+
     /// Every body's world position in the current state, in body order (the world first).
     pub fn xpos(&self) -> &[[f64; 3]] {
         self.data.xpos()
