@@ -35,6 +35,11 @@
 //! 50 µs, then sleep on a condition variable) the others. Each thread packs into its own thread-local buffers, which grow to the largest
 //! product seen and are then reused, so a call allocates nothing after the first of its size.
 //!
+//! The products [`matmul`] hands to faer run on these threads too, never on faer's own
+//! (rayon's) pool: with more than one thread, `dst` is cut into column (or row) ranges, each
+//! computed by faer on one thread. Two pools on the same cores would each spin while the
+//! other computes.
+//!
 //! [`matmul`] picks its route (faer or this kernel) from the shapes and layouts alone; with
 //! one thread both are deterministic: the same inputs give the same bits on every call. On this kernel, every element of the result is summed in the same order whatever the
 //! thread count and the layouts (the `k` loop runs upwards in `KC` blocks that depend on `k`
@@ -114,14 +119,14 @@ pub fn matmul<T: Float>(
     // side: equal at 512 × 1024 × 1024 on one thread, 2–9% faster on two, up to 1.5× faster at
     // 128 × 1024 × 1024 on one thread, where packing the right operand weighs most).
     let faer_is_as_fast = lhs.row_stride() == 1 && rhs.row_stride() == 1 && dst.row_stride() == 1;
-    if faer_is_as_fast || !uses_own_kernel::<T>(m, k, n) {
-        faer::linalg::matmul::matmul(dst, accum, lhs, rhs, alpha, par);
-        return;
-    }
     let threads = match par {
         Par::Seq => 1,
         Par::Rayon(n) => n.get(),
     };
+    if faer_is_as_fast || !uses_own_kernel::<T>(m, k, n) {
+        faer_on_own_threads(dst, accum, lhs, rhs, alpha, threads);
+        return;
+    }
     let view = |x: MatRef<'_, T>| View {
         ptr: x.as_ptr() as *const f32,
         rs: x.row_stride(),
@@ -158,6 +163,99 @@ pub fn matmul<T: Float>(
     // describe valid `f32` matrices of the shapes in `problem`, borrowed (and `dst` borrowed
     // mutably) for this call; the CPU has AVX-512F, also checked there.
     unsafe { run(&problem, threads) };
+}
+
+/// faer's product on one thread, or, for a product big enough to split, on the threads of this
+/// module: `dst`'s columns (or rows, when it has fewer columns than rows) cut into `threads`
+/// ranges, each computed by faer on one thread.
+///
+/// faer's own parallelism runs on rayon's pool; next to this module's workers that would be
+/// two pools spinning for the same cores, each slowing the other's products (measured: faer's
+/// threads busy-waiting while this module's computed, with two threads on two cores). Each
+/// element is computed by one faer call on one thread, so a given thread count gives the same
+/// bits on every call.
+fn faer_on_own_threads<T: Float>(
+    dst: MatMut<'_, T>,
+    accum: Accum,
+    lhs: MatRef<'_, T>,
+    rhs: MatRef<'_, T>,
+    alpha: T,
+    threads: usize,
+) {
+    let (m, k, n) = (lhs.nrows(), lhs.ncols(), rhs.ncols());
+    let by_cols = n >= m;
+    let len = if by_cols { n } else { m };
+    let threads = threads
+        .min(len / 8)
+        .min((m * k * n / MIN_WORK_PER_THREAD).max(1))
+        .max(1);
+    if threads == 1 {
+        faer::linalg::matmul::matmul(dst, accum, lhs, rhs, alpha, Par::Seq);
+        return;
+    }
+    /// The three matrices as raw parts, so that the threads can cut them.
+    struct Parts<T> {
+        dst: (*mut T, isize, isize),
+        lhs: (*const T, isize, isize),
+        rhs: (*const T, isize, isize),
+    }
+    // SAFETY: shared only by the threads of one `parallel` call below, which write disjoint
+    // ranges of `dst` and read `lhs` and `rhs`; `parallel` returns when all are done, while
+    // the borrows this function holds are still alive.
+    unsafe impl<T> Sync for Parts<T> {}
+    let parts = Parts {
+        dst: (dst.as_ptr_mut(), dst.row_stride(), dst.col_stride()),
+        lhs: (lhs.as_ptr(), lhs.row_stride(), lhs.col_stride()),
+        rhs: (rhs.as_ptr(), rhs.row_stride(), rhs.col_stride()),
+    };
+    let part = |t: usize| {
+        let (lo, hi) = (len * t / threads, len * (t + 1) / threads);
+        let p = &parts;
+        let (d, l, r) = (p.dst, p.lhs, p.rhs);
+        // SAFETY: rows (or columns) `lo..hi` of `dst` and the operands' matching parts lie
+        // within the matrices borrowed by this call; no two threads get the same range.
+        unsafe {
+            let (d, l, r) = if by_cols {
+                (
+                    MatMut::from_raw_parts_mut(
+                        d.0.wrapping_offset(lo as isize * d.2),
+                        m,
+                        hi - lo,
+                        d.1,
+                        d.2,
+                    ),
+                    MatRef::from_raw_parts(l.0, m, k, l.1, l.2),
+                    MatRef::from_raw_parts(
+                        r.0.wrapping_offset(lo as isize * r.2),
+                        k,
+                        hi - lo,
+                        r.1,
+                        r.2,
+                    ),
+                )
+            } else {
+                (
+                    MatMut::from_raw_parts_mut(
+                        d.0.wrapping_offset(lo as isize * d.1),
+                        hi - lo,
+                        n,
+                        d.1,
+                        d.2,
+                    ),
+                    MatRef::from_raw_parts(
+                        l.0.wrapping_offset(lo as isize * l.1),
+                        hi - lo,
+                        k,
+                        l.1,
+                        l.2,
+                    ),
+                    MatRef::from_raw_parts(r.0, k, n, r.1, r.2),
+                )
+            };
+            faer::linalg::matmul::matmul(d, accum, l, r, alpha, Par::Seq);
+        }
+    };
+    parallel(threads, &part);
 }
 
 /// The number of result elements the tiles of an `m × n` result cover, padding included.
@@ -646,8 +744,8 @@ unsafe fn pack_b<const N: usize>(
 ///
 /// The loops follow the layout, so that each cache line read is used whole while it is in L1:
 /// with contiguous lanes, eight steps at a time across all panels (a panel's `W` lanes are a
-/// part of a line, the next panel reads the rest); with contiguous steps, sixteen steps (one
-/// line) of each lane in turn.
+/// part of a line, the next panel reads the rest); with contiguous steps, blocks of sixteen
+/// steps (one line) of sixteen lanes, transposed in registers ([`transpose_steps`]).
 ///
 /// # Safety
 ///
@@ -683,8 +781,8 @@ unsafe fn pack<const W: usize>(
                     }
                 }
             }
-        } else if ss == 1 && gather_reach(ls) {
-            // Steps contiguous: one gather per (up to) 16 lanes and step.
+        } else if ss == 1 {
+            // Steps contiguous: blocks of 16 lanes × 16 steps transposed in registers.
             for s in 0..panels {
                 let n = W.min(lanes - s * W);
                 let panel = dst.add(s * W * kc);
@@ -693,27 +791,7 @@ unsafe fn pack<const W: usize>(
                     let width = (W - v * 16).min(16);
                     let live = n.saturating_sub(v * 16).min(width);
                     let from = src.offset(first as isize * ls);
-                    gather_steps(from, ls, live, width, kc, panel.add(v * 16), W);
-                }
-            }
-        } else if ss == 1 {
-            for s in 0..panels {
-                let n = W.min(lanes - s * W);
-                let panel = dst.add(s * W * kc);
-                for pb in (0..kc).step_by(16) {
-                    let pe = (pb + 16).min(kc);
-                    for l in 0..W {
-                        if l < n {
-                            let from = src.offset((s * W + l) as isize * ls);
-                            for p in pb..pe {
-                                *panel.add(p * W + l) = *from.add(p);
-                            }
-                        } else {
-                            for p in pb..pe {
-                                *panel.add(p * W + l) = 0.0;
-                            }
-                        }
-                    }
+                    transpose_steps(from, ls, live, width, kc, panel.add(v * 16), W);
                 }
             }
         } else {
@@ -734,21 +812,20 @@ unsafe fn pack<const W: usize>(
     }
 }
 
-/// Whether 16 lanes `ls` floats apart are within reach of one gather's 32-bit offsets.
-fn gather_reach(ls: isize) -> bool {
-    ls.unsigned_abs() < (i32::MAX as usize) / (4 * 16)
-}
-
 /// For `p < kc` and `l < width ≤ 16`: `out[p·stride + l] = from[l·ls + p]` for the `live`
 /// first lanes, zero for the others.
+///
+/// Each block of 16 steps is read as up to 16 lane vectors (masked loads, which never touch
+/// the masked-out elements) and transposed in registers, 64 shuffles per 256 elements: about
+/// four times the rate of one gather per step.
 ///
 /// # Safety
 ///
 /// Every `from[l·ls + p]` with `l < live`, `p < kc` is valid, `out[p·stride + l]` writable for
-/// `l < width`; [`gather_reach`] holds for `ls`; the CPU has AVX-512F.
+/// `l < width`; the CPU has AVX-512F.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn gather_steps(
+unsafe fn transpose_steps(
     from: *const f32,
     ls: isize,
     live: usize,
@@ -758,25 +835,66 @@ unsafe fn gather_steps(
     stride: usize,
 ) {
     use core::arch::x86_64::*;
-    let ls = ls as i32;
-    let idx = _mm512_mullo_epi32(
-        _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
-        _mm512_set1_epi32(ls),
-    );
     let lanes = |n: usize| ((1u32 << n) - 1) as __mmask16;
-    let (mask, store) = (lanes(live), lanes(width));
-    for p in 0..kc {
-        // SAFETY: the masked-in lanes read valid elements; the store is within `out`'s row.
-        unsafe {
-            let v = _mm512_mask_i32gather_ps::<4>(_mm512_setzero_ps(), mask, idx, from.add(p));
-            _mm512_mask_storeu_ps(out.add(p * stride), store, v);
+    let store = lanes(width);
+    for p0 in (0..kc).step_by(16) {
+        let steps = (kc - p0).min(16);
+        let mask = lanes(steps);
+        let mut r = [_mm512_setzero_ps(); 16];
+        for (l, r) in r.iter_mut().enumerate().take(live) {
+            // SAFETY: the masked-in elements are steps `p0..p0 + steps` of lane `l < live`.
+            *r = unsafe { _mm512_maskz_loadu_ps(mask, from.offset(l as isize * ls).add(p0)) };
+        }
+        let r = transpose16(r);
+        for (p, r) in r.iter().enumerate().take(steps) {
+            // SAFETY: step `p0 + p < kc` of `out`, its `width` first lanes.
+            unsafe { _mm512_mask_storeu_ps(out.add((p0 + p) * stride), store, *r) };
         }
     }
 }
 
+/// The transpose of a 16 × 16 block held as 16 rows: row `j` of the result is column `j`.
+///
+/// Four rounds of 16 shuffles: pairs of rows interleaved by element, then by pairs of
+/// elements, which leaves 4 × 4 blocks transposed within each 128-bit quarter; then two rounds
+/// of quarter shuffles put the quarters in place.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+fn transpose16(r: [core::arch::x86_64::__m512; 16]) -> [core::arch::x86_64::__m512; 16] {
+    use core::arch::x86_64::*;
+    let mut t = [_mm512_setzero_ps(); 16];
+    for i in 0..8 {
+        t[2 * i] = _mm512_unpacklo_ps(r[2 * i], r[2 * i + 1]);
+        t[2 * i + 1] = _mm512_unpackhi_ps(r[2 * i], r[2 * i + 1]);
+    }
+    // u[4g + c], quarter q: column 4q + c, rows 4g..4g + 4.
+    let mut u = [_mm512_setzero_ps(); 16];
+    let (pd, ps) = (_mm512_castps_pd, _mm512_castpd_ps);
+    for g in 0..4 {
+        let (a, b, c, d) = (t[4 * g], t[4 * g + 1], t[4 * g + 2], t[4 * g + 3]);
+        u[4 * g] = ps(_mm512_unpacklo_pd(pd(a), pd(c)));
+        u[4 * g + 1] = ps(_mm512_unpackhi_pd(pd(a), pd(c)));
+        u[4 * g + 2] = ps(_mm512_unpacklo_pd(pd(b), pd(d)));
+        u[4 * g + 3] = ps(_mm512_unpackhi_pd(pd(b), pd(d)));
+    }
+    let mut out = [_mm512_setzero_ps(); 16];
+    for c in 0..4 {
+        // Quarters 0 and 2 (v), 1 and 3 (w) of the row groups 0–1 and 2–3.
+        let v = _mm512_shuffle_f32x4::<0x88>(u[c], u[4 + c]);
+        let w = _mm512_shuffle_f32x4::<0xDD>(u[c], u[4 + c]);
+        let v2 = _mm512_shuffle_f32x4::<0x88>(u[8 + c], u[12 + c]);
+        let w2 = _mm512_shuffle_f32x4::<0xDD>(u[8 + c], u[12 + c]);
+        out[c] = _mm512_shuffle_f32x4::<0x88>(v, v2);
+        out[8 + c] = _mm512_shuffle_f32x4::<0xDD>(v, v2);
+        out[4 + c] = _mm512_shuffle_f32x4::<0x88>(w, w2);
+        out[12 + c] = _mm512_shuffle_f32x4::<0xDD>(w, w2);
+    }
+    out
+}
+
 /// Never called: [`uses_own_kernel`] is false off x86-64.
 #[cfg(not(target_arch = "x86_64"))]
-unsafe fn gather_steps(
+unsafe fn transpose_steps(
     _: *const f32,
     _: isize,
     _: usize,

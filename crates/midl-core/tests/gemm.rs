@@ -263,6 +263,22 @@ fn large_shapes_cross_every_block() {
 }
 
 #[test]
+fn column_major_products_split_over_two_threads() {
+    // With every matrix column-major, faer computes each part on this module's threads: split
+    // by columns (n ≥ m) or by rows, big enough to be split (≥ 2²² multiply-adds).
+    let l = [Layout::Col; 3];
+    for (m, k, n, accum) in [
+        (64, 1024, 256, Accum::Replace),
+        (300, 200, 100, Accum::Add),
+        (129, 257, 131, Accum::Add),
+    ] {
+        check(m, k, n, l, accum, 0.75, 2, 5).unwrap_or_else(|e| panic!("{e}"));
+        let want = bits(m, k, n, l, 2, 7);
+        assert_eq!(bits(m, k, n, l, 2, 7), want, "{m}x{k}x{n}: second call");
+    }
+}
+
+#[test]
 fn every_tile_width() {
     // 12 columns as a rule; 14, 10 or 8 where 12 would pad more than 4%.
     let widths: Vec<usize> = [1024, 50, 56, 40, 60, 13]
