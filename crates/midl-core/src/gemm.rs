@@ -531,7 +531,7 @@ fn worker_loop(mb: &Mailbox) {
 
 /// Runs `f(0)`, …, `f(threads − 1)`, `f(0)` on the calling thread and the others on the pool's
 /// workers, and returns when all are done. If another call holds the pool, runs them all here.
-fn parallel(threads: usize, f: &(dyn Fn(usize) + Sync)) {
+pub(crate) fn parallel(threads: usize, f: &(dyn Fn(usize) + Sync)) {
     let mut pool = match POOL.try_lock() {
         Ok(p) => p,
         Err(TryLockError::Poisoned(p)) => p.into_inner(),

@@ -33,6 +33,7 @@
 use faer::Mat;
 use serde::{Deserialize, Serialize};
 
+use crate::threads::{for_col_ranges, ColsMut};
 use crate::{Error, Float, ParamId, ParamStore, Result};
 
 // -------------------------------------------------------------------- Adam
@@ -267,20 +268,20 @@ impl<T: Float> Adam<T> {
                 m.nrows(),
                 m.ncols()
             );
-            for j in 0..p.ncols() {
-                let cols = (
-                    p.col_as_slice_mut(j),
-                    g.col_as_slice(j),
-                    m.col_as_slice_mut(j),
-                    v.col_as_slice_mut(j),
-                );
-                match (low, decay) {
-                    (true, false) => adam_column::<T, true, false>(cols, k),
-                    (true, true) => adam_column::<T, true, true>(cols, k),
-                    (false, false) => adam_column::<T, false, false>(cols, k),
-                    (false, true) => adam_column::<T, false, true>(cols, k),
+            let (rows, ncols) = (p.nrows(), p.ncols());
+            let (p, m, v) = (ColsMut::new(p), ColsMut::new(m), ColsMut::new(v));
+            for_col_ranges(ncols, rows, &|js| {
+                for j in js {
+                    // SAFETY: each column is updated by one thread.
+                    let cols = unsafe { (p.col(j), g.col_as_slice(j), m.col(j), v.col(j)) };
+                    match (low, decay) {
+                        (true, false) => adam_column::<T, true, false>(cols, k),
+                        (true, true) => adam_column::<T, true, true>(cols, k),
+                        (false, false) => adam_column::<T, false, false>(cols, k),
+                        (false, true) => adam_column::<T, false, true>(cols, k),
+                    }
                 }
-            }
+            });
         }
     }
 

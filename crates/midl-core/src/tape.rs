@@ -27,7 +27,9 @@ use faer::{Accum, Mat, MatMut, MatRef};
 
 use crate::gemm::{self, matmul};
 use crate::kernels::{self, unary_backward_into, unary_forward, vectorized, Unary};
+use crate::threads::{for_col_ranges, ColsMut};
 use crate::{Float, ParamId, ParamStore};
+use std::ops::Range;
 
 /// A node of a [`Tape`]: cheap to copy, valid until the tape is cleared.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]
@@ -321,17 +323,21 @@ impl<T: Float> Tape<T> {
         let i = self.push(Op::Binary(op, a, b), ng, rows, cols);
         let (vals, out) = self.split(i);
         let (av, bv) = (&vals[a.idx()], &vals[b.idx()]);
-        vectorized(
-            #[inline(always)]
-            || match op {
-                Binary::Add => binary_cols(|x, y| x + y, av, bv, out),
-                Binary::Sub => binary_cols(|x, y| x - y, av, bv, out),
-                Binary::Mul => binary_cols(|x, y| x * y, av, bv, out),
-                Binary::Div => binary_cols(|x, y| x / y, av, bv, out),
-                Binary::Min => binary_cols(|x, y| if x <= y { x } else { y }, av, bv, out),
-                Binary::Max => binary_cols(|x, y| if x >= y { x } else { y }, av, bv, out),
-            },
-        );
+        let out = ColsMut::new(out);
+        for_col_ranges(cols, rows, &|js| {
+            let (o, js) = (&out, js.clone());
+            vectorized(
+                #[inline(always)]
+                || match op {
+                    Binary::Add => binary_cols(|x, y| x + y, av, bv, o, js),
+                    Binary::Sub => binary_cols(|x, y| x - y, av, bv, o, js),
+                    Binary::Mul => binary_cols(|x, y| x * y, av, bv, o, js),
+                    Binary::Div => binary_cols(|x, y| x / y, av, bv, o, js),
+                    Binary::Min => binary_cols(|x, y| if x <= y { x } else { y }, av, bv, o, js),
+                    Binary::Max => binary_cols(|x, y| if x >= y { x } else { y }, av, bv, o, js),
+                },
+            )
+        });
         Var(i as u32)
     }
 
@@ -392,9 +398,13 @@ impl<T: Float> Tape<T> {
         let i = self.push(Op::Unary(op, x), self.ng(x), r, c);
         let (vals, out) = self.split(i);
         let xv = &vals[x.idx()];
-        for j in 0..c {
-            unary_forward(op, xv.col_as_slice(j), out.col_as_slice_mut(j));
-        }
+        let out = ColsMut::new(out);
+        for_col_ranges(c, r, &|cols| {
+            for j in cols {
+                // SAFETY: each column is written by one thread.
+                unary_forward(op, xv.col_as_slice(j), unsafe { out.col(j) });
+            }
+        });
         Var(i as u32)
     }
 
@@ -912,11 +922,15 @@ impl<T: Float> Tape<T> {
             Op::Unary(op, x) => {
                 let xv = &vals[x.idx()];
                 let acc = claim(has, x);
-                let dx = &mut gl[x.idx()];
-                for j in 0..xv.ncols() {
-                    let (xc, yc, gc) = (xv.col_as_slice(j), y.col_as_slice(j), g.col_as_slice(j));
-                    unary_backward_into(op, xc, yc, gc, dx.col_as_slice_mut(j), acc);
-                }
+                let dx = ColsMut::new(&mut gl[x.idx()]);
+                for_col_ranges(xv.ncols(), xv.nrows(), &|cols| {
+                    for j in cols {
+                        let (xc, yc, gc) =
+                            (xv.col_as_slice(j), y.col_as_slice(j), g.col_as_slice(j));
+                        // SAFETY: each column is written by one thread.
+                        unary_backward_into(op, xc, yc, gc, unsafe { dx.col(j) }, acc);
+                    }
+                });
             }
             Op::LayerNorm { x, gain, bias } => {
                 let scratch = &mut self.scratch;
@@ -1253,13 +1267,21 @@ fn transpose_into<T: Float>(src: MatRef<'_, T>, dst: MatMut<'_, T>, accum: Accum
     }
 }
 
-/// `out = f(a, b)` column by column, `a` and `b` broadcast to `out`'s shape.
+/// Columns `js` of `out = f(a, b)`, `a` and `b` broadcast to `out`'s shape; each column of
+/// `out` written by one thread.
 #[inline(always)]
-fn binary_cols<T: Float>(f: impl Fn(T, T) -> T, a: &Mat<T>, b: &Mat<T>, out: &mut Mat<T>) {
-    let rows = out.nrows();
-    for j in 0..out.ncols() {
+fn binary_cols<T: Float>(
+    f: impl Fn(T, T) -> T,
+    a: &Mat<T>,
+    b: &Mat<T>,
+    out: &ColsMut<'_, T>,
+    js: Range<usize>,
+) {
+    for j in js {
         let (ac, bc) = (col_or_first(a, j), col_or_first(b, j));
-        let o = &mut out.col_as_slice_mut(j)[..rows];
+        // SAFETY: the callers hand each column to one thread.
+        let o = unsafe { out.col(j) };
+        let rows = o.len();
         match (ac.len() == rows, bc.len() == rows) {
             (true, true) => o
                 .iter_mut()
@@ -1317,21 +1339,45 @@ fn binary_backward<T: Float>(
     acc: bool,
 ) {
     let one = T::ONE;
-    vectorized(
-        #[inline(always)]
-        || match (op, wrt_a) {
-            (Binary::Add, _) | (Binary::Sub, true) => reduce_grad(one, g, d, acc),
-            (Binary::Sub, false) => reduce_grad(-one, g, d, acc),
-            (Binary::Mul, true) => partial_grad(|_, b| b, a, b, g, d, acc),
-            (Binary::Mul, false) => partial_grad(|a, _| a, a, b, g, d, acc),
-            (Binary::Div, true) => partial_grad(|_, b| T::ONE / b, a, b, g, d, acc),
-            (Binary::Div, false) => partial_grad(|a, b| -a / (b * b), a, b, g, d, acc),
-            (Binary::Min, true) => partial_grad(|a, b| bool_to(a <= b), a, b, g, d, acc),
-            (Binary::Min, false) => partial_grad(|a, b| bool_to(a > b), a, b, g, d, acc),
-            (Binary::Max, true) => partial_grad(|a, b| bool_to(a >= b), a, b, g, d, acc),
-            (Binary::Max, false) => partial_grad(|a, b| bool_to(a < b), a, b, g, d, acc),
-        },
-    );
+    // Several columns of g land in one column of d: summed in order, on one thread.
+    let one_col = d.ncols() == 1;
+    let (cols, rows) = (g.ncols(), g.nrows());
+    let d = ColsMut::new(d);
+    let run = |js: Range<usize>| {
+        let (d, js) = (&d, js.clone());
+        vectorized(
+            #[inline(always)]
+            || match (op, wrt_a) {
+                (Binary::Add, _) | (Binary::Sub, true) => reduce_grad(one, g, d, one_col, acc, js),
+                (Binary::Sub, false) => reduce_grad(-one, g, d, one_col, acc, js),
+                (Binary::Mul, true) => partial_grad(|_, b| b, a, b, g, d, one_col, acc, js),
+                (Binary::Mul, false) => partial_grad(|a, _| a, a, b, g, d, one_col, acc, js),
+                (Binary::Div, true) => {
+                    partial_grad(|_, b| T::ONE / b, a, b, g, d, one_col, acc, js)
+                }
+                (Binary::Div, false) => {
+                    partial_grad(|a, b| -a / (b * b), a, b, g, d, one_col, acc, js)
+                }
+                (Binary::Min, true) => {
+                    partial_grad(|a, b| bool_to(a <= b), a, b, g, d, one_col, acc, js)
+                }
+                (Binary::Min, false) => {
+                    partial_grad(|a, b| bool_to(a > b), a, b, g, d, one_col, acc, js)
+                }
+                (Binary::Max, true) => {
+                    partial_grad(|a, b| bool_to(a >= b), a, b, g, d, one_col, acc, js)
+                }
+                (Binary::Max, false) => {
+                    partial_grad(|a, b| bool_to(a < b), a, b, g, d, one_col, acc, js)
+                }
+            },
+        )
+    };
+    if one_col {
+        run(0..cols);
+    } else {
+        for_col_ranges(cols, rows, &run);
+    }
 }
 
 #[inline(always)]
@@ -1343,16 +1389,25 @@ fn bool_to<T: Float>(b: bool) -> T {
     }
 }
 
-/// `d (+)= sign · g`, summed over what `d` was broadcast in (a bias gradient is a column sum).
+/// Columns `js` of `d (+)= sign · g`, summed over what `d` was broadcast in (a bias gradient is
+/// a column sum). With `one_col` (`d` has one column), every column of `g` adds into it, and
+/// `js` must be all of them, on one thread.
 #[inline(always)]
-fn reduce_grad<T: Float>(sign: T, g: &Mat<T>, d: &mut Mat<T>, acc: bool) {
+fn reduce_grad<T: Float>(
+    sign: T,
+    g: &Mat<T>,
+    d: &ColsMut<'_, T>,
+    one_col: bool,
+    acc: bool,
+    js: Range<usize>,
+) {
     let rows = g.nrows();
-    let one_col = d.ncols() == 1;
-    for j in 0..g.ncols() {
+    for j in js {
         let gc = g.col_as_slice(j);
         // Several columns of g land in one column of d: all but the first add.
         let acc = acc || (one_col && j > 0);
-        let dc = d.col_as_slice_mut(if one_col { 0 } else { j });
+        // SAFETY: the callers hand each column of `d` to one thread.
+        let dc = unsafe { d.col(if one_col { 0 } else { j }) };
         if dc.len() == rows {
             let dc = &mut dc[..rows];
             match (acc, sign == T::ONE) {
@@ -1368,26 +1423,30 @@ fn reduce_grad<T: Float>(sign: T, g: &Mat<T>, d: &mut Mat<T>, acc: bool) {
     }
 }
 
-/// `d (+)= g · p(a, b)`, summed over what `d` was broadcast in.
+/// Columns `js` of `d (+)= g · p(a, b)`, summed over what `d` was broadcast in (`one_col` as for
+/// [`reduce_grad`]).
 #[inline(always)]
+#[allow(clippy::too_many_arguments)]
 fn partial_grad<T: Float>(
     p: impl Fn(T, T) -> T,
     a: &Mat<T>,
     b: &Mat<T>,
     g: &Mat<T>,
-    d: &mut Mat<T>,
+    d: &ColsMut<'_, T>,
+    one_col: bool,
     acc: bool,
+    js: Range<usize>,
 ) {
     let rows = g.nrows();
-    let one_col = d.ncols() == 1;
-    for j in 0..g.ncols() {
+    for j in js {
         let (ac, bc, gc) = (
             col_or_first(a, j),
             col_or_first(b, j),
             &g.col_as_slice(j)[..rows],
         );
         let acc = acc || (one_col && j > 0);
-        let dc = d.col_as_slice_mut(if one_col { 0 } else { j });
+        // SAFETY: the callers hand each column of `d` to one thread.
+        let dc = unsafe { d.col(if one_col { 0 } else { j }) };
         let full = dc.len() == rows;
         // The operands as functions of the row, each either a column or one broadcast value.
         let term = |r: usize, x: T, y: T| gc[r] * p(x, y);
