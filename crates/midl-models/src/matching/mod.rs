@@ -23,6 +23,7 @@
 mod em;
 mod ot;
 mod per_skill;
+mod reseed;
 mod shared;
 
 use std::fmt;
@@ -76,6 +77,9 @@ pub struct MatchingStats {
     pub log_likelihood: f64,
     /// The Sinkhorn solve of [`Ot`]; `None` for the other variants.
     pub sinkhorn: Option<SinkhornStats>,
+    /// How many split-and-merge re-seedings the update made before its step (0 or 1; only
+    /// [`Em`] with [`EmConfig::reseed_every`] makes any).
+    pub reseeds: u32,
 }
 
 /// The matching variant, by name: `matching = "skill"`, `"em"`, `"ot"` or `"shared"`.
@@ -164,6 +168,7 @@ impl MatchingSettings {
             let key = format!("{prefix}.optim.gate_logit_penalty");
             return Err(invalid(&key, p, "must be non-negative and finite"));
         }
+        self.em.validate(&format!("{prefix}.em"))?;
         self.ot.validate(&format!("{prefix}.ot"))
     }
 }

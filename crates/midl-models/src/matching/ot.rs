@@ -164,6 +164,7 @@ impl<T: Float> Matching<T> for Ot<T> {
             gate_loss,
             log_likelihood,
             sinkhorn: Some(stats),
+            reseeds: 0,
         })
     }
 

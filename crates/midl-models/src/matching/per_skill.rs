@@ -96,6 +96,7 @@ impl<T: Float> Matching<T> for PerSkill<T> {
             gate_loss,
             log_likelihood,
             sinkhorn: None,
+            reseeds: 0,
         })
     }
 

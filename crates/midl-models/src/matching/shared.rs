@@ -77,6 +77,7 @@ impl<T: Float> Matching<T> for Shared<T> {
             gate_loss,
             log_likelihood,
             sinkhorn: None,
+            reseeds: 0,
         })
     }
 

@@ -1,0 +1,124 @@
+//! After warm-up, an EM update that re-seeds its members (split and merge) allocates nothing
+//! either: with re-seeding checked at every update and any net gain accepted, every update
+//! below re-seeds.
+//!
+//! The global allocator of this test binary counts every allocation made while counting is on.
+//! The binary holds this one test, so nothing else allocates while it counts.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+
+use midl_core::rng::Seeds;
+use midl_models::{
+    Batch, EmConfig, Ensemble, EnsembleConfig, GateConfig, MatchingConfig, MatchingSettings,
+    MemberConfig, MlpMemberConfig, WindMemberConfig,
+};
+
+/// The system allocator, counting allocations and reallocations while [`COUNTING`] is set.
+struct Counting;
+
+static COUNTING: AtomicBool = AtomicBool::new(false);
+static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+fn count() {
+    if COUNTING.load(Ordering::Relaxed) {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+    }
+}
+
+// SAFETY: every call goes unchanged to the system allocator; counting touches only atomics,
+// which do not allocate.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        count();
+        // SAFETY: the caller's guarantees on `layout` are passed on as they are.
+        unsafe { System.alloc(layout) }
+    }
+
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        count();
+        // SAFETY: as for `alloc`.
+        unsafe { System.alloc_zeroed(layout) }
+    }
+
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        count();
+        // SAFETY: `ptr` was allocated by `System` through this wrapper with `layout`.
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: `ptr` was allocated by `System` through this wrapper with `layout`.
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// The toy's transitions, varying with `step`.
+fn fill(batch: &mut Batch<f32>, step: usize) {
+    for i in 0..batch.len() {
+        for j in 0..2 {
+            let s = (((i * 7 + j * 3 + step * 11) % 23) as f32 - 11.0) / 11.0;
+            let a = (((i * 5 + j + step) % 9) as f32 - 4.0) / 10.0;
+            batch.s[(i, j)] = s;
+            batch.a[(i, j)] = a;
+            batch.s_next[(i, j)] = s + a + 0.2 * s.signum();
+        }
+        batch.z[i] = (i + step) % 5;
+    }
+}
+
+#[test]
+fn reseeding_updates_allocate_nothing_after_warm_up() {
+    let members = [
+        MemberConfig::Wind(WindMemberConfig::default()),
+        MemberConfig::Mlp(MlpMemberConfig {
+            hidden: vec![16, 16],
+            ..MlpMemberConfig::default()
+        }),
+    ];
+    for member in members {
+        let cfg = EnsembleConfig {
+            member,
+            gate: GateConfig {
+                hidden: vec![16],
+                ..GateConfig::default()
+            },
+            sigma: 0.1,
+            ..EnsembleConfig::default()
+        };
+        let mut ensemble = Ensemble::<f32>::new(&cfg, 2, 2, &Seeds::new(0)).unwrap();
+        let settings = MatchingSettings {
+            em: EmConfig {
+                reseed_every: 1,
+                reseed_min_gain: -1e9,
+                ..EmConfig::default()
+            },
+            ..MatchingSettings::default()
+        };
+        let mut m = MatchingConfig::Em.build(&settings, &ensemble).unwrap();
+        let mut batch = Batch::zeros(64, 2, 2);
+        // The first update takes no check (no step done yet); the second re-seeds.
+        for t in 0..3 {
+            fill(&mut batch, t);
+            m.update(&mut ensemble, &batch).unwrap();
+        }
+        ALLOCATIONS.store(0, Ordering::Relaxed);
+        COUNTING.store(true, Ordering::SeqCst);
+        let mut reseeds = 0;
+        for t in 3..8 {
+            fill(&mut batch, t);
+            reseeds += m.update(&mut ensemble, &batch).unwrap().reseeds;
+        }
+        COUNTING.store(false, Ordering::SeqCst);
+        let n = ALLOCATIONS.load(Ordering::Relaxed);
+        assert_eq!(reseeds, 5, "{:?}: every update re-seeds", cfg.member);
+        assert_eq!(
+            n, 0,
+            "{:?}: {n} allocations in 5 re-seeding updates",
+            cfg.member
+        );
+    }
+}
