@@ -76,16 +76,22 @@
 //! wind members predict `s + a + w_z` everywhere. A shared quadrant and a quadrant of one's own
 //! earn the same, and per-skill members follow their skill wherever it drifts.
 //!
-//! Two readings make the result robust, and both are the defaults:
+//! Three readings make the result robust, and all three are the toy's defaults
+//! (`configs/toy.toml`):
 //! - **EM matching** (G.1, `matching = "em"`): members follow the data by their posterior, not
 //!   the skill that collected it, so every quadrant that any skill (or `z'`) visits pulls the
-//!   member that explains it best, and two members on one quadrant split when data of another
-//!   arrives.
+//!   member that explains it best.
+//! - **Split-and-merge re-seeding of EM** (`matching_settings.em.reseed_every = 250`, not in the
+//!   paper; midl-models' `Em` docs). Generalised EM alone can sit with two members on one wind
+//!   while a third sits between two winds and the gate routes both quadrants to it; with winds
+//!   at 0°, 100°, 225° and 300° it did so in 5 of 10 seeds. Every 250 updates the batch is
+//!   checked for one member that explains two clusters and another that explains nothing the
+//!   others do not; the second becomes a copy of the first and EM separates them.
 //! - **Spread wind members** (`ensemble.member.init = "spread"`, midl-models' `WindInit`): the
 //!   four directions start evenly spaced in angle with one random rotation. With independent
 //!   random directions, two members often start nearest the same true wind (for four
-//!   directions, all four start in different basins only 4!/4⁴ ≈ 9% of the time) and EM then
-//!   recovers all four winds in about half the seeds.
+//!   directions, all four start in different basins only 4!/4⁴ ≈ 9% of the time); EM without
+//!   re-seeding then recovered all four winds in 6 of 10 seeds, with re-seeding in 10 of 10.
 //!
 //! UMP's gated mixture on its exploration data (matching `shared`) profits from the spread start
 //! as much as MIDL with EM does: on the toy the matching, not the skills' data, decides the
