@@ -31,8 +31,8 @@ use midl_core::nn::Activation;
 use midl_envs::PointMassWindConfig;
 use midl_models::member::WindInit;
 use midl_models::{
-    EnsembleConfig, GateConfig, MatchingConfig, MatchingSettings, MemberConfig, RewardConfig,
-    RewardSettings, WindMemberConfig,
+    EmConfig, EnsembleConfig, GateConfig, MatchingConfig, MatchingSettings, MemberConfig,
+    RewardConfig, RewardSettings, WindMemberConfig,
 };
 use serde::{Deserialize, Serialize};
 
@@ -175,7 +175,9 @@ pub struct ExperimentConfig {
     /// evenly spread in angle (`init = "spread"`, [`WindInit::Spread`]), `σ = 0.1`, and a gate
     /// `(s, a) → 32 → 4` with ReLU.
     pub ensemble: EnsembleConfig,
-    /// Settings of the matching variants (only the chosen variant's table is read).
+    /// Settings of the matching variants (only the chosen variant's table is read). Default
+    /// midl-models' defaults but for EM's split-and-merge re-seeding, which the toy turns on
+    /// (`reseed_every = 250`; `configs/toy.toml` says why).
     pub matching_settings: MatchingSettings,
     /// Settings of the intrinsic rewards (only the method's reward's table is read).
     pub reward_settings: RewardSettings,
@@ -227,7 +229,13 @@ impl Default for ExperimentConfig {
                 },
                 ..EnsembleConfig::default()
             },
-            matching_settings: MatchingSettings::default(),
+            matching_settings: MatchingSettings {
+                em: EmConfig {
+                    reseed_every: 250,
+                    ..EmConfig::default()
+                },
+                ..MatchingSettings::default()
+            },
             reward_settings: RewardSettings::default(),
         }
     }

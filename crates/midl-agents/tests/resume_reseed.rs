@@ -17,7 +17,8 @@ fn scratch(name: &str) -> PathBuf {
 }
 
 /// 1000 steps of MIDL with EM, a checkpoint every 300 steps; with `reseed`, a re-seeding check
-/// every 50 updates that accepts any pair, so that each of the run's ten checks re-seeds.
+/// every 50 updates that accepts any pair, so that each of the run's ten checks re-seeds;
+/// without, none at all.
 fn config(reseed: bool) -> ExperimentConfig {
     let mut sets = vec![
         "steps=1000",
@@ -33,6 +34,8 @@ fn config(reseed: bool) -> ExperimentConfig {
             "matching_settings.em.reseed_every=50",
             "matching_settings.em.reseed_min_gain=-1e9",
         ]);
+    } else {
+        sets.push("matching_settings.em.reseed_every=0");
     }
     let sets: Vec<String> = sets.iter().map(|s| s.to_string()).collect();
     ExperimentConfig::load("", &sets).unwrap()
