@@ -9,9 +9,11 @@
 //! - [`ot`]: log-domain Sinkhorn.
 //! - [`rng`]: one run seed forked into named streams.
 //! - [`checkpoint`]: safetensors in PyTorch's layout.
+//! - [`alloc_count`]: counting allocations, for the tests that show a hot loop allocates nothing.
 //!
 //! Everything is generic over [`Float`] (`f32` for training, `f64` for gradient checks).
 
+pub mod alloc_count;
 pub mod checkpoint;
 pub mod dist;
 mod error;

@@ -2,9 +2,7 @@
 //! distributions, the tape and no-tape forward passes agreeing, and gradient checks of whole
 //! MLPs against central finite differences.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
+use midl_core::alloc_count::{self, Counting};
 use midl_core::nn::{
     orthogonal, xavier_uniform, Activation, Init, LayerNorm, Linear, Mlp, MlpConfig, MlpWorkspace,
 };
@@ -14,37 +12,9 @@ use proptest::prelude::*;
 
 // ------------------------------------------------------------------ allocation counting
 
-/// Counts the allocations made by the current thread, so that a test can assert that a hot
-/// path makes none while other tests run on other threads.
-struct CountingAlloc;
-
-thread_local! {
-    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
-}
-
-unsafe impl GlobalAlloc for CountingAlloc {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: `ptr` came from `System.alloc` with this layout.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
+// Counts per thread: the other tests run on other threads.
 #[global_allocator]
-static GLOBAL: CountingAlloc = CountingAlloc;
-
-fn allocations() -> usize {
-    ALLOCATIONS.with(|c| c.get())
-}
+static GLOBAL: Counting = Counting;
 
 // ------------------------------------------------------------------ helpers
 
@@ -439,24 +409,24 @@ fn forward_inference_allocates_nothing_after_the_first_call() {
         let big: Mat<f32> = normal_mat(537, 56, &mut r);
         let small: Mat<f32> = normal_mat(100, 56, &mut r);
         let mut ws = MlpWorkspace::new();
-        let before = allocations();
-        let first = mlp
-            .forward_inference(&store, big.as_ref(), &mut ws)
-            .to_owned();
-        assert!(
-            allocations() > before,
-            "the counter sees the first call size the workspace"
-        );
-        let before = allocations();
-        let ptr = mlp
-            .forward_inference(&store, big.as_ref(), &mut ws)
-            .as_ptr();
-        let again = mlp
-            .forward_inference(&store, small.as_ref(), &mut ws)
-            .as_ptr();
-        let last = mlp.forward_inference(&store, big.as_ref(), &mut ws);
+        let (first, n) = alloc_count::on_this_thread(|| {
+            mlp.forward_inference(&store, big.as_ref(), &mut ws)
+                .to_owned()
+        });
+        assert!(n > 0, "the counter sees the first call size the workspace");
+        let ((ptr, again), n) = alloc_count::on_this_thread(|| {
+            let ptr = mlp
+                .forward_inference(&store, big.as_ref(), &mut ws)
+                .as_ptr();
+            let again = mlp
+                .forward_inference(&store, small.as_ref(), &mut ws)
+                .as_ptr();
+            (ptr, again)
+        });
+        let (last, n_last) =
+            alloc_count::on_this_thread(|| mlp.forward_inference(&store, big.as_ref(), &mut ws));
         assert_eq!(
-            allocations() - before,
+            n + n_last,
             0,
             "layer norm {layer_norm}: forward_inference allocated"
         );

@@ -1,9 +1,7 @@
 //! Adam against hand-derived updates and PyTorch's numbers, its state round trip, gradient
 //! clipping and Polyak updates.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
+use midl_core::alloc_count::{self, Counting};
 use midl_core::optim::{
     clip_grad_norm, clip_grad_norm_of, grad_norm, polyak_update, Adam, AdamConfig,
 };
@@ -11,36 +9,9 @@ use midl_core::{Error, Float, Mat, ParamStore};
 
 // ------------------------------------------------------------------ allocation counting
 
-/// Counts the allocations made by the current thread (other tests run on other threads).
-struct CountingAlloc;
-
-thread_local! {
-    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
-}
-
-unsafe impl GlobalAlloc for CountingAlloc {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: `ptr` came from `System.alloc` with this layout.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
-        // SAFETY: forwarded unchanged to the system allocator.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
+// Counts per thread: the other tests run on other threads.
 #[global_allocator]
-static GLOBAL: CountingAlloc = CountingAlloc;
-
-fn allocations() -> usize {
-    ALLOCATIONS.with(|c| c.get())
-}
+static GLOBAL: Counting = Counting;
 
 // ------------------------------------------------------------------ helpers
 
@@ -411,11 +382,12 @@ fn adam_step_allocates_nothing() {
             ..AdamConfig::default()
         },
     );
-    let before = allocations();
-    for _ in 0..3 {
-        adam.step(&mut store);
-    }
-    assert_eq!(allocations() - before, 0);
+    let ((), n) = alloc_count::on_this_thread(|| {
+        for _ in 0..3 {
+            adam.step(&mut store);
+        }
+    });
+    assert_eq!(n, 0);
 }
 
 // ------------------------------------------------------------------ clipping

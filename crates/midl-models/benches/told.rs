@@ -21,12 +21,11 @@
 //! checks that its second call allocates nothing on the calling thread (with one thread; with
 //! more it reports the count, faer's thread pool allocates job records).
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::hint::black_box;
 use std::time::Duration;
 
 use criterion::{criterion_group, criterion_main, Criterion};
+use midl_core::alloc_count::{self, Counting};
 use midl_core::rng::{fill_normal, uniform, Seeds};
 use midl_models::{SequenceBatch, Told, ToldConfig, WorldModel};
 use midl_plan::{Mode, Mppi, MppiConfig, Planner};
@@ -37,50 +36,6 @@ const BATCH: usize = 512;
 const HORIZON: usize = 5;
 const N_EXPERTS: usize = 4;
 
-/// The system allocator, counting the calling thread's allocations while its `COUNTING` is set.
-struct Counting;
-
-thread_local! {
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
-}
-
-fn count() {
-    // `try_with`: the allocator also runs while a thread's locals are torn down.
-    let _ = COUNTING.try_with(|on| {
-        if on.get() {
-            let _ = ALLOCATIONS.try_with(|n| n.set(n.get() + 1));
-        }
-    });
-}
-
-// SAFETY: every call goes unchanged to the system allocator; counting touches only
-// constant-initialised thread locals without destructors, which do not allocate.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        count();
-        // SAFETY: the caller's guarantees on `layout` are passed on.
-        unsafe { System.alloc(layout) }
-    }
-
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        count();
-        // SAFETY: as for `alloc`.
-        unsafe { System.alloc_zeroed(layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        count();
-        // SAFETY: `ptr` came from `System` through this wrapper with `layout`.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: as for `realloc`.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
-
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
@@ -89,11 +44,9 @@ static GLOBAL: Counting = Counting;
 #[track_caller]
 fn assert_steady<R>(case: &str, mut f: impl FnMut() -> R) {
     black_box(f());
-    ALLOCATIONS.with(|n| n.set(0));
-    COUNTING.with(|on| on.set(true));
-    black_box(f());
-    COUNTING.with(|on| on.set(false));
-    let n = ALLOCATIONS.with(|n| n.get());
+    let ((), n) = alloc_count::on_this_thread(|| {
+        black_box(f());
+    });
     if midl_core::threads() == 1 {
         assert_eq!(n, 0, "{case}: the second call allocated {n} times");
     } else if n > 0 {

@@ -5,53 +5,12 @@
 //! The global allocator of this test binary counts every allocation made while counting is on.
 //! The binary holds this one test, so nothing else allocates while it counts.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-
+use midl_core::alloc_count::{self, Counting};
 use midl_core::rng::Seeds;
 use midl_models::{
     Batch, EmConfig, Ensemble, EnsembleConfig, GateConfig, MatchingConfig, MatchingSettings,
     MemberConfig, MlpMemberConfig, WindMemberConfig,
 };
-
-/// The system allocator, counting allocations and reallocations while [`COUNTING`] is set.
-struct Counting;
-
-static COUNTING: AtomicBool = AtomicBool::new(false);
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-fn count() {
-    if COUNTING.load(Ordering::Relaxed) {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-    }
-}
-
-// SAFETY: every call goes unchanged to the system allocator; counting touches only atomics,
-// which do not allocate.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        count();
-        // SAFETY: the caller's guarantees on `layout` are passed on as they are.
-        unsafe { System.alloc(layout) }
-    }
-
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        count();
-        // SAFETY: as for `alloc`.
-        unsafe { System.alloc_zeroed(layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        count();
-        // SAFETY: `ptr` was allocated by `System` through this wrapper with `layout`.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: `ptr` was allocated by `System` through this wrapper with `layout`.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
 
 #[global_allocator]
 static GLOBAL: Counting = Counting;
@@ -105,15 +64,14 @@ fn reseeding_updates_allocate_nothing_after_warm_up() {
             fill(&mut batch, t);
             m.update(&mut ensemble, &batch).unwrap();
         }
-        ALLOCATIONS.store(0, Ordering::Relaxed);
-        COUNTING.store(true, Ordering::SeqCst);
-        let mut reseeds = 0;
-        for t in 3..8 {
-            fill(&mut batch, t);
-            reseeds += m.update(&mut ensemble, &batch).unwrap().reseeds;
-        }
-        COUNTING.store(false, Ordering::SeqCst);
-        let n = ALLOCATIONS.load(Ordering::Relaxed);
+        let (reseeds, n) = alloc_count::on_every_thread(|| {
+            let mut reseeds = 0;
+            for t in 3..8 {
+                fill(&mut batch, t);
+                reseeds += m.update(&mut ensemble, &batch).unwrap().reseeds;
+            }
+            reseeds
+        });
         assert_eq!(reseeds, 5, "{:?}: every update re-seeds", cfg.member);
         assert_eq!(
             n, 0,

@@ -4,53 +4,12 @@
 //! The global allocator of this test binary counts every allocation made while counting is on.
 //! The binary holds this one test, so nothing else allocates while it counts.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
-
+use midl_core::alloc_count::{self, Counting};
 use midl_core::rng::Seeds;
 use midl_models::{
     Batch, Ensemble, EnsembleConfig, GateConfig, MatchingConfig, MatchingSettings, MemberConfig,
     MlpMemberConfig, RewardConfig, RewardSettings, WindMemberConfig,
 };
-
-/// The system allocator, counting allocations and reallocations while [`COUNTING`] is set.
-struct Counting;
-
-static COUNTING: AtomicBool = AtomicBool::new(false);
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-fn count() {
-    if COUNTING.load(Ordering::Relaxed) {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-    }
-}
-
-// SAFETY: every call goes unchanged to the system allocator; counting touches only atomics,
-// which do not allocate.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        count();
-        // SAFETY: the caller's guarantees on `layout` are passed on as they are.
-        unsafe { System.alloc(layout) }
-    }
-
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        count();
-        // SAFETY: as for `alloc`.
-        unsafe { System.alloc_zeroed(layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        count();
-        // SAFETY: `ptr` was allocated by `System` through this wrapper with `layout`.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: `ptr` was allocated by `System` through this wrapper with `layout`.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
 
 #[global_allocator]
 static GLOBAL: Counting = Counting;
@@ -118,13 +77,11 @@ fn updates_and_rewards_allocate_nothing_after_warm_up() {
                 for t in 0..2 {
                     step(t, &mut ensemble);
                 }
-                ALLOCATIONS.store(0, Ordering::Relaxed);
-                COUNTING.store(true, Ordering::SeqCst);
-                for t in 2..7 {
-                    step(t, &mut ensemble);
-                }
-                COUNTING.store(false, Ordering::SeqCst);
-                let n = ALLOCATIONS.load(Ordering::Relaxed);
+                let ((), n) = alloc_count::on_every_thread(|| {
+                    for t in 2..7 {
+                        step(t, &mut ensemble);
+                    }
+                });
                 assert_eq!(
                     n, 0,
                     "{:?} with {matching:?} and {reward:?}: {n} allocations in 5 steps",
