@@ -55,6 +55,7 @@ use serde::{Deserialize, Serialize};
 use crate::gemm::matmul;
 use crate::kernels::{unary_forward, Unary};
 use crate::rng::{fill_normal, uniform};
+use crate::threads::{for_col_ranges, ColsMut};
 use crate::{Float, ParamId, ParamStore, Tape, Var};
 
 /// Elements per stack chunk in the fused bias + activation passes: the kernel reads one slice
@@ -912,9 +913,14 @@ impl Mlp {
                 }
             } else {
                 let act = if k < last { hidden } else { output };
-                for r in 0..n {
-                    bias_act_features(act, bias, next.col_as_slice_mut(r), &mut tmp);
-                }
+                let (samples, bias) = (ColsMut::new(next), &*bias);
+                for_col_ranges(n, lin.out_dim, &|rs| {
+                    let mut tmp = [T::ZERO; CHUNK];
+                    for r in rs {
+                        // SAFETY: each sample's column is written by one thread.
+                        bias_act_features(act, bias, unsafe { samples.col(r) }, &mut tmp);
+                    }
+                });
             }
             core::mem::swap(&mut cur, &mut next);
         }

@@ -2,7 +2,9 @@
 //!
 //! One test function: the thread count is process-wide, and tests in one binary run at once.
 
+use midl_core::nn::{Mlp, MlpConfig, MlpWorkspace};
 use midl_core::optim::{Adam, AdamConfig};
+use midl_core::rng::Seeds;
 use midl_core::{set_threads, Mat, ParamStore, Tape};
 
 /// Values and gradients of a graph of element-wise ops (broadcasts both ways included) on a
@@ -61,6 +63,25 @@ fn run(threads: usize) -> Vec<u32> {
     bits
 }
 
+/// An MLP's no-tape forward pass (56 → 1024 → 1024 → 50, ELU) on a planning batch of 537.
+fn forward(threads: usize) -> Mat<f32> {
+    set_threads(threads);
+    let mut store = ParamStore::<f32>::new();
+    let mlp = Mlp::new(
+        &mut store,
+        "f",
+        &MlpConfig::new(&[56, 1024, 1024, 50]),
+        &mut Seeds::new(3).fork("init", 0),
+    );
+    let x = Mat::from_fn(537, 56, |i, j| ((i * 13 + j * 7) % 29) as f32 / 14.0 - 1.0);
+    let mut ws = MlpWorkspace::new();
+    let y = mlp
+        .forward_inference(&store, x.as_ref(), &mut ws)
+        .to_owned();
+    set_threads(1);
+    y
+}
+
 #[test]
 fn elementwise_ops_and_adam_give_the_same_bits_on_two_threads() {
     let one = run(1);
@@ -68,4 +89,21 @@ fn elementwise_ops_and_adam_give_the_same_bits_on_two_threads() {
     assert_eq!(one.len(), two.len());
     let differ = one.iter().zip(&two).filter(|(a, b)| a != b).count();
     assert_eq!(differ, 0, "{differ} of {} values differ", one.len());
+
+    // The no-tape forward pass splits its bias-and-activation passes too; its products of
+    // column-major matrices (faer's, in column ranges) may round differently on two threads.
+    let (one, two) = (forward(1), forward(2));
+    assert_eq!(
+        forward(2),
+        two,
+        "two threads: the same bits on a second run"
+    );
+    let worst = (0..50)
+        .flat_map(|j| (0..537).map(move |i| (i, j)))
+        .map(|(i, j)| (one[(i, j)] - two[(i, j)]).abs() / (1.0 + one[(i, j)].abs()))
+        .fold(0.0f32, f32::max);
+    assert!(
+        worst < 1e-5,
+        "forward_inference on 1 and 2 threads differs by {worst}"
+    );
 }
