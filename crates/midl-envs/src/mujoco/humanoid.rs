@@ -113,11 +113,12 @@ impl Domain for Humanoid {
     }
 
     fn initialize_episode(&self, physics: &mut Physics, rng: &mut dyn RngCore, _task: usize) {
-        // dm_control: randomise and run mj_forward until nothing penetrates.
+        // dm_control: randomise and run mj_forward until nothing penetrates. Only the contact
+        // count is read between attempts, so the collision stage alone finds it
+        // (`Physics::touches`); `DmcEnv::reset` ends with the full `mj_forward`.
         loop {
             physics.randomize_limited_and_rotational_joints(rng);
-            physics.after_reset();
-            if physics.ncon() == 0 {
+            if !physics.touches() {
                 break;
             }
         }

@@ -232,6 +232,18 @@ impl Physics {
         self.data.model_opt_mut().disableflags = saved;
     }
 
+    /// Whether anything touches at the current positions, found by MuJoCo's kinematics and
+    /// collision stages alone (`mj_kinematics`, `mj_collision`), which find the contacts a full
+    /// `mj_forward` would, for a fraction of its cost. For the rejection loops of the
+    /// initial-state samplers, where dm_control runs a whole `mj_forward` per attempt only to
+    /// read `ncon`; [`DmcEnv::reset`](super::DmcEnv) finishes with [`Physics::after_reset`],
+    /// so the state it leaves is dm_control's.
+    pub(crate) fn touches(&mut self) -> bool {
+        self.data.kinematics();
+        self.data.collision();
+        self.ncon() > 0
+    }
+
     /// Sets the controls and advances one control step. With [`StepScheme::DmControl`], the
     /// way dm_control's legacy `Physics.step` does (`legacy_step = True`): `mj_step2` (the
     /// position stage of this state is already computed), `n_sub_steps - 1` full `mj_step`s,

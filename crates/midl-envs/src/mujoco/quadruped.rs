@@ -211,7 +211,10 @@ impl Domain for Quadruped {
         }
         let norm = q.iter().map(|v| v * v).sum::<f64>().sqrt();
         let q = q.map(|v| v / norm);
-        // dm_control's `_find_non_contacting_height`: each attempt is a full reset context.
+        // dm_control's `_find_non_contacting_height`: each attempt is a full reset context (the
+        // data reset, then the pose); its `mj_forward` only serves to count contacts here, so
+        // the collision stage alone does (`Physics::touches`), and `DmcEnv::reset` ends with
+        // the full one.
         let mut z = 0.0;
         for attempt in 0.. {
             assert!(
@@ -222,8 +225,7 @@ impl Domain for Quadruped {
             let qpos = physics.data.qpos_mut();
             qpos[self.root..self.root + 3].copy_from_slice(&[0.0, 0.0, z]);
             qpos[self.root + 3..self.root + 7].copy_from_slice(&q);
-            physics.after_reset();
-            if physics.data.ffi().ncon == 0 {
+            if !physics.touches() {
                 break;
             }
             z += 0.01;
