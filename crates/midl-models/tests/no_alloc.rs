@@ -1,14 +1,14 @@
 //! After warm-up, a matching update and an intrinsic reward allocate nothing: the training hot
 //! path runs once per environment step.
 //!
-//! The global allocator of this test binary counts every allocation made while counting is on.
-//! The binary holds this one test, so nothing else allocates while it counts.
+//! The global allocator of this test binary counts the allocations of the test's own thread
+//! (`alloc_count::on_this_thread`; everything here runs on it, with one thread).
 
 use midl_core::alloc_count::{self, Counting};
 use midl_core::rng::Seeds;
 use midl_models::{
-    Batch, Ensemble, EnsembleConfig, GateConfig, MatchingConfig, MatchingSettings, MemberConfig,
-    MlpMemberConfig, RewardConfig, RewardSettings, WindMemberConfig,
+    Batch, EmConfig, Ensemble, EnsembleConfig, GateConfig, MatchingConfig, MatchingSettings,
+    MemberConfig, MlpMemberConfig, RewardConfig, RewardSettings, WindMemberConfig,
 };
 
 #[global_allocator]
@@ -77,7 +77,7 @@ fn updates_and_rewards_allocate_nothing_after_warm_up() {
                 for t in 0..2 {
                     step(t, &mut ensemble);
                 }
-                let ((), n) = alloc_count::on_every_thread(|| {
+                let ((), n) = alloc_count::on_this_thread(|| {
                     for t in 2..7 {
                         step(t, &mut ensemble);
                     }
@@ -89,5 +89,59 @@ fn updates_and_rewards_allocate_nothing_after_warm_up() {
                 );
             }
         }
+    }
+}
+
+/// An EM update that re-seeds its members (split and merge) allocates nothing either: with
+/// re-seeding checked at every update and any net gain accepted, every update below re-seeds.
+#[test]
+fn reseeding_updates_allocate_nothing_after_warm_up() {
+    let members = [
+        MemberConfig::Wind(WindMemberConfig::default()),
+        MemberConfig::Mlp(MlpMemberConfig {
+            hidden: vec![16, 16],
+            ..MlpMemberConfig::default()
+        }),
+    ];
+    for member in members {
+        let cfg = EnsembleConfig {
+            member,
+            gate: GateConfig {
+                hidden: vec![16],
+                ..GateConfig::default()
+            },
+            sigma: 0.1,
+            ..EnsembleConfig::default()
+        };
+        let mut ensemble = Ensemble::<f32>::new(&cfg, 2, 2, &Seeds::new(0)).unwrap();
+        let settings = MatchingSettings {
+            em: EmConfig {
+                reseed_every: 1,
+                reseed_min_gain: -1e9,
+                ..EmConfig::default()
+            },
+            ..MatchingSettings::default()
+        };
+        let mut m = MatchingConfig::Em.build(&settings, &ensemble).unwrap();
+        let mut batch = Batch::zeros(64, 2, 2);
+        // The first update takes no check (no step done yet); the second re-seeds.
+        for t in 0..3 {
+            fill(&mut batch, t);
+            m.update(&mut ensemble, &batch).unwrap();
+        }
+        let (reseeds, n) = alloc_count::on_this_thread(|| {
+            let mut reseeds = 0;
+            for t in 3..8 {
+                fill(&mut batch, t);
+                reseeds += m.update(&mut ensemble, &batch).unwrap().reseeds;
+            }
+            reseeds
+        });
+        assert_eq!(reseeds, 5, "{:?}: every update re-seeds", cfg.member);
+        assert_eq!(
+            n, 0,
+            "{:?}: {n} allocations in 5 re-seeding updates",
+            cfg.member
+        );
     }
 }
