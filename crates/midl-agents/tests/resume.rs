@@ -98,6 +98,33 @@ fn midl_with_em_resumes_exactly_from_any_step() {
 }
 
 #[test]
+fn midl_with_reseeding_em_resumes_exactly_from_any_step() {
+    // EM's split-and-merge re-seeding keeps no state of its own (it is checked by the members'
+    // Adam step count and is deterministic given the batch). A check every 50 updates that
+    // accepts any pair re-seeds at each of the run's ten checks.
+    let reseeding = config(&[
+        "method=midl",
+        "matching=em",
+        "matching_settings.em.reseed_every=50",
+        "matching_settings.em.reseed_min_gain=-1e9",
+    ]);
+    let plain = config(&[
+        "method=midl",
+        "matching=em",
+        "matching_settings.em.reseed_every=0",
+    ]);
+    let root = scratch("reseed-effect");
+    let with = run_pretrain(&reseeding, &root.join("with")).unwrap();
+    let without = run_pretrain(&plain, &root.join("without")).unwrap();
+    assert_ne!(
+        with.learned_winds, without.learned_winds,
+        "the re-seedings changed the run"
+    );
+    std::fs::remove_dir_all(root).unwrap();
+    check_resume("midl-em-reseed", &reseeding, &[137, 470, 999]);
+}
+
+#[test]
 fn ump_with_shared_matching_resumes_exactly() {
     check_resume(
         "ump-shared",
