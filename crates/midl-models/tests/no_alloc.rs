@@ -29,8 +29,9 @@ fn fill(batch: &mut Batch<f32>, step: usize) {
     }
 }
 
-#[test]
-fn updates_and_rewards_allocate_nothing_after_warm_up() {
+/// Small ensembles of each member kind (wind, MLP 16-16) with a 16-unit gate and members' std
+/// `sigma`.
+fn small_ensembles(sigma: f64) -> [EnsembleConfig; 2] {
     let members = [
         MemberConfig::Wind(WindMemberConfig::default()),
         MemberConfig::Mlp(MlpMemberConfig {
@@ -38,15 +39,20 @@ fn updates_and_rewards_allocate_nothing_after_warm_up() {
             ..MlpMemberConfig::default()
         }),
     ];
-    for member in members {
-        let cfg = EnsembleConfig {
-            member,
-            gate: GateConfig {
-                hidden: vec![16],
-                ..GateConfig::default()
-            },
-            ..EnsembleConfig::default()
-        };
+    members.map(|member| EnsembleConfig {
+        member,
+        gate: GateConfig {
+            hidden: vec![16],
+            ..GateConfig::default()
+        },
+        sigma,
+        ..EnsembleConfig::default()
+    })
+}
+
+#[test]
+fn updates_and_rewards_allocate_nothing_after_warm_up() {
+    for cfg in small_ensembles(EnsembleConfig::default().sigma) {
         let seeds = Seeds::new(0);
         let mut ensemble = Ensemble::<f32>::new(&cfg, 2, 2, &seeds).unwrap();
         let mut batch = Batch::zeros(64, 2, 2);
@@ -96,23 +102,7 @@ fn updates_and_rewards_allocate_nothing_after_warm_up() {
 /// re-seeding checked at every update and any net gain accepted, every update below re-seeds.
 #[test]
 fn reseeding_updates_allocate_nothing_after_warm_up() {
-    let members = [
-        MemberConfig::Wind(WindMemberConfig::default()),
-        MemberConfig::Mlp(MlpMemberConfig {
-            hidden: vec![16, 16],
-            ..MlpMemberConfig::default()
-        }),
-    ];
-    for member in members {
-        let cfg = EnsembleConfig {
-            member,
-            gate: GateConfig {
-                hidden: vec![16],
-                ..GateConfig::default()
-            },
-            sigma: 0.1,
-            ..EnsembleConfig::default()
-        };
+    for cfg in small_ensembles(0.1) {
         let mut ensemble = Ensemble::<f32>::new(&cfg, 2, 2, &Seeds::new(0)).unwrap();
         let settings = MatchingSettings {
             em: EmConfig {
