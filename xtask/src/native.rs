@@ -365,6 +365,42 @@ fn mean_se(v: &[f64]) -> (f64, f64) {
     (mean, (var / n).sqrt())
 }
 
+/// A table cell: mean ± standard error, rounded to whole returns.
+fn cell(v: &[f64]) -> String {
+    let (m, se) = mean_se(v);
+    format!("{m:.0} ± {se:.0}")
+}
+
+/// One figure of each seed's run, per method in [`METHODS`]' order (empty where none ran).
+fn per_method(
+    results: &BTreeMap<(&str, &str, &str), Vec<Finetuned>>,
+    domain: &str,
+    task: &str,
+    figure: fn(&Finetuned) -> f64,
+) -> [Vec<f64>; 3] {
+    METHODS.map(|method| {
+        results
+            .get(&(domain, task, method))
+            .map(|r| r.iter().map(figure).collect())
+            .unwrap_or_default()
+    })
+}
+
+/// The method whose mean is above both others' (a tie counts for none).
+fn best_mean(values: &[Vec<f64>; 3]) -> Option<usize> {
+    let means = values.each_ref().map(|v| mean_se(v).0);
+    (0..3).find(|&a| (0..3).all(|b| b == a || means[a] > means[b]))
+}
+
+/// A task's row of a summary table.
+fn task_row(domain: &str, task: &str, values: &[Vec<f64>; 3]) -> String {
+    let mut row = format!("| {domain} | {task} |");
+    for v in values {
+        let _ = write!(row, " {} |", cell(v));
+    }
+    row
+}
+
 fn summary_md(
     args: &Args,
     results: &BTreeMap<(&str, &str, &str), Vec<Finetuned>>,
@@ -403,35 +439,23 @@ fn summary_md(
         md,
         "| Domain | Task | MIDL | UMP | Oracle |\n|---|---|---|---|---|"
     );
-    let cell = |v: &[f64]| {
-        let (m, se) = mean_se(v);
-        format!("{m:.0} ± {se:.0}")
-    };
     let mut wins = [0usize; 3];
     let mut tasks = 0;
     for (domain, ts) in DOMAINS {
         // Per-seed domain totals, so the total's standard error is over seeds too.
         let mut totals = vec![vec![0.0; args.seeds as usize]; 3];
         for task in ts {
-            let mut row = format!("| {domain} | {task} |");
-            let mut means = [0.0; 3];
-            for (m, method) in METHODS.iter().enumerate() {
-                let v: Vec<f64> = results
-                    .get(&(domain, *task, *method))
-                    .map(|r| r.iter().map(|f| f.eval_return).collect())
-                    .unwrap_or_default();
-                for (t, x) in totals[m].iter_mut().zip(&v) {
+            let values = per_method(results, domain, task, |f| f.eval_return);
+            for (total, v) in totals.iter_mut().zip(&values) {
+                for (t, x) in total.iter_mut().zip(v) {
                     *t += x;
                 }
-                means[m] = mean_se(&v).0;
-                let _ = write!(row, " {} |", cell(&v));
             }
-            // A task counts for a method only when its mean is above both others'.
-            if let Some(best) = (0..3).find(|&a| (0..3).all(|b| b == a || means[a] > means[b])) {
+            if let Some(best) = best_mean(&values) {
                 wins[best] += 1;
             }
             tasks += 1;
-            let _ = writeln!(md, "{row}");
+            let _ = writeln!(md, "{}", task_row(domain, task, &values));
         }
         let _ = writeln!(
             md,
@@ -464,20 +488,11 @@ fn summary_md(
     let mut early_wins = [0usize; 3];
     for (domain, ts) in DOMAINS {
         for task in ts {
-            let mut row = format!("| {domain} | {task} |");
-            let mut means = [0.0; 3];
-            for (m, method) in METHODS.iter().enumerate() {
-                let v: Vec<f64> = results
-                    .get(&(domain, *task, *method))
-                    .map(|r| r.iter().map(|f| f.early_return).collect())
-                    .unwrap_or_default();
-                means[m] = mean_se(&v).0;
-                let _ = write!(row, " {} |", cell(&v));
-            }
-            if let Some(best) = (0..3).find(|&a| (0..3).all(|b| b == a || means[a] > means[b])) {
+            let values = per_method(results, domain, task, |f| f.early_return);
+            if let Some(best) = best_mean(&values) {
                 early_wins[best] += 1;
             }
-            let _ = writeln!(md, "{row}");
+            let _ = writeln!(md, "{}", task_row(domain, task, &values));
         }
     }
     let _ = writeln!(
