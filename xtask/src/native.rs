@@ -62,6 +62,9 @@ pub struct Scale {
     name: &'static str,
     pretrain_steps: usize,
     finetune_steps: usize,
+    /// TOLD updates per agent step while finetuning (`train.updates_per_step`), the same for
+    /// all three methods: two let the Oracle solve cart-pole swing-up in 10 000 steps.
+    finetune_updates: usize,
     seed_steps: usize,
     eval_episodes: usize,
     seeds: u64,
@@ -71,6 +74,7 @@ const SMOKE: Scale = Scale {
     name: "smoke",
     pretrain_steps: 2000,
     finetune_steps: 2000,
+    finetune_updates: 2,
     seed_steps: 1000,
     eval_episodes: 1,
     seeds: 1,
@@ -80,6 +84,7 @@ const SMALL: Scale = Scale {
     name: "small",
     pretrain_steps: 15_000,
     finetune_steps: 10_000,
+    finetune_updates: 2,
     seed_steps: 1000,
     eval_episodes: 2,
     seeds: 3,
@@ -238,6 +243,7 @@ pub fn reproduce(args: &Args) -> Result<()> {
                     sets.extend([
                         format!("env.task={task}"),
                         format!("steps={}", s.finetune_steps),
+                        format!("train.updates_per_step={}", s.finetune_updates),
                     ]);
                     let mut cmd = midl_cmd(&midl, &root, "finetune", &sets, &dir);
                     if method != "oracle" {
@@ -423,8 +429,8 @@ fn summary_md(
          steps each, per-step rewards in [0, 1]), mean ± standard error over {} seeds. MIDL and \
          UMP finetune from their own reward-free pretraining (Algorithm 1, {} environment steps); \
          the Oracle is TD-MPC from scratch on the task reward; all three finetune for {} \
-         environment steps, the first {} with uniformly random actions. Action repeat 8, TOLD at \
-         the `small` sizes (latent 32, encoder 64, MLPs 128, 4 members for MIDL and UMP, 1 for the \
+         environment steps, the first {} with uniformly random actions, then {} TOLD updates per \
+         agent step. Action repeat 8, TOLD at the `small` sizes (latent 32, encoder 64, MLPs 128, 4 members for MIDL and UMP, 1 for the \
          Oracle), batch 128, MPPI with 256 samples × 4 iterations (`configs/native.toml`, \
          midl-agents' `latent` module docs).\n",
         s.name,
@@ -434,6 +440,7 @@ fn summary_md(
         s.pretrain_steps,
         s.finetune_steps,
         s.seed_steps,
+        s.finetune_updates,
     );
     let _ = writeln!(
         md,
