@@ -4,8 +4,8 @@
 //! [`matmul`] takes faer's arguments and means what faer's does, for any strides (transposed
 //! and reversed views included). In `f32`, on a CPU with AVX-512F, for products big enough to
 //! pay off ([`uses_own_kernel`]), it runs the kernel below; otherwise (`f64`, no AVX-512, small
-//! products, and products of column-major matrices, where faer is as fast) it calls faer
-//! unchanged.
+//! products, and on one thread products of column-major matrices, where faer is as fast) it
+//! calls faer unchanged.
 //!
 //! # The kernel
 //!
@@ -29,11 +29,15 @@
 //!
 //! # Threads and reproducibility
 //!
-//! With `Par::Rayon(n)`, the result's columns (or rows, when it has few columns) are split
-//! into `n` ranges of whole panels; the calling thread computes one, and `n − 1` persistent
-//! worker threads of this module (started on first use; between products they spin for
-//! 50 µs, then sleep on a condition variable) the others. Each thread packs into its own thread-local buffers, which grow to the largest
-//! product seen and are then reused, so a call allocates nothing after the first of its size.
+//! With `Par::Rayon(n)`, the calling thread and `n − 1` persistent worker threads of this
+//! module (started on first use; between products they spin for 50 µs, then sleep on a
+//! condition variable) run the loop nest together: for each block, each thread packs its share
+//! of the panels into the calling thread's buffers, and after a barrier computes its share of
+//! the block's tiles (whole panels of the result's columns, or of its rows when it has few
+//! columns), so that each operand is packed once, as on one thread. When the pool is busy (a
+//! product inside a parallel element-wise pass), the parts run one after another instead,
+//! each packing its own operands. The packing buffers are thread-local and grow to the
+//! largest product seen, so a call allocates nothing after the first of its size.
 //!
 //! The products [`matmul`] hands to faer run on these threads too, never on faer's own
 //! (rayon's) pool: with more than one thread, `dst` is cut into column (or row) ranges, each
@@ -54,7 +58,7 @@
 
 use core::any::TypeId;
 use std::cell::{Cell, RefCell};
-use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::atomic::{AtomicU32, AtomicUsize, Ordering};
 use std::sync::{Arc, Condvar, Mutex, TryLockError};
 use std::time::{Duration, Instant};
 
@@ -91,8 +95,8 @@ const MIN_WORK_PER_THREAD: usize = 1 << 22;
 /// `faer::linalg::matmul::matmul`: `lhs (m, k)`, `rhs (k, n)`, `dst (m, n)`, any strides.
 ///
 /// Uses the AVX-512 kernel of this module where [`uses_own_kernel`] says so, faer otherwise;
-/// faer also where all three matrices are column-major (unit row stride), the layout where
-/// faer's kernel is at least as fast.
+/// faer also on one thread where all three matrices are column-major (unit row stride), the
+/// layout where faer's kernel is as fast there.
 /// With `Accum::Replace`, `dst` is only written (NaN there does not leak into the result).
 ///
 /// # Panics
@@ -115,14 +119,17 @@ pub fn matmul<T: Float>(
         dst.ncols(),
         rhs.nrows()
     );
-    // With every operand column-major, faer's kernel is as fast or faster (measured side by
-    // side: equal at 512 × 1024 × 1024 on one thread, 2–9% faster on two, up to 1.5× faster at
-    // 128 × 1024 × 1024 on one thread, where packing the right operand weighs most).
-    let faer_is_as_fast = lhs.row_stride() == 1 && rhs.row_stride() == 1 && dst.row_stride() == 1;
     let threads = match par {
         Par::Seq => 1,
         Par::Rayon(n) => n.get(),
     };
+    // On one thread, with every operand column-major, faer's kernel is as fast or faster
+    // (measured side by side: equal at 512 × 1024 × 1024, up to 1.5× faster at
+    // 128 × 1024 × 1024, where packing the right operand weighs most). On more threads this
+    // kernel is faster, as its threads share the packed blocks where faer's parts each pack
+    // their own (two threads, alternating rounds: 0.77× faer's time at 512 × 1024 × 1024).
+    let faer_is_as_fast =
+        threads == 1 && lhs.row_stride() == 1 && rhs.row_stride() == 1 && dst.row_stride() == 1;
     if faer_is_as_fast || !uses_own_kernel::<T>(m, k, n) {
         faer_on_own_threads(dst, accum, lhs, rhs, alpha, threads);
         return;
@@ -424,7 +431,13 @@ unsafe fn run_with<const N: usize>(p: &Problem, threads: usize) {
         unsafe { sequential::<N>(p) };
         return;
     }
-    // Thread `t` takes units `units·t/threads .. units·(t+1)/threads`.
+    // SAFETY: passed on from the caller.
+    if unsafe { together::<N>(p, threads, by_cols) } {
+        return;
+    }
+    // The pool is busy (a product inside a parallel pass) or short of workers: the threads
+    // that run may run one after another, so each part packs its own operands. Thread `t`
+    // takes units `units·t/threads .. units·(t+1)/threads`.
     let part = |t: usize| {
         let lo = (units * t / threads * unit).min(len);
         let hi = (units * (t + 1) / threads * unit).min(len);
@@ -440,6 +453,163 @@ unsafe fn run_with<const N: usize>(p: &Problem, threads: usize) {
         }
     };
     parallel(threads, &part);
+}
+
+/// The BLIS loop nest on `threads` threads that run at the same time and share the packed
+/// blocks: for each block, every thread packs its share of the `rhs` and `lhs` panels into
+/// the calling thread's buffers, all meet at a barrier, then each computes its share of the
+/// block's tiles (panels of columns when `by_cols`, of rows otherwise) and all meet again
+/// before the next block is packed over this one. Each operand is packed once in all, where
+/// [`run_with`]'s fallback packs the shared operand once per thread.
+///
+/// Returns `false`, having done nothing, when the pool cannot run `threads` tasks at once.
+/// Every tile is computed by the same kernel calls, in the same order of `k` blocks, as
+/// [`sequential`] computes it: the same bits.
+///
+/// # Safety
+///
+/// As for [`run`].
+unsafe fn together<const N: usize>(p: &Problem, threads: usize, by_cols: bool) -> bool {
+    let kc_step = balanced(p.k, KC, 1);
+    let mc_step = balanced(p.m, MC, MR);
+    let nc_step = balanced(p.n, NC, N);
+    BUFFERS.with(|bufs| {
+        let mut bufs = bufs.borrow_mut();
+        let bufs = &mut *bufs;
+        let shared = Shared {
+            pa: aligned(&mut bufs.a, mc_step.div_ceil(MR) * MR * kc_step),
+            pb: aligned(&mut bufs.b, nc_step.div_ceil(N) * N * kc_step),
+            barrier: SpinBarrier::new(threads),
+        };
+        // Thread `t`'s share of `count` units.
+        let share = |count: usize, t: usize| (count * t / threads, count * (t + 1) / threads);
+        let part = |t: usize| {
+            // Whole values, not fields: a closure that captured the raw pointers alone would
+            // not be `Sync`.
+            let (pa, pb, barrier) = shared.parts();
+            let p: Problem = *p;
+            let mut first = true;
+            for jc in (0..p.n).step_by(nc_step) {
+                let nc = nc_step.min(p.n - jc);
+                let nc_panels = nc.div_ceil(N);
+                for pc in (0..p.k).step_by(kc_step) {
+                    let kc = kc_step.min(p.k - pc);
+                    if !first {
+                        // Everyone is done with the blocks about to be overwritten.
+                        barrier.wait();
+                    }
+                    first = false;
+                    let (s0, s1) = share(nc_panels, t);
+                    if s1 > s0 {
+                        let cols = (s1 * N).min(nc) - s0 * N;
+                        // SAFETY: panels `s0..s1` of the block lie within `b`, and their
+                        // packed form within `pb`'s `nc_panels·N·kc` floats; no other thread
+                        // writes them.
+                        unsafe { pack_b::<N>(p.b, pc, kc, jc + s0 * N, cols, pb.add(s0 * N * kc)) };
+                    }
+                    let accumulate = p.accumulate || pc > 0;
+                    for ic in (0..p.m).step_by(mc_step) {
+                        let mc = mc_step.min(p.m - ic);
+                        let mc_panels = mc.div_ceil(MR);
+                        if ic > 0 {
+                            barrier.wait();
+                        }
+                        let (r0, r1) = share(mc_panels, t);
+                        if r1 > r0 {
+                            let rows = (r1 * MR).min(mc) - r0 * MR;
+                            // SAFETY: as for `pack_b`, with `a` and `pa`.
+                            unsafe {
+                                pack_a(p.a, ic + r0 * MR, rows, pc, kc, pa.add(r0 * MR * kc))
+                            };
+                        }
+                        // Both blocks are whole.
+                        barrier.wait();
+                        let ((j0, j1), (i0, i1)) = if by_cols {
+                            (share(nc_panels, t), (0, mc_panels))
+                        } else {
+                            ((0, nc_panels), share(mc_panels, t))
+                        };
+                        for jr in (j0 * N..(j1 * N).min(nc)).step_by(N) {
+                            let nr = N.min(nc - jr);
+                            let bp = pb.wrapping_add(jr * kc);
+                            for ir in (i0 * MR..(i1 * MR).min(mc)).step_by(MR) {
+                                let mr = MR.min(mc - ir);
+                                let ap = pa.wrapping_add(ir * kc);
+                                let (i, j) = ((ic + ir) as isize, (jc + jr) as isize);
+                                let tile = Tile {
+                                    c: p.c.ptr.wrapping_offset(i * p.c.rs + j * p.c.cs),
+                                    rs: p.c.rs,
+                                    cs: p.c.cs,
+                                    mr,
+                                    nr,
+                                    alpha: p.alpha,
+                                    accumulate,
+                                };
+                                // SAFETY: as in `sequential`; the threads' tiles are disjoint.
+                                unsafe { kernel::<N>(kc, ap, bp, &tile) };
+                            }
+                        }
+                    }
+                }
+            }
+        };
+        parallel_together(threads, &part)
+    })
+}
+
+/// The packed blocks one [`together`] call shares between its threads, and their barrier.
+struct Shared {
+    pa: *mut f32,
+    pb: *mut f32,
+    barrier: SpinBarrier,
+}
+
+impl Shared {
+    fn parts(&self) -> (*mut f32, *mut f32, &SpinBarrier) {
+        (self.pa, self.pb, &self.barrier)
+    }
+}
+
+// SAFETY: the threads of one `together` call write disjoint panels of `pa` and `pb` between
+// two barrier waits and only read them between the next two; the buffers outlive the call.
+unsafe impl Sync for Shared {}
+
+/// A barrier for threads that run at the same time: each waits, spinning (then yielding, in
+/// case the threads outnumber the free cores), until all have arrived.
+struct SpinBarrier {
+    threads: usize,
+    arrived: AtomicUsize,
+    /// Bumped by the last thread to arrive, which releases the others.
+    generation: AtomicUsize,
+}
+
+impl SpinBarrier {
+    fn new(threads: usize) -> Self {
+        SpinBarrier {
+            threads,
+            arrived: AtomicUsize::new(0),
+            generation: AtomicUsize::new(0),
+        }
+    }
+
+    fn wait(&self) {
+        let generation = self.generation.load(Ordering::Acquire);
+        if self.arrived.fetch_add(1, Ordering::AcqRel) + 1 == self.threads {
+            // Reset before release: a released thread may arrive at the next wait at once.
+            self.arrived.store(0, Ordering::Relaxed);
+            self.generation.fetch_add(1, Ordering::Release);
+            return;
+        }
+        let mut spins = 0u32;
+        while self.generation.load(Ordering::Acquire) == generation {
+            if spins < 1 << 14 {
+                spins += 1;
+                core::hint::spin_loop();
+            } else {
+                std::thread::yield_now();
+            }
+        }
+    }
 }
 
 /// A job for a worker: `f(index)`, with `f`'s lifetime erased.
@@ -532,12 +702,25 @@ fn worker_loop(mb: &Mailbox) {
 /// Runs `f(0)`, …, `f(threads − 1)`, `f(0)` on the calling thread and the others on the pool's
 /// workers, and returns when all are done. If another call holds the pool, runs them all here.
 pub(crate) fn parallel(threads: usize, f: &(dyn Fn(usize) + Sync)) {
+    on_pool(threads, f, false);
+}
+
+/// Runs `f(0)`, …, `f(threads − 1)` as [`parallel`] does, but only if all of them can run at
+/// the same time (the pool is free and has `threads − 1` workers); returns whether they ran.
+/// For tasks that wait for each other.
+fn parallel_together(threads: usize, f: &(dyn Fn(usize) + Sync)) -> bool {
+    on_pool(threads, f, true)
+}
+
+/// [`parallel`] (`together` false) and [`parallel_together`].
+fn on_pool(threads: usize, f: &(dyn Fn(usize) + Sync), together: bool) -> bool {
     let mut pool = match POOL.try_lock() {
         Ok(p) => p,
         Err(TryLockError::Poisoned(p)) => p.into_inner(),
+        Err(TryLockError::WouldBlock) if together => return false,
         Err(TryLockError::WouldBlock) => {
             (0..threads).for_each(f);
-            return;
+            return true;
         }
     };
     while pool.workers.len() < threads - 1 {
@@ -556,6 +739,9 @@ pub(crate) fn parallel(threads: usize, f: &(dyn Fn(usize) + Sync)) {
         pool.workers.push(mb);
     }
     let helpers = pool.workers.len().min(threads - 1);
+    if together && helpers < threads - 1 {
+        return false;
+    }
     // SAFETY: the lifetime is erased only for the workers' copies; `Wait` below (also when
     // `f(0)` panics) blocks until every worker has reported `Done`, before `f` goes away.
     let f_static: *const (dyn Fn(usize) + Sync + 'static) = unsafe {
@@ -610,6 +796,7 @@ pub(crate) fn parallel(threads: usize, f: &(dyn Fn(usize) + Sync)) {
         (helpers + 1..threads).for_each(f);
     }
     assert!(!panicked.get(), "matmul: a worker thread panicked");
+    true
 }
 
 // -------------------------------------------------------------------- packing buffers

@@ -264,8 +264,34 @@ fn large_shapes_cross_every_block() {
 
 #[test]
 fn column_major_products_split_over_two_threads() {
-    // With every matrix column-major, faer computes each part on this module's threads: split
-    // by columns (n ≥ m) or by rows, big enough to be split (≥ 2²² multiply-adds).
+    // With every matrix column-major, two threads run midl's kernel in `f32` (one thread runs
+    // faer), and faer in `f64`, each part on this module's threads: split by columns (n ≥ m) or
+    // by rows, big enough to be split (≥ 2²² multiply-adds).
+    for (m, k, n) in [(300, 200, 100), (100, 300, 700)] {
+        let a = faer::Mat::<f64>::from_fn(m, k, |i, j| ((i * 7 + j * 3) % 11) as f64 - 5.0);
+        let b = faer::Mat::<f64>::from_fn(k, n, |i, j| ((i * 5 + j) % 13) as f64 / 3.0 - 2.0);
+        let product = |threads| {
+            let mut c = faer::Mat::<f64>::from_fn(m, n, |i, j| (i + j) as f64);
+            matmul(
+                c.as_mut(),
+                Accum::Add,
+                a.as_ref(),
+                b.as_ref(),
+                0.5,
+                par(threads),
+            );
+            c
+        };
+        let (one, two) = (product(1), product(2));
+        let worst = (0..n)
+            .flat_map(|j| (0..m).map(move |i| (i, j)))
+            .map(|(i, j)| (one[(i, j)] - two[(i, j)]).abs() / (1.0 + one[(i, j)].abs()))
+            .fold(0.0, f64::max);
+        assert!(
+            worst < 1e-12,
+            "f64 {m}x{k}x{n}: two threads differ by {worst}"
+        );
+    }
     let l = [Layout::Col; 3];
     for (m, k, n, accum) in [
         (64, 1024, 256, Accum::Replace),
@@ -372,6 +398,27 @@ fn bitwise_reproducible_across_calls_threads_and_layouts() {
             want,
             "{m}x{k}x{n}: other layouts, two threads"
         );
+    }
+}
+
+#[test]
+fn threads_that_share_packed_blocks_give_the_same_bits() {
+    // Several blocks in every dimension (`m` over MC = 640 rows, `k` over KC = 256 steps, `n`
+    // over NC = 2048 columns), partial tiles at every edge, and more threads than this
+    // machine may have cores: the threads pack each block together and meet at barriers.
+    for (m, k, n, layouts) in [
+        (700, 600, 2100, [Layout::Row, Layout::Col, Layout::Col]),
+        (1300, 300, 90, [Layout::Row, Layout::Strided, Layout::Row]),
+        (70, 530, 1500, [Layout::Col, Layout::Row, Layout::Col]),
+    ] {
+        let want = bits(m, k, n, layouts, 1, 5);
+        for threads in [2, 3] {
+            assert_eq!(
+                bits(m, k, n, layouts, threads, 5),
+                want,
+                "{m}x{k}x{n}: {threads} threads"
+            );
+        }
     }
 }
 
