@@ -293,3 +293,56 @@ fn the_oracle_learns_to_balance_the_cartpole() {
     );
     let _ = std::fs::remove_dir_all(&out);
 }
+
+#[test]
+fn the_oracle_reaches_the_reacher_targets() {
+    // TD-MPC from scratch on two of the reacher's four reach tasks (1000-step episodes, action
+    // repeat 8) at the cart-pole test's sizes, with two TOLD updates per agent step as `cargo
+    // xtask reproduce native` finetunes: after 8000 environment steps (the first 1000 random)
+    // the planner without noise must keep the fingertip on the target much of the time, where
+    // random actions seldom touch it. Seed 0 gave 484 on reach_top_left (the same at 4000
+    // steps: the mean of two evaluation episodes, about one on target) and 957 on
+    // reach_bottom_right, random actions 76 and 10; the reproduction's Oracle ends at 965–989
+    // on 11 of its 12 reacher runs and 492 on one.
+    let cfg = |task: &str| {
+        let task = format!("env.task={task}");
+        config(&[
+            "env.domain=reacher",
+            "env.episode_length=1000",
+            "env.action_repeat=8",
+            &task,
+            "steps=8000",
+            "seed=0",
+            "train.seed_steps=1000",
+            "train.batch_size=64",
+            "train.updates_per_step=2",
+            "train.eval_episodes=2",
+            "told.latent_dim=16",
+            "told.enc_dim=32",
+            "told.mlp_dim=64",
+            "plan.num_samples=128",
+            "plan.num_elites=16",
+            "plan.iterations=3",
+            "schedules.horizon.duration=300",
+            "schedules.std.duration=300",
+        ])
+    };
+    let out = scratch("oracle-reacher");
+    let mut returns = Vec::new();
+    for task in ["reach_top_left", "reach_bottom_right"] {
+        let random = random_return(&cfg(task), 3);
+        let r = run_latent_finetune(&cfg(task), None, &out, RunControl::default())
+            .unwrap()
+            .unwrap();
+        let learned = r.eval_return.unwrap();
+        eprintln!("reacher {task}: random actions {random:.1}, the Oracle {learned:.1}");
+        assert!(
+            learned > 400.0 && random < 100.0,
+            "reacher {task}: the Oracle returns {learned:.1}, random actions {random:.1}"
+        );
+        returns.push(learned);
+        let _ = std::fs::remove_dir_all(&out);
+    }
+    let mean = returns.iter().sum::<f64>() / 2.0;
+    assert!(mean > 650.0, "reacher: the Oracle's mean return {mean:.1}");
+}
