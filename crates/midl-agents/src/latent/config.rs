@@ -86,47 +86,26 @@ impl LatentEnvConfig {
         };
         let (task, episode_length, action_repeat) =
             (self.task.clone(), self.episode_length, self.action_repeat);
+        // Every native domain's config has these three keys and defaults for the rest.
+        macro_rules! native {
+            ($config:ident) => {
+                Box::new(
+                    $config {
+                        task,
+                        episode_length,
+                        action_repeat,
+                        ..Default::default()
+                    }
+                    .make()
+                    .map_err(bad)?,
+                )
+            };
+        }
         Ok(match self.domain.as_str() {
-            "pendulum" => Box::new(
-                PendulumConfig {
-                    task,
-                    episode_length,
-                    action_repeat,
-                    ..Default::default()
-                }
-                .make()
-                .map_err(bad)?,
-            ),
-            "cartpole" => Box::new(
-                CartpoleConfig {
-                    task,
-                    episode_length,
-                    action_repeat,
-                    ..Default::default()
-                }
-                .make()
-                .map_err(bad)?,
-            ),
-            "reacher" => Box::new(
-                ReacherConfig {
-                    task,
-                    episode_length,
-                    action_repeat,
-                    ..Default::default()
-                }
-                .make()
-                .map_err(bad)?,
-            ),
-            "point_mass" => Box::new(
-                PointMassConfig {
-                    task,
-                    episode_length,
-                    action_repeat,
-                    ..Default::default()
-                }
-                .make()
-                .map_err(bad)?,
-            ),
+            "pendulum" => native!(PendulumConfig),
+            "cartpole" => native!(CartpoleConfig),
+            "reacher" => native!(ReacherConfig),
+            "point_mass" => native!(PointMassConfig),
             other => {
                 return Err(Error::config(
                     "env.domain",
