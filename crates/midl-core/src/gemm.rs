@@ -127,7 +127,8 @@ pub fn matmul<T: Float>(
     // (measured side by side: equal at 512 × 1024 × 1024, up to 1.5× faster at
     // 128 × 1024 × 1024, where packing the right operand weighs most). On more threads this
     // kernel is faster, as its threads share the packed blocks where faer's parts each pack
-    // their own (two threads, alternating rounds: 0.77× faer's time at 512 × 1024 × 1024).
+    // their own (two threads, the whole change against faer's split in alternating rounds:
+    // 0.77× and 0.96× the time at 512 × 1024 × 1024 in two measurements of 6 and 8 rounds).
     let faer_is_as_fast =
         threads == 1 && lhs.row_stride() == 1 && rhs.row_stride() == 1 && dst.row_stride() == 1;
     if faer_is_as_fast || !uses_own_kernel::<T>(m, k, n) {
