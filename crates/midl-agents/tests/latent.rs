@@ -295,6 +295,55 @@ fn the_oracle_learns_to_balance_the_cartpole() {
 }
 
 #[test]
+fn the_oracle_swings_the_cartpole_up() {
+    // Swing-up at the cart-pole balance test's sizes with two TOLD updates per agent step, as
+    // `cargo xtask reproduce native` finetunes: after 10000 environment steps (the first 1000
+    // random) the planner without noise must bring the pole up and keep it there for most of
+    // the episode. A return near 850 is the pole held upright from early on; random actions
+    // earn about 115. Seeds 0-2 gave 810, 462, 817 here (the small scale's own sizes give
+    // 821, 849, 839): the test asks for two of three seeds above 750 and a mean well above
+    // random.
+    let cfg = |seed: u64| {
+        let seed = format!("seed={seed}");
+        config(&[
+            "env.episode_length=1000",
+            "env.action_repeat=8",
+            "env.task=swingup",
+            "steps=10000",
+            &seed,
+            "train.seed_steps=1000",
+            "train.batch_size=64",
+            "train.updates_per_step=2",
+            "train.eval_episodes=2",
+            "told.latent_dim=16",
+            "told.enc_dim=32",
+            "told.mlp_dim=64",
+            "plan.num_samples=128",
+            "plan.num_elites=16",
+            "plan.iterations=3",
+        ])
+    };
+    let random = random_return(&cfg(0), 3);
+    let out = scratch("oracle-swingup");
+    let learned: Vec<f64> = (0..3)
+        .map(|seed| {
+            let r = run_latent_finetune(&cfg(seed), None, &out, RunControl::default())
+                .unwrap()
+                .unwrap();
+            r.eval_return.unwrap()
+        })
+        .collect();
+    let mean = learned.iter().sum::<f64>() / 3.0;
+    eprintln!("cart-pole swing-up: random actions {random:.1}, the Oracle {learned:.1?}");
+    let up = learned.iter().filter(|&&r| r > 750.0).count();
+    assert!(
+        up >= 2 && mean > random + 400.0,
+        "the Oracle returns {learned:.1?} (mean {mean:.1}), random actions {random:.1}"
+    );
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
 fn the_oracle_reaches_the_reacher_targets() {
     // TD-MPC from scratch on two of the reacher's four reach tasks (1000-step episodes, action
     // repeat 8) at the cart-pole test's sizes, with two TOLD updates per agent step as `cargo
