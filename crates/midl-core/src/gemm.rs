@@ -471,15 +471,12 @@ unsafe fn run_with<const N: usize>(p: &Problem, threads: usize) {
 ///
 /// As for [`run`].
 unsafe fn together<const N: usize>(p: &Problem, threads: usize, by_cols: bool) -> bool {
-    let kc_step = balanced(p.k, KC, 1);
-    let mc_step = balanced(p.m, MC, MR);
-    let nc_step = balanced(p.n, NC, N);
+    let (kc_step, mc_step, nc_step) = steps::<N>(p);
     BUFFERS.with(|bufs| {
-        let mut bufs = bufs.borrow_mut();
-        let bufs = &mut *bufs;
+        let (pa, pb) = bufs.borrow_mut().blocks::<N>(kc_step, mc_step, nc_step);
         let shared = Shared {
-            pa: aligned(&mut bufs.a, mc_step.div_ceil(MR) * MR * kc_step),
-            pb: aligned(&mut bufs.b, nc_step.div_ceil(N) * N * kc_step),
+            pa,
+            pb,
             barrier: SpinBarrier::new(threads),
         };
         // Thread `t`'s share of `count` units.
@@ -489,17 +486,15 @@ unsafe fn together<const N: usize>(p: &Problem, threads: usize, by_cols: bool) -
             // not be `Sync`.
             let (pa, pb, barrier) = shared.parts();
             let p: Problem = *p;
-            let mut first = true;
             for jc in (0..p.n).step_by(nc_step) {
                 let nc = nc_step.min(p.n - jc);
                 let nc_panels = nc.div_ceil(N);
                 for pc in (0..p.k).step_by(kc_step) {
                     let kc = kc_step.min(p.k - pc);
-                    if !first {
+                    if jc > 0 || pc > 0 {
                         // Everyone is done with the blocks about to be overwritten.
                         barrier.wait();
                     }
-                    first = false;
                     let (s0, s1) = share(nc_panels, t);
                     if s1 > s0 {
                         let cols = (s1 * N).min(nc) - s0 * N;
@@ -525,31 +520,21 @@ unsafe fn together<const N: usize>(p: &Problem, threads: usize, by_cols: bool) -
                         }
                         // Both blocks are whole.
                         barrier.wait();
-                        let ((j0, j1), (i0, i1)) = if by_cols {
+                        let (cols, rows) = if by_cols {
                             (share(nc_panels, t), (0, mc_panels))
                         } else {
                             ((0, nc_panels), share(mc_panels, t))
                         };
-                        for jr in (j0 * N..(j1 * N).min(nc)).step_by(N) {
-                            let nr = N.min(nc - jr);
-                            let bp = pb.wrapping_add(jr * kc);
-                            for ir in (i0 * MR..(i1 * MR).min(mc)).step_by(MR) {
-                                let mr = MR.min(mc - ir);
-                                let ap = pa.wrapping_add(ir * kc);
-                                let (i, j) = ((ic + ir) as isize, (jc + jr) as isize);
-                                let tile = Tile {
-                                    c: p.c.ptr.wrapping_offset(i * p.c.rs + j * p.c.cs),
-                                    rs: p.c.rs,
-                                    cs: p.c.cs,
-                                    mr,
-                                    nr,
-                                    alpha: p.alpha,
-                                    accumulate,
-                                };
-                                // SAFETY: as in `sequential`; the threads' tiles are disjoint.
-                                unsafe { kernel::<N>(kc, ap, bp, &tile) };
-                            }
-                        }
+                        let block = Block {
+                            pa,
+                            pb,
+                            kc,
+                            accumulate,
+                            rows: (ic, mc),
+                            cols: (jc, nc),
+                        };
+                        // SAFETY: both blocks are packed; the threads' tiles are disjoint.
+                        unsafe { tiles::<N>(&p, &block, rows, cols) };
                     }
                 }
             }
@@ -813,6 +798,17 @@ thread_local! {
     static BUFFERS: RefCell<Buffers> = RefCell::new(Buffers::default());
 }
 
+impl Buffers {
+    /// Room for a packed `lhs` block of `mc × kc` and a packed `rhs` block of `kc × nc`, in
+    /// whole panels (tiles of `N` columns), each aligned to 64 bytes.
+    fn blocks<const N: usize>(&mut self, kc: usize, mc: usize, nc: usize) -> (*mut f32, *mut f32) {
+        (
+            aligned(&mut self.a, mc.div_ceil(MR) * MR * kc),
+            aligned(&mut self.b, nc.div_ceil(N) * N * kc),
+        )
+    }
+}
+
 /// A pointer into `v` aligned to 64 bytes with room for `len` floats (grows `v` if needed).
 fn aligned(v: &mut Vec<f32>, len: usize) -> *mut f32 {
     let need = len + 16;
@@ -832,17 +828,9 @@ fn aligned(v: &mut Vec<f32>, len: usize) -> *mut f32 {
 ///
 /// As for [`run`].
 unsafe fn sequential<const N: usize>(p: &Problem) {
-    // Blocks of equal size (whole panels), so that no block is a short remainder: `1056`
-    // steps are five blocks of 212, not four of 256 and one of 32. The `k` blocking depends on
-    // `k` alone, so every element is summed in the same order whatever `m` and `n` are.
-    let kc_step = balanced(p.k, KC, 1);
-    let mc_step = balanced(p.m, MC, MR);
-    let nc_step = balanced(p.n, NC, N);
+    let (kc_step, mc_step, nc_step) = steps::<N>(p);
     BUFFERS.with(|bufs| {
-        let mut bufs = bufs.borrow_mut();
-        let bufs = &mut *bufs;
-        let pa = aligned(&mut bufs.a, mc_step.div_ceil(MR) * MR * kc_step);
-        let pb = aligned(&mut bufs.b, nc_step.div_ceil(N) * N * kc_step);
+        let (pa, pb) = bufs.borrow_mut().blocks::<N>(kc_step, mc_step, nc_step);
         for jc in (0..p.n).step_by(nc_step) {
             let nc = nc_step.min(p.n - jc);
             for pc in (0..p.k).step_by(kc_step) {
@@ -855,33 +843,82 @@ unsafe fn sequential<const N: usize>(p: &Problem) {
                     let mc = mc_step.min(p.m - ic);
                     // SAFETY: as for `pack_b`, with `pa`.
                     unsafe { pack_a(p.a, ic, mc, pc, kc, pa) };
-                    for jr in (0..nc).step_by(N) {
-                        let nr = N.min(nc - jr);
-                        let bp = pb.wrapping_add(jr * kc);
-                        for ir in (0..mc).step_by(MR) {
-                            let mr = MR.min(mc - ir);
-                            let ap = pa.wrapping_add(ir * kc);
-                            let (i, j) = ((ic + ir) as isize, (jc + jr) as isize);
-                            let c = p.c.ptr.wrapping_offset(i * p.c.rs + j * p.c.cs);
-                            let tile = Tile {
-                                c,
-                                rs: p.c.rs,
-                                cs: p.c.cs,
-                                mr,
-                                nr,
-                                alpha: p.alpha,
-                                accumulate,
-                            };
-                            // SAFETY: `ap` and `bp` hold whole packed panels of `kc` steps,
-                            // and the tile's `mr × nr` elements lie within `c`; the caller
-                            // checked AVX-512F.
-                            unsafe { kernel::<N>(kc, ap, bp, &tile) };
-                        }
-                    }
+                    let block = Block {
+                        pa,
+                        pb,
+                        kc,
+                        accumulate,
+                        rows: (ic, mc),
+                        cols: (jc, nc),
+                    };
+                    // SAFETY: both blocks are packed; passed on from the caller.
+                    unsafe { tiles::<N>(p, &block, (0, mc.div_ceil(MR)), (0, nc.div_ceil(N))) };
                 }
             }
         }
     });
+}
+
+/// The block sizes `(kc, mc, nc)` of a product with tiles of `N` columns: blocks of equal
+/// size (whole panels), so that no block is a short remainder (`1056` steps are five blocks
+/// of 212, not four of 256 and one of 32). The `k` blocking depends on `k` alone, so every
+/// element is summed in the same order whatever `m` and `n` are.
+fn steps<const N: usize>(p: &Problem) -> (usize, usize, usize) {
+    (
+        balanced(p.k, KC, 1),
+        balanced(p.m, MC, MR),
+        balanced(p.n, NC, N),
+    )
+}
+
+/// One packed `lhs` block and one packed `rhs` block, and where they sit in the product.
+struct Block {
+    pa: *mut f32,
+    pb: *mut f32,
+    /// Steps of `k` in both blocks.
+    kc: usize,
+    /// Add to `c` rather than write it (a later `k` block, or `Accum::Add`).
+    accumulate: bool,
+    /// The first row of `c` and the number of rows.
+    rows: (usize, usize),
+    /// The first column of `c` and the number of columns.
+    cols: (usize, usize),
+}
+
+/// The tiles of `block` in row panels `rows.0..rows.1` and column panels `cols.0..cols.1`,
+/// column panel by column panel.
+///
+/// # Safety
+///
+/// As for [`run`], with `block` packed from `p` (whole panels of `block.kc` steps).
+unsafe fn tiles<const N: usize>(
+    p: &Problem,
+    block: &Block,
+    rows: (usize, usize),
+    cols: (usize, usize),
+) {
+    let (kc, (ic, mc), (jc, nc)) = (block.kc, block.rows, block.cols);
+    for jr in (cols.0 * N..(cols.1 * N).min(nc)).step_by(N) {
+        let nr = N.min(nc - jr);
+        let bp = block.pb.wrapping_add(jr * kc);
+        for ir in (rows.0 * MR..(rows.1 * MR).min(mc)).step_by(MR) {
+            let mr = MR.min(mc - ir);
+            let ap = block.pa.wrapping_add(ir * kc);
+            let (i, j) = ((ic + ir) as isize, (jc + jr) as isize);
+            let tile = Tile {
+                c: p.c.ptr.wrapping_offset(i * p.c.rs + j * p.c.cs),
+                rs: p.c.rs,
+                cs: p.c.cs,
+                mr,
+                nr,
+                alpha: p.alpha,
+                accumulate: block.accumulate,
+            };
+            // SAFETY: `ap` and `bp` hold whole packed panels of `kc` steps, and the tile's
+            // `mr × nr` elements lie within `c`; the caller checked AVX-512F.
+            unsafe { kernel::<N>(kc, ap, bp, &tile) };
+        }
+    }
 }
 
 /// The step that cuts `len` into `len.div_ceil(max)` blocks of nearly equal size, each a
