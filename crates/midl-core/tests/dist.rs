@@ -273,11 +273,19 @@ proptest! {
         let mut fused = vec![0.0; n];
         gaussian_log_prob_values(mean.as_ref(), x.as_ref(), sigma, &mut fused);
         for i in 0..n {
-            // The product of one-dimensional normal densities.
+            // The product of one-dimensional normal densities. Where `exp(−z²/2)` would be
+            // subnormal (|z| ≳ 37.6: σ = 0.116 and |x − μ| = 4.4 gave 1e-312, whose log is
+            // off by 1.5e-12 relative), the reference takes the density's log directly.
             let naive: f64 = (0..d)
                 .map(|j| {
                     let z = (x[(i, j)] - mean[(i, j)]) / sigma;
-                    ((-0.5 * z * z).exp() / (sigma * (2.0 * std::f64::consts::PI).sqrt())).ln()
+                    let norm = sigma * (2.0 * std::f64::consts::PI).sqrt();
+                    let density = (-0.5 * z * z).exp();
+                    if density.is_normal() {
+                        (density / norm).ln()
+                    } else {
+                        -0.5 * z * z - norm.ln()
+                    }
                 })
                 .sum();
             prop_assert!(close(tape_values[i], naive, 1e-12), "row {i}: {} vs {naive}", tape_values[i]);
