@@ -246,6 +246,36 @@ fn random_return(config: &LatentConfig, episodes: usize) -> f64 {
     total / episodes as f64
 }
 
+/// The Oracle tests' sizes: 1000-step episodes at action repeat 8, TOLD with widths 16–64,
+/// batch 64, MPPI with 128 samples × 3 iterations, 1000 random steps, two evaluation episodes.
+const ORACLE: &[&str] = &[
+    "env.episode_length=1000",
+    "env.action_repeat=8",
+    "train.seed_steps=1000",
+    "train.batch_size=64",
+    "train.eval_episodes=2",
+    "told.latent_dim=16",
+    "told.enc_dim=32",
+    "told.mlp_dim=64",
+    "plan.num_samples=128",
+    "plan.num_elites=16",
+    "plan.iterations=3",
+];
+
+/// [`ORACLE`]'s sizes with `extra`, and `seed`.
+fn oracle_config(extra: &[&str], seed: u64) -> LatentConfig {
+    let seed = format!("seed={seed}");
+    config(&[ORACLE, extra, &[seed.as_str()]].concat())
+}
+
+/// The final evaluation return of the Oracle (TD-MPC from scratch) run on `config`.
+fn oracle_return(config: &LatentConfig, out: &Path) -> f64 {
+    let r = run_latent_finetune(config, None, out, RunControl::default())
+        .unwrap()
+        .unwrap();
+    r.eval_return.unwrap()
+}
+
 #[test]
 fn the_oracle_learns_to_balance_the_cartpole() {
     // TD-MPC from scratch on cart-pole balance (1000-step episodes, action repeat 8): after
@@ -254,36 +284,16 @@ fn the_oracle_learns_to_balance_the_cartpole() {
     // products' rounding (at 4000 steps, seeds 0-2 gave 512, 670, 353 with faer's products and
     // 346, 362, 412 with midl's own kernel), so the test trains longer (730, 641, 661 here;
     // random actions 262) and asserts the mean of three seeds with a wide margin.
-    let cfg = |seed: u64| {
-        let seed = format!("seed={seed}");
-        config(&[
-            "env.episode_length=1000",
-            "env.action_repeat=8",
-            "env.task=balance",
-            "steps=8000",
-            &seed,
-            "train.seed_steps=1000",
-            "train.batch_size=64",
-            "train.eval_episodes=2",
-            "told.latent_dim=16",
-            "told.enc_dim=32",
-            "told.mlp_dim=64",
-            "plan.num_samples=128",
-            "plan.num_elites=16",
-            "plan.iterations=3",
-            "schedules.horizon.duration=300",
-            "schedules.std.duration=300",
-        ])
-    };
-    let random = random_return(&cfg(0), 3);
+    let extra = [
+        "env.task=balance",
+        "steps=8000",
+        "schedules.horizon.duration=300",
+        "schedules.std.duration=300",
+    ];
+    let random = random_return(&oracle_config(&extra, 0), 3);
     let out = scratch("oracle");
     let learned: Vec<f64> = (0..3)
-        .map(|seed| {
-            let r = run_latent_finetune(&cfg(seed), None, &out, RunControl::default())
-                .unwrap()
-                .unwrap();
-            r.eval_return.unwrap()
-        })
+        .map(|seed| oracle_return(&oracle_config(&extra, seed), &out))
         .collect();
     let mean = learned.iter().sum::<f64>() / 3.0;
     eprintln!("cart-pole balance: random actions {random:.1}, the Oracle {learned:.1?}");
@@ -303,35 +313,15 @@ fn the_oracle_swings_the_cartpole_up() {
     // earn about 115. Seeds 0-2 gave 810, 462, 817 here (the small scale's own sizes give
     // 821, 849, 839): the test asks for two of three seeds above 750 and a mean well above
     // random.
-    let cfg = |seed: u64| {
-        let seed = format!("seed={seed}");
-        config(&[
-            "env.episode_length=1000",
-            "env.action_repeat=8",
-            "env.task=swingup",
-            "steps=10000",
-            &seed,
-            "train.seed_steps=1000",
-            "train.batch_size=64",
-            "train.updates_per_step=2",
-            "train.eval_episodes=2",
-            "told.latent_dim=16",
-            "told.enc_dim=32",
-            "told.mlp_dim=64",
-            "plan.num_samples=128",
-            "plan.num_elites=16",
-            "plan.iterations=3",
-        ])
-    };
-    let random = random_return(&cfg(0), 3);
+    let extra = [
+        "env.task=swingup",
+        "steps=10000",
+        "train.updates_per_step=2",
+    ];
+    let random = random_return(&oracle_config(&extra, 0), 3);
     let out = scratch("oracle-swingup");
     let learned: Vec<f64> = (0..3)
-        .map(|seed| {
-            let r = run_latent_finetune(&cfg(seed), None, &out, RunControl::default())
-                .unwrap()
-                .unwrap();
-            r.eval_return.unwrap()
-        })
+        .map(|seed| oracle_return(&oracle_config(&extra, seed), &out))
         .collect();
     let mean = learned.iter().sum::<f64>() / 3.0;
     eprintln!("cart-pole swing-up: random actions {random:.1}, the Oracle {learned:.1?}");
@@ -353,37 +343,21 @@ fn the_oracle_reaches_the_reacher_targets() {
     // steps: the mean of two evaluation episodes, about one on target) and 957 on
     // reach_bottom_right, random actions 76 and 10; the reproduction's Oracle ends at 965–989
     // on 11 of its 12 reacher runs and 492 on one.
-    let cfg = |task: &str| {
-        let task = format!("env.task={task}");
-        config(&[
-            "env.domain=reacher",
-            "env.episode_length=1000",
-            "env.action_repeat=8",
-            &task,
-            "steps=8000",
-            "seed=0",
-            "train.seed_steps=1000",
-            "train.batch_size=64",
-            "train.updates_per_step=2",
-            "train.eval_episodes=2",
-            "told.latent_dim=16",
-            "told.enc_dim=32",
-            "told.mlp_dim=64",
-            "plan.num_samples=128",
-            "plan.num_elites=16",
-            "plan.iterations=3",
-            "schedules.horizon.duration=300",
-            "schedules.std.duration=300",
-        ])
-    };
     let out = scratch("oracle-reacher");
     let mut returns = Vec::new();
     for task in ["reach_top_left", "reach_bottom_right"] {
-        let random = random_return(&cfg(task), 3);
-        let r = run_latent_finetune(&cfg(task), None, &out, RunControl::default())
-            .unwrap()
-            .unwrap();
-        let learned = r.eval_return.unwrap();
+        let task_key = format!("env.task={task}");
+        let extra = [
+            "env.domain=reacher",
+            task_key.as_str(),
+            "steps=8000",
+            "train.updates_per_step=2",
+            "schedules.horizon.duration=300",
+            "schedules.std.duration=300",
+        ];
+        let cfg = oracle_config(&extra, 0);
+        let random = random_return(&cfg, 3);
+        let learned = oracle_return(&cfg, &out);
         eprintln!("reacher {task}: random actions {random:.1}, the Oracle {learned:.1}");
         assert!(
             learned > 400.0 && random < 100.0,
