@@ -21,7 +21,7 @@ const USAGE: &str = "\
 usage: cargo xtask <command> [options]
 
 commands:
-  bench [NAME...] [--threads N] [--quick] [--torch PYTHON]
+  bench [NAME...] [--threads N] [--rounds R] [--quick] [--torch PYTHON]
       Runs midl's criterion benchmarks (all of them, or the named ones: core, told, plan, envs),
       prints the median of every case in milliseconds and writes target/bench/<NAME>.json.
       envs needs `cargo xtask setup-mujoco` first (without names it is skipped until then);
@@ -29,6 +29,11 @@ commands:
       (and gymnasium 1.4.0), it also times the reference's own `env.step` per domain
       (<domain>_dm_control, swimmer_gymnasium) in the same run.
         --threads N      threads for midl (MIDL_THREADS) and for PyTorch (default 1)
+        --rounds R       runs each benchmark R times (default 1), with --torch alternating
+                         midl and PyTorch (midl first in even rounds), and prints the median
+                         of each case over the rounds and the median of the per-round
+                         midl/PyTorch ratios with their range; the JSON files hold the
+                         medians over the rounds. For noisy machines.
         --quick          criterion's quick mode: few samples, for a smoke run
         --torch PYTHON   also runs the PyTorch reference (shared/bench/torch_<NAME>.py beside
                          the repository) with this interpreter, prints both side by side and
@@ -189,6 +194,8 @@ struct BenchArgs {
     names: Vec<String>,
     /// Threads for midl and for the PyTorch reference.
     threads: usize,
+    /// How many times each benchmark runs (alternating with the PyTorch reference).
+    rounds: usize,
     /// Criterion's `--quick` mode.
     quick: bool,
     /// The Python interpreter for the PyTorch reference, if it should run.
@@ -250,6 +257,7 @@ fn parse_bench_args(args: &[String]) -> Result<Cmd> {
     let mut parsed = BenchArgs {
         names: Vec::new(),
         threads: 1,
+        rounds: 1,
         quick: false,
         torch: None,
     };
@@ -273,6 +281,13 @@ fn parse_bench_args(args: &[String]) -> Result<Cmd> {
                 parsed.threads = match raw.parse::<usize>() {
                     Ok(n) if n >= 1 => n,
                     _ => bail!("`--threads` must be a whole number of at least 1, got `{raw}`"),
+                };
+            }
+            "--rounds" => {
+                let raw = value(flag)?;
+                parsed.rounds = match raw.parse::<usize>() {
+                    Ok(n) if n >= 1 => n,
+                    _ => bail!("`--rounds` must be a whole number of at least 1, got `{raw}`"),
                 };
             }
             "--quick" => {
@@ -368,36 +383,66 @@ fn bench(args: &BenchArgs) -> Result<()> {
             );
             continue;
         }
-        let started = SystemTime::now();
-        let mut cmd = cargo();
-        cmd.current_dir(&root)
-            .args(["bench", "-p", spec.package, "--bench", spec.target])
-            .args(spec.features.iter().flat_map(|f| ["--features", f]))
-            .env("MIDL_THREADS", args.threads.to_string())
-            .env("CRITERION_HOME", &criterion_dir);
-        if args.quick {
-            cmd.args(["--", "--quick"]);
+        if args.torch.is_some() && spec.torch_script.is_none() {
+            println!("no PyTorch reference for `{}`; it is skipped", spec.name);
         }
-        run(&mut cmd)?;
+        let torch_python = args
+            .torch
+            .as_deref()
+            .filter(|_| spec.torch_script.is_some());
+        let mut midl_rounds = Vec::with_capacity(args.rounds);
+        let mut torch_rounds = Vec::with_capacity(args.rounds);
+        for round in 0..args.rounds {
+            // PyTorch first in odd rounds, so that neither side always runs on a machine the
+            // other has just warmed (or heated).
+            let torch_first = round % 2 == 1;
+            if let (true, Some(python)) = (torch_first, torch_python) {
+                torch_rounds.push(run_torch(&root, python, spec, args.threads)?);
+            }
+            let medians = run_criterion(&root, &criterion_dir, spec, args)?;
+            if args.rounds > 1 {
+                println!(
+                    "\n{} round {} of {}, median ms:",
+                    spec.name,
+                    round + 1,
+                    args.rounds
+                );
+                print!("{}", median_table(&medians));
+            }
+            midl_rounds.push(medians);
+            if let (false, Some(python)) = (torch_first, torch_python) {
+                torch_rounds.push(run_torch(&root, python, spec, args.threads)?);
+            }
+        }
 
-        let medians = collect_medians(&criterion_dir, spec, Some(started))?;
-        println!("\n{} ({} thread(s)), median ms:", spec.name, args.threads);
+        let medians = medians_over_rounds(&midl_rounds);
+        let over = if args.rounds > 1 {
+            format!(", medians over {} rounds", args.rounds)
+        } else {
+            String::new()
+        };
+        println!(
+            "\n{} ({} thread(s), {}{over}), median ms:",
+            spec.name,
+            args.threads,
+            cpu_model()
+        );
         print!("{}", median_table(&medians));
         let path = out_dir.join(format!("{}.json", spec.name));
         write_atomic(&path, &results_json(args.threads, &medians))?;
         println!("wrote {}", path.display());
 
-        if let Some(python) = &args.torch {
-            let Some(script) = spec.torch_script else {
-                println!("no PyTorch reference for `{}`; skipped", spec.name);
-                continue;
-            };
-            let torch = run_torch(&root, python, script, spec, args.threads)?;
+        if !torch_rounds.is_empty() {
             println!(
-                "\n{} ({} thread(s)), midl vs PyTorch:",
+                "\n{} ({} thread(s){over}), midl vs PyTorch:",
                 spec.name, args.threads
             );
-            print!("{}", comparison_table(&medians, &torch));
+            if args.rounds > 1 {
+                print!("{}", rounds_table(&midl_rounds, &torch_rounds));
+            } else {
+                print!("{}", comparison_table(&medians, &torch_rounds[0]));
+            }
+            let torch = torch_medians_over_rounds(&torch_rounds);
             let path = out_dir.join(format!("torch_{}.json", spec.name));
             let text = serde_json::to_string_pretty(&Value::Object(torch))? + "\n";
             write_atomic(&path, &text)?;
@@ -405,6 +450,125 @@ fn bench(args: &BenchArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Runs `spec`'s criterion bench once and returns the median of every case (as
+/// [`collect_medians`] reads them).
+fn run_criterion(
+    root: &Path,
+    criterion_dir: &Path,
+    spec: &BenchSpec,
+    args: &BenchArgs,
+) -> Result<Vec<(String, f64)>> {
+    let started = SystemTime::now();
+    let mut cmd = cargo();
+    cmd.current_dir(root)
+        .args(["bench", "-p", spec.package, "--bench", spec.target])
+        .args(spec.features.iter().flat_map(|f| ["--features", f]))
+        .env("MIDL_THREADS", args.threads.to_string())
+        .env("CRITERION_HOME", criterion_dir);
+    if args.quick {
+        cmd.args(["--", "--quick"]);
+    }
+    run(&mut cmd)?;
+    collect_medians(criterion_dir, spec, Some(started))
+}
+
+/// The median of a non-empty list (the mean of the middle two for an even length).
+fn median(values: &[f64]) -> f64 {
+    let mut sorted = values.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    let mid = sorted.len() / 2;
+    if sorted.len() % 2 == 1 {
+        sorted[mid]
+    } else {
+        (sorted[mid - 1] + sorted[mid]) / 2.0
+    }
+}
+
+/// Each case's median over the rounds, in the first round's order (a case missing from a
+/// round is left out of that round's values).
+fn medians_over_rounds(rounds: &[Vec<(String, f64)>]) -> Vec<(String, f64)> {
+    let Some(first) = rounds.first() else {
+        return Vec::new();
+    };
+    first
+        .iter()
+        .map(|(case, _)| {
+            let values: Vec<f64> = rounds
+                .iter()
+                .filter_map(|r| r.iter().find(|(c, _)| c == case).map(|&(_, ms)| ms))
+                .collect();
+            (case.clone(), median(&values))
+        })
+        .collect()
+}
+
+/// The PyTorch reference's figures over the rounds: each number the median of the rounds'
+/// (the other values as the first round has them).
+fn torch_medians_over_rounds(
+    rounds: &[serde_json::Map<String, Value>],
+) -> serde_json::Map<String, Value> {
+    let mut out = rounds.first().cloned().unwrap_or_default();
+    for (case, value) in out.iter_mut() {
+        let values: Vec<f64> = rounds
+            .iter()
+            .filter_map(|r| r.get(case).and_then(Value::as_f64))
+            .collect();
+        if value.is_number() && !values.is_empty() {
+            *value = Value::from(median(&values));
+        }
+    }
+    out
+}
+
+/// midl's and PyTorch's medians over the rounds side by side, with the median of the
+/// per-round midl/PyTorch ratios and their range.
+fn rounds_table(midl: &[Vec<(String, f64)>], torch: &[serde_json::Map<String, Value>]) -> String {
+    let medians = medians_over_rounds(midl);
+    let torch_medians = torch_medians_over_rounds(torch);
+    let width = case_width(medians.iter().map(|(case, _)| case.as_str()));
+    let mut text = format!(
+        "{:<width$}  {:>12}  {:>12}  {:>11}  {:>11}\n",
+        "case", "midl ms", "torch ms", "midl/torch", "range"
+    );
+    for (case, ms) in &medians {
+        let ratios: Vec<f64> = midl
+            .iter()
+            .zip(torch)
+            .filter_map(|(m, t)| {
+                let m = m.iter().find(|(c, _)| c == case)?.1;
+                Some(m / t.get(case)?.as_f64()?)
+            })
+            .collect();
+        match torch_medians.get(case).and_then(Value::as_f64) {
+            Some(t) if !ratios.is_empty() => {
+                let (lo, hi) = ratios
+                    .iter()
+                    .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &r| {
+                        (lo.min(r), hi.max(r))
+                    });
+                writeln!(
+                    text,
+                    "{case:<width$}  {:>12}  {:>12}  {:>11.2}  {:>11}",
+                    fmt_ms(*ms),
+                    fmt_ms(t),
+                    median(&ratios),
+                    format!("{lo:.2}-{hi:.2}")
+                )
+            }
+            _ => writeln!(
+                text,
+                "{case:<width$}  {:>12}  {:>12}  {:>11}  {:>11}",
+                fmt_ms(*ms),
+                "-",
+                "-",
+                "-"
+            ),
+        }
+        .expect("writing to a String");
+    }
+    text
 }
 
 /// Reads the median of every case of `spec` from criterion's results under `criterion_dir`, in
@@ -540,6 +704,23 @@ fn median_table(medians: &[(String, f64)]) -> String {
     text
 }
 
+/// The CPU's model name, as the first `model name` line of `/proc/cpuinfo` gives it (figures
+/// differ by CPU: sessions here have run on more than one kind), or "CPU unknown".
+fn cpu_model() -> String {
+    fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|text| cpu_model_in(&text))
+        .unwrap_or_else(|| "CPU unknown".to_owned())
+}
+
+/// The value of the first `model name` line of a `/proc/cpuinfo` text.
+fn cpu_model_in(cpuinfo: &str) -> Option<String> {
+    cpuinfo.lines().find_map(|line| {
+        let (key, value) = line.split_once(':')?;
+        (key.trim() == "model name").then(|| value.trim().to_owned())
+    })
+}
+
 /// midl's and PyTorch's medians side by side, with midl/PyTorch (below 1: midl is faster).
 fn comparison_table(midl: &[(String, f64)], torch: &serde_json::Map<String, Value>) -> String {
     let width = case_width(midl.iter().map(|(case, _)| case.as_str()));
@@ -587,10 +768,12 @@ fn case_width<'a>(cases: impl Iterator<Item = &'a str>) -> usize {
 fn run_torch(
     root: &Path,
     python: &str,
-    script: &str,
     spec: &BenchSpec,
     threads: usize,
 ) -> Result<serde_json::Map<String, Value>> {
+    let script = spec
+        .torch_script
+        .with_context(|| format!("`{}` has no PyTorch reference", spec.name))?;
     let path = root.join("..").join("shared").join("bench").join(script);
     ensure!(
         path.is_file(),
@@ -725,23 +908,35 @@ mod tests {
         let expected = Cmd::Bench(BenchArgs {
             names: vec!["core".to_owned()],
             threads: 2,
+            rounds: 3,
             quick: true,
             torch: Some("python3".to_owned()),
         });
         assert_eq!(
-            parse_args(&args("bench core --threads 2 --quick --torch python3")).unwrap(),
+            parse_args(&args(
+                "bench core --threads 2 --rounds 3 --quick --torch python3"
+            ))
+            .unwrap(),
             expected
         );
         assert_eq!(
-            parse_args(&args("bench --threads=2 --torch=python3 core --quick")).unwrap(),
+            parse_args(&args(
+                "bench --threads=2 --torch=python3 core --rounds=3 --quick"
+            ))
+            .unwrap(),
             expected
         );
         let Cmd::Bench(defaults) = parse_args(&args("bench")).unwrap() else {
             panic!("bench parses as Cmd::Bench");
         };
         assert_eq!(
-            (defaults.threads, defaults.quick, defaults.torch),
-            (1, false, None)
+            (
+                defaults.threads,
+                defaults.rounds,
+                defaults.quick,
+                defaults.torch
+            ),
+            (1, 1, false, None)
         );
     }
 
@@ -753,6 +948,8 @@ mod tests {
             ("bench --threads 0", "at least 1"),
             ("bench --threads two", "got `two`"),
             ("bench --threads", "needs a value"),
+            ("bench --rounds 0", "at least 1"),
+            ("bench --rounds=many", "got `many`"),
             ("bench --fast", "unknown option `--fast`"),
             ("bench nosuch", "unknown benchmark `nosuch`"),
             ("bench --quick=yes", "takes no value"),
@@ -854,6 +1051,45 @@ mod tests {
             value,
             serde_json::json!({"threads": 2, "b_case": 1.5, "m/512": 0.25})
         );
+    }
+
+    #[test]
+    fn rounds_give_each_case_its_median_and_the_median_ratio() {
+        let round = |a: f64, b: f64| vec![("a".to_owned(), a), ("b".to_owned(), b)];
+        let midl = vec![round(10.0, 1.0), round(30.0, 2.0), round(20.0, 4.0)];
+        assert_eq!(
+            medians_over_rounds(&midl),
+            vec![("a".to_owned(), 20.0), ("b".to_owned(), 2.0)]
+        );
+        assert_eq!(median(&[4.0, 1.0, 3.0, 2.0]), 2.5);
+        let torch: Vec<serde_json::Map<String, Value>> = [20.0, 20.0, 40.0]
+            .into_iter()
+            .map(|a| {
+                let Value::Object(map) = serde_json::json!({"threads": 1, "a": a}) else {
+                    unreachable!()
+                };
+                map
+            })
+            .collect();
+        let pooled = torch_medians_over_rounds(&torch);
+        assert_eq!(pooled.get("a").and_then(Value::as_f64), Some(20.0));
+        // Per-round ratios of `a`: 0.5, 1.5, 0.5; `b` has no reference figure.
+        let table = rounds_table(&midl, &torch);
+        let row_a = table.lines().find(|l| l.starts_with("a ")).unwrap();
+        assert!(
+            row_a.contains("0.50") && row_a.contains("0.50-1.50"),
+            "{row_a}"
+        );
+        let row_b = table.lines().find(|l| l.starts_with("b ")).unwrap();
+        assert!(row_b.trim_end().ends_with('-'), "{row_b}");
+    }
+
+    #[test]
+    fn the_cpu_model_is_read_from_cpuinfo() {
+        let text = "processor\t: 0\nvendor_id\t: AuthenticAMD\nmodel name\t: AMD EPYC 9B14\n\
+                    processor\t: 1\nmodel name\t: AMD EPYC 9B14\n";
+        assert_eq!(cpu_model_in(text).as_deref(), Some("AMD EPYC 9B14"));
+        assert_eq!(cpu_model_in("processor\t: 0\n"), None);
     }
 
     #[test]
