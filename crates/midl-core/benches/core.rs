@@ -6,8 +6,9 @@
 //! the number of matmul FLOPs per call, so criterion's "elem/s" reads as FLOP/s.
 //!
 //! `MIDL_THREADS` (default 1) sets the threads midl's products may use. The `matmul_*` cases
-//! call midl's `gemm::matmul`, which hands these column-major products to faer (as fast there);
-//! the `faer_matmul_*` cases call faer directly, as a check that the routing costs nothing.
+//! call midl's `gemm::matmul`, which hands these column-major products to faer on one thread
+//! (as fast there) and runs its own kernel on more; the `faer_matmul_*` cases call faer
+//! directly (on more threads, with faer's own parallelism), as a check of both routes.
 //!
 //! Before a case is timed, the bench checks that its second call allocates nothing on the
 //! calling thread (what the tape, `Mlp` and `Adam` promise) and stops with an error otherwise.
