@@ -276,6 +276,19 @@ fn oracle_return(config: &LatentConfig, out: &Path) -> f64 {
     r.eval_return.unwrap()
 }
 
+/// Random actions' mean return over 3 episodes, and the Oracle's final evaluation return for
+/// seeds 0, 1 and 2, all on [`ORACLE`]'s sizes with `extra`; runs write under `scratch(name)`,
+/// removed afterwards.
+fn random_and_oracle_seeds(extra: &[&str], name: &str) -> (f64, Vec<f64>) {
+    let random = random_return(&oracle_config(extra, 0), 3);
+    let out = scratch(name);
+    let learned = (0..3)
+        .map(|seed| oracle_return(&oracle_config(extra, seed), &out))
+        .collect();
+    let _ = std::fs::remove_dir_all(&out);
+    (random, learned)
+}
+
 #[test]
 fn the_oracle_learns_to_balance_the_cartpole() {
     // TD-MPC from scratch on cart-pole balance (1000-step episodes, action repeat 8): after
@@ -290,18 +303,13 @@ fn the_oracle_learns_to_balance_the_cartpole() {
         "schedules.horizon.duration=300",
         "schedules.std.duration=300",
     ];
-    let random = random_return(&oracle_config(&extra, 0), 3);
-    let out = scratch("oracle");
-    let learned: Vec<f64> = (0..3)
-        .map(|seed| oracle_return(&oracle_config(&extra, seed), &out))
-        .collect();
+    let (random, learned) = random_and_oracle_seeds(&extra, "oracle");
     let mean = learned.iter().sum::<f64>() / 3.0;
     eprintln!("cart-pole balance: random actions {random:.1}, the Oracle {learned:.1?}");
     assert!(
         mean > random + 250.0,
         "the Oracle returns {learned:.1?} (mean {mean:.1}), random actions {random:.1}"
     );
-    let _ = std::fs::remove_dir_all(&out);
 }
 
 #[test]
@@ -318,11 +326,7 @@ fn the_oracle_swings_the_cartpole_up() {
         "steps=10000",
         "train.updates_per_step=2",
     ];
-    let random = random_return(&oracle_config(&extra, 0), 3);
-    let out = scratch("oracle-swingup");
-    let learned: Vec<f64> = (0..3)
-        .map(|seed| oracle_return(&oracle_config(&extra, seed), &out))
-        .collect();
+    let (random, learned) = random_and_oracle_seeds(&extra, "oracle-swingup");
     let mean = learned.iter().sum::<f64>() / 3.0;
     eprintln!("cart-pole swing-up: random actions {random:.1}, the Oracle {learned:.1?}");
     let up = learned.iter().filter(|&&r| r > 750.0).count();
@@ -330,7 +334,6 @@ fn the_oracle_swings_the_cartpole_up() {
         up >= 2 && mean > random + 400.0,
         "the Oracle returns {learned:.1?} (mean {mean:.1}), random actions {random:.1}"
     );
-    let _ = std::fs::remove_dir_all(&out);
 }
 
 #[test]
