@@ -438,7 +438,7 @@ fn bench(args: &BenchArgs) -> Result<()> {
                 spec.name, args.threads
             );
             if args.rounds > 1 {
-                print!("{}", rounds_table(&midl_rounds, &torch_rounds));
+                print!("{}", rounds_table(&medians, &midl_rounds, &torch_rounds));
             } else {
                 print!("{}", comparison_table(&medians, &torch_rounds[0]));
             }
@@ -522,17 +522,21 @@ fn torch_medians_over_rounds(
     out
 }
 
-/// midl's and PyTorch's medians over the rounds side by side, with the median of the
-/// per-round midl/PyTorch ratios and their range.
-fn rounds_table(midl: &[Vec<(String, f64)>], torch: &[serde_json::Map<String, Value>]) -> String {
-    let medians = medians_over_rounds(midl);
+/// midl's medians over the rounds (`medians`, [`medians_over_rounds`] of `midl`) and
+/// PyTorch's side by side, with the median of the per-round midl/PyTorch ratios and their
+/// range.
+fn rounds_table(
+    medians: &[(String, f64)],
+    midl: &[Vec<(String, f64)>],
+    torch: &[serde_json::Map<String, Value>],
+) -> String {
     let torch_medians = torch_medians_over_rounds(torch);
     let width = case_width(medians.iter().map(|(case, _)| case.as_str()));
     let mut text = format!(
         "{:<width$}  {:>12}  {:>12}  {:>11}  {:>11}\n",
         "case", "midl ms", "torch ms", "midl/torch", "range"
     );
-    for (case, ms) in &medians {
+    for (case, ms) in medians {
         let ratios: Vec<f64> = midl
             .iter()
             .zip(torch)
@@ -1074,7 +1078,7 @@ mod tests {
         let pooled = torch_medians_over_rounds(&torch);
         assert_eq!(pooled.get("a").and_then(Value::as_f64), Some(20.0));
         // Per-round ratios of `a`: 0.5, 1.5, 0.5; `b` has no reference figure.
-        let table = rounds_table(&midl, &torch);
+        let table = rounds_table(&medians_over_rounds(&midl), &midl, &torch);
         let row_a = table.lines().find(|l| l.starts_with("a ")).unwrap();
         assert!(
             row_a.contains("0.50") && row_a.contains("0.50-1.50"),
