@@ -31,10 +31,12 @@
 //!
 //! With `Par::Rayon(n)`, the calling thread and `n − 1` persistent worker threads of this
 //! module (started on first use; between products they spin for 50 µs, then sleep on a
-//! condition variable) run the loop nest together: for each block, each thread packs its share
-//! of the panels into the calling thread's buffers, and after a barrier computes its share of
-//! the block's tiles (whole panels of the result's columns, or of its rows when it has few
-//! columns), so that each operand is packed once, as on one thread. When the pool is busy (a
+//! condition variable) run the loop nest together: for each block, the threads pack the
+//! panels into the calling thread's buffers, and after a barrier compute the block's tiles
+//! (whole panels of the result's columns, or of its rows when it has few columns), so that each
+//! operand is packed once, as on one thread. Each thread starts on its own share of the panels
+//! and then takes what the others have not begun, so a thread slowed down by another process
+//! on its core delays the barrier by one panel, not by half the work. When the pool is busy (a
 //! product inside a parallel element-wise pass), the parts run one after another instead,
 //! each packing its own operands. The packing buffers are thread-local and grow to the
 //! largest product seen, so a call allocates nothing after the first of its size.
@@ -457,34 +459,43 @@ unsafe fn run_with<const N: usize>(p: &Problem, threads: usize) {
 }
 
 /// The BLIS loop nest on `threads` threads that run at the same time and share the packed
-/// blocks: for each block, every thread packs its share of the `rhs` and `lhs` panels into
-/// the calling thread's buffers, all meet at a barrier, then each computes its share of the
-/// block's tiles (panels of columns when `by_cols`, of rows otherwise) and all meet again
-/// before the next block is packed over this one. Each operand is packed once in all, where
-/// [`run_with`]'s fallback packs the shared operand once per thread.
+/// blocks: for each block, the threads pack the `rhs` and `lhs` panels into the calling
+/// thread's buffers, all meet at a barrier, then compute the block's tiles (panels of columns
+/// when `by_cols`, of rows otherwise) and all meet again before the next block is packed over
+/// this one. Each operand is packed once in all, where [`run_with`]'s fallback packs the shared
+/// operand once per thread.
+///
+/// Between two barriers the work is handed out by [`Phase::items`]: each thread starts on its
+/// own share (so that, by columns, a thread computes the `rhs` panels it packed itself) and
+/// then takes what is left of the others', so a thread that runs slower (its core shared
+/// with another process) holds the others up by one item at most, not by half its share.
 ///
 /// Returns `false`, having done nothing, when the pool cannot run `threads` tasks at once.
 /// Every tile is computed by the same kernel calls, in the same order of `k` blocks, as
-/// [`sequential`] computes it: the same bits.
+/// [`sequential`] computes it, whichever thread computes it: the same bits.
 ///
 /// # Safety
 ///
 /// As for [`run`].
 unsafe fn together<const N: usize>(p: &Problem, threads: usize, by_cols: bool) -> bool {
+    if threads > MAX_TOGETHER {
+        return false;
+    }
     let (kc_step, mc_step, nc_step) = steps::<N>(p);
+    // `rhs` panels are packed in groups that cover whole cache lines (`4·12` columns are
+    // three lines of a row-major `rhs`), so that no line is read by two threads.
+    let b_group = 16 / gcd(N, 16);
     BUFFERS.with(|bufs| {
         let (pa, pb) = bufs.borrow_mut().blocks::<N>(kc_step, mc_step, nc_step);
         let shared = Shared {
             pa,
             pb,
-            barrier: SpinBarrier::new(threads),
+            phase: Phase::new(threads),
         };
-        // Thread `t`'s share of `count` units.
-        let share = |count: usize, t: usize| (count * t / threads, count * (t + 1) / threads);
         let part = |t: usize| {
             // Whole values, not fields: a closure that captured the raw pointers alone would
             // not be `Sync`.
-            let (pa, pb, barrier) = shared.parts();
+            let (pa, pb, phase) = shared.parts();
             let p: Problem = *p;
             for jc in (0..p.n).step_by(nc_step) {
                 let nc = nc_step.min(p.n - jc);
@@ -493,38 +504,35 @@ unsafe fn together<const N: usize>(p: &Problem, threads: usize, by_cols: bool) -
                     let kc = kc_step.min(p.k - pc);
                     if jc > 0 || pc > 0 {
                         // Everyone is done with the blocks about to be overwritten.
-                        barrier.wait();
-                    }
-                    let (s0, s1) = share(nc_panels, t);
-                    if s1 > s0 {
-                        let cols = (s1 * N).min(nc) - s0 * N;
-                        // SAFETY: panels `s0..s1` of the block lie within `b`, and their
-                        // packed form within `pb`'s `nc_panels·N·kc` floats; no other thread
-                        // writes them.
-                        unsafe { pack_b::<N>(p.b, pc, kc, jc + s0 * N, cols, pb.add(s0 * N * kc)) };
+                        phase.end();
                     }
                     let accumulate = p.accumulate || pc > 0;
                     for ic in (0..p.m).step_by(mc_step) {
                         let mc = mc_step.min(p.m - ic);
                         let mc_panels = mc.div_ceil(MR);
                         if ic > 0 {
-                            barrier.wait();
-                        }
-                        let (r0, r1) = share(mc_panels, t);
-                        if r1 > r0 {
-                            let rows = (r1 * MR).min(mc) - r0 * MR;
-                            // SAFETY: as for `pack_b`, with `a` and `pa`.
-                            unsafe {
-                                pack_a(p.a, ic + r0 * MR, rows, pc, kc, pa.add(r0 * MR * kc))
-                            };
-                        }
-                        // Both blocks are whole.
-                        barrier.wait();
-                        let (cols, rows) = if by_cols {
-                            (share(nc_panels, t), (0, mc_panels))
+                            phase.end();
                         } else {
-                            ((0, nc_panels), share(mc_panels, t))
-                        };
+                            // The `rhs` block, once for all row blocks.
+                            phase.items(t, Phase::PACK_B, nc_panels.div_ceil(b_group), |g| {
+                                let first = g * b_group * N;
+                                let cols = (b_group * N).min(nc - first);
+                                // SAFETY: columns `first..first + cols` of the block lie
+                                // within `b`, and their packed form within `pb`'s
+                                // `nc_panels·N·kc` floats; this group is handed to this
+                                // thread alone.
+                                unsafe {
+                                    pack_b::<N>(p.b, pc, kc, jc + first, cols, pb.add(first * kc))
+                                };
+                            });
+                        }
+                        phase.items(t, Phase::PACK_A, mc_panels, |r| {
+                            let rows = MR.min(mc - r * MR);
+                            // SAFETY: as for `pack_b`, with `a` and `pa`.
+                            unsafe { pack_a(p.a, ic + r * MR, rows, pc, kc, pa.add(r * MR * kc)) };
+                        });
+                        // Both blocks are whole.
+                        phase.end();
                         let block = Block {
                             pa,
                             pb,
@@ -533,8 +541,20 @@ unsafe fn together<const N: usize>(p: &Problem, threads: usize, by_cols: bool) -
                             rows: (ic, mc),
                             cols: (jc, nc),
                         };
-                        // SAFETY: both blocks are packed; the threads' tiles are disjoint.
-                        unsafe { tiles::<N>(&p, &block, rows, cols) };
+                        if by_cols {
+                            phase.items(t, Phase::TILES, nc_panels, |j| {
+                                // SAFETY: both blocks are packed; each column panel is handed
+                                // to one thread.
+                                unsafe { tiles::<N>(&p, &block, (0, mc_panels), (j, j + 1)) };
+                            });
+                        } else {
+                            // Rows in pairs of panels: the `rhs` panel stays in L1 over both.
+                            phase.items(t, Phase::TILES, mc_panels.div_ceil(2), |r| {
+                                let rows = (2 * r, (2 * r + 2).min(mc_panels));
+                                // SAFETY: as above, with row panels.
+                                unsafe { tiles::<N>(&p, &block, rows, (0, nc_panels)) };
+                            });
+                        }
                     }
                 }
             }
@@ -543,22 +563,98 @@ unsafe fn together<const N: usize>(p: &Problem, threads: usize, by_cols: bool) -
     })
 }
 
-/// The packed blocks one [`together`] call shares between its threads, and their barrier.
+/// The greatest common divisor.
+const fn gcd(a: usize, b: usize) -> usize {
+    if b == 0 {
+        a
+    } else {
+        gcd(b, a % b)
+    }
+}
+
+/// Most threads one [`together`] call runs on (more take [`run_with`]'s fallback).
+const MAX_TOGETHER: usize = 16;
+
+/// The packed blocks one [`together`] call shares between its threads, and their phases.
 struct Shared {
     pa: *mut f32,
     pb: *mut f32,
-    barrier: SpinBarrier,
+    phase: Phase,
 }
 
 impl Shared {
-    fn parts(&self) -> (*mut f32, *mut f32, &SpinBarrier) {
-        (self.pa, self.pb, &self.barrier)
+    fn parts(&self) -> (*mut f32, *mut f32, &Phase) {
+        (self.pa, self.pb, &self.phase)
     }
 }
 
 // SAFETY: the threads of one `together` call write disjoint panels of `pa` and `pb` between
 // two barrier waits and only read them between the next two; the buffers outlive the call.
 unsafe impl Sync for Shared {}
+
+/// A counter on a cache line of its own.
+#[repr(align(64))]
+struct Counter(AtomicUsize);
+
+/// The steps of one [`together`] call between its barriers ("phases"), and the counters that
+/// hand out each phase's work items.
+struct Phase {
+    threads: usize,
+    barrier: SpinBarrier,
+    /// `taken[list·MAX_TOGETHER + v]`: how many items of thread `v`'s share of `list` have
+    /// been handed out in this phase.
+    taken: [Counter; 3 * MAX_TOGETHER],
+}
+
+impl Phase {
+    /// The list of the packing of `rhs` panels.
+    const PACK_B: usize = 0;
+    /// The list of the packing of `lhs` panels.
+    const PACK_A: usize = 1;
+    /// The list of the tiles.
+    const TILES: usize = 2;
+
+    fn new(threads: usize) -> Self {
+        Phase {
+            threads,
+            barrier: SpinBarrier::new(threads),
+            taken: std::array::from_fn(|_| Counter(AtomicUsize::new(0))),
+        }
+    }
+
+    /// Ends the phase: waits until every thread has called `end`, and starts the counters
+    /// again for the next phase.
+    fn end(&self) {
+        self.barrier.wait(|| {
+            for list in 0..3 {
+                for c in &self.taken[list * MAX_TOGETHER..][..self.threads] {
+                    c.0.store(0, Ordering::Relaxed);
+                }
+            }
+        });
+    }
+
+    /// Calls `f(i)` for items `i` of `0..count`, so that over the calls of all threads in one
+    /// phase each item is handed out exactly once: thread `t` takes the items of its own share
+    /// (`count·t/threads .. count·(t + 1)/threads`) in order, then what is left of the next
+    /// threads' shares. Each list may be used once per phase.
+    fn items(&self, t: usize, list: usize, count: usize, mut f: impl FnMut(usize)) {
+        let n = self.threads;
+        for v in (t..n).chain(0..t) {
+            let (lo, hi) = (count * v / n, count * (v + 1) / n);
+            let taken = &self.taken[list * MAX_TOGETHER + v].0;
+            // Relaxed: the counter only hands out indices; the data each item writes is
+            // published by the barrier at the end of the phase.
+            while taken.load(Ordering::Relaxed) < hi - lo {
+                let i = lo + taken.fetch_add(1, Ordering::Relaxed);
+                if i >= hi {
+                    break;
+                }
+                f(i);
+            }
+        }
+    }
+}
 
 /// A barrier for threads that run at the same time: each waits, spinning (then yielding, in
 /// case the threads outnumber the free cores), until all have arrived.
@@ -578,9 +674,12 @@ impl SpinBarrier {
         }
     }
 
-    fn wait(&self) {
+    /// Waits until all threads have arrived; the last to arrive runs `last` before it
+    /// releases the others (while no thread runs anything else).
+    fn wait(&self, last: impl FnOnce()) {
         let generation = self.generation.load(Ordering::Acquire);
         if self.arrived.fetch_add(1, Ordering::AcqRel) + 1 == self.threads {
+            last();
             // Reset before release: a released thread may arrive at the next wait at once.
             self.arrived.store(0, Ordering::Relaxed);
             self.generation.fetch_add(1, Ordering::Release);
@@ -1260,4 +1359,51 @@ unsafe fn kernel<const N: usize>(kc: usize, a: *const f32, b: *const f32, tile: 
 #[cfg(not(target_arch = "x86_64"))]
 unsafe fn kernel<const N: usize>(_: usize, _: *const f32, _: *const f32, _: &Tile) {
     unreachable!("the AVX-512 kernel exists on x86-64 only")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+
+    /// Two threads take the items of two phases, one of them starting late in each: every
+    /// item is handed out once per phase, and the thread on time takes the late one's share.
+    #[test]
+    fn phase_items_go_once_each_and_to_the_thread_that_is_free() {
+        let phase = Phase::new(2);
+        let taken = Mutex::new(Vec::new());
+        let count = 100;
+        std::thread::scope(|s| {
+            for t in 0..2 {
+                let (phase, taken) = (&phase, &taken);
+                s.spawn(move || {
+                    for round in 0..2 {
+                        if round == t {
+                            std::thread::sleep(Duration::from_millis(50));
+                        }
+                        phase.items(t, Phase::TILES, count, |i| {
+                            taken.lock().unwrap().push((round, t, i));
+                        });
+                        phase.end();
+                    }
+                });
+            }
+        });
+        let taken = taken.into_inner().unwrap();
+        for round in 0..2 {
+            let mut items: Vec<usize> =
+                taken.iter().filter(|x| x.0 == round).map(|x| x.2).collect();
+            items.sort_unstable();
+            assert_eq!(items, (0..count).collect::<Vec<_>>(), "round {round}");
+            let on_time = 1 - round;
+            let by_on_time = taken
+                .iter()
+                .filter(|x| x.0 == round && x.1 == on_time)
+                .count();
+            assert!(
+                by_on_time > count / 2,
+                "round {round}: the thread on time took {by_on_time} of {count}"
+            );
+        }
+    }
 }
