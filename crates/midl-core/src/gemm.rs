@@ -478,7 +478,7 @@ unsafe fn run_with<const N: usize>(p: &Problem, threads: usize) {
 ///
 /// As for [`run`].
 unsafe fn together<const N: usize>(p: &Problem, threads: usize, by_cols: bool) -> bool {
-    if threads > MAX_TOGETHER {
+    if threads > MAX_SHARES {
         return false;
     }
     let (kc_step, mc_step, nc_step) = steps::<N>(p);
@@ -572,9 +572,6 @@ const fn gcd(a: usize, b: usize) -> usize {
     }
 }
 
-/// Most threads one [`together`] call runs on (more take [`run_with`]'s fallback).
-const MAX_TOGETHER: usize = 16;
-
 /// The packed blocks one [`together`] call shares between its threads, and their phases.
 struct Shared {
     pa: *mut f32,
@@ -596,14 +593,71 @@ unsafe impl Sync for Shared {}
 #[repr(align(64))]
 struct Counter(AtomicUsize);
 
-/// The steps of one [`together`] call between its barriers ("phases"), and the counters that
-/// hand out each phase's work items.
-struct Phase {
+/// Most threads [`Shares`] hands out items to.
+pub(crate) const MAX_SHARES: usize = 16;
+
+/// Hands out the items `0..count` of one piece of work to up to [`MAX_SHARES`] threads that
+/// take them at the same time or one after another: thread `t` takes the items of its own
+/// share (`count·t/threads .. count·(t + 1)/threads`) in order, then what is left of the next
+/// threads' shares. Without interference each thread does its own share, as a static split
+/// would; a thread that runs slower (its core shared with another process) or starts late
+/// leaves the rest of its share to the others.
+pub(crate) struct Shares {
     threads: usize,
+    /// `taken[v]`: how many items of thread `v`'s share have been handed out.
+    taken: [Counter; MAX_SHARES],
+}
+
+impl Shares {
+    /// Shares for `threads` threads.
+    ///
+    /// # Panics
+    ///
+    /// If `threads` is 0 or above [`MAX_SHARES`].
+    pub(crate) fn new(threads: usize) -> Self {
+        assert!(
+            (1..=MAX_SHARES).contains(&threads),
+            "Shares: {threads} threads (1 to {MAX_SHARES})"
+        );
+        Shares {
+            threads,
+            taken: std::array::from_fn(|_| Counter(AtomicUsize::new(0))),
+        }
+    }
+
+    /// Calls `f(i)` for the items `i` of `0..count` thread `t` takes: over the calls of all
+    /// threads (each `t` once, with the same `count`) every item is handed out exactly once.
+    pub(crate) fn items(&self, t: usize, count: usize, mut f: impl FnMut(usize)) {
+        let n = self.threads;
+        for v in (t..n).chain(0..t) {
+            let (lo, hi) = (count * v / n, count * (v + 1) / n);
+            let taken = &self.taken[v].0;
+            // Relaxed: the counter only hands out indices; the data each item writes is
+            // published by whatever joins the threads (a barrier, the end of `parallel`).
+            while taken.load(Ordering::Relaxed) < hi - lo {
+                let i = lo + taken.fetch_add(1, Ordering::Relaxed);
+                if i >= hi {
+                    break;
+                }
+                f(i);
+            }
+        }
+    }
+
+    /// Makes every item available again, for the same threads; only while no thread is in
+    /// [`items`](Self::items).
+    fn restart(&self) {
+        for c in &self.taken[..self.threads] {
+            c.0.store(0, Ordering::Relaxed);
+        }
+    }
+}
+
+/// The steps of one [`together`] call between its barriers ("phases"), and the [`Shares`]
+/// that hand out each phase's work items, one per list of items.
+struct Phase {
     barrier: SpinBarrier,
-    /// `taken[list·MAX_TOGETHER + v]`: how many items of thread `v`'s share of `list` have
-    /// been handed out in this phase.
-    taken: [Counter; 3 * MAX_TOGETHER],
+    lists: [Shares; 3],
 }
 
 impl Phase {
@@ -616,43 +670,21 @@ impl Phase {
 
     fn new(threads: usize) -> Self {
         Phase {
-            threads,
             barrier: SpinBarrier::new(threads),
-            taken: std::array::from_fn(|_| Counter(AtomicUsize::new(0))),
+            lists: std::array::from_fn(|_| Shares::new(threads)),
         }
     }
 
-    /// Ends the phase: waits until every thread has called `end`, and starts the counters
-    /// again for the next phase.
+    /// Ends the phase: waits until every thread has called `end`, and makes every list's
+    /// items available again for the next phase.
     fn end(&self) {
-        self.barrier.wait(|| {
-            for list in 0..3 {
-                for c in &self.taken[list * MAX_TOGETHER..][..self.threads] {
-                    c.0.store(0, Ordering::Relaxed);
-                }
-            }
-        });
+        self.barrier
+            .wait(|| self.lists.iter().for_each(Shares::restart));
     }
 
-    /// Calls `f(i)` for items `i` of `0..count`, so that over the calls of all threads in one
-    /// phase each item is handed out exactly once: thread `t` takes the items of its own share
-    /// (`count·t/threads .. count·(t + 1)/threads`) in order, then what is left of the next
-    /// threads' shares. Each list may be used once per phase.
-    fn items(&self, t: usize, list: usize, count: usize, mut f: impl FnMut(usize)) {
-        let n = self.threads;
-        for v in (t..n).chain(0..t) {
-            let (lo, hi) = (count * v / n, count * (v + 1) / n);
-            let taken = &self.taken[list * MAX_TOGETHER + v].0;
-            // Relaxed: the counter only hands out indices; the data each item writes is
-            // published by the barrier at the end of the phase.
-            while taken.load(Ordering::Relaxed) < hi - lo {
-                let i = lo + taken.fetch_add(1, Ordering::Relaxed);
-                if i >= hi {
-                    break;
-                }
-                f(i);
-            }
-        }
+    /// [`Shares::items`] of `list`, which each thread may take from once per phase.
+    fn items(&self, t: usize, list: usize, count: usize, f: impl FnMut(usize)) {
+        self.lists[list].items(t, count, f);
     }
 }
 
@@ -1365,6 +1397,17 @@ unsafe fn kernel<const N: usize>(_: usize, _: *const f32, _: *const f32, _: &Til
 mod tests {
     use super::*;
     use std::time::Duration;
+
+    /// Parts run one after another (the pool busy): the first takes every item, in order.
+    #[test]
+    fn shares_taken_one_after_another_go_to_the_first_in_order() {
+        let shares = Shares::new(3);
+        let mut taken = Vec::new();
+        for t in 0..3 {
+            shares.items(t, 10, |i| taken.push((t, i)));
+        }
+        assert_eq!(taken, (0..10).map(|i| (0, i)).collect::<Vec<_>>());
+    }
 
     /// Two threads take the items of two phases, one of them starting late in each: every
     /// item is handed out once per phase, and the thread on time takes the late one's share.

@@ -10,6 +10,8 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use faer::{Mat, Par};
 
+use crate::gemm::{Shares, MAX_SHARES};
+
 static THREADS: AtomicUsize = AtomicUsize::new(1);
 
 /// Sets the number of threads products and element-wise passes use from now on (`0` is taken
@@ -35,20 +37,31 @@ pub fn par() -> Par {
 /// it, handing work to a worker (some microseconds) costs more than it saves.
 const PAR_MIN_ELEMENTS: usize = 1 << 16;
 
+/// Pieces of an element-wise pass per thread: a thread slowed down by another process on its
+/// core leaves the pieces of its share it has not begun to the others.
+const PIECES_PER_THREAD: usize = 8;
+
 /// Runs `f` on ranges of column indices that together cover `0..cols` once: one range on one
 /// thread, or, with [`threads`] above one and at least [`PAR_MIN_ELEMENTS`] elements
-/// (`rows · cols`), one contiguous range per thread on midl-core's worker threads (the product
-/// kernel's pool). Each column is then processed by one thread exactly as one thread would,
-/// so an element-wise op gives the same bits whatever the thread count.
+/// (`rows · cols`), on midl-core's worker threads (the product kernel's pool, at most
+/// [`MAX_SHARES`] of them): the columns are cut into [`PIECES_PER_THREAD`] ranges per thread,
+/// each thread takes the ranges of its own contiguous share, then those of the others' it
+/// finds not begun ([`Shares`]). Each column is processed by one thread exactly as one thread
+/// would, so an element-wise op gives the same bits whatever the thread count.
 pub(crate) fn for_col_ranges(cols: usize, rows: usize, f: &(dyn Fn(Range<usize>) + Sync)) {
     let n = threads()
+        .min(MAX_SHARES)
         .min(cols)
         .min((rows.saturating_mul(cols) / PAR_MIN_ELEMENTS).max(1));
     if n <= 1 {
         f(0..cols);
         return;
     }
-    crate::gemm::parallel(n, &|t| f(cols * t / n..cols * (t + 1) / n));
+    let pieces = (n * PIECES_PER_THREAD).min(cols);
+    let shares = Shares::new(n);
+    crate::gemm::parallel(n, &|t| {
+        shares.items(t, pieces, |i| f(cols * i / pieces..cols * (i + 1) / pieces));
+    });
 }
 
 /// The columns of a matrix, writable from several threads at once, each column by one of
