@@ -688,13 +688,22 @@ impl Phase {
     }
 }
 
-/// A barrier for threads that run at the same time: each waits, spinning (then yielding, in
-/// case the threads outnumber the free cores), until all have arrived.
+/// A barrier for threads that run at the same time: each waits, spinning for [`SPIN`], then
+/// asleep on a condition variable, until all have arrived.
+///
+/// Sleeping, not yielding, matters on a shared machine: when another process has taken a
+/// core from one of the threads, the threads that wait leave their cores idle, and the
+/// kernel moves the preempted thread to one of them instead of letting it wait for the other
+/// process's time slice to end.
 struct SpinBarrier {
     threads: usize,
     arrived: AtomicUsize,
     /// Bumped by the last thread to arrive, which releases the others.
     generation: AtomicUsize,
+    /// Threads asleep on `cv` (or about to be).
+    sleepers: AtomicUsize,
+    lock: Mutex<()>,
+    cv: Condvar,
 }
 
 impl SpinBarrier {
@@ -703,6 +712,9 @@ impl SpinBarrier {
             threads,
             arrived: AtomicUsize::new(0),
             generation: AtomicUsize::new(0),
+            sleepers: AtomicUsize::new(0),
+            lock: Mutex::new(()),
+            cv: Condvar::new(),
         }
     }
 
@@ -714,18 +726,38 @@ impl SpinBarrier {
             last();
             // Reset before release: a released thread may arrive at the next wait at once.
             self.arrived.store(0, Ordering::Relaxed);
-            self.generation.fetch_add(1, Ordering::Release);
+            // SeqCst here and on `sleepers` below: either this thread sees a sleeper, or the
+            // sleeper sees the new generation before it sleeps.
+            self.generation.fetch_add(1, Ordering::SeqCst);
+            if self.sleepers.load(Ordering::SeqCst) > 0 {
+                // Taking the lock waits for a sleeper that has checked the generation but not
+                // yet started waiting.
+                drop(self.lock.lock().unwrap_or_else(|e| e.into_inner()));
+                self.cv.notify_all();
+            }
             return;
         }
+        let start = Instant::now();
         let mut spins = 0u32;
         while self.generation.load(Ordering::Acquire) == generation {
-            if spins < 1 << 14 {
-                spins += 1;
-                core::hint::spin_loop();
-            } else {
-                std::thread::yield_now();
+            spins = spins.wrapping_add(1);
+            // The clock is read every 64 spins (some nanoseconds each).
+            if spins.is_multiple_of(64) && start.elapsed() >= SPIN {
+                self.sleep(generation);
+                return;
             }
+            core::hint::spin_loop();
         }
+    }
+
+    /// Sleeps until the generation has moved on from `generation`.
+    fn sleep(&self, generation: usize) {
+        let mut guard = self.lock.lock().unwrap_or_else(|e| e.into_inner());
+        self.sleepers.fetch_add(1, Ordering::SeqCst);
+        while self.generation.load(Ordering::SeqCst) == generation {
+            guard = self.cv.wait(guard).unwrap_or_else(|e| e.into_inner());
+        }
+        self.sleepers.fetch_sub(1, Ordering::SeqCst);
     }
 }
 
