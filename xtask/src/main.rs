@@ -8,7 +8,9 @@ use std::fmt::Write as _;
 use std::fs;
 use std::path::{Path, PathBuf};
 use std::process::{self, Command};
-use std::time::{Duration, SystemTime};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant, SystemTime};
 
 use anyhow::{bail, ensure, Context, Result};
 use serde_json::Value;
@@ -21,7 +23,7 @@ const USAGE: &str = "\
 usage: cargo xtask <command> [options]
 
 commands:
-  bench [NAME...] [--threads N] [--rounds R] [--quick] [--torch PYTHON]
+  bench [NAME...] [--threads N] [--rounds R] [--busy P] [--quick] [--torch PYTHON]
       Runs midl's criterion benchmarks (all of them, or the named ones: core, told, plan, envs),
       prints the median of every case in milliseconds and writes target/bench/<NAME>.json.
       envs needs `cargo xtask setup-mujoco` first (without names it is skipped until then);
@@ -34,6 +36,9 @@ commands:
                          of each case over the rounds and the median of the per-round
                          midl/PyTorch ratios with their range; the JSON files hold the
                          medians over the rounds. For noisy machines.
+        --busy P         keeps one more thread busy P% of every 4 ms (1 to 100) while the
+                         benchmarks run, midl's and PyTorch's alike: a core shared with
+                         another process, to see how the threads of each cope with it
         --quick          criterion's quick mode: few samples, for a smoke run
         --torch PYTHON   also runs the PyTorch reference (shared/bench/torch_<NAME>.py beside
                          the repository) with this interpreter, prints both side by side and
@@ -196,6 +201,9 @@ struct BenchArgs {
     threads: usize,
     /// How many times each benchmark runs (alternating with the PyTorch reference).
     rounds: usize,
+    /// Percent of every [`BUSY_PERIOD`] one extra thread spends spinning while the benchmarks
+    /// run (0: no such thread).
+    busy: u32,
     /// Criterion's `--quick` mode.
     quick: bool,
     /// The Python interpreter for the PyTorch reference, if it should run.
@@ -258,6 +266,7 @@ fn parse_bench_args(args: &[String]) -> Result<Cmd> {
         names: Vec::new(),
         threads: 1,
         rounds: 1,
+        busy: 0,
         quick: false,
         torch: None,
     };
@@ -288,6 +297,13 @@ fn parse_bench_args(args: &[String]) -> Result<Cmd> {
                 parsed.rounds = match raw.parse::<usize>() {
                     Ok(n) if n >= 1 => n,
                     _ => bail!("`--rounds` must be a whole number of at least 1, got `{raw}`"),
+                };
+            }
+            "--busy" => {
+                let raw = value(flag)?;
+                parsed.busy = match raw.parse::<u32>() {
+                    Ok(p) if (1..=100).contains(&p) => p,
+                    _ => bail!("`--busy` must be a percentage from 1 to 100, got `{raw}`"),
                 };
             }
             "--quick" => {
@@ -372,6 +388,7 @@ fn bench(args: &BenchArgs) -> Result<()> {
         .filter(|spec| args.names.is_empty() || args.names.iter().any(|n| n == spec.name))
         .collect();
 
+    let _busy = (args.busy > 0).then(|| Busy::start(args.busy));
     for spec in specs {
         if spec.features.contains(&"mujoco")
             && args.names.is_empty()
@@ -416,11 +433,14 @@ fn bench(args: &BenchArgs) -> Result<()> {
         }
 
         let medians = medians_over_rounds(&midl_rounds);
-        let over = if args.rounds > 1 {
+        let mut over = if args.rounds > 1 {
             format!(", medians over {} rounds", args.rounds)
         } else {
             String::new()
         };
+        if args.busy > 0 {
+            over += &format!(", one more thread busy {}% of the time", args.busy);
+        }
         println!(
             "\n{} ({} thread(s), {}{over}), median ms:",
             spec.name,
@@ -450,6 +470,51 @@ fn bench(args: &BenchArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// The period of [`Busy`]'s duty cycle: a few scheduler time slices' worth, so that the
+/// spinning thread and the benchmark's threads take turns on a core many times per product.
+const BUSY_PERIOD: Duration = Duration::from_millis(4);
+
+/// A thread that spins `percent`% of every [`BUSY_PERIOD`] and sleeps the rest, until
+/// dropped: another process on one of the cores, as on a shared machine.
+struct Busy {
+    stop: Arc<AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl Busy {
+    fn start(percent: u32) -> Busy {
+        let stop = Arc::new(AtomicBool::new(false));
+        let on = BUSY_PERIOD * percent / 100;
+        let off = BUSY_PERIOD - on;
+        let flag = Arc::clone(&stop);
+        let thread = std::thread::spawn(move || {
+            while !flag.load(Ordering::Relaxed) {
+                let start = Instant::now();
+                while start.elapsed() < on {
+                    std::hint::spin_loop();
+                }
+                if !off.is_zero() {
+                    std::thread::sleep(off);
+                }
+            }
+        });
+        Busy {
+            stop,
+            thread: Some(thread),
+        }
+    }
+}
+
+impl Drop for Busy {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(thread) = self.thread.take() {
+            // A panic in a loop of `Instant` and `sleep` is not expected; nothing to report.
+            let _ = thread.join();
+        }
+    }
 }
 
 /// Runs `spec`'s criterion bench once and returns the median of every case (as
@@ -913,19 +978,20 @@ mod tests {
             names: vec!["core".to_owned()],
             threads: 2,
             rounds: 3,
+            busy: 50,
             quick: true,
             torch: Some("python3".to_owned()),
         });
         assert_eq!(
             parse_args(&args(
-                "bench core --threads 2 --rounds 3 --quick --torch python3"
+                "bench core --threads 2 --rounds 3 --busy 50 --quick --torch python3"
             ))
             .unwrap(),
             expected
         );
         assert_eq!(
             parse_args(&args(
-                "bench --threads=2 --torch=python3 core --rounds=3 --quick"
+                "bench --threads=2 --torch=python3 core --busy=50 --rounds=3 --quick"
             ))
             .unwrap(),
             expected
@@ -937,10 +1003,11 @@ mod tests {
             (
                 defaults.threads,
                 defaults.rounds,
+                defaults.busy,
                 defaults.quick,
                 defaults.torch
             ),
-            (1, 1, false, None)
+            (1, 1, 0, false, None)
         );
     }
 
@@ -954,6 +1021,9 @@ mod tests {
             ("bench --threads", "needs a value"),
             ("bench --rounds 0", "at least 1"),
             ("bench --rounds=many", "got `many`"),
+            ("bench --busy 0", "from 1 to 100"),
+            ("bench --busy 101", "got `101`"),
+            ("bench --busy=half", "got `half`"),
             ("bench --fast", "unknown option `--fast`"),
             ("bench nosuch", "unknown benchmark `nosuch`"),
             ("bench --quick=yes", "takes no value"),
