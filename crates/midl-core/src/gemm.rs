@@ -438,7 +438,8 @@ unsafe fn run_with<const N: usize>(p: &Problem, threads: usize) {
     if unsafe { together::<N>(p, threads, by_cols) } {
         return;
     }
-    // The pool is busy (a product inside a parallel pass) or short of workers: the threads
+    // The pool is busy (a product inside a parallel pass) or short of workers, or there are
+    // more threads than `Shares` hands work to (`MAX_SHARES`): the threads
     // that run may run one after another, so each part packs its own operands. Thread `t`
     // takes units `units·t/threads .. units·(t+1)/threads`.
     let part = |t: usize| {
@@ -470,7 +471,8 @@ unsafe fn run_with<const N: usize>(p: &Problem, threads: usize) {
 /// then takes what is left of the others', so a thread that runs slower (its core shared
 /// with another process) holds the others up by one item at most, not by half its share.
 ///
-/// Returns `false`, having done nothing, when the pool cannot run `threads` tasks at once.
+/// Returns `false`, having done nothing, when the pool cannot run `threads` tasks at once or
+/// `threads` is above [`MAX_SHARES`].
 /// Every tile is computed by the same kernel calls, in the same order of `k` blocks, as
 /// [`sequential`] computes it, whichever thread computes it: the same bits.
 ///
