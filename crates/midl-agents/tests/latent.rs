@@ -3,6 +3,7 @@
 //! both phases, and the Oracle learning a task.
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use midl_agents::latent::{
     resume_latent, run_latent_finetune, run_latent_pretrain, LatentConfig, LatentResult,
@@ -13,9 +14,13 @@ use midl_core::rng::Seeds;
 use midl_core::ParamStore;
 use midl_models::Told;
 
-/// A fresh, not yet existing folder under the system's temporary folder.
+/// A fresh, not yet existing folder under the system's temporary folder, of this call alone:
+/// the tests of one binary run at the same time, and two of them may pick the same `name`.
 fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("midl-latent-{}-{name}", std::process::id()));
+    static CALLS: AtomicUsize = AtomicUsize::new(0);
+    let call = CALLS.fetch_add(1, Ordering::Relaxed);
+    let pid = std::process::id();
+    let dir = std::env::temp_dir().join(format!("midl-latent-{pid}-{call}-{name}"));
     let _ = std::fs::remove_dir_all(&dir);
     dir
 }

@@ -3,15 +3,20 @@
 //! the same result (learned winds included; only the timings differ).
 
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 use midl_agents::{
     resume_pretrain, run_pretrain, run_pretrain_with, Error, ExperimentConfig, RunControl,
     RunResult,
 };
 
-/// A fresh, not yet existing folder under the system's temporary folder.
+/// A fresh, not yet existing folder under the system's temporary folder, of this call alone:
+/// the tests of one binary run at the same time, and two of them may pick the same `name`.
 fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("midl-resume-{}-{name}", std::process::id()));
+    static CALLS: AtomicUsize = AtomicUsize::new(0);
+    let call = CALLS.fetch_add(1, Ordering::Relaxed);
+    let pid = std::process::id();
+    let dir = std::env::temp_dir().join(format!("midl-resume-{pid}-{call}-{name}"));
     let _ = std::fs::remove_dir_all(&dir);
     dir
 }

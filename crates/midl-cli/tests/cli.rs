@@ -4,14 +4,19 @@
 
 use std::path::PathBuf;
 use std::process::Command;
+use std::sync::atomic::{AtomicUsize, Ordering};
 
 fn midl() -> Command {
     Command::new(env!("CARGO_BIN_EXE_midl"))
 }
 
-/// A fresh, not yet existing folder under the system's temporary folder.
+/// A fresh, not yet existing folder under the system's temporary folder, of this call alone:
+/// the tests of one binary run at the same time, and two of them may pick the same `name`.
 fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("midl-cli-test-{}-{name}", std::process::id()));
+    static CALLS: AtomicUsize = AtomicUsize::new(0);
+    let call = CALLS.fetch_add(1, Ordering::Relaxed);
+    let pid = std::process::id();
+    let dir = std::env::temp_dir().join(format!("midl-cli-test-{pid}-{call}-{name}"));
     let _ = std::fs::remove_dir_all(&dir);
     dir
 }
