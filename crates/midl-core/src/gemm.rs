@@ -1445,6 +1445,8 @@ mod tests {
 
     /// Two threads take the items of two phases, one of them starting late in each: every
     /// item is handed out once per phase, and the thread on time takes the late one's share.
+    /// The late thread sleeps 200 ms, far longer than a time slice, so that the thread on time
+    /// takes its items first even on a loaded machine.
     #[test]
     fn phase_items_go_once_each_and_to_the_thread_that_is_free() {
         let phase = Phase::new(2);
@@ -1456,7 +1458,7 @@ mod tests {
                 s.spawn(move || {
                     for round in 0..2 {
                         if round == t {
-                            std::thread::sleep(Duration::from_millis(50));
+                            std::thread::sleep(Duration::from_millis(200));
                         }
                         phase.items(t, Phase::TILES, count, |i| {
                             taken.lock().unwrap().push((round, t, i));
