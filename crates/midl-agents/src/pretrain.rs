@@ -213,6 +213,7 @@ pub(crate) struct Pretrainer<'c> {
     pub batch: Batch,
     not_done: Vec<f32>,
     rewards: Vec<f32>,
+    scores: midl_models::TransitionScores<f32>,
     gate_log_probs: midl_core::Mat<f32>,
     pub episode: EpisodeLog,
     pub obs: Vec<f64>,
@@ -248,11 +249,11 @@ impl<'c> Pretrainer<'c> {
         let matching = config
             .matching
             .build(&config.matching_settings, &ensemble)?;
-        let reward = config.method.reward().build(
-            &config.reward_settings,
-            &ensemble,
-            &seeds.child("reward"),
-        )?;
+        let reward =
+            config
+                .method
+                .reward()
+                .build(&config.reward_settings, ds, k, &seeds.child("reward"))?;
         let skills = config.skills();
         let num_skills = k + 1;
         let agent = Ddpg::new(
@@ -293,6 +294,7 @@ impl<'c> Pretrainer<'c> {
             batch: Batch::zeros(p.batch_size, ds, da),
             not_done: vec![0.0f32; p.batch_size],
             rewards: vec![0.0f32; p.batch_size],
+            scores: midl_models::TransitionScores::new(),
             gate_log_probs: midl_core::Mat::new(),
             episode: EpisodeLog::new(config.env.episode_length, ds, da),
             obs,
@@ -360,8 +362,14 @@ impl<'c> Pretrainer<'c> {
                 .map_err(|e| at(e.into()))?;
             self.reward.update(batch).map_err(|e| at(e.into()))?;
             relabel(batch, &self.skills, p.relabel_skills, &mut self.rng.relabel);
+            self.ensemble.evaluate(
+                batch.s.as_ref(),
+                batch.a.as_ref(),
+                batch.s_next.as_ref(),
+                &mut self.scores,
+            );
             self.reward
-                .reward(&self.ensemble, batch, &mut self.rewards)
+                .reward(&self.scores, batch, &mut self.rewards)
                 .map_err(|e| at(e.into()))?;
             last.ddpg = self
                 .agent
@@ -546,7 +554,14 @@ impl EpisodeLog {
             s_next: self.batch.s_next.as_ref().subrows(0, n).to_owned(),
             z: self.batch.z[..n].to_vec(),
         };
-        reward.reward(ensemble, &view, &mut self.rewards[..n])?;
+        let mut scores = midl_models::TransitionScores::new();
+        ensemble.evaluate(
+            view.s.as_ref(),
+            view.a.as_ref(),
+            view.s_next.as_ref(),
+            &mut scores,
+        );
+        reward.reward(&scores, &view, &mut self.rewards[..n])?;
         Ok(self.rewards[..n].iter().map(|&r| f64::from(r)).sum())
     }
 }

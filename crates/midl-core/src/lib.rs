@@ -8,7 +8,8 @@
 //!   bound (Eq. 27), noise and categorical sampling.
 //! - [`ot`]: log-domain Sinkhorn.
 //! - [`rng`]: one run seed forked into named streams.
-//! - [`checkpoint`]: safetensors in PyTorch's layout.
+//! - [`checkpoint`]: safetensors in PyTorch's layout; [`snapshot`]: a component's learned
+//!   state by name (tensors and counters), for checkpoints.
 //! - [`alloc_count`]: counting allocations, for the tests that show a hot loop allocates nothing.
 //!
 //! Everything is generic over [`Float`] (`f32` for training, `f64` for gradient checks).
@@ -25,6 +26,7 @@ pub mod optim;
 pub mod ot;
 mod param;
 pub mod rng;
+pub mod snapshot;
 mod tape;
 mod threads;
 

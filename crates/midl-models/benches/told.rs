@@ -27,7 +27,7 @@ use std::time::Duration;
 use criterion::{criterion_group, criterion_main, Criterion};
 use midl_core::alloc_count::{self, Counting};
 use midl_core::rng::{fill_normal, uniform, Seeds};
-use midl_models::{SequenceBatch, Told, ToldConfig, WorldModel};
+use midl_models::{SequenceBatch, Told, ToldConfig};
 use midl_plan::{Mode, Mppi, MppiConfig, Planner};
 
 const OBS_DIM: usize = 24;

@@ -3,9 +3,7 @@
 
 use std::sync::{Mutex, PoisonError};
 
-use midl_core::dist::{
-    gaussian_log_prob_values, log_softmax_values, mixture_log_likelihood_values,
-};
+use midl_core::dist::{log_softmax_values, mixture_log_likelihood_values};
 use midl_core::nn::{Activation, Mlp, MlpConfig, MlpWorkspace};
 use midl_core::rng::Seeds;
 use midl_core::{Float, Mat, MatRef, ParamId, ParamStore, Tape, Var};
@@ -13,7 +11,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::invalid;
 use crate::member::{Member, MemberConfig, MemberWorkspace, WindInit, WindMember};
-use crate::Result;
+use crate::{Result, TransitionScores};
 
 /// Settings of the gating network `q_ψ(z|s,a)`: an MLP from `[s, a]` to `|Z|` logits.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -107,38 +105,6 @@ impl EnsembleConfig {
         }
         self.member
             .validate("ensemble.member", state_dim, action_dim)
-    }
-}
-
-/// Everything the intrinsic rewards need about a batch, from one pass over the members:
-/// filled by [`Ensemble::evaluate`], reused across steps.
-#[derive(Clone, Debug)]
-pub struct Evaluation<T> {
-    /// `log q_θ(s'|s,a,z)` for every row and member: (n, K).
-    pub member_log_probs: Mat<T>,
-    /// `log q_ψ(z|s,a)`: (n, K).
-    pub gate_log_probs: Mat<T>,
-    /// `log q_{θ,ψ}(s'|s,a)` (Eq. 25): n values.
-    pub mixture_log_probs: Vec<T>,
-    /// The members' disagreement `Dis(s,a)` (Eq. 13, 19): n values.
-    pub disagreement: Vec<T>,
-}
-
-impl<T: Float> Evaluation<T> {
-    /// Empty buffers; the first [`Ensemble::evaluate`] sizes them.
-    pub fn new() -> Self {
-        Self {
-            member_log_probs: Mat::new(),
-            gate_log_probs: Mat::new(),
-            mixture_log_probs: Vec::new(),
-            disagreement: Vec::new(),
-        }
-    }
-}
-
-impl<T: Float> Default for Evaluation<T> {
-    fn default() -> Self {
-        Self::new()
     }
 }
 
@@ -374,37 +340,6 @@ impl<T: Float> Ensemble<T> {
         log_softmax_values(logits, out);
     }
 
-    fn log_probs_from(&self, preds: &[Mat<T>], s_next: MatRef<'_, T>, out: &mut Mat<T>) {
-        out.resize_with(s_next.nrows(), preds.len(), |_, _| T::ZERO);
-        for (k, p) in preds.iter().enumerate() {
-            gaussian_log_prob_values(p.as_ref(), s_next, self.sigma, out.col_as_slice_mut(k));
-        }
-    }
-
-    /// Eq. 19 with the square: `Dis = 1/(|Z| − 1) Σ_z ‖μ_z − μ̄‖²`, the unbiased variance over
-    /// members summed over state dimensions; zero for a single member.
-    fn disagreement_from(&self, preds: &[Mat<T>], out: &mut [T]) {
-        out.fill(T::ZERO);
-        let k = preds.len();
-        if k < 2 {
-            return;
-        }
-        let (inv_k, inv_k1) = (T::ONE / T::of(k as f64), T::ONE / T::of((k - 1) as f64));
-        for j in 0..self.state_dim {
-            for (i, o) in out.iter_mut().enumerate() {
-                let mean = preds.iter().map(|p| p[(i, j)]).sum::<T>() * inv_k;
-                let ss = preds
-                    .iter()
-                    .map(|p| {
-                        let d = p[(i, j)] - mean;
-                        d * d
-                    })
-                    .sum::<T>();
-                *o += ss * inv_k1;
-            }
-        }
-    }
-
     /// Each member's predicted mean of `s'`: `s: (n, state_dim), a: (n, action_dim)`;
     /// `out` holds `|Z|` matrices, each resized to `(n, state_dim)`.
     #[track_caller]
@@ -434,7 +369,7 @@ impl<T: Float> Ensemble<T> {
         self.check_inputs(s, a);
         let mut sc = self.lock();
         self.fill_predictions(&mut sc, s, a);
-        self.log_probs_from(&sc.preds, s_next, out);
+        crate::scores::member_log_probs(&sc.preds, s_next, self.sigma, out);
     }
 
     /// `log q_ψ(z|s,a)`: `out` resized to `(n, K)`, each row's exponentials summing to one.
@@ -468,7 +403,7 @@ impl<T: Float> Ensemble<T> {
             std::mem::replace(&mut sc.log_q, Mat::new()),
             std::mem::replace(&mut sc.log_g, Mat::new()),
         );
-        self.log_probs_from(&sc.preds, s_next, &mut log_q);
+        crate::scores::member_log_probs(&sc.preds, s_next, self.sigma, &mut log_q);
         self.fill_gate(sc, s, a, &mut log_g);
         mixture_log_likelihood_values(log_q.as_ref(), log_g.as_ref(), out);
         (sc.log_q, sc.log_g) = (log_q, log_g);
@@ -487,18 +422,18 @@ impl<T: Float> Ensemble<T> {
         );
         let mut sc = self.lock();
         self.fill_predictions(&mut sc, s, a);
-        self.disagreement_from(&sc.preds, out);
+        crate::scores::disagreement(&sc.preds, out);
     }
 
-    /// Everything at once from one pass over the members and the gate (what the intrinsic
-    /// rewards use): see [`Evaluation`]. Buffers are resized to the batch.
+    /// Everything the intrinsic rewards read, from one pass over the members and the gate:
+    /// see [`TransitionScores`]. Buffers are resized to the batch.
     #[track_caller]
     pub fn evaluate(
         &self,
         s: MatRef<'_, T>,
         a: MatRef<'_, T>,
         s_next: MatRef<'_, T>,
-        eval: &mut Evaluation<T>,
+        scores: &mut TransitionScores<T>,
     ) {
         let n = self.check_inputs(s, a);
         assert_eq!(
@@ -508,16 +443,8 @@ impl<T: Float> Ensemble<T> {
         );
         let mut sc = self.lock();
         self.fill_predictions(&mut sc, s, a);
-        self.log_probs_from(&sc.preds, s_next, &mut eval.member_log_probs);
-        self.fill_gate(&mut sc, s, a, &mut eval.gate_log_probs);
-        eval.mixture_log_probs.resize(n, T::ZERO);
-        mixture_log_likelihood_values(
-            eval.member_log_probs.as_ref(),
-            eval.gate_log_probs.as_ref(),
-            &mut eval.mixture_log_probs,
-        );
-        eval.disagreement.resize(n, T::ZERO);
-        self.disagreement_from(&sc.preds, &mut eval.disagreement);
+        self.fill_gate(&mut sc, s, a, &mut scores.gate_log_probs);
+        scores.fill(&sc.preds, s_next, self.sigma);
     }
 }
 
@@ -589,7 +516,7 @@ mod tests {
                 assert!((lq[(i, k)] - gauss).abs() < 1e-12);
             }
         }
-        let mut eval = Evaluation::new();
+        let mut eval = TransitionScores::new();
         ens.evaluate(s.as_ref(), a.as_ref(), s_next.as_ref(), &mut eval);
         assert_eq!(eval.member_log_probs, lq);
         assert_eq!(eval.gate_log_probs, lg);

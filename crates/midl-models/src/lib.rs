@@ -8,7 +8,8 @@
 //! [`Em`], G.1; [`Ot`], G.2; [`Shared`] for UMP); and the intrinsic rewards behind
 //! [`IntrinsicReward`] ([`MidlReward`], Eq. 8; [`Disagreement`], Eq. 13; [`EuclidReward`],
 //! Eq. 16); and TD-MPC's TOLD world model whose latent dynamics is the gated ensemble
-//! ([`Told`], behind the object-safe [`WorldModel`], also a `midl_plan::Rollout` over latents).
+//! ([`Told`]); both world models, the state-space [`StateBackbone`] and [`Told`], behind the
+//! object-safe [`Backbone`], each also a `midl_plan::Rollout`.
 //! It knows nothing about environments or replay: a batch of transitions ([`Batch`]) or of
 //! sequences ([`SequenceBatch`]) goes in, parameter updates and rewards come out. Training runs
 //! in `f32`; every type but [`Told`] (`f32` only, as the planners) is generic over midl-core's
@@ -23,7 +24,8 @@
 //! use midl_core::rng::Seeds;
 //! use midl_models::{
 //!     Batch, Ensemble, EnsembleConfig, IntrinsicReward, MatchingConfig, MatchingSettings,
-//!     MemberConfig, MidlReward, MidlRewardConfig, OptimConfig, WindMemberConfig,
+//!     MemberConfig, MidlReward, MidlRewardConfig, OptimConfig, TransitionScores,
+//!     WindMemberConfig,
 //! };
 //!
 //! // The toy: four wind members in 2-D, one per skill.
@@ -64,7 +66,9 @@
 //! // gated mixture.
 //! let mut reward = MidlReward::new(&MidlRewardConfig::default())?;
 //! let mut r = vec![0.0; 64];
-//! reward.reward(&ensemble, &batch, &mut r)?;
+//! let mut scores = TransitionScores::new();
+//! ensemble.evaluate(batch.s.as_ref(), batch.a.as_ref(), batch.s_next.as_ref(), &mut scores);
+//! reward.reward(&scores, &batch, &mut r)?;
 //! assert!(r.iter().all(|&r| r > 0.0));
 //! # Ok::<(), midl_models::Error>(())
 //! ```
@@ -104,19 +108,23 @@
 //! - **Member architecture** ([`MlpMemberConfig`]) and **gate architecture** ([`GateConfig`])
 //!   are not given for the toy; the defaults say where theirs come from.
 
+mod backbone;
 mod batch;
 mod ensemble;
 mod error;
 pub mod matching;
 pub mod member;
 pub mod reward;
+pub mod scores;
 mod simd;
+mod state;
 #[cfg(test)]
 mod testing;
 pub mod told;
 
+pub use backbone::{Backbone, UpdateStats};
 pub use batch::Batch;
-pub use ensemble::{Ensemble, EnsembleConfig, Evaluation, GateConfig};
+pub use ensemble::{Ensemble, EnsembleConfig, GateConfig};
 pub use error::{Error, Result};
 pub use matching::{
     Em, EmConfig, Matching, MatchingConfig, MatchingSettings, MatchingStats, OptimConfig, Ot,
@@ -129,4 +137,6 @@ pub use reward::{
     Disagreement, DisagreementConfig, EuclidConfig, EuclidReward, IntrinsicReward, MidlReward,
     MidlRewardConfig, RewardConfig, RewardSettings,
 };
-pub use told::{SequenceBatch, Told, ToldConfig, ToldLosses, TransitionScores, WorldModel};
+pub use scores::TransitionScores;
+pub use state::StateBackbone;
+pub use told::{SequenceBatch, Told, ToldConfig, ToldLosses};

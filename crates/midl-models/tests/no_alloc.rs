@@ -8,7 +8,8 @@ use midl_core::alloc_count::{self, Counting};
 use midl_core::rng::Seeds;
 use midl_models::{
     Batch, EmConfig, Ensemble, EnsembleConfig, GateConfig, MatchingConfig, MatchingSettings,
-    MemberConfig, MlpMemberConfig, RewardConfig, RewardSettings, WindMemberConfig,
+    MemberConfig, MlpMemberConfig, RewardConfig, RewardSettings, TransitionScores,
+    WindMemberConfig,
 };
 
 #[global_allocator]
@@ -57,6 +58,7 @@ fn updates_and_rewards_allocate_nothing_after_warm_up() {
         let mut ensemble = Ensemble::<f32>::new(&cfg, 2, 2, &seeds).unwrap();
         let mut batch = Batch::zeros(64, 2, 2);
         let mut out = vec![0.0f32; 64];
+        let mut scores = TransitionScores::new();
         for matching in [
             MatchingConfig::Skill,
             MatchingConfig::Em,
@@ -72,13 +74,19 @@ fn updates_and_rewards_allocate_nothing_after_warm_up() {
                     .build(&MatchingSettings::default(), &ensemble)
                     .unwrap();
                 let mut r = reward
-                    .build(&RewardSettings::default(), &ensemble, &seeds)
+                    .build(&RewardSettings::default(), 2, cfg.num_members, &seeds)
                     .unwrap();
                 let mut step = |t: usize, ensemble: &mut Ensemble<f32>| {
                     fill(&mut batch, t);
                     m.update(ensemble, &batch).unwrap();
                     r.update(&batch).unwrap();
-                    r.reward(ensemble, &batch, &mut out).unwrap();
+                    ensemble.evaluate(
+                        batch.s.as_ref(),
+                        batch.a.as_ref(),
+                        batch.s_next.as_ref(),
+                        &mut scores,
+                    );
+                    r.reward(&scores, &batch, &mut out).unwrap();
                 };
                 for t in 0..2 {
                     step(t, &mut ensemble);

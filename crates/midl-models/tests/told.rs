@@ -8,7 +8,7 @@
 use midl_core::checkpoint;
 use midl_core::rng::{fill_normal, uniform, Seeds};
 use midl_core::{Mat, ParamStore};
-use midl_models::{MatchingConfig, SequenceBatch, Told, ToldConfig, WorldModel};
+use midl_models::{MatchingConfig, SequenceBatch, Told, ToldConfig};
 use midl_plan::Rollout;
 
 // ------------------------------------------------------------------ a hand evaluator in f64
@@ -880,12 +880,16 @@ fn transition_scores_match_a_hand_computation() {
                     .map(|d| (preds[m][i][d] - zn[i][d]).powi(2))
                     .sum();
                 let want = -0.5 * l * (2.0 * std::f64::consts::PI * var).ln() - sq / (2.0 * var);
-                close(scores.log_likelihood[(i, m)] as f64, want, "log-likelihood");
+                close(
+                    scores.member_log_probs[(i, m)] as f64,
+                    want,
+                    "log-likelihood",
+                );
                 let lg = logits.as_ref().map_or(0.0, |g| {
                     let lse = g[i].iter().map(|v| v.exp()).sum::<f64>().ln();
                     g[i][m] - lse
                 });
-                close(scores.log_gate[(i, m)] as f64, lg, "log gate");
+                close(scores.gate_log_probs[(i, m)] as f64, lg, "log gate");
             }
             let dis: f64 = (0..cfg.latent_dim)
                 .map(|d| {

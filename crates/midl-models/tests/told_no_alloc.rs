@@ -7,7 +7,7 @@
 use midl_core::alloc_count::{self, Counting};
 use midl_core::rng::{uniform, Seeds};
 use midl_core::Mat;
-use midl_models::{MatchingConfig, SequenceBatch, Told, ToldConfig, WorldModel};
+use midl_models::{MatchingConfig, SequenceBatch, Told, ToldConfig};
 use midl_plan::Rollout;
 
 #[global_allocator]

@@ -6,7 +6,10 @@ use std::time::Instant;
 use midl_core::rng::{below, uniform, Rng, Seeds};
 use midl_core::Mat;
 use midl_envs::Env;
-use midl_models::{Batch, SequenceBatch, Told, ToldLosses, TransitionScores, WorldModel};
+use midl_models::{
+    Batch, IntrinsicReward, MidlReward, MidlRewardConfig, SequenceBatch, Told, ToldLosses,
+    TransitionScores,
+};
 use midl_plan::{Mode, Mppi, Planner};
 
 use super::config::{LatentConfig, LatentMethod};
@@ -495,19 +498,11 @@ impl LatentTrainer {
             self.transitions.s_next.as_ref(),
             &mut self.scores,
         );
-        let beta = self.config.pretrain.beta as f32;
-        let s = &self.scores;
-        for (i, r) in self.skill_rewards.iter_mut().enumerate() {
-            let max = (0..k).fold(f32::NEG_INFINITY, |m, j| {
-                m.max(s.log_likelihood[(i, j)] + s.log_gate[(i, j)])
-            });
-            let lse = max
-                + (0..k)
-                    .map(|j| (s.log_likelihood[(i, j)] + s.log_gate[(i, j)] - max).exp())
-                    .sum::<f32>()
-                    .ln();
-            *r = s.log_likelihood[(i, self.transitions.z[i])] - lse + beta * s.disagreement[i];
-        }
+        let mut eq8 = MidlReward::new(&MidlRewardConfig {
+            beta: self.config.pretrain.beta,
+            exploration_scale: 1.0,
+        })?;
+        eq8.reward(&self.scores, &self.transitions, &mut self.skill_rewards)?;
         if self.skill_rewards.iter().any(|r| !r.is_finite()) {
             return Err(Error::NonFinite {
                 what: "intrinsic reward",

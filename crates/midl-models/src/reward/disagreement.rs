@@ -3,9 +3,8 @@
 use midl_core::Float;
 use serde::{Deserialize, Serialize};
 
-use super::{check_finite, check_out, IntrinsicReward};
-use crate::ensemble::Evaluation;
-use crate::{Batch, Ensemble, Result};
+use super::{check_finite, check_out, check_rows, IntrinsicReward};
+use crate::{Batch, Result, TransitionScores};
 
 /// Settings of [`Disagreement`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -28,7 +27,6 @@ impl Default for DisagreementConfig {
 #[derive(Debug)]
 pub struct Disagreement<T: Float = f32> {
     scale: T,
-    eval: Evaluation<T>,
 }
 
 impl<T: Float> Disagreement<T> {
@@ -40,32 +38,21 @@ impl<T: Float> Disagreement<T> {
         check_finite("reward_settings.disagreement.scale", cfg.scale)?;
         Ok(Self {
             scale: T::of(cfg.scale),
-            eval: Evaluation::default(),
         })
     }
 }
 
 impl<T: Float> IntrinsicReward<T> for Disagreement<T> {
     #[track_caller]
-    fn reward(&mut self, ensemble: &Ensemble<T>, batch: &Batch<T>, out: &mut [T]) -> Result<()> {
-        batch.check(
-            ensemble.state_dim(),
-            ensemble.action_dim(),
-            ensemble.num_members(),
-        )?;
-        assert_eq!(
-            out.len(),
-            batch.len(),
-            "Disagreement: out needs one entry per row"
-        );
-        self.eval.disagreement.resize(batch.len(), T::ZERO);
-        ensemble.disagreement(
-            batch.s.as_ref(),
-            batch.a.as_ref(),
-            &mut self.eval.disagreement,
-        );
+    fn reward(
+        &mut self,
+        scores: &TransitionScores<T>,
+        batch: &Batch<T>,
+        out: &mut [T],
+    ) -> Result<()> {
+        check_rows(scores, batch, out)?;
         out.iter_mut()
-            .zip(&self.eval.disagreement)
+            .zip(&scores.disagreement)
             .for_each(|(o, &d)| *o = self.scale * d);
         check_out(out, "disagreement")
     }
@@ -88,7 +75,14 @@ mod tests {
         batch.z = vec![0, 1, 2, 3, 4];
         let mut reward = Disagreement::new(&DisagreementConfig { scale: 10.0 }).unwrap();
         let mut r = [0.0; 5];
-        reward.reward(&ens, &batch, &mut r).unwrap();
+        let mut scores = TransitionScores::new();
+        ens.evaluate(
+            batch.s.as_ref(),
+            batch.a.as_ref(),
+            batch.s_next.as_ref(),
+            &mut scores,
+        );
+        reward.reward(&scores, &batch, &mut r).unwrap();
         assert!(r.iter().all(|r| (r - 0.4).abs() < 1e-12), "{r:?}");
     }
 }

@@ -8,9 +8,9 @@ use midl_core::rng::Seeds;
 use midl_core::{Float, Mat, ParamStore, Tape};
 use serde::{Deserialize, Serialize};
 
-use super::{check_finite, check_out, IntrinsicReward};
+use super::{check_finite, check_out, check_rows, IntrinsicReward};
 use crate::error::invalid;
-use crate::{Batch, Ensemble, Error, Result};
+use crate::{Batch, Error, Result, TransitionScores};
 
 /// Settings of [`EuclidReward`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -70,18 +70,22 @@ pub struct EuclidReward<T: Float = f32> {
     adam: Adam<T>,
     tape: Tape<T>,
     ws: MlpWorkspace<T>,
-    dis: Vec<T>,
     log_probs: Mat<T>,
     mask: Mat<T>,
 }
 
 impl<T: Float> EuclidReward<T> {
-    /// The reward for `ensemble`'s skills, its discriminator drawn from
-    /// `seeds.fork("discriminator", 0)`.
+    /// The reward for `num_members` skills on observations of `obs_dim` features, its
+    /// discriminator drawn from `seeds.fork("discriminator", 0)`.
     ///
     /// # Errors
     /// [`Error::InvalidConfig`] for a setting out of range.
-    pub fn new(cfg: &EuclidConfig, ensemble: &Ensemble<T>, seeds: &Seeds) -> Result<Self> {
+    pub fn new(
+        cfg: &EuclidConfig,
+        obs_dim: usize,
+        num_members: usize,
+        seeds: &Seeds,
+    ) -> Result<Self> {
         let key = "reward_settings.euclid";
         check_finite(&format!("{key}.disagreement_scale"), cfg.disagreement_scale)?;
         check_finite(&format!("{key}.diversity_scale"), cfg.diversity_scale)?;
@@ -99,8 +103,8 @@ impl<T: Float> EuclidReward<T> {
                 "a learning rate must be positive and finite",
             ));
         }
-        let k = ensemble.num_members();
-        let mut dims = vec![ensemble.state_dim()];
+        let k = num_members;
+        let mut dims = vec![obs_dim];
         dims.extend(&cfg.hidden);
         dims.push(k);
         let mlp_cfg = MlpConfig {
@@ -132,7 +136,6 @@ impl<T: Float> EuclidReward<T> {
             adam,
             tape: Tape::new(),
             ws: MlpWorkspace::new(),
-            dis: Vec::new(),
             log_probs: Mat::new(),
             mask: Mat::new(),
         })
@@ -160,25 +163,23 @@ impl<T: Float> EuclidReward<T> {
 
 impl<T: Float> IntrinsicReward<T> for EuclidReward<T> {
     #[track_caller]
-    fn reward(&mut self, ensemble: &Ensemble<T>, batch: &Batch<T>, out: &mut [T]) -> Result<()> {
+    fn reward(
+        &mut self,
+        scores: &TransitionScores<T>,
+        batch: &Batch<T>,
+        out: &mut [T],
+    ) -> Result<()> {
         let k = self.num_skills;
-        batch.check(ensemble.state_dim(), ensemble.action_dim(), k)?;
+        check_rows(scores, batch, out)?;
         assert_eq!(
-            ensemble.num_members(),
+            scores.num_members(),
             k,
             "EuclidReward: built for another ensemble size"
         );
-        assert_eq!(
-            out.len(),
-            batch.len(),
-            "EuclidReward: out needs one entry per row"
-        );
-        self.dis.resize(batch.len(), T::ZERO);
-        ensemble.disagreement(batch.s.as_ref(), batch.a.as_ref(), &mut self.dis);
         self.skill_log_probs(batch);
         let log_prior = T::of(-(k as f64).ln());
         for (i, (o, &z)) in out.iter_mut().zip(&batch.z).enumerate() {
-            let mut r = self.disagreement_scale * self.dis[i];
+            let mut r = self.disagreement_scale * scores.disagreement[i];
             if z < k {
                 r += self.diversity_scale * (self.log_probs[(i, z)] - log_prior);
             }
@@ -261,7 +262,7 @@ mod tests {
             lr: 1e-2,
             ..EuclidConfig::default()
         };
-        let mut reward = EuclidReward::new(&cfg, &ens, &Seeds::new(0)).unwrap();
+        let mut reward = EuclidReward::new(&cfg, 2, 4, &Seeds::new(0)).unwrap();
         let mut batch = Batch::zeros(256, 2, 2);
         let mut rng = Seeds::new(0).fork("data", 0);
         for _ in 0..300 {
@@ -273,11 +274,18 @@ mod tests {
         // s' does not tell the skill.
         fill_quadrant_batch(&mut batch, true, &mut rng);
         let mut own = vec![0.0; 256];
-        reward.reward(&ens, &batch, &mut own).unwrap();
+        let mut scores = TransitionScores::new();
+        ens.evaluate(
+            batch.s.as_ref(),
+            batch.a.as_ref(),
+            batch.s_next.as_ref(),
+            &mut scores,
+        );
+        reward.reward(&scores, &batch, &mut own).unwrap();
         let mut other = batch.clone();
         other.z.iter_mut().for_each(|z| *z = (*z + 1) % 4);
         let mut r_other = vec![0.0; 256];
-        reward.reward(&ens, &other, &mut r_other).unwrap();
+        reward.reward(&scores, &other, &mut r_other).unwrap();
         let better = own.iter().zip(&r_other).filter(|(a, b)| a > b).count();
         assert!(
             better >= 230,
@@ -285,7 +293,7 @@ mod tests {
         );
         // z' gets the disagreement term alone.
         other.z.iter_mut().for_each(|z| *z = 4);
-        reward.reward(&ens, &other, &mut r_other).unwrap();
+        reward.reward(&scores, &other, &mut r_other).unwrap();
         let dis = 2.0 * 0.16 / 3.0;
         assert!(r_other.iter().all(|r| (r - dis).abs() < 1e-6));
     }

@@ -3,9 +3,8 @@
 use midl_core::Float;
 use serde::{Deserialize, Serialize};
 
-use super::{check_finite, check_out, IntrinsicReward};
-use crate::ensemble::Evaluation;
-use crate::{Batch, Ensemble, Result};
+use super::{check_finite, check_out, check_rows, IntrinsicReward};
+use crate::{Batch, Result, TransitionScores};
 
 /// Settings of [`MidlReward`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -43,7 +42,6 @@ impl Default for MidlRewardConfig {
 pub struct MidlReward<T: Float = f32> {
     beta: T,
     exploration_scale: T,
-    eval: Evaluation<T>,
 }
 
 impl<T: Float> MidlReward<T> {
@@ -60,37 +58,24 @@ impl<T: Float> MidlReward<T> {
         Ok(Self {
             beta: T::of(cfg.beta),
             exploration_scale: T::of(cfg.exploration_scale),
-            eval: Evaluation::default(),
         })
-    }
-
-    /// The per-row quantities of the last [`reward`](IntrinsicReward::reward) call.
-    pub fn evaluation(&self) -> &Evaluation<T> {
-        &self.eval
     }
 }
 
 impl<T: Float> IntrinsicReward<T> for MidlReward<T> {
     #[track_caller]
-    fn reward(&mut self, ensemble: &Ensemble<T>, batch: &Batch<T>, out: &mut [T]) -> Result<()> {
-        let k = ensemble.num_members();
-        batch.check(ensemble.state_dim(), ensemble.action_dim(), k)?;
-        assert_eq!(
-            out.len(),
-            batch.len(),
-            "MidlReward: out needs one entry per row"
-        );
-        ensemble.evaluate(
-            batch.s.as_ref(),
-            batch.a.as_ref(),
-            batch.s_next.as_ref(),
-            &mut self.eval,
-        );
-        let e = &self.eval;
+    fn reward(
+        &mut self,
+        scores: &TransitionScores<T>,
+        batch: &Batch<T>,
+        out: &mut [T],
+    ) -> Result<()> {
+        check_rows(scores, batch, out)?;
+        let k = scores.num_members();
         for (i, (o, &z)) in out.iter_mut().zip(&batch.z).enumerate() {
-            let dis = e.disagreement[i];
+            let dis = scores.disagreement[i];
             *o = if z < k {
-                e.member_log_probs[(i, z)] - e.mixture_log_probs[i] + self.beta * dis
+                scores.member_log_probs[(i, z)] - scores.mixture_log_probs[i] + self.beta * dis
             } else {
                 self.exploration_scale * dis
             };
@@ -133,7 +118,14 @@ mod tests {
         };
         let mut reward = MidlReward::new(&cfg).unwrap();
         let mut r = [0.0; 3];
-        reward.reward(&ens, &batch, &mut r).unwrap();
+        let mut scores = TransitionScores::new();
+        ens.evaluate(
+            batch.s.as_ref(),
+            batch.a.as_ref(),
+            batch.s_next.as_ref(),
+            &mut scores,
+        );
+        reward.reward(&scores, &batch, &mut r).unwrap();
         assert!(
             r[0] > r[1],
             "own member {} vs another member {}",

@@ -23,16 +23,25 @@ pub use midl::{MidlReward, MidlRewardConfig};
 use midl_core::optim::Adam;
 use midl_core::ParamStore;
 
-use crate::{Batch, Ensemble, Result};
+use crate::{Batch, Error, Result, TransitionScores};
 
 /// An intrinsic reward for every transition of a batch.
 pub trait IntrinsicReward<T: Float = f32>: fmt::Debug + Send {
-    /// Writes the reward of each row of `batch` into `out` (one entry per row).
+    /// Writes the reward of each row of `batch` into `out` (one entry per row), from the
+    /// backbone's `scores` of the same rows (their skills are `batch.z`).
     ///
     /// # Errors
     /// [`crate::Error::SkillOutOfRange`] for a bad skill label; [`crate::Error::NonFinite`]
     /// if a reward is not finite.
-    fn reward(&mut self, ensemble: &Ensemble<T>, batch: &Batch<T>, out: &mut [T]) -> Result<()>;
+    ///
+    /// # Panics
+    /// If `scores`, `batch` and `out` disagree on the number of rows.
+    fn reward(
+        &mut self,
+        scores: &TransitionScores<T>,
+        batch: &Batch<T>,
+        out: &mut [T],
+    ) -> Result<()>;
 
     /// Trains whatever the reward learns itself (EUCLID's skill discriminator) on `batch`;
     /// returns its loss, or `None` for rewards with nothing to learn (the default).
@@ -81,21 +90,27 @@ pub struct RewardSettings {
 }
 
 impl RewardConfig {
-    /// The reward as a trait object for `ensemble`. EUCLID's discriminator is drawn from
-    /// `seeds.fork("discriminator", 0)`.
+    /// The reward as a trait object, for observations of `obs_dim` features and `num_members`
+    /// skills. EUCLID's discriminator is drawn from `seeds.fork("discriminator", 0)`.
     ///
     /// # Errors
     /// [`crate::Error::InvalidConfig`] for a setting out of its documented range.
     pub fn build<T: Float>(
         self,
         settings: &RewardSettings,
-        ensemble: &Ensemble<T>,
+        obs_dim: usize,
+        num_members: usize,
         seeds: &Seeds,
     ) -> Result<Box<dyn IntrinsicReward<T>>> {
         Ok(match self {
             RewardConfig::Midl => Box::new(MidlReward::new(&settings.midl)?),
             RewardConfig::Disagreement => Box::new(Disagreement::new(&settings.disagreement)?),
-            RewardConfig::Euclid => Box::new(EuclidReward::new(&settings.euclid, ensemble, seeds)?),
+            RewardConfig::Euclid => Box::new(EuclidReward::new(
+                &settings.euclid,
+                obs_dim,
+                num_members,
+                seeds,
+            )?),
         })
     }
 }
@@ -106,6 +121,32 @@ pub(crate) fn check_finite(key: &str, x: f64) -> Result<()> {
         Ok(())
     } else {
         Err(crate::error::invalid(key, x, "must be finite"))
+    }
+}
+
+/// Checks that `scores`, `batch` and `out` hold the same rows and that every skill is in
+/// `0..=K` (`K` the members scored).
+#[track_caller]
+pub(crate) fn check_rows<T: Float>(
+    scores: &TransitionScores<T>,
+    batch: &Batch<T>,
+    out: &[T],
+) -> Result<()> {
+    let n = batch.len();
+    assert_eq!(
+        scores.len(),
+        n,
+        "a reward's scores must score the batch's rows"
+    );
+    assert_eq!(out.len(), n, "a reward's out needs one entry per row");
+    let k = scores.num_members();
+    match batch.z.iter().position(|&z| z > k) {
+        Some(row) => Err(Error::SkillOutOfRange {
+            row,
+            z: batch.z[row],
+            max: k,
+        }),
+        None => Ok(()),
     }
 }
 
@@ -122,11 +163,9 @@ pub(crate) fn check_out<T: Float>(out: &[T], what: &str) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::testing::wind_ensemble;
 
     #[test]
     fn every_reward_builds_from_its_name() {
-        let ens = wind_ensemble::<f32>(0, 0.5);
         for (name, kind) in [
             ("midl", RewardConfig::Midl),
             ("disagreement", RewardConfig::Disagreement),
@@ -134,8 +173,8 @@ mod tests {
         ] {
             let parsed: RewardConfig = toml::Value::String(name.into()).try_into().unwrap();
             assert_eq!(parsed, kind);
-            let reward = kind
-                .build(&RewardSettings::default(), &ens, &Seeds::new(0))
+            let reward: Box<dyn IntrinsicReward<f32>> = kind
+                .build(&RewardSettings::default(), 2, 4, &Seeds::new(0))
                 .unwrap();
             assert_eq!(reward.name(), name);
         }
@@ -154,7 +193,7 @@ mod tests {
             ..Default::default()
         };
         let err = RewardConfig::Midl
-            .build(&bad, &ens, &Seeds::new(0))
+            .build::<f32>(&bad, 2, 4, &Seeds::new(0))
             .unwrap_err()
             .to_string();
         assert!(

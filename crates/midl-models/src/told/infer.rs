@@ -1,4 +1,5 @@
-//! Tape-free inference of a [`Told`]: the [`WorldModel`] and [`Rollout`] implementations.
+//! Tape-free inference of a [`Told`]: TD-MPC2's `encode`, `next`, `reward`, `pi` and `q`, and the
+//! [`Rollout`] implementation.
 
 use midl_core::nn::MlpWorkspace;
 use midl_core::{Mat, MatMut, MatRef};
@@ -7,7 +8,7 @@ use rand::RngCore;
 
 use super::q::QWorkspace;
 use super::update::add_policy_noise;
-use super::{concat_into, Told, WorldModel};
+use super::{concat_into, Told};
 use crate::simd::end_wide_vector_state;
 
 /// Buffers of the inference paths, sized by the first call.
@@ -77,13 +78,12 @@ impl Told {
     }
 }
 
-impl WorldModel for Told {
-    fn obs_features(&self) -> usize {
-        self.obs_dim
-    }
-
+/// The latent world model's parts, each writing into the caller's buffers (no allocation once
+/// warmed up); shapes are checked by `assert_eq!`.
+impl Told {
+    /// `z = h(s)`: `obs: (n, obs_dim)` -> `z: (n, latent_dim)`.
     #[track_caller]
-    fn encode(&mut self, obs: MatRef<'_, f32>, mut z: MatMut<'_, f32>) {
+    pub fn encode(&mut self, obs: MatRef<'_, f32>, mut z: MatMut<'_, f32>) {
         assert_eq!(obs.ncols(), self.obs_dim, "Told: obs must be (n, obs_dim)");
         assert_eq!(
             (z.nrows(), z.ncols()),
@@ -97,8 +97,10 @@ impl WorldModel for Told {
         end_wide_vector_state();
     }
 
+    /// The next latent, the gate-weighted mean of the members' predictions: `z: (n,
+    /// latent_dim), a: (n, action_dim)` -> `out: (n, latent_dim)`.
     #[track_caller]
-    fn next(&mut self, z: MatRef<'_, f32>, a: MatRef<'_, f32>, mut out: MatMut<'_, f32>) {
+    pub fn next(&mut self, z: MatRef<'_, f32>, a: MatRef<'_, f32>, mut out: MatMut<'_, f32>) {
         self.check_za(z, a);
         assert_eq!(
             (out.nrows(), out.ncols()),
@@ -157,8 +159,9 @@ impl WorldModel for Told {
         out.copy_from(infer.acc.as_ref());
     }
 
+    /// The predicted reward `R(z, a)`: `out: n`.
     #[track_caller]
-    fn reward(&mut self, z: MatRef<'_, f32>, a: MatRef<'_, f32>, out: &mut [f32]) {
+    pub fn reward(&mut self, z: MatRef<'_, f32>, a: MatRef<'_, f32>, out: &mut [f32]) {
         self.check_za(z, a);
         assert_eq!(out.len(), z.nrows(), "Told: out must hold n rewards");
         let Told {
@@ -175,8 +178,10 @@ impl WorldModel for Told {
         end_wide_vector_state();
     }
 
+    /// An action of the policy, `π(z, std)`: its mean when `std = 0`, else with clipped
+    /// Gaussian noise (TD-MPC's `TruncatedNormal`): `out: (n, action_dim)`.
     #[track_caller]
-    fn pi(
+    pub fn pi(
         &mut self,
         z: MatRef<'_, f32>,
         std: f32,
@@ -201,8 +206,9 @@ impl WorldModel for Told {
         out.copy_from(self.infer.a.as_ref());
     }
 
+    /// Both Q functions at `(z, a)`: `q1, q2: n`.
     #[track_caller]
-    fn q(&mut self, z: MatRef<'_, f32>, a: MatRef<'_, f32>, q1: &mut [f32], q2: &mut [f32]) {
+    pub fn q(&mut self, z: MatRef<'_, f32>, a: MatRef<'_, f32>, q1: &mut [f32], q2: &mut [f32]) {
         self.check_za(z, a);
         let Told {
             q1: n1,
@@ -219,7 +225,7 @@ impl WorldModel for Told {
 }
 
 /// Planning in latent space (see the [module docs](super) for how the gate mixes the
-/// members): `step` is [`WorldModel::next`] and [`WorldModel::reward`]; `terminal_value` is
+/// members): `step` is [`Told::next`] and [`Told::reward`]; `terminal_value` is
 /// `min(Q1, Q2)(z, π(z))` with the policy's mean action (the trait gives it no generator, and
 /// TD-MPC's `min_std = 0.05` noise changes the value by little); `prior_action` is
 /// `π(z, min_std)`.
@@ -239,8 +245,8 @@ impl Rollout for Told {
         next: MatMut<'_, f32>,
         rewards: &mut [f32],
     ) -> midl_plan::Result<()> {
-        WorldModel::reward(self, states, actions, rewards);
-        WorldModel::next(self, states, actions, next);
+        Told::reward(self, states, actions, rewards);
+        Told::next(self, states, actions, next);
         Ok(())
     }
 
@@ -281,7 +287,7 @@ impl Rollout for Told {
         rng: &mut dyn RngCore,
     ) -> midl_plan::Result<bool> {
         let std = self.cfg.min_std as f32;
-        WorldModel::pi(self, states, std, actions, rng);
+        Told::pi(self, states, std, actions, rng);
         Ok(true)
     }
 }

@@ -4,7 +4,7 @@
 //! [`Told`] holds the encoder `h`, the members `d_k`, the gate, the reward head `R`, twin Q
 //! functions and the policy `π`, one [`ParamStore`] for all of them, the EMA target and the two
 //! Adams. [`Told::update`] is one TD-MPC update on a [`SequenceBatch`]; [`Told`] implements
-//! [`WorldModel`] and [`midl_plan::Rollout`], so planners roll it out in latent space.
+//! [`crate::Backbone`] and [`midl_plan::Rollout`], so planners roll it out in latent space.
 //!
 //! # Architecture (reference §1.1)
 //!
@@ -51,7 +51,7 @@
 //!
 //! # Planning
 //!
-//! As a [`midl_plan::Rollout`] (see [`WorldModel`]), one step is `z' = Σ_k q_ψ(k|z, a) d_k(z,
+//! As a [`midl_plan::Rollout`], one step is `z' = Σ_k q_ψ(k|z, a) d_k(z,
 //! a)`, the gate-weighted mean of the members' predictions, and the reward head `R(z, a)`.
 //! The mean of the gated mixture (Eq. 6) is its best single guess in squared error, the
 //! quantity the members are trained on, and it keeps the 512 rollouts of a plan deterministic
@@ -61,7 +61,7 @@
 //!
 //! ```
 //! use midl_core::rng::Seeds;
-//! use midl_models::{SequenceBatch, Told, ToldConfig, WorldModel};
+//! use midl_models::{SequenceBatch, Told, ToldConfig};
 //!
 //! let cfg = ToldConfig { latent_dim: 8, enc_dim: 16, mlp_dim: 16, horizon: 3, ..ToldConfig::small() };
 //! let mut told = Told::new(&cfg, 4, 2, &Seeds::new(0))?;
@@ -74,13 +74,13 @@
 //! # Ok::<(), midl_models::Error>(())
 //! ```
 
+mod backbone;
 mod batch;
 mod config;
 mod infer;
 mod q;
 mod score;
 mod update;
-mod world_model;
 
 use midl_core::nn::{Mlp, MlpConfig};
 use midl_core::optim::{Adam, AdamConfig};
@@ -89,8 +89,6 @@ use midl_core::{Mat, ParamId, ParamStore};
 
 pub use batch::SequenceBatch;
 pub use config::ToldConfig;
-pub use score::TransitionScores;
-pub use world_model::WorldModel;
 
 use crate::Result;
 use q::QNet;
