@@ -45,17 +45,25 @@ const REPLAY_STEPS: usize = 25;
 ///    the coordinate and value, and leave the state unchanged;
 /// 6. every task gives finite rewards.
 pub fn check_env_contract(make: impl Fn() -> Box<dyn Env>) {
+    check_env_contract_within(make, ROLLOUT_STEPS);
+}
+
+/// [`check_env_contract`] with rollouts of `rollout_steps` steps per seed instead of
+/// [`ROLLOUT_STEPS`], for environments whose steps are expensive (the MuJoCo domains) under a
+/// short time limit: the rollouts must still reach the time limit for the truncation check.
+pub fn check_env_contract_within(make: impl Fn() -> Box<dyn Env>, rollout_steps: usize) {
+    let steps = rollout_steps;
     let env = make();
     let spec = env.spec().clone();
     drop(env);
     check_spec(&spec, &make);
     check_step_before_reset(&spec, &make);
     for seed in SEEDS {
-        check_rollouts(&spec, &make, seed);
+        check_rollouts(&spec, &make, seed, steps);
         check_state_round_trip(&spec, &make, seed);
         check_invalid_actions(&spec, &make, seed);
     }
-    check_truncation_is_reached(&spec, &make);
+    check_truncation_is_reached(&spec, &make, steps);
     check_tasks(&spec, &make);
 }
 
@@ -142,9 +150,9 @@ fn check_step_before_reset(spec: &EnvSpec, make: &impl Fn() -> Box<dyn Env>) {
 /// One recorded step: the outcome (or error) and the observation it wrote.
 type Record = (Result<StepOutcome>, Vec<f64>);
 
-fn check_rollouts(spec: &EnvSpec, make: &impl Fn() -> Box<dyn Env>, seed: u64) {
-    let a = rollout(spec, &mut *make(), seed);
-    let b = rollout(spec, &mut *make(), seed);
+fn check_rollouts(spec: &EnvSpec, make: &impl Fn() -> Box<dyn Env>, seed: u64, steps: usize) {
+    let a = rollout(spec, &mut *make(), seed, steps);
+    let b = rollout(spec, &mut *make(), seed, steps);
     assert_eq!(a.len(), b.len());
     for (t, (x, y)) in a.iter().zip(&b).enumerate() {
         assert!(
@@ -155,17 +163,17 @@ fn check_rollouts(spec: &EnvSpec, make: &impl Fn() -> Box<dyn Env>, seed: u64) {
     }
 }
 
-/// A rollout of [`ROLLOUT_STEPS`] steps with random actions, checking bounds, finiteness and
-/// the episode flags as it goes; returns what each reset and step produced.
-fn rollout(spec: &EnvSpec, env: &mut dyn Env, seed: u64) -> Vec<Record> {
+/// A rollout of `steps` steps with random actions, checking bounds, finiteness and the episode
+/// flags as it goes; returns what each reset and step produced.
+fn rollout(spec: &EnvSpec, env: &mut dyn Env, seed: u64, steps: usize) -> Vec<Record> {
     let name = &spec.name;
     let mut env_rng = ChaCha8Rng::seed_from_u64(seed);
     let mut act_rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_ac71);
     let mut obs = vec![0.0; spec.observation.dim()];
-    let mut records = Vec::with_capacity(ROLLOUT_STEPS + 64);
+    let mut records = Vec::with_capacity(steps + 64);
     let mut t = 0;
     let mut episode_over = true;
-    for step in 0..ROLLOUT_STEPS {
+    for step in 0..steps {
         if episode_over {
             env.reset(&mut env_rng, &mut obs)
                 .unwrap_or_else(|e| panic!("contract[{name}]: reset failed (seed {seed}): {e}"));
@@ -214,16 +222,16 @@ fn rollout(spec: &EnvSpec, env: &mut dyn Env, seed: u64) -> Vec<Record> {
     records
 }
 
-fn check_truncation_is_reached(spec: &EnvSpec, make: &impl Fn() -> Box<dyn Env>) {
+fn check_truncation_is_reached(spec: &EnvSpec, make: &impl Fn() -> Box<dyn Env>, steps: usize) {
     let Some(n) = spec.time_limit else { return };
     let reached = SEEDS.iter().any(|&seed| {
-        rollout(spec, &mut *make(), seed)
+        rollout(spec, &mut *make(), seed, steps)
             .iter()
             .any(|(r, _)| r.as_ref().is_ok_and(|o| o.truncated))
     });
     assert!(
         reached,
-        "contract[{}]: no episode reached the time limit of {n} steps within {ROLLOUT_STEPS} steps \
+        "contract[{}]: no episode reached the time limit of {n} steps within {steps} steps \
          for any seed, so truncation went unchecked",
         spec.name
     );

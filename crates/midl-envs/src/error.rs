@@ -46,6 +46,15 @@ pub enum Error {
         /// The documented range it violates.
         reason: String,
     },
+    /// A domain of the registry that this build cannot make: its cargo feature is off, or the
+    /// files it loads at run time are missing.
+    #[error("`env.domain` = \"{domain}\" cannot be built: {reason}")]
+    Unavailable {
+        /// The domain's name.
+        domain: String,
+        /// Why, and how to make it available.
+        reason: String,
+    },
     /// `step` was called before the first `reset`, or after the episode ended.
     #[error("step called before reset or after the episode ended (terminated or truncated); call reset first")]
     NeedsReset,

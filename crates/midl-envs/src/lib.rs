@@ -2,13 +2,19 @@
 //! Gymnasium's conventions.
 //!
 //! It owns the trait and its specs ([`EnvSpec`], [`BoxSpec`]), the wrappers ([`TimeLimit`],
-//! [`ActionRepeat`] with summed rewards, [`RescaleAction`] to `[-1, 1]`), the [`contract`]
-//! suite that every environment must pass, and native environments in pure Rust: the paper's
-//! quadrant-wind point mass ([`point_mass_wind`], Section 4.1 and H.2) and dm_control-style
-//! control domains with URLB-style downstream tasks and a `reward_free` mode ([`cartpole`],
-//! [`pendulum`], [`reacher`], [`point_mass`]), their rewards built from dm_control's soft
-//! indicator ([`tolerance`]). It knows nothing about models, agents or planning, and does not
-//! depend on midl-core.
+//! [`ActionRepeat`] with summed rewards, [`RescaleAction`] to `[-1, 1]`, [`RewardFree`]), the
+//! [`contract`] suite that every environment must pass, and native environments in pure Rust:
+//! the paper's quadrant-wind point mass ([`point_mass_wind`], Section 4.1 and H.2) and
+//! dm_control-style control domains with URLB-style downstream tasks and a `reward_free` mode
+//! ([`cartpole`], [`pendulum`], [`reacher`], [`point_mass`]), their rewards built from
+//! dm_control's soft indicator ([`tolerance`]). It knows nothing about models, agents or
+//! planning, and does not depend on midl-core.
+//!
+//! The [`registry`] is the one list of domains: a row per domain with its tasks, the
+//! reward-free task pretraining runs, the action repeat and episode length a run takes by
+//! default, the feature it needs, and one build function from a run's `[env]` table to a
+//! `Box<dyn Env>`. The command line (`midl envs list`), the training loops and `cargo xtask`
+//! read it; a new domain is one file (an [`Env`]) plus one row there.
 //!
 //! Conventions: every number is `f64` (observations, actions, rewards, states); `step` writes
 //! into caller-provided buffers and allocates nothing; randomness is an argument of `reset`, and
@@ -41,7 +47,7 @@
 //!
 //! Features: `mujoco` adds the module `mujoco`, DeepMind Control's walker, quadruped and humanoid,
 //! URLB's jaco reach and Gymnasium's Swimmer-v5 on MuJoCo 3.17.0 (run `cargo xtask setup-mujoco`
-//! first).
+//! first). Their registry rows are there without it, and building one says how to turn it on.
 
 pub mod cartpole;
 pub mod contract;
@@ -55,6 +61,7 @@ pub mod point_mass;
 pub mod point_mass_wind;
 mod reach;
 pub mod reacher;
+pub mod registry;
 mod rigid;
 mod sample;
 mod spec;
@@ -69,4 +76,4 @@ pub use point_mass::{PointMass, PointMassConfig};
 pub use point_mass_wind::{PointMassWind, PointMassWindConfig};
 pub use reacher::{Reacher, ReacherConfig};
 pub use spec::{BoxSpec, EnvSpec};
-pub use wrappers::{ActionRepeat, RescaleAction, TimeLimit};
+pub use wrappers::{ActionRepeat, RescaleAction, RewardFree, TimeLimit, REWARD_FREE};

@@ -1,5 +1,5 @@
 //! Wrappers that change how an environment is run, not its dynamics: [`TimeLimit`],
-//! [`ActionRepeat`] and [`RescaleAction`].
+//! [`ActionRepeat`], [`RescaleAction`] and [`RewardFree`].
 //!
 //! Each is generic over `E: Env`, so it takes a concrete environment or a `Box<dyn Env>`, and
 //! each is itself an [`Env`]. They compose in any order; URLB's usual stack is
@@ -333,6 +333,121 @@ impl<E: Env> Env for RescaleAction<E> {
     }
 }
 
+/// The name of the task that pretraining runs: every domain of the
+/// [registry](crate::registry) accepts it, and its reward is 0 in every step.
+pub const REWARD_FREE: &str = "reward_free";
+
+/// Adds the [`REWARD_FREE`] task to an environment that has none: while it is selected, `step`
+/// returns reward 0 and the inner environment runs its `primal` task (that task's initial states
+/// and, should they depend on the task, its dynamics), whose reward is dropped.
+///
+/// This is how URLB pretrains: it builds the environment of one "primal" task of the domain
+/// (walker_stand, quadruped_walk, jaco_reach_top_left, the first of each domain's tasks) and
+/// ignores its reward (`rl-facts.md` §2.1). Here the task reward cannot reach pretraining by
+/// mistake: it is not computed into the outcome at all. The spec's tasks are `reward_free`
+/// followed by the inner ones, and any of them can be selected at any time; the state is the
+/// inner state.
+#[derive(Debug, Clone)]
+pub struct RewardFree<E> {
+    inner: E,
+    spec: EnvSpec,
+    primal: String,
+    reward_free: bool,
+}
+
+impl<E: Env> RewardFree<E> {
+    /// Wraps `inner` with `reward_free` selected, running `primal` underneath. The error names
+    /// `primal` when it is not one of the inner tasks, and the inner environment when it has a
+    /// `reward_free` task already.
+    pub fn new(mut inner: E, primal: &str) -> Result<Self> {
+        let name = inner.spec().name.clone();
+        if inner.spec().tasks.iter().any(|t| t == REWARD_FREE) {
+            return Err(Error::config(
+                format!("{name}.tasks"),
+                REWARD_FREE,
+                "the environment has a reward-free task already",
+            ));
+        }
+        inner.set_task(primal)?;
+        let mut spec = inner.spec().clone();
+        spec.tasks.insert(0, REWARD_FREE.to_owned());
+        Ok(RewardFree {
+            inner,
+            spec,
+            primal: primal.to_owned(),
+            reward_free: true,
+        })
+    }
+
+    /// The inner task that runs while `reward_free` is selected.
+    pub fn primal(&self) -> &str {
+        &self.primal
+    }
+
+    /// The wrapped environment.
+    pub fn inner(&self) -> &E {
+        &self.inner
+    }
+
+    /// The wrapped environment, mutably.
+    pub fn inner_mut(&mut self) -> &mut E {
+        &mut self.inner
+    }
+
+    /// Unwraps.
+    pub fn into_inner(self) -> E {
+        self.inner
+    }
+}
+
+impl<E: Env> Env for RewardFree<E> {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn reset(&mut self, rng: &mut dyn RngCore, obs: &mut [f64]) -> Result<()> {
+        self.inner.reset(rng, obs)
+    }
+
+    fn step(&mut self, action: &[f64], obs: &mut [f64]) -> Result<StepOutcome> {
+        let mut out = self.inner.step(action, obs)?;
+        if self.reward_free {
+            out.reward = 0.0;
+        }
+        Ok(out)
+    }
+
+    fn state(&self, out: &mut [f64]) {
+        self.inner.state(out)
+    }
+
+    fn set_state(&mut self, state: &[f64]) -> Result<()> {
+        self.inner.set_state(state)
+    }
+
+    fn task(&self) -> &str {
+        if self.reward_free {
+            REWARD_FREE
+        } else {
+            self.inner.task()
+        }
+    }
+
+    fn set_task(&mut self, name: &str) -> Result<()> {
+        if name == REWARD_FREE {
+            self.inner.set_task(&self.primal)?;
+            self.reward_free = true;
+            return Ok(());
+        }
+        if !self.spec.tasks.iter().any(|t| t == name) {
+            return Err(self.spec.unknown_task(name));
+        }
+        self.inner.set_task(name)?;
+        self.reward_free = false;
+        Ok(())
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -515,6 +630,95 @@ mod tests {
         };
         let err = RescaleAction::new(Unbounded(spec)).unwrap_err().to_string();
         assert!(err.contains("free.action[1]"), "{err}");
+    }
+
+    /// The toy with `reach_origin` as its only task, an environment without a reward-free
+    /// task of its own.
+    #[derive(Debug)]
+    struct ReachOnly(PointMassWind, EnvSpec);
+
+    fn reach_only() -> ReachOnly {
+        let inner = reach_origin();
+        let mut spec = inner.spec().clone();
+        spec.tasks = vec!["reach_origin".into()];
+        ReachOnly(inner, spec)
+    }
+
+    impl Env for ReachOnly {
+        fn spec(&self) -> &EnvSpec {
+            &self.1
+        }
+        fn reset(&mut self, rng: &mut dyn RngCore, obs: &mut [f64]) -> Result<()> {
+            self.0.reset(rng, obs)
+        }
+        fn step(&mut self, action: &[f64], obs: &mut [f64]) -> Result<StepOutcome> {
+            self.0.step(action, obs)
+        }
+        fn state(&self, out: &mut [f64]) {
+            self.0.state(out)
+        }
+        fn set_state(&mut self, state: &[f64]) -> Result<()> {
+            self.0.set_state(state)
+        }
+        fn task(&self) -> &str {
+            "reach_origin"
+        }
+        fn set_task(&mut self, name: &str) -> Result<()> {
+            match name {
+                "reach_origin" => Ok(()),
+                _ => Err(self.1.unknown_task(name)),
+            }
+        }
+    }
+
+    #[test]
+    fn reward_free_zeroes_the_reward_and_keeps_the_dynamics() {
+        check_env_contract(|| {
+            Box::new(TimeLimit::new(
+                RewardFree::new(reach_only(), "reach_origin").unwrap(),
+                20,
+            ))
+        });
+        let mut free = RewardFree::new(reach_only(), "reach_origin").unwrap();
+        assert_eq!(free.spec().tasks, ["reward_free", "reach_origin"]);
+        assert_eq!(
+            (free.task(), free.primal()),
+            ("reward_free", "reach_origin")
+        );
+        let mut plain = reach_only();
+        let (mut o1, mut o2) = ([0.0; 2], [0.0; 2]);
+        free.reset(&mut ChaCha8Rng::seed_from_u64(3), &mut o1)
+            .unwrap();
+        plain
+            .reset(&mut ChaCha8Rng::seed_from_u64(3), &mut o2)
+            .unwrap();
+        for t in 0..10 {
+            if t == 5 {
+                // Switching mid-episode gives the task reward from then on.
+                free.set_task("reach_origin").unwrap();
+                assert_eq!(free.task(), "reach_origin");
+            }
+            let a = free.step(&[0.05, -0.05], &mut o1).unwrap();
+            let b = plain.step(&[0.05, -0.05], &mut o2).unwrap();
+            assert_eq!(o1, o2, "step {t}");
+            assert!(b.reward < 0.0);
+            assert_eq!(a.reward, if t < 5 { 0.0 } else { b.reward }, "step {t}");
+        }
+        free.set_task("reward_free").unwrap();
+        assert_eq!(free.task(), "reward_free");
+        assert_eq!(free.step(&[0.0, 0.0], &mut o1).unwrap().reward, 0.0);
+        // An unknown task lists the wrapper's tasks; a primal task the inner env lacks, or an
+        // inner env with a reward-free task of its own, is refused.
+        let err = free.set_task("reach").unwrap_err();
+        assert_eq!(err, free.spec().unknown_task("reach"));
+        assert!(RewardFree::new(reach_only(), "stand").is_err());
+        let err = RewardFree::new(raw(), "reach_origin")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("point_mass_wind.tasks") && err.contains("reward-free task already"),
+            "{err}"
+        );
     }
 
     proptest! {

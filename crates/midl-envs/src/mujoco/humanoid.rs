@@ -36,7 +36,7 @@ const RUN_SPEED: f64 = 10.0;
 pub(crate) const INFO: DomainInfo = DomainInfo {
     name: "humanoid",
     model: "suite/humanoid.xml",
-    tasks: &["stand", "walk", "run"],
+    tasks: crate::registry::HUMANOID_TASKS,
     control_timestep: 0.025,
     time_limit_seconds: 25.0,
     obs_dim: 67,

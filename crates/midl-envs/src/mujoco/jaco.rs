@@ -74,12 +74,7 @@ use crate::tolerance::{Sigmoid, Tolerance, DEFAULT_VALUE_AT_MARGIN};
 pub(crate) const INFO: DomainInfo = DomainInfo {
     name: "jaco",
     model: "third_party/kinova/jaco_arm.xml",
-    tasks: &[
-        "reach_top_left",
-        "reach_top_right",
-        "reach_bottom_left",
-        "reach_bottom_right",
-    ],
+    tasks: crate::registry::JACO_TASKS,
     control_timestep: 0.04,
     time_limit_seconds: 10.0,
     obs_dim: 55,

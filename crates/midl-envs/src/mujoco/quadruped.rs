@@ -49,7 +49,7 @@ const FLOOR_SIZE: f64 = 10.0;
 pub(crate) const INFO: DomainInfo = DomainInfo {
     name: "quadruped",
     model: "suite/quadruped.xml",
-    tasks: &["walk", "run", "stand", "jump"],
+    tasks: crate::registry::QUADRUPED_TASKS,
     control_timestep: 0.02,
     time_limit_seconds: 20.0,
     obs_dim: 78,

@@ -33,7 +33,7 @@ const RESET_NOISE_SCALE: f64 = 0.1;
 pub(crate) const INFO: DomainInfo = DomainInfo {
     name: "swimmer",
     model: "../gymnasium/envs/mujoco/assets/swimmer.xml",
-    tasks: &["forward"],
+    tasks: crate::registry::SWIMMER_TASKS,
     control_timestep: 0.04,
     time_limit_seconds: 40.0,
     obs_dim: 8,

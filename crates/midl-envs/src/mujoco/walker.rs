@@ -37,7 +37,7 @@ const SPIN_SPEED: f64 = 5.0;
 pub(crate) const INFO: DomainInfo = DomainInfo {
     name: "walker",
     model: "suite/walker.xml",
-    tasks: &["stand", "walk", "run", "flip"],
+    tasks: crate::registry::WALKER_TASKS,
     control_timestep: 0.025,
     time_limit_seconds: 25.0,
     obs_dim: 24,
