@@ -11,7 +11,7 @@
 //! midl envs rollout --env walker --task walk --seed 0 --actions a.csv --out traj.csv
 //! ```
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::{Context, Result};
@@ -19,6 +19,7 @@ use clap::{Parser, Subcommand};
 use midl_agents::latent::Backbone;
 use midl_agents::{resume_pretrain, run_pretrain_with, ExperimentConfig, RunControl};
 
+mod envs;
 mod latent;
 
 /// Runs go to their end with a progress line on stderr when it is a terminal.
@@ -81,46 +82,11 @@ enum Command {
         #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "sets", "from", "out"])]
         resume: Option<PathBuf>,
     },
-    /// Lists the DeepMind Control environments or replays actions through one (needs the
-    /// `mujoco` feature).
+    /// Lists the environment registry (every domain, its tasks and defaults) or replays
+    /// actions through a domain.
     Envs {
         #[command(subcommand)]
-        command: EnvsCommand,
-    },
-}
-
-#[derive(Debug, Subcommand)]
-enum EnvsCommand {
-    /// Lists every domain and task with its observation and action sizes.
-    List,
-    /// Replays an action sequence and writes the rewards and observations of every step.
-    Rollout {
-        /// The domain, e.g. `walker` (see `midl envs list`).
-        #[arg(long = "env", value_name = "DOMAIN")]
-        domain: String,
-        /// The task whose reward is written, e.g. `walk`.
-        #[arg(long)]
-        task: String,
-        /// Seeds the initial state (a ChaCha8 generator); required unless --init-state is given.
-        #[arg(
-            long,
-            required_unless_present = "init_state",
-            conflicts_with = "init_state"
-        )]
-        seed: Option<u64>,
-        /// Starts from this physics state instead: JSON `{"qpos": [...], "qvel": [...]}`, the
-        /// rest of the physics state reset as dm_control's reset_context leaves it. For jaco,
-        /// the brick's pose may be given apart, `"prop": {"pos": [x, y, z], "quat": [w, x, y,
-        /// z]}`, with qpos then holding the robot's 9 joints (qvel always has all 15).
-        #[arg(long, value_name = "FILE")]
-        init_state: Option<PathBuf>,
-        /// The actions: CSV without a header, one action per row, each value in [-1, 1].
-        #[arg(long, value_name = "FILE")]
-        actions: PathBuf,
-        /// The CSV to write: a header `step,reward,obs_0,...`, then one row per step. Nothing
-        /// is written if any input is bad.
-        #[arg(long, value_name = "FILE")]
-        out: PathBuf,
+        command: envs::EnvsCommand,
     },
 }
 
@@ -197,97 +163,6 @@ fn run(cli: Cli) -> Result<()> {
             }
             _ => anyhow::bail!("give a config and --out, or --resume DIR"),
         },
-        Command::Envs { command } => envs(command),
+        Command::Envs { command } => envs::run(command),
     }
-}
-
-#[cfg(not(feature = "mujoco"))]
-fn envs(_: EnvsCommand) -> Result<()> {
-    anyhow::bail!(
-        "this midl was built without the `mujoco` feature, so it has no DeepMind Control \
-         environments; run `cargo xtask setup-mujoco`, then build with `--features midl-cli/mujoco`"
-    )
-}
-
-#[cfg(feature = "mujoco")]
-fn envs(command: EnvsCommand) -> Result<()> {
-    use midl_envs::mujoco;
-    match command {
-        EnvsCommand::List => {
-            print!("{}", list_text());
-            Ok(())
-        }
-        EnvsCommand::Rollout {
-            domain,
-            task,
-            seed,
-            init_state,
-            actions,
-            out,
-        } => {
-            let mut env = mujoco::make(&domain, &task)?;
-            let init = match &init_state {
-                Some(path) => Some(
-                    mujoco::InitState::from_json(&read(path)?)
-                        .with_context(|| format!("in {}", path.display()))?,
-                ),
-                None => None,
-            };
-            let actions =
-                mujoco::parse_actions_csv(&read(&actions)?, midl_envs::Env::action_dim(&env))
-                    .with_context(|| format!("in {}", actions.display()))?;
-            let trajectory = mujoco::rollout(&mut env, seed.unwrap_or(0), init.as_ref(), &actions)?;
-            write_atomically(&out, &trajectory.to_csv())?;
-            eprintln!(
-                "{domain} {task}: {} steps, return {:.6}; wrote {}",
-                trajectory.rewards.len(),
-                trajectory.rewards.iter().sum::<f64>(),
-                out.display()
-            );
-            Ok(())
-        }
-    }
-}
-
-/// The table `midl envs list` prints: one row per domain and task.
-#[cfg(feature = "mujoco")]
-fn list_text() -> String {
-    let domains = midl_envs::mujoco::domains();
-    let width = domains
-        .iter()
-        .flat_map(|d| d.tasks.iter().map(|t| t.len()))
-        .chain(["task".len()])
-        .max()
-        .unwrap_or(4);
-    let mut text = format!("domain     {:<width$} obs  action  steps\n", "task");
-    for info in domains {
-        for task in info.tasks {
-            text.push_str(&format!(
-                "{:<10} {:<width$} {:>3}  {:>6}  {:>5}\n",
-                info.name,
-                task,
-                info.obs_dim,
-                info.action_dim,
-                info.episode_steps()
-            ));
-        }
-    }
-    text
-}
-
-#[cfg(feature = "mujoco")]
-fn read(path: &Path) -> Result<String> {
-    std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))
-}
-
-/// Writes `text` to a temporary file beside `path`, then renames it, so that a failure
-/// leaves no partial file.
-#[cfg_attr(not(feature = "mujoco"), allow(dead_code))]
-fn write_atomically(path: &Path, text: &str) -> Result<()> {
-    let name = path
-        .file_name()
-        .with_context(|| format!("{} names no file", path.display()))?;
-    let tmp = path.with_file_name(format!(".{}.partial", name.to_string_lossy()));
-    std::fs::write(&tmp, text).with_context(|| format!("writing {}", path.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
 }

@@ -1,5 +1,6 @@
-//! `midl envs` end to end: the list, a rollout that matches the library's, and bad input
-//! refused in one sentence with a non-zero exit and no output file.
+//! `midl envs` end to end: the list (as a table and as JSON) is the registry, a rollout matches
+//! the library's, and bad input is refused in one sentence with a non-zero exit and no output
+//! file.
 
 use std::process::Command;
 
@@ -17,33 +18,251 @@ fn run(args: &[&str]) -> (bool, String, String) {
     )
 }
 
-#[cfg(not(feature = "mujoco"))]
+/// A fresh, empty folder under the system's temporary folder, unique to this call.
+fn scratch(name: &str) -> std::path::PathBuf {
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    static NEXT: AtomicUsize = AtomicUsize::new(0);
+    let n = NEXT.fetch_add(1, Ordering::Relaxed);
+    let dir =
+        std::env::temp_dir().join(format!("midl-envs-test-{}-{n}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// The rows of `midl envs list`'s table, split into cells (the header first). Cells are
+/// separated by two spaces or more, and the tasks cell holds single spaces only.
+fn list_rows() -> Vec<Vec<String>> {
+    let (ok, out, err) = run(&["envs", "list"]);
+    assert!(ok, "{err}");
+    out.lines()
+        .take_while(|l| !l.is_empty())
+        .map(|l| {
+            l.split("  ")
+                .map(str::trim)
+                .filter(|c| !c.is_empty())
+                .map(str::to_owned)
+                .collect()
+        })
+        .collect()
+}
+
 #[test]
-fn without_the_feature_envs_says_how_to_get_it() {
-    let (ok, _, err) = run(&["envs", "list"]);
+fn list_prints_the_registry() {
+    let (ok, out, _) = run(&["envs", "list"]);
+    assert!(ok);
+    let lines: Vec<&str> = out.lines().collect();
+    let header: Vec<&str> = lines[0].split_whitespace().collect();
+    assert_eq!(
+        header,
+        ["domain", "suite", "repeat", "episode", "obs", "action", "needs", "pretrain", "tasks"]
+    );
+    let domains = midl_envs::registry::domains();
+    for (d, line) in domains.iter().zip(&lines[1..]) {
+        let cells: Vec<&str> = line.split_whitespace().collect();
+        let tasks = d.tasks.join(", ");
+        assert!(line.ends_with(&format!("  {tasks}")), "{line}");
+        assert_eq!(cells[0], d.name);
+        assert_eq!(cells[1], d.suite.name());
+        assert_eq!(cells[2], d.action_repeat.to_string(), "{line}");
+        assert_eq!(cells[3], d.episode_length.to_string(), "{line}");
+        assert_eq!(cells[6], d.feature.unwrap_or("-"), "{line}");
+        assert_eq!(cells[7], "reward_free", "{line}");
+        if d.available() {
+            let env = d.build(&Default::default()).unwrap();
+            assert_eq!(cells[4], env.obs_dim().to_string(), "{line}");
+            assert_eq!(cells[5], env.action_dim().to_string(), "{line}");
+        } else {
+            assert_eq!(&cells[4..6], ["-", "-"], "{line}");
+        }
+    }
+    let cartpole: Vec<&str> = lines
+        .iter()
+        .find(|l| l.starts_with("cartpole"))
+        .unwrap()
+        .split_whitespace()
+        .take(6)
+        .collect();
+    assert_eq!(cartpole, ["cartpole", "native", "8", "1000", "5", "1"]);
+    // The columns line up: every row's observation size ends where the header's `obs` does.
+    let end = lines[0].find("obs").unwrap() + 3;
+    for line in &lines[1..=domains.len()] {
+        assert!(
+            line[..end].ends_with(|c: char| c.is_numeric() || c == '-'),
+            "{line}"
+        );
+        assert_eq!(line.as_bytes()[end], b' ', "{line}");
+    }
+    let note = out.contains("built without the `mujoco` feature");
+    assert_eq!(note, cfg!(not(feature = "mujoco")), "{out}");
+    let rows = list_rows();
+    assert_eq!(rows.len(), 1 + domains.len());
+    for (d, row) in domains.iter().zip(&rows[1..]) {
+        assert_eq!(row.len(), 9, "{row:?}");
+        assert_eq!(row[8], d.tasks.join(", "));
+    }
+}
+
+#[test]
+fn list_json_holds_every_row() {
+    let (ok, out, err) = run(&["envs", "list", "--json"]);
+    assert!(ok, "{err}");
+    let json: serde_json::Value = serde_json::from_str(&out).unwrap();
+    let rows = json["domains"].as_array().unwrap();
+    let domains = midl_envs::registry::domains();
+    assert_eq!(rows.len(), domains.len());
+    for (d, row) in domains.iter().zip(rows) {
+        assert_eq!(row["name"], d.name);
+        assert_eq!(row["suite"], d.suite.name());
+        assert_eq!(row["tasks"], serde_json::json!(d.tasks));
+        assert_eq!(row["benchmark_tasks"], serde_json::json!(d.benchmark_tasks));
+        assert_eq!(row["reward_free_task"], "reward_free");
+        assert_eq!(row["action_repeat"], d.action_repeat);
+        assert_eq!(row["episode_length"], d.episode_length);
+        assert_eq!(row["feature"], serde_json::json!(d.feature));
+        assert_eq!(row["available"], d.available());
+        assert_eq!(row["obs_dim"].is_u64(), d.available(), "{row}");
+    }
+    assert_eq!(rows[2]["obs_dim"], 5);
+    assert_eq!(
+        rows[2]["benchmark_tasks"],
+        serde_json::json!(["balance", "swingup"])
+    );
+}
+
+#[test]
+fn a_native_rollout_matches_the_library() {
+    use midl_envs::registry::{self, EnvRequest};
+    let dir = scratch("native");
+    let actions = dir.join("a.csv");
+    std::fs::write(&actions, "0.5\n-1\n1\n0\n").unwrap();
+    let out = dir.join("out.csv");
+    let (ok, _, err) = run(&[
+        "envs",
+        "rollout",
+        "--env",
+        "cartpole",
+        "--task",
+        "swingup",
+        "--seed",
+        "3",
+        "--actions",
+        actions.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(ok, "{err}");
+    let text = std::fs::read_to_string(&out).unwrap();
+    let mut env = registry::find("cartpole")
+        .unwrap()
+        .build(&EnvRequest {
+            task: Some("swingup".into()),
+            action_repeat: Some(1),
+            ..EnvRequest::default()
+        })
+        .unwrap();
+    let parsed = vec![vec![0.5], vec![-1.0], vec![1.0], vec![0.0]];
+    let expected = midl_envs::replay::rollout(&mut *env, 3, &parsed).unwrap();
+    // Shortest round-trip printing: the CSV holds the exact values.
+    assert_eq!(text, expected.to_csv());
+    assert_eq!(text.lines().count(), 5);
+    assert!(expected.rewards.iter().all(|r| *r > 0.0));
+
+    // The toy's actions are bounded by its own action bound, 0.1.
+    let big = dir.join("big.csv");
+    std::fs::write(&big, "0.05,0\n0,0.5\n").unwrap();
+    let (ok, _, err) = run(&[
+        "envs",
+        "rollout",
+        "--env",
+        "point_mass_wind",
+        "--task",
+        "reach_origin",
+        "--seed",
+        "0",
+        "--actions",
+        big.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert!(!ok);
     assert!(
-        err.contains("built without the `mujoco` feature") && err.contains("setup-mujoco"),
+        err.contains("row 2, column 2 of the actions is `0.5`, not a number in [-0.1, 0.1]"),
         "{err}"
     );
+    // An unknown task names the domain's tasks; a physics state needs a MuJoCo domain.
+    let (ok, _, err) = run(&[
+        "envs",
+        "rollout",
+        "--env",
+        "pendulum",
+        "--task",
+        "swing",
+        "--seed",
+        "0",
+        "--actions",
+        actions.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!ok);
+    assert!(
+        err.contains("`env.task` = \"swing\": must be one of reward_free, swingup"),
+        "{err}"
+    );
+    let (ok, _, err) = run(&[
+        "envs",
+        "rollout",
+        "--env",
+        "pendulum",
+        "--task",
+        "swingup",
+        "--init-state",
+        actions.to_str().unwrap(),
+        "--actions",
+        actions.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!ok);
+    assert!(err.contains("`pendulum` is not a MuJoCo domain"), "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+}
+
+#[cfg(not(feature = "mujoco"))]
+#[test]
+fn without_the_feature_a_mujoco_domain_says_how_to_get_it() {
+    let dir = scratch("nofeature");
+    let actions = dir.join("a.csv");
+    std::fs::write(&actions, "0,0,0,0,0,0\n").unwrap();
+    let out = dir.join("out.csv");
+    for extra in [["--seed", "0"], ["--init-state", actions.to_str().unwrap()]] {
+        let mut args = vec!["envs", "rollout", "--env", "walker", "--task", "walk"];
+        args.extend(extra);
+        args.extend([
+            "--actions",
+            actions.to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ]);
+        let (ok, _, err) = run(&args);
+        assert!(!ok);
+        assert!(
+            err.contains("needs the `mujoco` feature") && err.contains("setup-mujoco"),
+            "{err}"
+        );
+        assert_eq!(err.trim().lines().count(), 1, "{err}");
+        assert!(!out.exists());
+    }
 }
 
 #[cfg(feature = "mujoco")]
 mod with_mujoco {
     use super::*;
-    use std::path::{Path, PathBuf};
+    use std::path::Path;
 
     use midl_envs::mujoco::{self, InitState};
     use midl_envs::Env;
-
-    /// A fresh, empty folder under the system's temporary folder.
-    fn scratch(name: &str) -> PathBuf {
-        let dir =
-            std::env::temp_dir().join(format!("midl-envs-test-{}-{name}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        std::fs::create_dir_all(&dir).unwrap();
-        dir
-    }
 
     /// A path as a command-line argument.
     fn s(p: &Path) -> &str {
@@ -53,33 +272,30 @@ mod with_mujoco {
     const ACTIONS: &str = "0.5,-0.25,1,-1,0,0.125\n-0.75,0.5,0.25,1,-0.5,0\n0,0,0,0,0,0\n";
 
     #[test]
-    fn list_shows_every_task_with_its_sizes() {
-        let (ok, out, err) = run(&["envs", "list"]);
-        assert!(ok, "{err}");
-        let lines: Vec<&str> = out.lines().collect();
-        assert!(lines[0].starts_with("domain"), "{out}");
-        let tasks: usize = mujoco::domains().iter().map(|d| d.tasks.len()).sum();
-        assert_eq!(lines.len(), 1 + tasks, "{out}");
-        let walk: Vec<&str> = lines
-            .iter()
-            .find(|l| l.starts_with("walker") && l.contains(" walk "))
-            .unwrap()
-            .split_whitespace()
-            .collect();
-        assert_eq!(walk, ["walker", "walk", "24", "6", "1000"]);
-        let jaco: Vec<&str> = lines
-            .iter()
-            .find(|l| l.contains("reach_bottom_right"))
-            .unwrap()
-            .split_whitespace()
-            .collect();
-        assert_eq!(jaco, ["jaco", "reach_bottom_right", "55", "9", "250"]);
-        // The columns line up: every row's observation size ends where the header's `obs`
-        // does.
-        let end = lines[0].find("obs").unwrap() + 3;
-        for line in &lines[1..] {
-            assert!(line[..end].ends_with(char::is_numeric), "{line}");
-            assert_eq!(line.as_bytes()[end], b' ', "{line}");
+    fn list_shows_the_mujoco_domains_with_their_sizes() {
+        let rows = list_rows();
+        let row = |name: &str| rows.iter().find(|r| r[0] == name).unwrap().clone();
+        assert_eq!(
+            row("walker"),
+            [
+                "walker",
+                "urlb",
+                "2",
+                "1000",
+                "24",
+                "6",
+                "mujoco",
+                "reward_free",
+                "stand, walk, run, flip"
+            ]
+        );
+        assert_eq!(&row("jaco")[..6], ["jaco", "urlb", "2", "250", "55", "9"]);
+        assert_eq!(&row("quadruped")[2..6], ["4", "1000", "78", "12"]);
+        for info in mujoco::domains() {
+            let r = row(info.name);
+            assert_eq!(r[4], info.obs_dim.to_string());
+            assert_eq!(r[5], info.action_dim.to_string());
+            assert_eq!(r[8], info.tasks.join(", "));
         }
     }
 
@@ -291,7 +507,7 @@ mod with_mujoco {
                     "--actions",
                     s(&good),
                 ],
-                "unknown domain `walkr`",
+                "`env.domain` = \"walkr\": must be one of",
             ),
             (
                 vec![
@@ -304,7 +520,7 @@ mod with_mujoco {
                     "--actions",
                     s(&good),
                 ],
-                "unknown task `jog`",
+                "`env.task` = \"jog\": must be one of reward_free, stand, walk, run, flip",
             ),
             (
                 vec![

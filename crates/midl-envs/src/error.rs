@@ -55,6 +55,9 @@ pub enum Error {
         /// Why, and how to make it available.
         reason: String,
     },
+    /// An input file that cannot be used (a rollout's actions), with what is wrong in it.
+    #[error("{0}")]
+    InvalidInput(String),
     /// `step` was called before the first `reset`, or after the episode ended.
     #[error("step called before reset or after the episode ended (terminated or truncated); call reset first")]
     NeedsReset,

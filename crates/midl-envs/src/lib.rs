@@ -62,6 +62,7 @@ pub mod point_mass_wind;
 mod reach;
 pub mod reacher;
 pub mod registry;
+pub mod replay;
 mod rigid;
 mod sample;
 mod spec;

@@ -79,6 +79,19 @@ pub enum Suite {
     ModelAccuracy,
 }
 
+impl Suite {
+    /// The name `midl envs list` prints and its JSON holds (`model_accuracy`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Suite::Toy => "toy",
+            Suite::Native => "native",
+            Suite::Urlb => "urlb",
+            Suite::Humanoid => "humanoid",
+            Suite::ModelAccuracy => "model_accuracy",
+        }
+    }
+}
+
 /// A request for an environment of a [`Domain`]: what a run's `[env]` table says besides the
 /// domain.
 ///
@@ -607,6 +620,8 @@ mod tests {
                 assert!(d.tasks.contains(t), "{}: benchmark task `{t}`", d.name);
             }
             assert!(d.action_repeat >= 1 && d.episode_length >= 1, "{}", d.name);
+            let json = toml::Value::try_from(d.suite).unwrap();
+            assert_eq!(json.as_str(), Some(d.suite.name()));
             let on_mujoco = matches!(
                 d.suite,
                 Suite::Urlb | Suite::Humanoid | Suite::ModelAccuracy

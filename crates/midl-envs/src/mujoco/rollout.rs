@@ -1,12 +1,11 @@
 //! Replaying an action sequence through a DeepMind Control environment, from a seed's initial
 //! state or from a given physics state: the library side of `midl envs rollout`.
 
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use serde::Deserialize;
 
 use super::{DmcEnv, MujocoError};
-use crate::{Env, Error, Result};
+pub use crate::replay::Trajectory;
+use crate::{replay, BoxSpec, Env, Error, Result};
 
 /// A physics state to start an episode from, as JSON `{"qpos": [...], "qvel": [...]}`, and for
 /// an environment with a prop (jaco's Duplo brick) optionally `"prop": {"pos": [x, y, z],
@@ -135,72 +134,14 @@ pub fn parse_actions_csv(
     text: &str,
     action_dim: usize,
 ) -> std::result::Result<Vec<Vec<f64>>, MujocoError> {
-    let mut actions = Vec::new();
-    for (i, line) in text.lines().enumerate() {
-        let row = i + 1;
-        let line = line.trim();
-        if line.is_empty() {
-            continue;
-        }
-        let values: Vec<&str> = line.split(',').map(str::trim).collect();
-        if values.len() != action_dim {
-            return Err(MujocoError::Input(format!(
-                "row {row} of the actions has {} values, the environment takes {action_dim}",
-                values.len()
-            )));
-        }
-        let mut action = Vec::with_capacity(action_dim);
-        for (col, v) in values.iter().enumerate() {
-            match v.parse::<f64>() {
-                Ok(x) if x.is_finite() && (-1.0..=1.0).contains(&x) => action.push(x),
-                _ => {
-                    return Err(MujocoError::Input(format!(
-                        "row {row}, column {} of the actions is `{v}`, not a number in [-1, 1]",
-                        col + 1
-                    )))
-                }
-            }
-        }
-        actions.push(action);
-    }
-    if actions.is_empty() {
-        return Err(MujocoError::Input(
-            "the actions file holds no action".into(),
-        ));
-    }
-    Ok(actions)
+    replay::parse_actions_csv(text, &BoxSpec::symmetric(action_dim, 1.0)).map_err(input)
 }
 
-/// What a rollout produced: per step, the reward and the observation after it.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Trajectory {
-    /// Observation after the reset, before the first action.
-    pub initial_obs: Vec<f64>,
-    /// Reward of each step.
-    pub rewards: Vec<f64>,
-    /// Observation after each step, (steps, obs_dim) row-major.
-    pub obs: Vec<f64>,
-    /// Observation coordinates per step.
-    pub obs_dim: usize,
-}
-
-impl Trajectory {
-    /// The CSV form: a header `step,reward,obs_0,…,obs_{n-1}`, then one row per step (step 1
-    /// is the first action's outcome), numbers in Rust's shortest round-trip form.
-    pub fn to_csv(&self) -> String {
-        let mut out = String::from("step,reward");
-        for i in 0..self.obs_dim {
-            out.push_str(&format!(",obs_{i}"));
-        }
-        out.push('\n');
-        for (t, reward) in self.rewards.iter().enumerate() {
-            out.push_str(&format!("{},{reward}", t + 1));
-            for v in &self.obs[t * self.obs_dim..(t + 1) * self.obs_dim] {
-                out.push_str(&format!(",{v}"));
-            }
-            out.push('\n');
-        }
-        out
+/// A rollout file's error as [`MujocoError::Input`], any other as it is.
+fn input(err: Error) -> MujocoError {
+    match err {
+        Error::InvalidInput(message) => MujocoError::Input(message),
+        other => MujocoError::Env(other),
     }
 }
 
@@ -214,38 +155,11 @@ pub fn rollout(
     init: Option<&InitState>,
     actions: &[Vec<f64>],
 ) -> std::result::Result<Trajectory, MujocoError> {
-    let limit = env.spec().time_limit.unwrap_or(usize::MAX);
-    if actions.len() > limit {
-        return Err(MujocoError::Input(format!(
-            "{} actions are more than the {limit} steps of a {} episode",
-            actions.len(),
-            env.spec().name
-        )));
-    }
-    let obs_dim = env.obs_dim();
-    let mut initial_obs = vec![0.0; obs_dim];
-    match init {
-        Some(init) => env.reset_to(init, &mut initial_obs)?,
-        None => env.reset(&mut ChaCha8Rng::seed_from_u64(seed), &mut initial_obs)?,
-    }
-    let mut rewards = Vec::with_capacity(actions.len());
-    let mut obs = vec![0.0; actions.len() * obs_dim];
-    for (t, action) in actions.iter().enumerate() {
-        if action.len() != env.action_dim() {
-            return Err(MujocoError::Input(format!(
-                "action {} has {} values, the environment takes {}",
-                t + 1,
-                action.len(),
-                env.action_dim()
-            )));
-        }
-        let out = env.step(action, &mut obs[t * obs_dim..(t + 1) * obs_dim])?;
-        rewards.push(out.reward);
-    }
-    Ok(Trajectory {
-        initial_obs,
-        rewards,
-        obs,
-        obs_dim,
-    })
+    let Some(init) = init else {
+        return replay::rollout(env, seed, actions).map_err(input);
+    };
+    replay::check_length(env, actions).map_err(input)?;
+    let mut initial_obs = vec![0.0; env.obs_dim()];
+    env.reset_to(init, &mut initial_obs)?;
+    replay::replay(env, initial_obs, actions).map_err(input)
 }
