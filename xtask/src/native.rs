@@ -2,7 +2,9 @@
 //! finetuning on the TD-MPC backbone for every native domain of midl-envs, in the layout of the
 //! paper's Table 3.
 //!
-//! It builds the release `midl` binary, then in two passes, `--jobs` processes at a time:
+//! It builds the release `midl` binary and reads the domains from midl's environment registry
+//! (`midl envs list --json`: the rows of suite `native`, each with its benchmark tasks, kept in
+//! `results/native/runs/domains.json`), then in two passes, `--jobs` processes at a time:
 //! 1. `midl pretrain configs/native.toml` (reward-free) for MIDL and UMP on each domain and seed,
 //!    into `results/native/runs/pre-<domain>-<method>-s<seed>`;
 //! 2. `midl finetune` on every task of the domain from each pretraining folder, and the Oracle
@@ -29,29 +31,63 @@ use serde_json::Value;
 use crate::reproduce::{build_midl, run_pool};
 use crate::{repo_root, write_atomic};
 
-/// The domains and their downstream tasks.
-const DOMAINS: [(&str, &[&str]); 4] = [
-    ("pendulum", &["swingup"]),
-    ("cartpole", &["balance", "swingup"]),
-    (
-        "reacher",
-        &[
-            "reach_top_left",
-            "reach_top_right",
-            "reach_bottom_left",
-            "reach_bottom_right",
-        ],
-    ),
-    (
-        "point_mass",
-        &[
-            "reach_top_left",
-            "reach_top_right",
-            "reach_bottom_left",
-            "reach_bottom_right",
-        ],
-    ),
-];
+/// A row of the table's domains: a domain and the tasks its benchmark reports.
+#[derive(Debug, Clone, PartialEq)]
+struct Domain {
+    name: String,
+    tasks: Vec<String>,
+}
+
+/// The native domains of midl's environment registry with their benchmark tasks, in the
+/// registry's order, from the JSON of `midl envs list --json`: the rows of suite `native`.
+fn native_domains(json: &str) -> Result<Vec<Domain>> {
+    let v: Value = serde_json::from_str(json).context("parsing `midl envs list --json`")?;
+    let rows = v["domains"]
+        .as_array()
+        .context("`midl envs list --json` has no `domains` list")?;
+    let strings = |row: &Value, key: &str| -> Result<Vec<String>> {
+        row[key]
+            .as_array()
+            .with_context(|| format!("a row of `midl envs list --json` has no `{key}` list"))?
+            .iter()
+            .map(|t| {
+                t.as_str()
+                    .map(str::to_owned)
+                    .context("a task that is not a string")
+            })
+            .collect()
+    };
+    let mut domains = Vec::new();
+    for row in rows.iter().filter(|r| r["suite"] == "native") {
+        let name = row["name"]
+            .as_str()
+            .context("a row of `midl envs list --json` has no name")?
+            .to_owned();
+        let tasks = strings(row, "benchmark_tasks")?;
+        ensure!(
+            !tasks.is_empty(),
+            "the registry gives `{name}` no benchmark task"
+        );
+        domains.push(Domain { name, tasks });
+    }
+    ensure!(!domains.is_empty(), "the registry lists no native domain");
+    Ok(domains)
+}
+
+/// Runs `midl envs list --json`.
+fn envs_list_json(midl: &Path) -> Result<String> {
+    let out = Command::new(midl)
+        .args(["envs", "list", "--json"])
+        .stderr(Stdio::inherit())
+        .output()
+        .with_context(|| format!("running {} envs list --json", midl.display()))?;
+    ensure!(
+        out.status.success(),
+        "`midl envs list --json` failed ({})",
+        out.status
+    );
+    String::from_utf8(out.stdout).context("`midl envs list --json` wrote non-UTF-8")
+}
 
 /// The methods of the table, in column order; the Oracle has no pretraining.
 const METHODS: [&str; 3] = ["midl", "ump", "oracle"];
@@ -200,6 +236,19 @@ pub fn reproduce(args: &Args) -> Result<()> {
     let load = fs::read_to_string("/proc/loadavg")
         .ok()
         .and_then(|t| t.split_whitespace().next().map(str::to_owned));
+    // The domains come from the registry; the list the runs used is kept beside them, for
+    // `--summary-only`.
+    let domains_path = runs.join("domains.json");
+    let domains_json = if args.summary_only {
+        fs::read_to_string(&domains_path)
+            .with_context(|| format!("reading {} (from the full run)", domains_path.display()))?
+    } else {
+        let json = envs_list_json(&midl)?;
+        fs::create_dir_all(&runs).with_context(|| format!("creating {}", runs.display()))?;
+        write_atomic(&domains_path, &json)?;
+        json
+    };
+    let domains = native_domains(&domains_json)?;
 
     let common = |seed: u64, domain: &str| {
         vec![
@@ -212,7 +261,7 @@ pub fn reproduce(args: &Args) -> Result<()> {
     let pre_dir =
         |domain: &str, method: &str, seed: u64| runs.join(format!("pre-{domain}-{method}-s{seed}"));
     let mut pre = Vec::new();
-    for (domain, _) in DOMAINS {
+    for domain in domains.iter().map(|d| d.name.as_str()) {
         for method in ["midl", "ump"] {
             for seed in 0..args.seeds {
                 let dir = pre_dir(domain, method, seed);
@@ -231,7 +280,11 @@ pub fn reproduce(args: &Args) -> Result<()> {
         }
     }
     let mut ft = Vec::new();
-    for (domain, tasks) in DOMAINS {
+    for Domain {
+        name: domain,
+        tasks,
+    } in &domains
+    {
         for task in tasks {
             for method in METHODS {
                 for seed in 0..args.seeds {
@@ -249,7 +302,7 @@ pub fn reproduce(args: &Args) -> Result<()> {
                     if method != "oracle" {
                         cmd.arg("--from").arg(pre_dir(domain, method, seed));
                     }
-                    ft.push(((domain, *task, method, seed), dir, cmd));
+                    ft.push(((domain.as_str(), task.as_str(), method, seed), dir, cmd));
                 }
             }
         }
@@ -302,11 +355,18 @@ pub fn reproduce(args: &Args) -> Result<()> {
             .or_default()
             .push(read_finetuned(dir, s.finetune_steps as f64 / 2.0)?);
     }
-    let summary = summary_md(args, &results, wall, pretrain_seconds, load.as_deref());
+    let summary = summary_md(
+        args,
+        &domains,
+        &results,
+        wall,
+        pretrain_seconds,
+        load.as_deref(),
+    );
     fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     write_atomic(&out.join("summary.md"), &summary)?;
     let tmp = out.join(".curves.tmp.png");
-    draw_curves(&tmp, &results, s.finetune_steps as f64)?;
+    draw_curves(&tmp, &domains, &results, s.finetune_steps as f64)?;
     let png = out.join("curves.png");
     fs::rename(&tmp, &png).with_context(|| format!("renaming {}", tmp.display()))?;
     eprintln!(
@@ -409,6 +469,7 @@ fn task_row(domain: &str, task: &str, values: &[Vec<f64>; 3]) -> String {
 
 fn summary_md(
     args: &Args,
+    domains: &[Domain],
     results: &BTreeMap<(&str, &str, &str), Vec<Finetuned>>,
     wall: f64,
     pretrain_seconds: f64,
@@ -448,7 +509,11 @@ fn summary_md(
     );
     let mut wins = [0usize; 3];
     let mut tasks = 0;
-    for (domain, ts) in DOMAINS {
+    for Domain {
+        name: domain,
+        tasks: ts,
+    } in domains
+    {
         // Per-seed domain totals, so the total's standard error is over seeds too.
         let mut totals = vec![vec![0.0; args.seeds as usize]; 3];
         for task in ts {
@@ -493,7 +558,11 @@ fn summary_md(
         "| Domain | Task | MIDL | UMP | Oracle |\n|---|---|---|---|---|"
     );
     let mut early_wins = [0usize; 3];
-    for (domain, ts) in DOMAINS {
+    for Domain {
+        name: domain,
+        tasks: ts,
+    } in domains
+    {
         for task in ts {
             let values = per_method(results, domain, task, |f| f.early_return);
             if let Some(best) = best_mean(&values) {
@@ -527,6 +596,7 @@ fn summary_md(
 
 fn draw_curves(
     path: &Path,
+    domains: &[Domain],
     results: &BTreeMap<(&str, &str, &str), Vec<Finetuned>>,
     max_step: f64,
 ) -> Result<()> {
@@ -535,9 +605,9 @@ fn draw_curves(
         RGBColor(255, 127, 14),
         RGBColor(44, 160, 44),
     ];
-    let panels: Vec<(&str, &str)> = DOMAINS
+    let panels: Vec<(&str, &str)> = domains
         .iter()
-        .flat_map(|(d, ts)| ts.iter().map(move |t| (*d, *t)))
+        .flat_map(|d| d.tasks.iter().map(|t| (d.name.as_str(), t.as_str())))
         .collect();
     let cols = 4;
     let rows = panels.len().div_ceil(cols);
@@ -609,6 +679,43 @@ mod tests {
         let e = parse_args(&args(&["--scale", "huge"])).unwrap_err();
         assert!(e.to_string().contains("unknown scale `huge`"), "{e}");
         assert!(parse_args(&args(&["--seeds", "0"])).is_err());
+    }
+
+    #[test]
+    fn native_domains_are_the_registrys_native_rows_and_benchmark_tasks() {
+        let json = r#"{"domains": [
+            {"name": "point_mass_wind", "suite": "toy", "tasks": ["reach_origin"],
+             "benchmark_tasks": ["reach_origin"]},
+            {"name": "cartpole", "suite": "native", "tasks": ["balance", "balance_sparse"],
+             "benchmark_tasks": ["balance"]},
+            {"name": "pendulum", "suite": "native", "tasks": ["swingup"],
+             "benchmark_tasks": ["swingup"]},
+            {"name": "walker", "suite": "urlb", "tasks": ["stand"], "benchmark_tasks": ["stand"]}
+        ]}"#;
+        let domains = native_domains(json).unwrap();
+        let d = |name: &str, tasks: &[&str]| Domain {
+            name: name.into(),
+            tasks: tasks.iter().map(|t| t.to_string()).collect(),
+        };
+        assert_eq!(
+            domains,
+            [d("cartpole", &["balance"]), d("pendulum", &["swingup"])]
+        );
+        for (bad, expected) in [
+            ("[]", "no `domains` list"),
+            (r#"{"domains": []}"#, "no native domain"),
+            (
+                r#"{"domains": [{"name": "x", "suite": "native", "benchmark_tasks": []}]}"#,
+                "gives `x` no benchmark task",
+            ),
+            (
+                r#"{"domains": [{"name": "x", "suite": "native"}]}"#,
+                "no `benchmark_tasks` list",
+            ),
+        ] {
+            let e = format!("{:#}", native_domains(bad).unwrap_err());
+            assert!(e.contains(expected), "{bad}: {e}");
+        }
     }
 
     #[test]
