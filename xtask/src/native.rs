@@ -98,7 +98,7 @@ pub struct Scale {
     name: &'static str,
     pretrain_steps: usize,
     finetune_steps: usize,
-    /// TOLD updates per agent step while finetuning (`train.updates_per_step`), the same for
+    /// TOLD updates per agent step while finetuning (`finetune.updates`), the same for
     /// all three methods: two let the Oracle solve cart-pole swing-up in 10 000 steps.
     finetune_updates: usize,
     seed_steps: usize,
@@ -254,8 +254,9 @@ pub fn reproduce(args: &Args) -> Result<()> {
         vec![
             format!("seed={seed}"),
             format!("env.domain={domain}"),
-            format!("train.seed_steps={}", s.seed_steps),
-            format!("train.eval_episodes={}", s.eval_episodes),
+            format!("pretrain.seed_steps={}", s.seed_steps),
+            format!("finetune.seed_steps={}", s.seed_steps),
+            format!("finetune.eval_episodes={}", s.eval_episodes),
         ]
     };
     let pre_dir =
@@ -271,8 +272,7 @@ pub fn reproduce(args: &Args) -> Result<()> {
                 let mut sets = common(seed, domain);
                 sets.extend([
                     format!("method={method}"),
-                    "env.task=reward_free".into(),
-                    format!("steps={}", s.pretrain_steps),
+                    format!("pretrain.steps={}", s.pretrain_steps),
                 ]);
                 let cmd = midl_cmd(&midl, &root, "pretrain", &sets, &dir);
                 pre.push((format!("pretrain {domain} {method} seed {seed}"), cmd));
@@ -295,9 +295,12 @@ pub fn reproduce(args: &Args) -> Result<()> {
                     let mut sets = common(seed, domain);
                     sets.extend([
                         format!("env.task={task}"),
-                        format!("steps={}", s.finetune_steps),
-                        format!("train.updates_per_step={}", s.finetune_updates),
+                        format!("finetune.steps={}", s.finetune_steps),
+                        format!("finetune.updates={}", s.finetune_updates),
                     ]);
+                    if method == "oracle" {
+                        sets.push("method=oracle".into());
+                    }
                     let mut cmd = midl_cmd(&midl, &root, "finetune", &sets, &dir);
                     if method != "oracle" {
                         cmd.arg("--from").arg(pre_dir(domain, method, seed));

@@ -1,44 +1,42 @@
-//! Checkpoints of a pretraining run: everything a resume needs, written atomically as a whole.
+//! Checkpoints of a run: everything a resume needs, written atomically as a whole.
 //!
-//! A checkpoint is the folder `DIR/checkpoint/` with two files:
+//! A run checkpoints at the end of the first episode that finishes at least `checkpoint_every`
+//! environment steps after the previous checkpoint (or the start), after the next episode's
+//! reset: the planner then holds no warm start, the episode's log is empty, and every scratch
+//! buffer is overwritten before it is read again. A checkpoint is the folder `DIR/checkpoint/`
+//! with two files:
 //!
-//! - `tensors.safetensors` (midl-core's [`midl_core::checkpoint`] layout, all `f32`): the
-//!   ensemble's parameters (`ensemble.*`), the matching's two Adam states (`member_opt.*`,
-//!   `gate_opt.*`, each `{param}.exp_avg` and `{param}.exp_avg_sq`), the agent's actor, critic
-//!   and target critic (`actor.*`, `critic.*`, `critic_target.*`) with their Adam states
-//!   (`actor_opt.*`, `critic_opt.*`), every replay sub-buffer whole (`replay.{z}.s`, `.a`,
-//!   `.s_next`, `.not_done`), the current episode's transitions (`episode.*`) and the latest
-//!   update batch (`batch.*`); for EUCLID the discriminator (`reward.*`, `reward_opt.*`);
-//! - `state.json`: the resolved config it belongs to, the step and episode counters, every
-//!   random stream's position ([`RngState`]), the environment's state (`Env::state`, the time
-//!   limit's step count included), the current observation, the acting skill and the episode's
-//!   skill, the optimisers' step counts, the latest update's statistics, the metrics rows so far
-//!   and the byte length of `metrics.csv` that holds them. Every `f64` is stored as its IEEE-754
-//!   bits, so that nothing is rounded on the way.
+//! - `tensors.safetensors` (midl-core's layout, all `f32`): the backbone's learned state
+//!   (`backbone.*`: its stores and optimisers, as its [`Backbone::snapshot`] names them), the
+//!   skill policies' (`agent.*`) and the reward's own learner's (`reward.*`), every replay ring
+//!   (`replay.{skill}.*`) and the skill policies' latest batch (`transitions.*`);
+//! - `state.json`: [`State`], every field named: the resolved config it belongs to, the phase,
+//!   the counters, every random stream's position, the environment's state and observation,
+//!   the replay rings' labels and counters, the snapshot's counters, the latest updates'
+//!   statistics, the metrics rows so far and the byte length of `metrics.csv` that holds them,
+//!   and the machine that wrote it. Every float is stored as its IEEE-754 bits, so nothing is
+//!   rounded on the way and NaN survives.
 //!
 //! Writing goes to `DIR/checkpoint.tmp/`, each file flushed to disk, the folder too; then the
-//! previous `checkpoint/` is renamed to `checkpoint.old/`, the new one renamed into place and
-//! the old one removed. A kill at any moment leaves either `checkpoint/` or, between the two
-//! renames, `checkpoint.old/` complete: [`latest`] picks whichever exists, and a leftover
+//! previous `checkpoint/` is renamed to `checkpoint.old/`, the new one renamed into place and the
+//! old one removed. A kill at any moment leaves either `checkpoint/` or, between the two renames,
+//! `checkpoint.old/` complete: [`latest`] picks whichever exists, and a leftover
 //! `checkpoint.tmp/` is never read. A truncated or mismatched file is one error naming it.
 //!
-//! A reward that learns (EUCLID's skill discriminator) adds its parameters and Adam state
-//! (`reward.*`, `reward_opt.*`) and its optimiser's step count.
+//! [`Backbone::snapshot`]: midl_models::Backbone::snapshot
 
 use std::collections::BTreeMap;
 use std::fs;
 use std::path::{Path, PathBuf};
 
-use midl_core::checkpoint::{load_tensors, save_tensors, Metadata, Tensors};
-use midl_core::optim::Adam;
+use midl_core::checkpoint::{load_tensors, save_tensors, Metadata};
 use midl_core::rng::RngState;
-use midl_core::{Mat, ParamStore};
-use midl_envs::Env;
-use midl_models::Batch;
+use midl_core::snapshot::Snapshot;
+use midl_models::UpdateStats;
 use serde::{Deserialize, Serialize};
 
-use crate::pretrain::{MetricsRow, Pretrainer, Streams};
-use crate::replay::RawSubBuffer;
+use crate::replay::RingState;
+use crate::trainer::{Last, Row, Streams, Trainer};
 use crate::{Error, Result};
 
 /// The checkpoint folder inside a run's folder.
@@ -48,52 +46,223 @@ const TMP_DIR: &str = "checkpoint.tmp";
 /// Where the previous checkpoint waits while the new one is renamed into place.
 const OLD_DIR: &str = "checkpoint.old";
 /// The tensors of a checkpoint.
-pub(crate) const TENSORS: &str = "tensors.safetensors";
-/// The counters, streams and bookkeeping of a checkpoint.
-pub(crate) const STATE: &str = "state.json";
+const TENSORS: &str = "tensors.safetensors";
+/// The rest of a checkpoint.
+const STATE: &str = "state.json";
 /// The version of the layout; a checkpoint of another version is refused.
-const FORMAT: u32 = 2;
+const FORMAT: u32 = 3;
 
-/// `state.json`: everything of a checkpoint that is not a tensor.
+/// Floats as their IEEE-754 bits in JSON.
+mod bits {
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(x: &f64, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_u64(x.to_bits())
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+        u64::deserialize(d).map(f64::from_bits)
+    }
+
+    /// A list of floats as their bits.
+    pub mod list {
+        use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+        pub fn serialize<S: Serializer>(x: &[f64], s: S) -> Result<S::Ok, S::Error> {
+            x.iter()
+                .map(|v| v.to_bits())
+                .collect::<Vec<_>>()
+                .serialize(s)
+        }
+
+        pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+            Ok(Vec::<u64>::deserialize(d)?
+                .into_iter()
+                .map(f64::from_bits)
+                .collect())
+        }
+    }
+}
+
+/// [`UpdateStats`] with named fields.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StatsState {
+    #[serde(with = "bits")]
+    member_loss: f64,
+    #[serde(with = "bits")]
+    gate_loss: f64,
+    #[serde(with = "bits")]
+    log_likelihood: f64,
+    #[serde(with = "bits")]
+    reward_loss: f64,
+    #[serde(with = "bits")]
+    value_loss: f64,
+    #[serde(with = "bits")]
+    pi_loss: f64,
+    #[serde(with = "bits")]
+    total: f64,
+    reseeds: usize,
+}
+
+impl From<UpdateStats> for StatsState {
+    fn from(u: UpdateStats) -> Self {
+        Self {
+            member_loss: u.member_loss,
+            gate_loss: u.gate_loss,
+            log_likelihood: u.log_likelihood,
+            reward_loss: u.reward_loss,
+            value_loss: u.value_loss,
+            pi_loss: u.pi_loss,
+            total: u.total,
+            reseeds: u.reseeds,
+        }
+    }
+}
+
+impl From<StatsState> for UpdateStats {
+    fn from(u: StatsState) -> Self {
+        Self {
+            member_loss: u.member_loss,
+            gate_loss: u.gate_loss,
+            log_likelihood: u.log_likelihood,
+            reward_loss: u.reward_loss,
+            value_loss: u.value_loss,
+            pi_loss: u.pi_loss,
+            total: u.total,
+            reseeds: u.reseeds,
+        }
+    }
+}
+
+/// The skill policies' last step, with named fields.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AgentStats {
+    critic_loss: f32,
+    actor_loss: f32,
+    target_q: f32,
+}
+
+/// A metrics row with named fields.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RowState {
+    step: usize,
+    episode: usize,
+    skill: Option<usize>,
+    #[serde(with = "bits")]
+    episode_return: f64,
+    #[serde(with = "bits")]
+    intrinsic_return: f64,
+    update: StatsState,
+    #[serde(with = "bits")]
+    critic_loss: f64,
+    #[serde(with = "bits")]
+    actor_loss: f64,
+    #[serde(with = "bits")]
+    skill_reward: f64,
+    #[serde(with = "bits::list")]
+    extra: Vec<f64>,
+}
+
+impl From<&Row> for RowState {
+    fn from(r: &Row) -> Self {
+        Self {
+            step: r.step,
+            episode: r.episode,
+            skill: r.skill,
+            episode_return: r.episode_return,
+            intrinsic_return: r.intrinsic_return,
+            update: r.update.into(),
+            critic_loss: r.critic_loss,
+            actor_loss: r.actor_loss,
+            skill_reward: r.skill_reward,
+            extra: r.extra.clone(),
+        }
+    }
+}
+
+impl From<RowState> for Row {
+    fn from(r: RowState) -> Self {
+        Self {
+            step: r.step,
+            episode: r.episode,
+            skill: r.skill,
+            episode_return: r.episode_return,
+            intrinsic_return: r.intrinsic_return,
+            update: r.update.into(),
+            critic_loss: r.critic_loss,
+            actor_loss: r.actor_loss,
+            skill_reward: r.skill_reward,
+            extra: r.extra,
+        }
+    }
+}
+
+/// The machine a checkpoint was written on: a resume elsewhere says so, since the products'
+/// rounding can differ between CPU kinds.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Machine {
+    /// The CPU's model name.
+    pub cpu: String,
+    /// Whether it has AVX-512 (the own product kernel's instruction set).
+    pub avx512: bool,
+}
+
+impl Machine {
+    /// This machine.
+    pub fn this() -> Self {
+        let info = fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
+        let cpu = info
+            .lines()
+            .find_map(|l| l.strip_prefix("model name"))
+            .and_then(|l| l.split_once(':'))
+            .map_or_else(|| "unknown".to_owned(), |(_, v)| v.trim().to_owned());
+        #[cfg(target_arch = "x86_64")]
+        let avx512 = std::arch::is_x86_feature_detected!("avx512f");
+        #[cfg(not(target_arch = "x86_64"))]
+        let avx512 = false;
+        Machine { cpu, avx512 }
+    }
+}
+
+/// `state.json`: everything of a checkpoint that is not a tensor; see the [module docs](self).
 #[derive(Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct LoopState {
+pub(crate) struct State {
     format: u32,
-    /// The resolved config (`config.toml`) of the run that wrote the checkpoint.
+    /// The resolved config (`config.toml`) of the run that wrote it.
     config: String,
-    steps_done: usize,
+    phase: String,
+    env_steps: usize,
+    agent_steps: u64,
     episodes: usize,
-    episode_steps: usize,
-    z: usize,
+    skill: usize,
     episode_skill: usize,
-    /// Position of each random stream, by name.
+    episode_agent_steps: usize,
+    checkpointed_at: usize,
     rng: BTreeMap<String, RngState>,
-    /// `Env::state` as `f64` bits.
-    env_state: Vec<u64>,
-    /// The current observation as `f64` bits.
-    obs: Vec<u64>,
-    /// `(len, next)` of each replay sub-buffer.
-    replay: Vec<(usize, usize)>,
-    /// Transitions of the current episode and their skills.
-    episode_z: Vec<usize>,
-    /// The skills of the latest update batch (after relabelling).
-    batch_z: Vec<usize>,
-    /// Step counts of the members', gate's, actor's and critic's Adam.
-    optimiser_steps: [u64; 4],
-    /// Step count of the reward's own optimiser (EUCLID's discriminator), 0 for rewards that
-    /// learn nothing.
-    reward_steps: u64,
-    last_updated: bool,
-    /// member loss, gate loss, log-likelihood, batch reward as `f64` bits.
-    last_f64: [u64; 4],
-    /// critic loss, actor loss, target Q as `f32` bits.
-    last_f32: [u32; 3],
-    /// Each metrics row's fields in [`MetricsRow::HEADER`] order, as `f64` bits.
-    metrics: Vec<[u64; 13]>,
+    #[serde(with = "bits::list")]
+    env_state: Vec<f64>,
+    #[serde(with = "bits::list")]
+    obs: Vec<f64>,
+    replay: Vec<RingState>,
+    /// The snapshot's counters (optimiser steps, update counts), by name.
+    counters: BTreeMap<String, u64>,
+    /// The skill policies' latest batch's skills (its tensors are `transitions.*`).
+    transitions_skills: Vec<usize>,
+    last_update: StatsState,
+    last_agent: Option<AgentStats>,
+    #[serde(with = "bits")]
+    last_skill_reward: f64,
+    rows: Vec<RowState>,
     /// Bytes of `metrics.csv` (header included) holding exactly these rows.
     metrics_bytes: u64,
-    /// Wall-clock seconds of the run so far, as `f64` bits.
-    seconds: u64,
+    #[serde(with = "bits")]
+    seconds: f64,
+    machine: Machine,
 }
 
 /// The newest complete checkpoint in the run folder `run`, if any (see the module docs).
@@ -104,417 +273,148 @@ pub fn latest(run: &Path) -> Option<PathBuf> {
         .find(|p| p.join(STATE).is_file())
 }
 
-pub(crate) fn io(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
+fn io(path: &Path) -> impl FnOnce(std::io::Error) -> Error + '_ {
     move |source| Error::Io {
         path: path.to_owned(),
         source,
     }
 }
 
-pub(crate) fn bad(path: &Path, reason: impl Into<String>) -> Error {
+fn bad(path: &Path, reason: impl Into<String>) -> Error {
     Error::Checkpoint {
         path: path.to_owned(),
         reason: reason.into(),
     }
 }
 
-pub(crate) fn bits(x: &[f64]) -> Vec<u64> {
-    x.iter().map(|v| v.to_bits()).collect()
-}
-
-fn row_bits(r: &MetricsRow) -> [u64; 13] {
-    [
-        r.step as f64,
-        r.episode as f64,
-        r.skill as f64,
-        r.episode_return,
-        r.batch_reward,
-        r.member_loss,
-        r.gate_loss,
-        r.log_likelihood,
-        r.critic_loss,
-        r.actor_loss,
-        r.gate_accuracy,
-        r.wind_error,
-        r.winds_recovered as f64,
-    ]
-    .map(f64::to_bits)
-}
-
-fn row_from_bits(b: &[u64; 13]) -> MetricsRow {
-    let f = b.map(f64::from_bits);
-    MetricsRow {
-        step: f[0] as usize,
-        episode: f[1] as usize,
-        skill: f[2] as usize,
-        episode_return: f[3],
-        batch_reward: f[4],
-        member_loss: f[5],
-        gate_loss: f[6],
-        log_likelihood: f[7],
-        critic_loss: f[8],
-        actor_loss: f[9],
-        gate_accuracy: f[10],
-        wind_error: f[11],
-        winds_recovered: f[12] as usize,
-    }
-}
-
-/// A `rows × cols` matrix of `data`, row-major.
-pub(crate) fn mat_of(data: &[f32], rows: usize, cols: usize) -> Mat<f32> {
-    Mat::from_fn(rows, cols, |i, j| data[i * cols + j])
-}
-
-/// Adds every parameter of `store` under `prefix.`.
-pub(crate) fn push_store(out: &mut Vec<(String, Mat<f32>)>, prefix: &str, store: &ParamStore<f32>) {
-    for id in store.ids() {
-        out.push((
-            format!("{prefix}.{}", store.name(id)),
-            store.value(id).clone(),
-        ));
-    }
-}
-
-fn push_batch(out: &mut Vec<(String, Mat<f32>)>, prefix: &str, b: &Batch) {
-    out.push((format!("{prefix}.s"), b.s.clone()));
-    out.push((format!("{prefix}.a"), b.a.clone()));
-    out.push((format!("{prefix}.s_next"), b.s_next.clone()));
-}
-
-/// The tensors of a checkpoint file being restored, taken out one by one by name and shape.
-pub(crate) struct Reader<'p> {
-    pub(crate) path: &'p Path,
-    pub(crate) tensors: Tensors<f32>,
-}
-
-impl Reader<'_> {
-    pub(crate) fn take(&mut self, name: &str, shape: (usize, usize)) -> Result<Mat<f32>> {
-        let m = self
-            .tensors
-            .remove(name)
-            .ok_or_else(|| bad(self.path, format!("tensor `{name}` is missing")))?;
-        if (m.nrows(), m.ncols()) != shape {
-            return Err(bad(
-                self.path,
-                format!(
-                    "tensor `{name}` is {}x{}, this run's is {}x{}",
-                    m.nrows(),
-                    m.ncols(),
-                    shape.0,
-                    shape.1
-                ),
-            ));
-        }
-        Ok(m)
-    }
-
-    pub(crate) fn take_vec(&mut self, name: &str, rows: usize, cols: usize) -> Result<Vec<f32>> {
-        let m = self.take(name, (rows, cols))?;
-        let mut out = Vec::with_capacity(rows * cols);
-        for i in 0..rows {
-            for j in 0..cols {
-                out.push(m[(i, j)]);
-            }
-        }
-        Ok(out)
-    }
-
-    pub(crate) fn store(&mut self, prefix: &str, store: &mut ParamStore<f32>) -> Result<()> {
-        let ids: Vec<_> = store.ids().collect();
-        for id in ids {
-            let v = store.value(id);
-            let name = format!("{prefix}.{}", store.name(id));
-            *store.value_mut(id) = self.take(&name, (v.nrows(), v.ncols()))?;
-        }
-        Ok(())
-    }
-
-    pub(crate) fn adam(
-        &mut self,
-        prefix: &str,
-        adam: &mut Adam<f32>,
-        params: &ParamStore<f32>,
-        step: u64,
-    ) -> Result<()> {
-        let layout = adam.export_state(params);
-        let mut state = ParamStore::new();
-        for id in layout.ids() {
-            let v = layout.value(id);
-            let name = format!("{prefix}.{}", layout.name(id));
-            state.add(layout.name(id), self.take(&name, (v.nrows(), v.ncols()))?);
-        }
-        adam.import_state(params, &state, step);
-        Ok(())
-    }
-
-    fn batch(&mut self, prefix: &str, b: &mut Batch) -> Result<()> {
-        let (n, ds, da) = (b.len(), b.state_dim(), b.action_dim());
-        b.s = self.take(&format!("{prefix}.s"), (n, ds))?;
-        b.a = self.take(&format!("{prefix}.a"), (n, da))?;
-        b.s_next = self.take(&format!("{prefix}.s_next"), (n, ds))?;
-        Ok(())
-    }
-
-    pub(crate) fn finish(self) -> Result<()> {
-        match self.tensors.keys().next() {
-            Some(name) => Err(bad(
-                self.path,
-                format!("tensor `{name}` belongs to no part of this run"),
-            )),
-            None => Ok(()),
-        }
-    }
-}
-
 /// Fsyncs a folder, so that the renames and files inside it are on disk.
-pub(crate) fn sync_dir(path: &Path) -> Result<()> {
+fn sync_dir(path: &Path) -> Result<()> {
     fs::File::open(path)
         .and_then(|f| f.sync_all())
         .map_err(io(path))
 }
 
-/// Reads `dir/state.json` as `S`, refusing a file that is not one or whose layout version
-/// (`format`) is not `expected`; returns it with its path for later errors.
-pub(crate) fn read_state<S: serde::de::DeserializeOwned>(
-    dir: &Path,
-    format: fn(&S) -> u32,
-    expected: u32,
-) -> Result<(S, PathBuf)> {
-    let path = dir.join(STATE);
-    let text = fs::read(&path).map_err(io(&path))?;
-    let st: S = serde_json::from_slice(&text)
-        .map_err(|e| bad(&path, format!("not a complete checkpoint state: {e}")))?;
-    if format(&st) != expected {
-        return Err(bad(
-            &path,
-            format!(
-                "checkpoint format {} (this midl reads {expected})",
-                format(&st)
-            ),
-        ));
-    }
-    Ok((st, path))
-}
+impl Trainer {
+    /// Writes the checkpoint into the run folder `run` atomically (see the module docs);
+    /// `metrics_bytes` is the length of `metrics.csv` with every row so far.
+    pub(crate) fn save_checkpoint(&mut self, run: &Path, metrics_bytes: u64) -> Result<()> {
+        let tmp = run.join(TMP_DIR);
+        if tmp.exists() {
+            fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
+        }
+        fs::create_dir(&tmp).map_err(io(&tmp))?;
+        self.checkpointed_at = self.env_steps;
 
-/// Every stream's position by name, for `state.json`.
-pub(crate) fn capture_streams<'a>(
-    names: &[&str],
-    streams: impl IntoIterator<Item = &'a mut midl_core::rng::Rng>,
-) -> BTreeMap<String, RngState> {
-    names
-        .iter()
-        .zip(streams)
-        .map(|(n, r)| (n.to_string(), RngState::capture(r)))
-        .collect()
-}
-
-/// Puts every stream back where `saved` says; a missing one is an error naming it and `path`.
-pub(crate) fn restore_streams<'a>(
-    names: &[&str],
-    streams: impl IntoIterator<Item = &'a mut midl_core::rng::Rng>,
-    saved: &BTreeMap<String, RngState>,
-    path: &Path,
-) -> Result<()> {
-    for (name, rng) in names.iter().zip(streams) {
-        let s = saved
-            .get(*name)
-            .ok_or_else(|| bad(path, format!("random stream `{name}` is missing")))?;
-        *rng = s.restore();
-    }
-    Ok(())
-}
-
-/// The environment's state and the current observation as `f64` bits, for `state.json`.
-pub(crate) fn capture_env(env: &dyn Env, obs: &[f64]) -> (Vec<u64>, Vec<u64>) {
-    let mut state = vec![0.0; env.state_dim()];
-    env.state(&mut state);
-    (bits(&state), bits(obs))
-}
-
-/// Restores what [`capture_env`] gave: the environment's state and the observation.
-pub(crate) fn restore_env(
-    env: &mut dyn Env,
-    obs: &mut [f64],
-    state_bits: &[u64],
-    obs_bits: &[u64],
-) -> Result<()> {
-    let state: Vec<f64> = state_bits.iter().map(|&b| f64::from_bits(b)).collect();
-    env.set_state(&state)?;
-    for (o, &b) in obs.iter_mut().zip(obs_bits) {
-        *o = f64::from_bits(b);
-    }
-    Ok(())
-}
-
-/// An empty `run/checkpoint.tmp/` to write a checkpoint into (a leftover one removed).
-pub(crate) fn begin_write(run: &Path) -> Result<PathBuf> {
-    let tmp = run.join(TMP_DIR);
-    if tmp.exists() {
-        fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
-    }
-    fs::create_dir(&tmp).map_err(io(&tmp))?;
-    Ok(tmp)
-}
-
-/// Writes the tensors and `state.json` into `tmp` (from [`begin_write`]) and puts it in place
-/// of `run/checkpoint/` as the module docs describe.
-pub(crate) fn finish_write(
-    run: &Path,
-    tmp: &Path,
-    tensors: &[(String, Mat<f32>)],
-    state: &[u8],
-) -> Result<()> {
-    let refs: Vec<(&str, _)> = tensors
-        .iter()
-        .map(|(n, m)| (n.as_str(), m.as_ref()))
-        .collect();
-    save_tensors(tmp.join(TENSORS), &refs, &Metadata::new())?;
-    crate::RunDir::create(tmp)?.write(STATE, state)?;
-    sync_dir(tmp)?;
-    let (dir, old) = (run.join(DIR), run.join(OLD_DIR));
-    // Without `checkpoint/` (a kill between the renames of the previous write), the
-    // complete `checkpoint.old/` stays until the new one is in place.
-    if dir.exists() {
+        let mut snap = Snapshot::new();
+        snap.absorb("backbone", self.backbone.snapshot());
+        if let Some(agent) = &self.agent {
+            snap.absorb("agent", agent.snapshot());
+        }
+        if let Some(reward) = self.reward.as_mut() {
+            if let Some((store, adam)) = reward.learned_state_mut() {
+                snap.put_store("reward", store);
+                snap.put_adam("reward_opt", adam, store);
+            }
+        }
+        let replay = self.replay.save(&mut snap);
+        let t = &self.transitions;
+        snap.put("transitions.s", t.s.clone());
+        snap.put("transitions.a", t.a.clone());
+        snap.put("transitions.s_next", t.s_next.clone());
+        snap.put(
+            "transitions.not_done",
+            midl_core::Mat::from_fn(1, self.not_done.len(), |_, j| self.not_done[j]),
+        );
+        let mut env_state = vec![0.0; self.env.state_dim()];
+        self.env.state(&mut env_state);
+        let rng = Streams::NAMES
+            .iter()
+            .zip(self.rng.all_mut())
+            .map(|(n, r)| (n.to_string(), RngState::capture(r)))
+            .collect();
+        let state = State {
+            format: FORMAT,
+            config: self.config.to_toml(),
+            phase: self.phase.name().into(),
+            env_steps: self.env_steps,
+            agent_steps: self.agent_steps,
+            episodes: self.episodes,
+            skill: self.skill,
+            episode_skill: self.episode_skill,
+            episode_agent_steps: self.episode_agent_steps,
+            checkpointed_at: self.checkpointed_at,
+            rng,
+            env_state,
+            obs: self.obs.clone(),
+            replay,
+            counters: std::mem::take(&mut snap.counters),
+            transitions_skills: self.transitions.z.clone(),
+            last_update: self.last.update.into(),
+            last_agent: self.last.agent.map(|a| AgentStats {
+                critic_loss: a.critic_loss,
+                actor_loss: a.actor_loss,
+                target_q: a.target_q,
+            }),
+            last_skill_reward: self.last.skill_reward,
+            rows: self.rows.iter().map(RowState::from).collect(),
+            metrics_bytes,
+            seconds: self.seconds(),
+            machine: Machine::this(),
+        };
+        let refs: Vec<(&str, _)> = snap
+            .tensors
+            .iter()
+            .map(|(n, m)| (n.as_str(), m.as_ref()))
+            .collect();
+        save_tensors(tmp.join(TENSORS), &refs, &Metadata::new())?;
+        let json = serde_json::to_vec(&state).expect("a checkpoint state serialises");
+        crate::RunDir::create(&tmp)?.write(STATE, &json)?;
+        sync_dir(&tmp)?;
+        let (dir, old) = (run.join(DIR), run.join(OLD_DIR));
+        // Without `checkpoint/` (a kill between the renames of the previous write), the
+        // complete `checkpoint.old/` stays until the new one is in place.
+        if dir.exists() {
+            if old.exists() {
+                fs::remove_dir_all(&old).map_err(io(&old))?;
+            }
+            fs::rename(&dir, &old).map_err(io(&dir))?;
+        }
+        fs::rename(&tmp, &dir).map_err(io(&dir))?;
+        sync_dir(run)?;
         if old.exists() {
             fs::remove_dir_all(&old).map_err(io(&old))?;
         }
-        fs::rename(&dir, &old).map_err(io(&dir))?;
-    }
-    fs::rename(tmp, &dir).map_err(io(&dir))?;
-    sync_dir(run)?;
-    if old.exists() {
-        fs::remove_dir_all(&old).map_err(io(&old))?;
-    }
-    Ok(())
-}
-
-impl Pretrainer<'_> {
-    /// Writes the run's checkpoint into the run folder `run` atomically (see the module docs);
-    /// `metrics_bytes` is the length of `metrics.csv` with every row so far.
-    pub(crate) fn save_checkpoint(&mut self, run: &Path, metrics_bytes: u64) -> Result<()> {
-        let tmp = begin_write(run)?;
-        let mut tensors: Vec<(String, Mat<f32>)> = Vec::new();
-        push_store(&mut tensors, "ensemble", self.ensemble.store());
-        let [member_opt, gate_opt] = self.matching.optimisers();
-        let matching_steps = [member_opt.step_count(), gate_opt.step_count()];
-        push_store(
-            &mut tensors,
-            "member_opt",
-            &member_opt.export_state(self.ensemble.store()),
-        );
-        push_store(
-            &mut tensors,
-            "gate_opt",
-            &gate_opt.export_state(self.ensemble.store()),
-        );
-        let mut reward_steps = 0;
-        if let Some((store, adam)) = self.reward.learned_state_mut() {
-            reward_steps = adam.step_count();
-            push_store(&mut tensors, "reward", store);
-            push_store(&mut tensors, "reward_opt", &adam.export_state(store));
-        }
-        let agent = self.agent.learned_state_mut();
-        let agent_steps = [agent.actor_opt.step_count(), agent.critic_opt.step_count()];
-        push_store(&mut tensors, "actor", agent.actor);
-        push_store(
-            &mut tensors,
-            "actor_opt",
-            &agent.actor_opt.export_state(agent.actor),
-        );
-        push_store(&mut tensors, "critic", agent.critic);
-        push_store(&mut tensors, "critic_target", agent.critic_target);
-        push_store(
-            &mut tensors,
-            "critic_opt",
-            &agent.critic_opt.export_state(agent.critic),
-        );
-        let (ds, da) = self.replay.dims();
-        let cap = self.replay.capacity();
-        let mut replay = Vec::new();
-        for z in 0..self.replay.num_skills() {
-            let r = self.replay.raw(z);
-            tensors.push((format!("replay.{z}.s"), mat_of(r.s, cap, ds)));
-            tensors.push((format!("replay.{z}.a"), mat_of(r.a, cap, da)));
-            tensors.push((format!("replay.{z}.s_next"), mat_of(r.s_next, cap, ds)));
-            tensors.push((format!("replay.{z}.not_done"), mat_of(r.not_done, 1, cap)));
-            replay.push((r.len, r.next));
-        }
-        push_batch(&mut tensors, "episode", &self.episode.batch);
-        push_batch(&mut tensors, "batch", &self.batch);
-        let (env_state, obs) = capture_env(&self.env, &self.obs);
-        let rng = capture_streams(&Streams::NAMES, self.rng.all_mut());
-        let last = &self.last;
-        let state = LoopState {
-            format: FORMAT,
-            config: self.config.to_toml(),
-            steps_done: self.steps_done,
-            episodes: self.episodes,
-            episode_steps: self.episode_steps,
-            z: self.z,
-            episode_skill: self.episode_skill,
-            rng,
-            env_state,
-            obs,
-            replay,
-            episode_z: self.episode.batch.z[..self.episode.len].to_vec(),
-            batch_z: self.batch.z.clone(),
-            optimiser_steps: [
-                matching_steps[0],
-                matching_steps[1],
-                agent_steps[0],
-                agent_steps[1],
-            ],
-            reward_steps,
-            last_updated: last.updated,
-            last_f64: [
-                last.matching.member_loss,
-                last.matching.gate_loss,
-                last.matching.log_likelihood,
-                last.batch_reward,
-            ]
-            .map(f64::to_bits),
-            last_f32: [
-                last.ddpg.critic_loss,
-                last.ddpg.actor_loss,
-                last.ddpg.target_q,
-            ]
-            .map(f32::to_bits),
-            metrics: self.metrics.rows.iter().map(row_bits).collect(),
-            metrics_bytes,
-            seconds: self.seconds().to_bits(),
-        };
-        let json = serde_json::to_vec(&state).expect("a checkpoint state serialises");
-        finish_write(run, &tmp, &tensors, &json)
+        Ok(())
     }
 
-    /// Restores the run from the checkpoint folder `dir` (one [`latest`] found); returns the
-    /// byte length of `metrics.csv` at the checkpoint. The run must have been built from the
-    /// config the checkpoint was written with.
-    pub(crate) fn restore_checkpoint(&mut self, dir: &Path) -> Result<u64> {
-        let (st, state_path) = read_state(dir, |st: &LoopState| st.format, FORMAT)?;
-        if st.config != self.config.to_toml() {
+    /// Restores the run from the checkpoint folder `dir`; returns the byte length of
+    /// `metrics.csv` at the checkpoint and the machine that wrote it. The trainer must have
+    /// been built from the config and phase the checkpoint was written with.
+    pub(crate) fn restore_checkpoint(&mut self, dir: &Path) -> Result<(u64, Machine)> {
+        let state_path = dir.join(STATE);
+        let text = fs::read(&state_path).map_err(io(&state_path))?;
+        let st: State = serde_json::from_slice(&text)
+            .map_err(|e| bad(&state_path, format!("not a complete checkpoint state: {e}")))?;
+        if st.format != FORMAT {
+            return Err(bad(
+                &state_path,
+                format!("checkpoint format {} (this midl reads {FORMAT})", st.format),
+            ));
+        }
+        if st.config != self.config.to_toml() || st.phase != self.phase.name() {
             return Err(bad(
                 &state_path,
                 "the checkpoint was written by a run of another config than config.toml",
             ));
         }
-        let k = self.ensemble.num_members();
-        let num_skills = self.replay.num_skills();
-        let shape_ok = st.steps_done <= self.config.steps
+        let fits = st.env_steps <= self.total_steps()
             && st.env_state.len() == self.env.state_dim()
             && st.obs.len() == self.obs.len()
-            && st.replay.len() == num_skills
-            && st.episode_z.len() <= self.episode.batch.len()
-            && st.batch_z.len() == self.batch.len()
-            && st.metrics.len() == st.episodes
-            && st.z < num_skills
-            && st.episode_skill < num_skills
-            && st
-                .episode_z
-                .iter()
-                .chain(&st.batch_z)
-                .all(|&z| z < num_skills.max(k));
-        if !shape_ok {
+            && st.rows.len() == st.episodes
+            && st.transitions_skills.len() == self.transitions.len()
+            && self.skills.contains(&st.skill)
+            && self.skills.contains(&st.episode_skill);
+        if !fits {
             return Err(bad(
                 &state_path,
                 "its counters or sizes do not fit this run",
@@ -523,74 +423,75 @@ impl Pretrainer<'_> {
 
         let tensor_path = dir.join(TENSORS);
         let (tensors, _) = load_tensors::<f32>(&tensor_path)?;
-        let mut r = Reader {
-            path: &tensor_path,
+        let mut snap = Snapshot {
             tensors,
+            counters: st.counters,
         };
-        r.store("ensemble", self.ensemble.store_mut())?;
-        let [ms, gs, as_, cs] = st.optimiser_steps;
-        {
-            let [member_opt, gate_opt] = self.matching.optimisers_mut();
-            r.adam("member_opt", member_opt, self.ensemble.store(), ms)?;
-            r.adam("gate_opt", gate_opt, self.ensemble.store(), gs)?;
+        let named = |e: midl_core::snapshot::SnapshotError| bad(&tensor_path, e.0);
+        let mut part = snap.split_off("backbone");
+        self.backbone.restore(&mut part).map_err(named)?;
+        part.finish().map_err(named)?;
+        if let Some(agent) = &mut self.agent {
+            let mut part = snap.split_off("agent");
+            agent.restore(&mut part).map_err(named)?;
+            part.finish().map_err(named)?;
         }
-        if let Some((store, adam)) = self.reward.learned_state_mut() {
-            r.store("reward", store)?;
-            r.adam("reward_opt", adam, store, st.reward_steps)?;
+        if let Some(reward) = self.reward.as_mut() {
+            if let Some((store, adam)) = reward.learned_state_mut() {
+                snap.take_store("reward", store).map_err(named)?;
+                let params = store.clone();
+                snap.take_adam("reward_opt", adam, &params).map_err(named)?;
+            }
         }
-        let agent = self.agent.learned_state_mut();
-        r.store("actor", agent.actor)?;
-        r.adam("actor_opt", agent.actor_opt, agent.actor, as_)?;
-        r.store("critic", agent.critic)?;
-        r.store("critic_target", agent.critic_target)?;
-        r.adam("critic_opt", agent.critic_opt, agent.critic, cs)?;
-        let (ds, da) = self.replay.dims();
-        let cap = self.replay.capacity();
-        for (z, &(len, next)) in st.replay.iter().enumerate() {
-            let s = r.take_vec(&format!("replay.{z}.s"), cap, ds)?;
-            let a = r.take_vec(&format!("replay.{z}.a"), cap, da)?;
-            let s_next = r.take_vec(&format!("replay.{z}.s_next"), cap, ds)?;
-            let not_done = r.take_vec(&format!("replay.{z}.not_done"), 1, cap)?;
-            self.replay
-                .restore_raw(
-                    z,
-                    RawSubBuffer {
-                        s: &s,
-                        a: &a,
-                        s_next: &s_next,
-                        not_done: &not_done,
-                        len,
-                        next,
-                    },
-                )
-                .map_err(|reason| bad(&tensor_path, reason))?;
+        self.replay
+            .restore(&mut snap, st.replay)
+            .map_err(|reason| bad(&tensor_path, reason))?;
+        let (n, ds, da) = (
+            self.transitions.len(),
+            self.transitions.state_dim(),
+            self.transitions.action_dim(),
+        );
+        self.transitions.s = snap.take("transitions.s", (n, ds)).map_err(named)?;
+        self.transitions.a = snap.take("transitions.a", (n, da)).map_err(named)?;
+        self.transitions.s_next = snap.take("transitions.s_next", (n, ds)).map_err(named)?;
+        let nd = snap.take("transitions.not_done", (1, n)).map_err(named)?;
+        for (j, v) in self.not_done.iter_mut().enumerate() {
+            *v = nd[(0, j)];
         }
-        r.batch("episode", &mut self.episode.batch)?;
-        r.batch("batch", &mut self.batch)?;
-        r.finish()?;
+        self.transitions.z = st.transitions_skills;
+        snap.finish().map_err(named)?;
 
-        restore_env(&mut self.env, &mut self.obs, &st.env_state, &st.obs)?;
-        restore_streams(&Streams::NAMES, self.rng.all_mut(), &st.rng, &state_path)?;
-        self.episode.len = st.episode_z.len();
-        self.episode.batch.z[..st.episode_z.len()].copy_from_slice(&st.episode_z);
-        self.batch.z.copy_from_slice(&st.batch_z);
-        self.steps_done = st.steps_done;
+        self.env.set_state(&st.env_state)?;
+        self.obs.copy_from_slice(&st.obs);
+        for (name, rng) in Streams::NAMES.iter().zip(self.rng.all_mut()) {
+            let s = st
+                .rng
+                .get(*name)
+                .ok_or_else(|| bad(&state_path, format!("random stream `{name}` is missing")))?;
+            *rng = s.restore();
+        }
+        if let Some(p) = &mut self.planner {
+            p.reset();
+        }
+        self.env_steps = st.env_steps;
+        self.agent_steps = st.agent_steps;
         self.episodes = st.episodes;
-        self.episode_steps = st.episode_steps;
-        self.z = st.z;
+        self.skill = st.skill;
         self.episode_skill = st.episode_skill;
-        let l = st.last_f64.map(f64::from_bits);
-        let d = st.last_f32.map(f32::from_bits);
-        self.last.updated = st.last_updated;
-        self.last.matching.member_loss = l[0];
-        self.last.matching.gate_loss = l[1];
-        self.last.matching.log_likelihood = l[2];
-        self.last.batch_reward = l[3];
-        self.last.ddpg.critic_loss = d[0];
-        self.last.ddpg.actor_loss = d[1];
-        self.last.ddpg.target_q = d[2];
-        self.metrics.rows = st.metrics.iter().map(row_from_bits).collect();
-        self.prior_seconds = f64::from_bits(st.seconds);
-        Ok(st.metrics_bytes)
+        self.episode_agent_steps = st.episode_agent_steps;
+        self.checkpointed_at = st.checkpointed_at;
+        self.last = Last {
+            update: st.last_update.into(),
+            agent: st.last_agent.map(|a| crate::DdpgStats {
+                critic_loss: a.critic_loss,
+                actor_loss: a.actor_loss,
+                target_q: a.target_q,
+            }),
+            skill_reward: st.last_skill_reward,
+        };
+        self.rows = st.rows.into_iter().map(Row::from).collect();
+        self.episode_log.len = 0;
+        self.prior_seconds = st.seconds;
+        Ok((st.metrics_bytes, st.machine))
     }
 }

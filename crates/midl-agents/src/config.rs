@@ -1,247 +1,352 @@
-//! The experiment config: one TOML file per run, every key optional with a documented default.
+//! [`RunConfig`]: one TOML schema for every run, whatever the domain, backbone, method or
+//! phase. `midl pretrain` and `midl finetune` read the same file; each phase reads its own
+//! table (`[pretrain]`, `[finetune]`) and the shared ones.
 //!
-//! [`ExperimentConfig::load`] reads a file's text with `--set key=value` overrides (see
-//! [`crate::layered`]) and validates every value, so a bad config is refused before anything is
-//! written. This is also the one place where the config's method name decides the intrinsic
-//! reward and the skills a run uses ([`Method`]).
+//! [`RunConfig::load`] reads a file's text with `--set key=value` overrides (see
+//! [`crate::layered`], which also applies a file's `[presets.NAME]` table chosen by `preset =
+//! "NAME"`) and validates every value, so a bad config is refused before anything is written.
 //!
 //! ```
-//! use midl_agents::{ExperimentConfig, Method};
+//! use midl_agents::RunConfig;
 //!
-//! let text = "method = \"midl\"\nsteps = 2000\n[env]\naction_bound = 0.5\n";
-//! let sets = vec![
-//!     "matching=em".to_string(),
-//!     "env.winds=[[0.3,0.3],[-0.3,0.3],[-0.3,-0.3],[0.3,-0.3]]".to_string(),
-//!     // Wind members have the winds' norm (paper H.2); a mismatch is refused.
-//!     "ensemble.member.norm=0.4242640687119285".to_string(),
-//! ];
-//! let config = ExperimentConfig::load(text, &sets)?;
-//! assert_eq!((config.method, config.steps), (Method::Midl, 2000));
-//! assert_eq!(config.env.winds[2], [-0.3, -0.3]);
+//! let text = "method = \"midl\"\n[env]\ndomain = \"cartpole\"\n[pretrain]\nsteps = 2000\n";
+//! let config = RunConfig::load(text, &["env.task=swingup".to_string()])?;
+//! assert_eq!((config.method.as_str(), config.pretrain.steps), ("midl", 2000));
+//! assert_eq!(config.env.task.as_deref(), Some("swingup"));
 //!
 //! // Unknown keys and bad values name the key.
-//! let err = ExperimentConfig::load("[env]\naction_bnd = 0.5\n", &[]).unwrap_err();
-//! assert_eq!(err.to_string(), "unknown config key `env.action_bnd`; the closest valid key is `env.action_bound`");
-//! let err = ExperimentConfig::load("", &["env.action_bound=-1".to_string()]).unwrap_err();
-//! assert_eq!(err.key(), Some("env.action_bound"));
+//! let err = RunConfig::load("[pretrain]\nstep = 5\n", &[]).unwrap_err();
+//! assert_eq!(err.to_string(), "unknown config key `pretrain.step`; the closest valid key is `pretrain.steps`");
+//! let err = RunConfig::load("", &["pretrain.batch_size=0".to_string()]).unwrap_err();
+//! assert_eq!(err.key(), Some("pretrain.batch_size"));
 //! # Ok::<(), midl_agents::Error>(())
 //! ```
 
-use midl_core::nn::Activation;
-use midl_envs::PointMassWindConfig;
-use midl_models::member::WindInit;
-use midl_models::{
-    EmConfig, EnsembleConfig, GateConfig, MatchingConfig, MatchingSettings, MemberConfig,
-    RewardConfig, RewardSettings, WindMemberConfig,
-};
+use midl_models::{EnsembleConfig, MatchingConfig, MatchingSettings, RewardSettings, ToldConfig};
+use midl_plan::{CemConfig, LinearSchedule, MppiConfig, PlannerSchedules};
 use serde::{Deserialize, Serialize};
 
 use crate::ddpg::DdpgConfig;
-use crate::{layered, Error, Result};
+use crate::layered::{self, Schema};
+use crate::{methods, Error, Result};
 
-/// The pretraining method: which intrinsic reward the policy maximises and which skills act.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+/// Which world model a run trains: the state-space ensemble (members on raw states; the toy's)
+/// or TD-MPC's TOLD (members on latents, with a policy and task heads to plan with). The one
+/// place this name becomes an implementation is [`crate::trainer::build_backbone`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
-pub enum Method {
-    /// Unsupervised model-based pretraining (paper D.3): one exploration policy (the skill `z'`
-    /// alone) maximising Disagreement (Eq. 15); the members learn from all data through the
-    /// matching, `shared` by default of the paper's reading (a gated mixture, Section 4.2).
-    Ump,
-    /// EUCLID (paper D.3, Eq. 16): skills `Z` without `z'`, member z trained on skill z's data,
-    /// reward Disagreement plus a skill-diversity term from a learned discriminator.
-    Euclid,
-    /// MIDL (Algorithm 1): skills `Z ∪ {z'}`, reward Eq. 8 for the skills in `Z` and pure
-    /// Disagreement for `z'`.
-    Midl,
+pub enum BackboneKind {
+    /// [`midl_models::StateBackbone`].
+    State,
+    /// [`midl_models::Told`]. The default.
+    #[default]
+    Told,
 }
 
-impl Method {
-    /// The config name (`ump`, `euclid`, `midl`).
+impl BackboneKind {
+    /// The config name.
     pub fn name(self) -> &'static str {
         match self {
-            Method::Ump => "ump",
-            Method::Euclid => "euclid",
-            Method::Midl => "midl",
-        }
-    }
-
-    /// The intrinsic reward of the method.
-    pub fn reward(self) -> RewardConfig {
-        match self {
-            Method::Ump => RewardConfig::Disagreement,
-            Method::Euclid => RewardConfig::Euclid,
-            Method::Midl => RewardConfig::Midl,
-        }
-    }
-
-    /// The skills that act, with `num_members` members: `z` in `0..num_members` are the skills
-    /// of `Z`, `num_members` is the exploration skill `z'`.
-    pub fn skills(self, num_members: usize) -> Vec<usize> {
-        match self {
-            Method::Ump => vec![num_members],
-            Method::Euclid => (0..num_members).collect(),
-            Method::Midl => (0..=num_members).collect(),
+            BackboneKind::State => "state",
+            BackboneKind::Told => "told",
         }
     }
 }
 
-/// Settings of the pretraining loop (Algorithm 1) itself.
+/// The environment: a domain of midl-envs' registry and its settings. Keys other than these
+/// four are the domain's own options (the toy's `winds`, `action_bound`, ...), checked by the
+/// domain's config, which names them as `env.KEY`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct EnvConfig {
+    /// A domain of `midl envs list`. Default `cartpole`.
+    pub domain: String,
+    /// The downstream task a finetuning run learns; pretraining always runs the domain's
+    /// reward-free task. Default the domain's first task.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub task: Option<String>,
+    /// Each agent action is repeated this many environment steps, rewards summed; at least
+    /// 1. Default the domain's (paper H.5: 2 on DeepMind Control, 4 on quadruped).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub action_repeat: Option<usize>,
+    /// Environment steps per episode; at least 1. Default the domain's (1000 on DeepMind
+    /// Control).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub episode_length: Option<usize>,
+    /// The domain's own options.
+    #[serde(flatten)]
+    pub options: toml::Table,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        Self {
+            domain: "cartpole".into(),
+            task: None,
+            action_repeat: None,
+            episode_length: None,
+            options: toml::Table::new(),
+        }
+    }
+}
+
+/// The planner of finetuning (Algorithm 2): `kind = "mppi"` (TD-MPC's, the default) or
+/// `"cem"`, with that planner's settings in the same table.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum PlannerConfig {
+    /// [`midl_plan::Mppi`].
+    Mppi(MppiConfig),
+    /// [`midl_plan::Cem`].
+    Cem(CemConfig),
+}
+
+impl Default for PlannerConfig {
+    /// TD-MPC's MPPI with 256 samples, 4 iterations and 32 elites, so that a plan call at the
+    /// small sizes takes a few milliseconds on two cores (TD-MPC: 512, 6, 64).
+    fn default() -> Self {
+        PlannerConfig::Mppi(MppiConfig {
+            iterations: 4,
+            num_samples: 256,
+            num_elites: 32,
+            ..MppiConfig::tdmpc()
+        })
+    }
+}
+
+impl PlannerConfig {
+    /// The configured horizon (what sizes the planner's buffers).
+    pub fn horizon(&self) -> usize {
+        match self {
+            PlannerConfig::Mppi(c) => c.horizon,
+            PlannerConfig::Cem(c) => c.horizon,
+        }
+    }
+
+    /// The planner for rollout states of `state_dim` and actions of `action_dim` features:
+    /// the one place the config's `kind` becomes an implementation.
+    ///
+    /// # Errors
+    /// A setting out of range, naming the key under `planner.`.
+    pub fn build(
+        &self,
+        state_dim: usize,
+        action_dim: usize,
+    ) -> Result<Box<dyn midl_plan::Planner + Send>> {
+        let key = |e: midl_plan::Error| Error::config("planner", e.to_string());
+        Ok(match self {
+            PlannerConfig::Mppi(c) => {
+                Box::new(midl_plan::Mppi::new(c.clone(), state_dim, action_dim).map_err(key)?)
+            }
+            PlannerConfig::Cem(c) => {
+                Box::new(midl_plan::Cem::new(c.clone(), state_dim, action_dim).map_err(key)?)
+            }
+        })
+    }
+}
+
+/// Pretraining (Algorithm 1): the reward-free phase.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct PretrainConfig {
-    /// Environment steps between two draws of the skill `z` (uniform over the method's skills);
-    /// a skill is also drawn at the start of every episode. At least 1. Default 50, one draw per
-    /// 50-step episode: Algorithm 1 draws `z` and then rolls out `π^z` (lines 4–5); the paper
-    /// gives no interval (URLB's DIAYN redraws every 50 steps).
-    pub skill_every: usize,
-    /// Steps at the start that act uniformly at random instead of with the policy. Default 0
-    /// (paper Table 9: seed steps 0 in pretraining).
+    /// Environment steps (action repeats included); at least 1. Default 20 000.
+    pub steps: usize,
+    /// Environment steps of uniformly random actions at the start. Default 1000 (paper
+    /// Table 9: 0; TD-MPC 5000; a few episodes let short runs start their updates on varied
+    /// data).
     pub seed_steps: usize,
-    /// Transitions per update batch, sampled uniformly from all sub-buffers; at least 1. Updates
-    /// start once the replay holds this many. Default 64: the reference benchmark's toy uses 256
-    /// and URLB 1024; on the toy 64 learns as well at a quarter of the cost.
+    /// Windows of `H + 1` observations per backbone update (single transitions on the state
+    /// backbone); at least 1. Updates start once the replay can fill one. Default 128.
     pub batch_size: usize,
-    /// Environment steps per update of models and policy; at least 1. Default 2, URLB's
-    /// `update_every_steps` (the reference benchmark's toy updates every step).
-    pub update_every: usize,
-    /// Transitions each skill's sub-buffer `D_z` holds; at least 1. Default 300, six episodes of
-    /// the skill: member z then fits what skill z does now, not the random wandering of its first
-    /// episodes, which a buffer that keeps everything (URLB: 1e6) would mix in for good.
+    /// Agent steps the replay holds in all, shared evenly by the skills that act (Algorithm
+    /// 1's `D = [D_1, ..., D_|Z|]`, one ring per skill); each skill's share must hold two of
+    /// its episodes. Default 100 000.
     pub replay_capacity: usize,
-    /// Share of each update batch whose rows get, for the policy update only, a skill drawn
-    /// uniformly from the method's skills instead of the one that collected them, in [0, 1].
-    /// Default 1: the intrinsic reward is a function of `(s, a, s', z)` for any `z`, so every
-    /// transition can teach every skill, which DDPG needs to learn four skills in 5000 steps
-    /// (Algorithm 1 leaves the policy's batch open; URLB's skill agents use the acting skill).
-    /// Members and gate always learn from the skill that collected each row (Eq. 9).
+    /// Agent steps between two backbone updates; at least 1. Default 1 (TD-MPC).
+    pub update_every: usize,
+    /// Backbone updates each time; at least 1. Default 1 (TD-MPC).
+    pub updates: usize,
+    /// Agent steps between two draws of the acting skill, uniform over the method's skills; a
+    /// skill is also drawn at every episode start. At least 1. Default 1000, one draw per
+    /// default episode (Algorithm 1 draws `z`, then rolls out `π^z`; URLB's DIAYN redraws
+    /// every 50 steps).
+    pub skill_every: usize,
+    /// Agent steps between two updates of the skill policies (URLB's DDPG); at least 1.
+    /// Default 2 (URLB's `update_every_steps`).
+    pub agent_update_every: usize,
+    /// Transitions per update of the skill policies; at least 1. Default 256.
+    pub agent_batch_size: usize,
+    /// Share of each skill-policy batch whose rows get a skill drawn uniformly from the
+    /// skills that act by the skill policy, in place of the one that collected them, in
+    /// `[0, 1]`. Default 1: the intrinsic reward is a function of `(s, a, s', z)` for any `z`,
+    /// so every transition can teach every skill (Algorithm 1 leaves the policy's batch
+    /// open). The backbone always learns from the collecting skill (Eq. 9).
     pub relabel_skills: f64,
-    /// States of each skill written to `visits.csv` (evenly spaced over its sub-buffer, the most
-    /// recent included), for the figure. Default 1000.
+    /// Environment steps between checkpoints (taken at the end of the first episode past
+    /// them); 0 for none. Default 0.
+    pub checkpoint_every: usize,
+    /// States of each skill written to `visits.csv` at the end (evenly spaced over its part
+    /// of the replay, its first two observation features), for figures; 0 for none. Default
+    /// 0.
     pub visits_per_skill: usize,
 }
 
 impl Default for PretrainConfig {
     fn default() -> Self {
-        PretrainConfig {
-            skill_every: 50,
-            seed_steps: 0,
-            batch_size: 64,
-            update_every: 2,
-            replay_capacity: 300,
+        Self {
+            steps: 20_000,
+            seed_steps: 1000,
+            batch_size: 128,
+            replay_capacity: 100_000,
+            update_every: 1,
+            updates: 1,
+            skill_every: 1000,
+            agent_update_every: 2,
+            agent_batch_size: 256,
             relabel_skills: 1.0,
-            visits_per_skill: 1000,
+            checkpoint_every: 0,
+            visits_per_skill: 0,
         }
     }
 }
 
-/// A pretraining run, as one TOML file. Every key is optional; [`ExperimentConfig::default`]
-/// is the toy of paper Section 4.1 with MIDL and EM matching.
+/// Finetuning (Algorithm 2) and the Oracle: the task phase.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
-pub struct ExperimentConfig {
-    /// The world-model backbone: `state` here, the ensemble on raw states (`told` configs are
-    /// [`crate::latent::LatentConfig`]s). Default `state`.
-    pub backbone: crate::latent::Backbone,
-    /// `ump`, `euclid` or `midl`. Default `midl`.
-    pub method: Method,
-    /// How members and gate learn from the data: `skill` (F.2), `em` (G.1), `ot` (G.2) or
-    /// `shared` (all members on all data through the gated mixture). Default `em`: on the toy,
-    /// per-skill matching recovers all four winds in none of 10 seeds and EM in 10 of 10
-    /// (`results/toy/summary.md`; the crate docs say why). F.2 says the paper used per-skill
-    /// matching for its nearly deterministic robot domains; G.1 offers EM as the alternative.
-    /// UMP has no skills, so `skill` is refused with `method = "ump"`.
-    pub matching: MatchingConfig,
+pub struct FinetuneConfig {
+    /// Environment steps (action repeats included); at least 1. Default 20 000 (paper: 100k).
+    pub steps: usize,
+    /// Environment steps of uniformly random actions before planning starts. Default 1000
+    /// (TD-MPC: 5000).
+    pub seed_steps: usize,
+    /// Windows per backbone update; at least 1. Default 128 (TD-MPC: 512).
+    pub batch_size: usize,
+    /// Agent steps the replay holds; more than two episodes. Default 100 000.
+    pub replay_capacity: usize,
+    /// Agent steps between two backbone updates; at least 1. Default 1 (TD-MPC).
+    pub update_every: usize,
+    /// Backbone updates each time; at least 1. Default 1 (TD-MPC).
+    pub updates: usize,
+    /// Evaluation episodes at the end (the planner without exploration noise, TD-MPC's
+    /// `eval_mode`); at least 1. Default 3.
+    pub eval_episodes: usize,
+    /// Environment steps between checkpoints; 0 for none. Default 0.
+    pub checkpoint_every: usize,
+}
+
+impl Default for FinetuneConfig {
+    fn default() -> Self {
+        Self {
+            steps: 20_000,
+            seed_steps: 1000,
+            batch_size: 128,
+            replay_capacity: 100_000,
+            update_every: 1,
+            updates: 1,
+            eval_episodes: 3,
+            checkpoint_every: 0,
+        }
+    }
+}
+
+/// One run, as one TOML file. Every key is optional; [`RunConfig::default`] is a MIDL run on
+/// the native cart-pole with TOLD at sizes that train in minutes on two cores.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RunConfig {
     /// The run's seed; every random stream is forked from it by name. Default 0.
     pub seed: u64,
-    /// Environment steps of pretraining; at least 1. Default 5000 (paper Section 4.1: "After 5k
-    /// unsupervised steps").
-    pub steps: usize,
-    /// Environment steps between two checkpoints of the run folder (`checkpoint/`, everything a
-    /// `--resume` needs; see [`crate::checkpoint`]); 0 for none. Default 0: the toy takes about
-    /// a second.
-    pub checkpoint_every: usize,
-    /// Threads for midl-core's matrix products; at least 1. Default 1, with which a run is
-    /// reproducible bit for bit.
+    /// Threads for midl-core's products and element-wise passes; at least 1. Default 1, with
+    /// which a run is reproducible bit for bit.
     pub threads: usize,
-    /// The quadrant-wind point mass. Default the paper's winds with `action_bound = 0.5`
-    /// (see the crate docs: with midl-envs' 0.1, below the wind's 0.2, an episode can never leave
-    /// its starting quadrant, so skills could not choose their data).
-    pub env: PointMassWindConfig,
-    /// The pretraining loop.
-    pub pretrain: PretrainConfig,
-    /// The skill-conditioned DDPG agent.
-    pub agent: DdpgConfig,
-    /// The dynamics ensemble. Default four wind members of norm `0.2·√2` (paper H.2) starting
-    /// evenly spread in angle (`init = "spread"`, [`WindInit::Spread`]), `σ = 0.1`, and a gate
-    /// `(s, a) → 32 → 4` with ReLU.
+    /// A method of the method table ([`crate::methods`]). Default `midl`.
+    pub method: String,
+    /// The world model. Default `told`.
+    pub backbone: BackboneKind,
+    /// How members and gate learn from the data: `skill` (F.2), `em` (G.1), `ot` (G.2) or
+    /// `shared`. Default the method's for the backbone (the method table says which).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub matching: Option<MatchingConfig>,
+    /// The environment.
+    pub env: EnvConfig,
+    /// The gated ensemble: members, σ, gate. Default four members, σ `1/√2`, and the gate of
+    /// [`ToldConfig::small`] (`[32]` with ELU; the paper preset's is `[256]`).
     pub ensemble: EnsembleConfig,
-    /// Settings of the matching variants (only the chosen variant's table is read). Default
-    /// midl-models' defaults but for EM's split-and-merge re-seeding, which the toy turns on
-    /// (`reseed_every = 250`; `configs/toy.toml` says why).
+    /// TD-MPC's TOLD (read with `backbone = "told"`). Default [`ToldConfig::small`].
+    pub told: ToldConfig,
+    /// Settings of the matching variants (only the chosen variant's table is read).
     pub matching_settings: MatchingSettings,
     /// Settings of the intrinsic rewards (only the method's reward's table is read).
     pub reward_settings: RewardSettings,
+    /// The skill-conditioned policies `π(a|s, z)`: URLB's DDPG on raw observations, the skill
+    /// one-hot appended. Default hidden 256, lr 1e-4 (URLB), γ 0.99.
+    pub agent: DdpgConfig,
+    /// The finetuning planner.
+    pub planner: PlannerConfig,
+    /// TD-MPC's horizon and std schedules over agent steps, for the planner and the
+    /// exploration policy `π(·|z')`. Default TD-MPC's shapes compressed to 5000 agent steps.
+    pub schedules: PlannerSchedules,
+    /// The pretraining phase.
+    pub pretrain: PretrainConfig,
+    /// The finetuning phase.
+    pub finetune: FinetuneConfig,
 }
 
-/// The toy's member standard deviation σ: 0.1, half the wind's per-coordinate magnitude, so a
-/// member off by one quadrant's wind (squared distance 0.16) scores 8 nats below the right one
-/// and posteriors and rewards tell members apart clearly; midl-models' default `1/√2` would make
-/// that gap 0.16 nats.
-pub const TOY_SIGMA: f64 = 0.1;
-
-/// The toy's episode length: 50 steps. The paper gives none (the reference benchmark resets every
-/// 100). At most `1 + 50 · 0.7 = 36` from the origin, an episode stays well inside the arena and
-/// the networks' inputs stay moderate; and 5000 steps give 100 episodes, so each skill starts
-/// from many places and learns to reach its region from all of them.
-pub const TOY_EPISODE_LENGTH: usize = 50;
-
-/// The toy's action bound: 0.5, above the wind's 0.2 per coordinate, so that a skill can move
-/// against the wind (net 0.3 per step) and reach any quadrant within a few steps of a reset.
-pub const TOY_ACTION_BOUND: f64 = 0.5;
-
-impl Default for ExperimentConfig {
+impl Default for RunConfig {
     fn default() -> Self {
-        ExperimentConfig {
-            backbone: crate::latent::Backbone::State,
-            method: Method::Midl,
-            matching: MatchingConfig::Em,
+        let ensemble = EnsembleConfig {
+            gate: ToldConfig::small().gate,
+            ..EnsembleConfig::default()
+        };
+        Self {
             seed: 0,
-            steps: 5000,
-            checkpoint_every: 0,
             threads: 1,
-            env: PointMassWindConfig {
-                action_bound: TOY_ACTION_BOUND,
-                episode_length: TOY_EPISODE_LENGTH,
-                ..PointMassWindConfig::default()
+            method: "midl".into(),
+            backbone: BackboneKind::Told,
+            matching: None,
+            env: EnvConfig::default(),
+            ensemble,
+            told: ToldConfig::small(),
+            matching_settings: MatchingSettings::default(),
+            reward_settings: RewardSettings::default(),
+            agent: DdpgConfig {
+                hidden_dim: 256,
+                lr: 1e-4,
+                discount: 0.99,
+                ..DdpgConfig::default()
+            },
+            planner: PlannerConfig::default(),
+            schedules: PlannerSchedules {
+                horizon: LinearSchedule {
+                    init: 1.0,
+                    final_value: 5.0,
+                    duration: 5000,
+                },
+                std: LinearSchedule {
+                    init: 0.5,
+                    final_value: 0.05,
+                    duration: 5000,
+                },
             },
             pretrain: PretrainConfig::default(),
-            agent: DdpgConfig::default(),
-            ensemble: EnsembleConfig {
-                sigma: TOY_SIGMA,
-                member: MemberConfig::Wind(WindMemberConfig {
-                    init: WindInit::Spread,
-                    ..WindMemberConfig::default()
-                }),
-                gate: GateConfig {
-                    hidden: vec![32],
-                    activation: Activation::Relu,
-                    layer_norm: false,
-                },
-                ..EnsembleConfig::default()
-            },
-            matching_settings: MatchingSettings {
-                em: EmConfig {
-                    reseed_every: 250,
-                    ..EmConfig::default()
-                },
-                ..MatchingSettings::default()
-            },
-            reward_settings: RewardSettings::default(),
+            finetune: FinetuneConfig::default(),
         }
     }
 }
 
-impl ExperimentConfig {
+/// The keys of a [`RunConfig`] that its defaults do not write, and the table whose other keys
+/// belong to the domain.
+const SCHEMA: Schema = Schema {
+    optional: &[
+        "matching",
+        "env.task",
+        "env.action_repeat",
+        "env.episode_length",
+    ],
+    open: &["env"],
+};
+
+impl RunConfig {
     /// Reads a config from TOML `text` with `overrides` (`key=value`, TOML values) applied over
     /// it, and validates it.
     ///
@@ -249,7 +354,7 @@ impl ExperimentConfig {
     /// [`Error::UnknownKey`], [`Error::InvalidConfig`], [`Error::Toml`] or
     /// [`Error::BadOverride`], each naming what is wrong.
     pub fn load(text: &str, overrides: &[String]) -> Result<Self> {
-        let config: ExperimentConfig = layered::resolve(text, overrides)?;
+        let config: RunConfig = layered::resolve_with(text, overrides, &SCHEMA)?;
         config.validate()?;
         Ok(config)
     }
@@ -259,95 +364,105 @@ impl ExperimentConfig {
         layered::to_toml(self)
     }
 
-    /// Checks every value against its documented range and the keys against each other; the
-    /// error names the key.
+    /// The method's row of the method table.
+    ///
+    /// # Errors
+    /// [`Error::InvalidConfig`] for `method` naming no method, with the list of methods.
+    pub fn method_row(&self) -> Result<&'static methods::Method> {
+        methods::find(&self.method)
+    }
+
+    /// The matching this run uses: the configured one, or the method's for the backbone.
+    pub fn matching_for(&self, method: &methods::Method) -> MatchingConfig {
+        self.matching
+            .unwrap_or_else(|| method.default_matching(self.backbone))
+    }
+
+    /// Checks every value against its documented range and the keys against each other (as
+    /// far as they do not need the environment); the error names the key.
     pub fn validate(&self) -> Result<()> {
-        if self.backbone != crate::latent::Backbone::State {
-            return Err(Error::config(
-                "backbone",
-                "a TD-MPC (`told`) config is a latent run's, read by `LatentConfig`",
-            ));
-        }
         let positive = |key: &str, v: usize| {
             if v == 0 {
-                Err(Error::config(key, "must be at least 1"))
+                Err(Error::config(key, "must be at least 1, got 0"))
             } else {
                 Ok(())
             }
         };
-        positive("steps", self.steps)?;
         positive("threads", self.threads)?;
-        if self.method == Method::Ump && self.matching == MatchingConfig::Skill {
-            return Err(Error::config(
-                "matching",
-                "`skill` trains member z on skill z's data, but UMP has no skills; use `shared`, `em` or `ot`",
-            ));
+        let method = self.method_row()?;
+        method.accepts(self.backbone, self.matching_for(method))?;
+        for (key, v) in [
+            ("env.action_repeat", self.env.action_repeat),
+            ("env.episode_length", self.env.episode_length),
+        ] {
+            if let Some(v) = v {
+                positive(key, v)?;
+            }
         }
-        self.env.validate().map_err(|e| prefixed("env", e))?;
         let p = &self.pretrain;
-        positive("pretrain.skill_every", p.skill_every)?;
+        positive("pretrain.steps", p.steps)?;
         positive("pretrain.batch_size", p.batch_size)?;
-        positive("pretrain.update_every", p.update_every)?;
         positive("pretrain.replay_capacity", p.replay_capacity)?;
+        positive("pretrain.update_every", p.update_every)?;
+        positive("pretrain.updates", p.updates)?;
+        positive("pretrain.skill_every", p.skill_every)?;
+        positive("pretrain.agent_update_every", p.agent_update_every)?;
+        positive("pretrain.agent_batch_size", p.agent_batch_size)?;
         if !(0.0..=1.0).contains(&p.relabel_skills) {
             return Err(Error::config(
                 "pretrain.relabel_skills",
                 format!("{} must be in [0, 1]", p.relabel_skills),
             ));
         }
+        let f = &self.finetune;
+        positive("finetune.steps", f.steps)?;
+        positive("finetune.batch_size", f.batch_size)?;
+        positive("finetune.replay_capacity", f.replay_capacity)?;
+        positive("finetune.update_every", f.update_every)?;
+        positive("finetune.updates", f.updates)?;
+        positive("finetune.eval_episodes", f.eval_episodes)?;
         self.agent.validate("agent")?;
-        self.ensemble.validate(2, 2).map_err(models_key)?;
+        // The members' own settings depend on the environment's sizes: the backbone checks
+        // them when it is built, before anything is written.
+        if self.ensemble.num_members == 0 {
+            return Err(Error::config(
+                "ensemble.num_members",
+                "must be at least 1, got 0",
+            ));
+        }
+        let sigma = self.ensemble.sigma;
+        if !(sigma.is_finite() && sigma > 0.0) {
+            return Err(Error::config(
+                "ensemble.sigma",
+                format!("{sigma} must be positive and finite"),
+            ));
+        }
+        if self.ensemble.gate.hidden.contains(&0) {
+            return Err(Error::config(
+                "ensemble.gate.hidden",
+                format!(
+                    "{:?}: hidden widths must be positive",
+                    self.ensemble.gate.hidden
+                ),
+            ));
+        }
         self.matching_settings
             .validate("matching_settings")
-            .map_err(models_key)?;
-        if let MemberConfig::Wind(w) = &self.ensemble.member {
-            let norms: Vec<f64> = self
-                .env
-                .winds
-                .iter()
-                .map(|w| (w[0] * w[0] + w[1] * w[1]).sqrt())
-                .collect();
-            let common = norms[0];
-            let same = norms
-                .iter()
-                .all(|n| (n - common).abs() <= 1e-9 * common.max(1.0));
-            if same && (w.norm - common).abs() > 1e-9 * common.max(1.0) {
-                return Err(Error::config(
-                    "ensemble.member.norm",
-                    format!(
-                        "{} differs from the norm {common} of every wind in env.winds; wind members have the \
-                         winds' norm (paper H.2), so set ensemble.member.norm = {common}",
-                        w.norm
-                    ),
-                ));
-            }
+            .map_err(crate::error::models_key)?;
+        if self.backbone == BackboneKind::Told {
+            self.told.validate().map_err(crate::error::models_key)?;
         }
-        Ok(())
-    }
-
-    /// Skills that act in this run (see [`Method::skills`]).
-    pub fn skills(&self) -> Vec<usize> {
-        self.method.skills(self.ensemble.num_members)
-    }
-}
-
-/// An environment config error with its key under `prefix`.
-fn prefixed(prefix: &str, err: midl_envs::Error) -> Error {
-    match err {
-        midl_envs::Error::InvalidConfig { key, value, reason } => {
-            Error::config(format!("{prefix}.{key}"), format!("{value} {reason}"))
+        if let PlannerConfig::Mppi(c) = &self.planner {
+            c.validate()
+                .map_err(|e| Error::config("planner", e.to_string()))?;
         }
-        other => Error::Env(other),
-    }
-}
-
-/// A models config error with its key (midl-models already writes the full key).
-fn models_key(err: midl_models::Error) -> Error {
-    match err {
-        midl_models::Error::InvalidConfig { key, value, reason } => {
-            Error::config(key, format!("{value}: {reason}"))
+        if let PlannerConfig::Cem(c) = &self.planner {
+            c.validate()
+                .map_err(|e| Error::config("planner", e.to_string()))?;
         }
-        other => Error::Models(other),
+        self.schedules
+            .validate()
+            .map_err(|e| Error::config("schedules", e.to_string()))
     }
 }
 
@@ -355,8 +470,8 @@ fn models_key(err: midl_models::Error) -> Error {
 mod tests {
     use super::*;
 
-    fn load(text: &str, sets: &[&str]) -> Result<ExperimentConfig> {
-        ExperimentConfig::load(
+    fn load(text: &str, sets: &[&str]) -> Result<RunConfig> {
+        RunConfig::load(
             text,
             &sets.iter().map(|s| s.to_string()).collect::<Vec<_>>(),
         )
@@ -364,44 +479,40 @@ mod tests {
 
     #[test]
     fn defaults_round_trip_through_toml() {
-        let config = ExperimentConfig::default();
+        let config = RunConfig::default();
         config.validate().unwrap();
         assert_eq!(load(&config.to_toml(), &[]).unwrap(), config);
         assert_eq!(load("", &[]).unwrap(), config);
     }
 
     #[test]
-    fn the_toy_config_file_spells_out_the_defaults() {
-        let text = include_str!("../../../configs/toy.toml");
-        assert_eq!(load(text, &[]).unwrap(), ExperimentConfig::default());
-    }
-
-    #[test]
-    fn a_partial_env_table_keeps_the_experiment_defaults() {
-        let config = load("[env]\nepisode_length = 50\n", &[]).unwrap();
-        assert_eq!(config.env.action_bound, TOY_ACTION_BOUND);
-        assert_eq!(config.env.episode_length, 50);
+    fn domain_options_pass_through_and_optional_keys_round_trip() {
+        let config = load(
+            "matching = \"em\"\n[env]\ndomain = \"point_mass_wind\"\naction_bound = 0.5\nepisode_length = 50\n",
+            &["env.task=reward_free"],
+        )
+        .unwrap();
+        assert_eq!(config.matching, Some(MatchingConfig::Em));
+        assert_eq!(config.env.episode_length, Some(50));
+        assert_eq!(config.env.options["action_bound"].as_float(), Some(0.5));
+        assert_eq!(load(&config.to_toml(), &[]).unwrap(), config);
     }
 
     #[test]
     fn bad_configs_name_the_key() {
         let cases: &[(&str, &[&str], &str)] = &[
-            (
-                "[env]\nwinds = [[0.2, 0.2], [-0.2, 0.2], [-0.2, -0.2]]\n",
-                &[],
-                "env.winds",
-            ),
-            ("", &["env.action_bound=-0.5"], "env.action_bound"),
             ("", &["agent.lr=0"], "agent.lr"),
             ("", &["method=dqn"], "method"),
             ("", &["method=ump", "matching=skill"], "matching"),
             ("", &["ensemble.sigma=-1"], "ensemble.sigma"),
+            ("", &["pretrain.steps=0"], "pretrain.steps"),
+            ("", &["finetune.eval_episodes=0"], "finetune.eval_episodes"),
             (
                 "",
-                &["env.winds=[[0.3,0.3],[-0.3,0.3],[-0.3,-0.3],[0.3,-0.3]]"],
-                "ensemble.member.norm",
+                &["pretrain.relabel_skills=2"],
+                "pretrain.relabel_skills",
             ),
-            ("", &["steps=0"], "steps"),
+            ("", &["env.action_repeat=0"], "env.action_repeat"),
             ("", &["seed=-3"], "seed"),
         ];
         for (text, sets, key) in cases {
@@ -414,27 +525,16 @@ mod tests {
             err.to_string(),
             "unknown config key `agent.hiden_dim`; the closest valid key is `agent.hidden_dim`"
         );
+        let err = load("", &["method=dqn"]).unwrap_err().to_string();
+        assert!(err.contains("`dqn`") && err.contains("midl"), "{err}");
     }
 
     #[test]
-    fn changed_winds_with_their_norm_are_accepted() {
-        let norm = 0.3 * 2f64.sqrt();
-        let config = load(
-            "",
-            &[
-                "env.winds=[[0.3,0.3],[-0.3,0.3],[-0.3,-0.3],[0.3,-0.3]]",
-                &format!("ensemble.member.norm={norm}"),
-            ],
-        )
-        .unwrap();
-        assert_eq!(config.env.winds[0], [0.3, 0.3]);
-    }
-
-    #[test]
-    fn a_member_kind_switch_replaces_the_member_table() {
-        let config = load("[ensemble.member]\nkind = \"mlp\"\nhidden = [32]\n", &[]).unwrap();
-        assert!(matches!(config.ensemble.member, MemberConfig::Mlp(ref m) if m.hidden == vec![32]));
-        let err = load("[ensemble.member]\nkind = \"wind\"\nnorn = 1.0\n", &[]).unwrap_err();
-        assert_eq!(err.key(), Some("ensemble.member.norn"), "{err}");
+    fn the_planner_is_chosen_by_kind() {
+        let config = load("[planner]\nkind = \"cem\"\nnum_elites = 16\n", &[]).unwrap();
+        assert!(matches!(config.planner, PlannerConfig::Cem(ref c) if c.num_elites == 16));
+        let err = load("[planner]\nkind = \"cem\"\ntemperature = 1.0\n", &[]).unwrap_err();
+        assert_eq!(err.key(), Some("planner"), "{err}");
+        assert!(err.to_string().contains("temperature"), "{err}");
     }
 }

@@ -218,15 +218,6 @@ impl Critic {
     }
 }
 
-/// The parts of a [`Ddpg`] that a checkpoint saves and restores.
-pub(crate) struct DdpgState<'a> {
-    pub actor: &'a mut ParamStore<f32>,
-    pub actor_opt: &'a mut Adam<f32>,
-    pub critic: &'a mut ParamStore<f32>,
-    pub critic_target: &'a mut ParamStore<f32>,
-    pub critic_opt: &'a mut Adam<f32>,
-}
-
 /// A skill-conditioned DDPG agent (see the [module docs](self)).
 #[derive(Debug)]
 pub struct Ddpg {
@@ -235,6 +226,9 @@ pub struct Ddpg {
     action_dim: usize,
     num_skills: usize,
     action_scale: f32,
+    /// The action bound in `f64`, for acting: `a · bound` stays within the environment's
+    /// bounds exactly, which `f32` rounding of a bound like 0.1 would not.
+    action_bound: f64,
     actor: Actor,
     actor_store: ParamStore<f32>,
     actor_opt: Adam<f32>,
@@ -324,6 +318,7 @@ impl Ddpg {
             action_dim,
             num_skills,
             action_scale: action_scale as f32,
+            action_bound: action_scale,
             actor,
             actor_store,
             critic,
@@ -347,17 +342,31 @@ impl Ddpg {
         &self.config
     }
 
-    /// What a checkpoint holds of the agent, by name: the actor's, the critic's and the target
-    /// critic's parameters, and the two optimisers. Everything else of the agent is scratch
-    /// that the next call overwrites.
-    pub(crate) fn learned_state_mut(&mut self) -> DdpgState<'_> {
-        DdpgState {
-            actor: &mut self.actor_store,
-            actor_opt: &mut self.actor_opt,
-            critic: &mut self.critic_store,
-            critic_target: &mut self.critic_target,
-            critic_opt: &mut self.critic_opt,
-        }
+    /// The agent's learned state by name (`actor.*`, `critic.*`, `critic_target.*` and the
+    /// two Adams), for checkpoints.
+    pub fn snapshot(&self) -> midl_core::snapshot::Snapshot {
+        let mut snap = midl_core::snapshot::Snapshot::new();
+        snap.put_store("actor", &self.actor_store);
+        snap.put_adam("actor_opt", &self.actor_opt, &self.actor_store);
+        snap.put_store("critic", &self.critic_store);
+        snap.put_store("critic_target", &self.critic_target);
+        snap.put_adam("critic_opt", &self.critic_opt, &self.critic_store);
+        snap
+    }
+
+    /// Restores what [`snapshot`](Self::snapshot) gave, taking its entries out of `snap`.
+    ///
+    /// # Errors
+    /// Naming the first entry that is missing or misshapen.
+    pub fn restore(
+        &mut self,
+        snap: &mut midl_core::snapshot::Snapshot,
+    ) -> std::result::Result<(), midl_core::snapshot::SnapshotError> {
+        snap.take_store("actor", &mut self.actor_store)?;
+        snap.take_adam("actor_opt", &mut self.actor_opt, &self.actor_store)?;
+        snap.take_store("critic", &mut self.critic_store)?;
+        snap.take_store("critic_target", &mut self.critic_target)?;
+        snap.take_adam("critic_opt", &mut self.critic_opt, &self.critic_store)
     }
 
     /// The action for state `s` and skill `z`, in environment units: the actor's mean plus
@@ -399,7 +408,7 @@ impl Ddpg {
         for (j, o) in out.iter_mut().enumerate() {
             let a =
                 (f64::from(mu[(0, j)]) + self.act_noise[j] * self.config.stddev).clamp(-1.0, 1.0);
-            *o = a * f64::from(self.action_scale);
+            *o = a * self.action_bound;
         }
     }
 

@@ -104,3 +104,13 @@ impl Error {
         }
     }
 }
+
+/// A models config error with its key (midl-models already writes the full key).
+pub(crate) fn models_key(err: midl_models::Error) -> Error {
+    match err {
+        midl_models::Error::InvalidConfig { key, value, reason } => {
+            Error::config(key, format!("{value}: {reason}"))
+        }
+        other => Error::Models(other),
+    }
+}

@@ -19,6 +19,14 @@
 //! whole instead of merging into it, and its keys are left to the variant's own
 //! `deny_unknown_fields`.
 //!
+//! A [`Schema`] names the keys that the defaults leave out (optional values) and the tables
+//! whose other keys belong to someone else (a domain's options, checked by the domain).
+//!
+//! **Presets.** A file may hold tables `[presets.NAME]` and choose one with `preset = "NAME"`
+//! (or `--set preset=NAME`): the chosen table is laid over the rest of the file, and the other
+//! overrides over both, so the order is defaults, file, preset, `--set`. The `preset` and
+//! `presets` keys are read here and never reach the config type.
+//!
 //! Nothing here checks ranges; the config type's own `validate` does that afterwards.
 
 use serde::de::DeserializeOwned;
@@ -27,18 +35,38 @@ use toml::{Table, Value};
 
 use crate::{Error, Result};
 
+/// What the defaults of a config type do not show: see the [module docs](self).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Schema {
+    /// Dotted keys that are valid although the defaults do not write them (`None` values).
+    pub optional: &'static [&'static str],
+    /// Dotted tables whose keys beyond the defaults' are not checked here.
+    pub open: &'static [&'static str],
+}
+
 /// Reads a config of type `C` from TOML `text` with `overrides` (`key=value`) applied, as
 /// described in the [module docs](self).
 pub fn resolve<C>(text: &str, overrides: &[String]) -> Result<C>
 where
     C: Serialize + DeserializeOwned + Default,
 {
+    resolve_with(text, overrides, &Schema::default())
+}
+
+/// [`resolve`] with a [`Schema`].
+pub fn resolve_with<C>(text: &str, overrides: &[String], schema: &Schema) -> Result<C>
+where
+    C: Serialize + DeserializeOwned + Default,
+{
     let mut user: Table = toml::from_str(text).map_err(|e| Error::Toml(e.to_string()))?;
+    apply_preset(&mut user, overrides)?;
     for text in overrides {
-        apply_override(&mut user, text)?;
+        if !is_preset_override(text) {
+            apply_override(&mut user, text)?;
+        }
     }
     let defaults = Table::try_from(C::default()).expect("a config's defaults serialise to TOML");
-    check_keys(&user, &defaults, "", &defaults)?;
+    check_keys(&user, &defaults, "", &defaults, schema)?;
     let mut merged = defaults.clone();
     merge(&mut merged, &user);
     match merged.try_into::<C>() {
@@ -46,6 +74,53 @@ where
         Err(err) => {
             Err(attribute::<C>(&user, &defaults).unwrap_or_else(|| Error::Toml(message(&err))))
         }
+    }
+}
+
+/// Whether an override sets the preset (`preset=NAME`).
+fn is_preset_override(text: &str) -> bool {
+    text.split_once('=')
+        .is_some_and(|(k, _)| k.trim() == "preset")
+}
+
+/// Takes the `preset` and `presets` keys out of `user` and lays the chosen preset's table over
+/// the rest of it.
+fn apply_preset(user: &mut Table, overrides: &[String]) -> Result<()> {
+    let presets = match user.remove("presets") {
+        None => Table::new(),
+        Some(Value::Table(t)) => t,
+        Some(_) => return Err(Error::config("presets", "must be a table of tables")),
+    };
+    let mut name = match user.remove("preset") {
+        None => None,
+        Some(Value::String(s)) => Some(s),
+        Some(other) => {
+            return Err(Error::config(
+                "preset",
+                format!("must be a preset's name, got {other}"),
+            ))
+        }
+    };
+    for text in overrides.iter().filter(|t| is_preset_override(t)) {
+        let raw = text.split_once('=').expect("checked").1.trim();
+        name = Some(raw.trim_matches('"').to_owned());
+    }
+    let Some(name) = name else { return Ok(()) };
+    let names = presets.keys().cloned().collect::<Vec<_>>().join(", ");
+    match presets.get(&name) {
+        Some(Value::Table(preset)) => {
+            merge(user, preset);
+            Ok(())
+        }
+        Some(_) => Err(Error::config(format!("presets.{name}"), "must be a table")),
+        None if names.is_empty() => Err(Error::config(
+            "preset",
+            format!("`{name}` names no preset: the file has no [presets.NAME] table"),
+        )),
+        None => Err(Error::config(
+            "preset",
+            format!("`{name}` is not one of the file's presets: {names}"),
+        )),
     }
 }
 
@@ -114,12 +189,19 @@ fn parse_value(raw: &str) -> std::result::Result<Value, String> {
     }
 }
 
-/// Checks that every key of `user` exists in `schema` (the serialised defaults), descending
-/// where both sides hold a table.
-fn check_keys(user: &Table, schema: &Table, prefix: &str, root: &Table) -> Result<()> {
+/// Checks that every key of `user` exists in `defaults` (the serialised defaults) or is one
+/// of `schema`'s, descending where both sides hold a table.
+fn check_keys(
+    user: &Table,
+    defaults: &Table,
+    prefix: &str,
+    root: &Table,
+    schema: &Schema,
+) -> Result<()> {
     for (key, value) in user {
         let path = join(prefix, key);
-        match schema.get(key) {
+        match defaults.get(key) {
+            None if schema.optional.contains(&path.as_str()) || schema.open.contains(&prefix) => {}
             None => {
                 return Err(Error::UnknownKey {
                     closest: closest_key(&path, root),
@@ -129,7 +211,7 @@ fn check_keys(user: &Table, schema: &Table, prefix: &str, root: &Table) -> Resul
             Some(Value::Table(sub)) => {
                 if let Value::Table(user_sub) = value {
                     if !other_kind(user_sub, sub) {
-                        check_keys(user_sub, sub, &path, root)?;
+                        check_keys(user_sub, sub, &path, root, schema)?;
                     }
                 }
             }
@@ -208,16 +290,29 @@ fn join(prefix: &str, key: &str) -> String {
     }
 }
 
-/// A TOML error as one line (toml's messages may span lines with a source excerpt).
+/// A TOML error as one line: its reason, without the source excerpt toml draws around a parse
+/// error and without the trailing ``in `key` `` a deserialisation error adds (the caller names
+/// the key itself).
 fn message(err: &impl std::fmt::Display) -> String {
     let text = err.to_string();
-    let lines: Vec<&str> = text
+    let reasons: Vec<&str> = text
         .lines()
         .map(str::trim)
-        .filter(|l| !l.is_empty())
+        .filter(|l| {
+            !l.is_empty()
+                && !l.starts_with('|')
+                && !l.starts_with("TOML parse error")
+                && !(l.starts_with("in `") && l.ends_with('`'))
+                && !l.split_once('|').is_some_and(|(n, _)| {
+                    n.trim().chars().all(|c| c.is_ascii_digit()) && !n.trim().is_empty()
+                })
+        })
         .collect();
-    // toml puts the excerpt first and the message last; a deserialisation error is one line.
-    lines.last().map(|l| l.to_string()).unwrap_or(text)
+    if reasons.is_empty() {
+        text
+    } else {
+        reasons.join("; ")
+    }
 }
 
 /// The valid key nearest in spelling to the unknown `path`: by the edit distance between last

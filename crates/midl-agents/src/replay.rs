@@ -1,300 +1,606 @@
-//! Replay with one sub-buffer `D_z` per skill (Algorithm 1, line 2: `D = [D_1, ..., D_|Z|]`).
+//! [`Replay`]: the agent steps of a run, Algorithm 1's `D = [D_1, ..., D_|Z|]`: one ring per
+//! skill that acts, each of an equal share of the capacity, allocated once. The backbone samples
+//! windows of `H + 1` observations (TD-MPC's, reference §1.3; a single transition for the
+//! state-space ensemble) and the skill policies single transitions, both uniformly from the
+//! combined buffer of all `D_z` (paper G.2: "uniform sampled from the combined buffer"), each row
+//! keeping its skill label. A window never crosses an episode boundary or a ring's write
+//! position. Sampling is uniform (TD-MPC samples windows by prioritised replay, α = 0.6; a
+//! documented simplification).
 //!
-//! Skill `z` stores its transitions in `D_z`; the exploration skill `z'` has its own sub-buffer,
-//! the last one. Each sub-buffer is a ring of fixed capacity allocated once, so pushing and
-//! sampling allocate nothing. Transitions are stored in `f32`, as they are trained on.
-//!
-//! Sampling is uniform over the union of all sub-buffers (paper G.2: "the batch of data uniform
-//! sampled from the combined buffer of all D_z"); each sampled row keeps the skill that collected
-//! it, which is what the per-skill matching (Eq. 26) and the skill-conditioned reward read.
+//! One ring per skill keeps each skill's latest data: a skill that acts rarely is not pushed out
+//! by the others, and on the toy member `z` fits what skill `z` does now.
 
 use midl_core::rng::{below, Rng};
-use midl_models::Batch;
+use midl_models::{Batch, SequenceBatch};
+use serde::{Deserialize, Serialize};
 
-/// One skill's ring of transitions.
+/// The replay of a run; see the [module docs](self).
 #[derive(Debug, Clone)]
-struct SubBuffer {
-    /// `s` of each slot: capacity × state_dim.
-    s: Vec<f32>,
-    /// `a` of each slot: capacity × action_dim.
-    a: Vec<f32>,
-    /// `s'` of each slot: capacity × state_dim.
-    s_next: Vec<f32>,
-    /// 1 where the episode continues after the transition, 0 where it terminated (no
-    /// bootstrapping past a terminal state; a time-limit truncation keeps 1).
-    not_done: Vec<f32>,
-    /// Number of filled slots.
-    len: usize,
-    /// The slot the next push writes.
-    next: usize,
+pub struct Replay {
+    rings: Vec<Ring>,
+    /// The ring of each skill `0..=K`, `None` for a skill that does not act.
+    ring_of: Vec<Option<usize>>,
+    /// The skill of each ring.
+    skill_of: Vec<usize>,
 }
 
-/// One sub-buffer's storage, as [`SkillReplay::raw`] lends it out for checkpoints.
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct RawSubBuffer<'a> {
-    /// `s` of each slot: capacity × state_dim.
-    pub s: &'a [f32],
-    /// `a` of each slot: capacity × action_dim.
-    pub a: &'a [f32],
-    /// `s'` of each slot: capacity × state_dim.
-    pub s_next: &'a [f32],
-    /// `not_done` of each slot: capacity.
-    pub not_done: &'a [f32],
-    /// Filled slots.
-    pub len: usize,
-    /// The slot the next push writes.
-    pub next: usize,
-}
-
-/// Per-skill replay: `num_skills` sub-buffers of `capacity` transitions each.
-#[derive(Debug, Clone)]
-pub struct SkillReplay {
-    state_dim: usize,
-    action_dim: usize,
-    capacity: usize,
-    buffers: Vec<SubBuffer>,
-}
-
-impl SkillReplay {
-    /// Allocates `num_skills` sub-buffers of `capacity` transitions (skills `0..num_skills`; for
-    /// MIDL the last one is `z'`).
+impl Replay {
+    /// An empty replay for `skills` (the acting ones, each in `0..num_skills`), `capacity`
+    /// agent steps in all, shared evenly.
     ///
     /// # Panics
-    /// If `num_skills` or `capacity` is zero.
-    #[track_caller]
-    pub fn new(num_skills: usize, capacity: usize, state_dim: usize, action_dim: usize) -> Self {
+    /// With no skills, or a capacity below one step per skill.
+    pub fn new(
+        skills: &[usize],
+        num_skills: usize,
+        capacity: usize,
+        obs_dim: usize,
+        action_dim: usize,
+    ) -> Self {
+        assert!(!skills.is_empty(), "Replay: no skill acts");
+        let per = capacity / skills.len();
         assert!(
-            num_skills > 0 && capacity > 0,
-            "SkillReplay needs at least one skill and one slot"
+            per > 0,
+            "Replay: capacity {capacity} below one step per skill"
         );
-        let sub = SubBuffer {
-            s: vec![0.0; capacity * state_dim],
-            a: vec![0.0; capacity * action_dim],
-            s_next: vec![0.0; capacity * state_dim],
-            not_done: vec![0.0; capacity],
-            len: 0,
-            next: 0,
-        };
+        let mut ring_of = vec![None; num_skills];
+        for (r, &z) in skills.iter().enumerate() {
+            ring_of[z] = Some(r);
+        }
         Self {
-            state_dim,
-            action_dim,
-            capacity,
-            buffers: vec![sub; num_skills],
+            rings: skills
+                .iter()
+                .map(|_| Ring::new(per, obs_dim, action_dim))
+                .collect(),
+            ring_of,
+            skill_of: skills.to_vec(),
         }
     }
 
-    /// Number of sub-buffers.
-    pub fn num_skills(&self) -> usize {
-        self.buffers.len()
+    /// Agent steps each skill's ring holds at most.
+    pub fn capacity_per_skill(&self) -> usize {
+        self.rings[0].capacity
     }
 
-    /// Transitions each sub-buffer holds at most.
-    pub fn capacity(&self) -> usize {
-        self.capacity
-    }
-
-    /// Transitions stored in `D_z`.
-    pub fn len_of(&self, z: usize) -> usize {
-        self.buffers[z].len
-    }
-
-    /// Transitions stored over all sub-buffers.
+    /// Steps held in all.
     pub fn len(&self) -> usize {
-        self.buffers.iter().map(|b| b.len).sum()
+        self.rings.iter().map(|r| r.len).sum()
     }
 
-    /// Whether no transition is stored.
+    /// Whether nothing is held yet.
     pub fn is_empty(&self) -> bool {
         self.len() == 0
     }
 
-    /// Stores `(s, a, s')` in `D_z`, overwriting its oldest transition when full. `terminated`
-    /// marks a terminal `s'` (not a time-limit truncation).
-    ///
-    /// s, s_next: (state_dim), a: (action_dim).
-    #[track_caller]
-    pub fn push(&mut self, z: usize, s: &[f64], a: &[f64], s_next: &[f64], terminated: bool) {
-        let (ds, da) = (self.state_dim, self.action_dim);
-        assert_eq!(
-            (s.len(), a.len(), s_next.len()),
-            (ds, da, ds),
-            "SkillReplay::push: lengths"
-        );
-        let capacity = self.capacity;
-        let b = &mut self.buffers[z];
-        let i = b.next;
-        copy_f32(&mut b.s[i * ds..(i + 1) * ds], s);
-        copy_f32(&mut b.a[i * da..(i + 1) * da], a);
-        copy_f32(&mut b.s_next[i * ds..(i + 1) * ds], s_next);
-        b.not_done[i] = if terminated { 0.0 } else { 1.0 };
-        b.next = (i + 1) % capacity;
-        b.len = (b.len + 1).min(capacity);
+    /// Steps held for skill `z` (0 for a skill that does not act).
+    pub fn len_of(&self, z: usize) -> usize {
+        self.ring_of
+            .get(z)
+            .copied()
+            .flatten()
+            .map_or(0, |r| self.rings[r].len)
     }
 
-    /// Fills `batch` (and `not_done`, one entry per row) with transitions drawn uniformly, with
-    /// replacement, from the union of all sub-buffers.
+    /// Stores one agent step of skill `skill` in episode `episode` (a counter the caller
+    /// increments per episode), overwriting the skill's oldest when its ring is full.
     ///
     /// # Panics
-    /// If the replay is empty, or the batch shapes disagree with the replay's dimensions.
-    #[track_caller]
-    pub fn sample(&self, rng: &mut Rng, batch: &mut Batch, not_done: &mut [f32]) {
-        let n = batch.len();
-        let total = self.len();
-        assert!(total > 0, "SkillReplay::sample on an empty replay");
-        assert_eq!(
-            not_done.len(),
-            n,
-            "SkillReplay::sample: not_done must have one entry per row"
-        );
-        assert_eq!(
-            (batch.state_dim(), batch.action_dim()),
-            (self.state_dim, self.action_dim)
-        );
-        for row in 0..n {
-            let mut i = below(rng, total);
-            let mut z = 0;
-            while i >= self.buffers[z].len {
-                i -= self.buffers[z].len;
-                z += 1;
-            }
-            self.write_row(z, i, row, batch, not_done);
-        }
-    }
-
-    /// Copies slot `i` of `D_z` into row `row` of `batch`.
-    fn write_row(&self, z: usize, i: usize, row: usize, batch: &mut Batch, not_done: &mut [f32]) {
-        let (ds, da) = (self.state_dim, self.action_dim);
-        let b = &self.buffers[z];
-        for j in 0..ds {
-            batch.s[(row, j)] = b.s[i * ds + j];
-            batch.s_next[(row, j)] = b.s_next[i * ds + j];
-        }
-        for j in 0..da {
-            batch.a[(row, j)] = b.a[i * da + j];
-        }
-        batch.z[row] = z;
-        not_done[row] = b.not_done[i];
-    }
-
-    /// The dimensions `(state_dim, action_dim)` of a transition.
-    pub fn dims(&self) -> (usize, usize) {
-        (self.state_dim, self.action_dim)
-    }
-
-    /// Sub-buffer `z` as a checkpoint saves it: `s`, `a`, `s'` and `not_done` of every slot
-    /// (filled or not), the number of filled slots and the slot the next push writes.
-    pub(crate) fn raw(&self, z: usize) -> RawSubBuffer<'_> {
-        let b = &self.buffers[z];
-        RawSubBuffer {
-            s: &b.s,
-            a: &b.a,
-            s_next: &b.s_next,
-            not_done: &b.not_done,
-            len: b.len,
-            next: b.next,
-        }
-    }
-
-    /// Restores sub-buffer `z` from what [`raw`](Self::raw) gave; the slices must have the
-    /// lengths `raw` gives. Returns a sentence naming what is wrong otherwise.
-    pub(crate) fn restore_raw(
+    /// For a skill that does not act.
+    #[allow(clippy::too_many_arguments)]
+    pub fn push(
         &mut self,
-        z: usize,
-        raw: RawSubBuffer<'_>,
-    ) -> std::result::Result<(), String> {
-        let capacity = self.capacity;
-        let b = &mut self.buffers[z];
-        if raw.s.len() != b.s.len()
-            || raw.a.len() != b.a.len()
-            || raw.s_next.len() != b.s_next.len()
-            || raw.not_done.len() != b.not_done.len()
-        {
-            return Err(format!(
-                "sub-buffer {z} has other shapes than this replay's"
-            ));
-        }
-        if raw.len > capacity || raw.next >= capacity {
-            return Err(format!(
-                "sub-buffer {z} holds {} transitions with next slot {}, capacity {capacity}",
-                raw.len, raw.next
-            ));
-        }
-        b.s.copy_from_slice(raw.s);
-        b.a.copy_from_slice(raw.a);
-        b.s_next.copy_from_slice(raw.s_next);
-        b.not_done.copy_from_slice(raw.not_done);
-        b.len = raw.len;
-        b.next = raw.next;
-        Ok(())
+        episode: u64,
+        skill: usize,
+        obs: &[f64],
+        action: &[f64],
+        reward: f64,
+        next_obs: &[f64],
+        terminated: bool,
+    ) {
+        let r = self.ring_of[skill].expect("Replay::push: a skill that does not act");
+        self.rings[r].push(episode, skill, obs, action, reward, next_obs, terminated);
     }
 
-    /// The states `s` stored in `D_z`, oldest first: len_of(z) × state_dim, row-major.
-    pub fn states_of(&self, z: usize) -> Vec<f32> {
-        let b = &self.buffers[z];
-        let ds = self.state_dim;
-        let start = if b.len < self.capacity { 0 } else { b.next };
-        (0..b.len)
-            .flat_map(|k| {
-                let i = (start + k) % self.capacity;
-                b.s[i * ds..(i + 1) * ds].iter().copied()
+    /// Whether `n` windows of `horizon` steps can be drawn: some ring has an episode with that
+    /// many consecutive steps, and the replay holds at least `n` steps.
+    pub fn can_sample(&self, horizon: usize, n: usize) -> bool {
+        self.len() >= n && self.rings.iter().any(|r| r.can_sample(horizon))
+    }
+
+    /// Fills `batch` (its horizon and batch size as allocated) with windows drawn uniformly
+    /// from the combined rings: each window's ring by the steps it holds, then a window within
+    /// one episode of it. Callers check [`can_sample`](Self::can_sample) first.
+    pub fn sample_sequences(&self, rng: &mut Rng, batch: &mut SequenceBatch) {
+        let b = batch.batch_size();
+        let h = batch.rewards.len() / b;
+        for i in 0..b {
+            let r = loop {
+                let r = self.ring_at(below(rng, self.len()));
+                if self.rings[r].can_sample(h) {
+                    break r;
+                }
+            };
+            self.rings[r].sample_window(rng, batch, i, h);
+        }
+    }
+
+    /// Fills `batch` with `batch.len()` single transitions drawn uniformly from all rings,
+    /// their skills, and `not_done` (0 after a terminal state).
+    pub fn sample_transitions(&self, rng: &mut Rng, batch: &mut Batch, not_done: &mut [f32]) {
+        let total = self.len();
+        for (i, nd) in not_done.iter_mut().enumerate().take(batch.len()) {
+            let mut k = below(rng, total);
+            let mut r = 0;
+            while k >= self.rings[r].len {
+                k -= self.rings[r].len;
+                r += 1;
+            }
+            *nd = self.rings[r].copy_transition(k, batch, i);
+        }
+    }
+
+    /// The ring holding the `k`-th step of the combined replay.
+    fn ring_at(&self, mut k: usize) -> usize {
+        for (r, ring) in self.rings.iter().enumerate() {
+            if k < ring.len {
+                return r;
+            }
+            k -= ring.len;
+        }
+        unreachable!("k is below the replay's length")
+    }
+
+    /// The first `features` observation features of skill `z`'s held steps, oldest first
+    /// (for the visits of a figure).
+    pub fn states_of(&self, z: usize, features: usize) -> Vec<Vec<f32>> {
+        let Some(r) = self.ring_of.get(z).copied().flatten() else {
+            return Vec::new();
+        };
+        let ring = &self.rings[r];
+        (0..ring.len)
+            .map(|k| {
+                let s = ring.slot(k) * ring.obs_dim;
+                ring.obs[s..s + features.min(ring.obs_dim)].to_vec()
             })
             .collect()
     }
 }
 
-fn copy_f32(dst: &mut [f32], src: &[f64]) {
-    for (d, &s) in dst.iter_mut().zip(src) {
-        *d = s as f32;
+/// What a checkpoint holds of one ring besides its float data.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RingState {
+    /// The skill of the ring.
+    pub skill: usize,
+    /// The skill of each slot.
+    pub skills: Vec<usize>,
+    /// The episode of each slot.
+    pub episodes: Vec<u64>,
+    /// Whether each slot's step ended in a terminal state.
+    pub terminated: Vec<bool>,
+    /// Steps held.
+    pub len: usize,
+    /// The next slot written.
+    pub next: usize,
+    /// Consecutive steps of the last episode pushed.
+    pub run: usize,
+    /// The longest such run seen.
+    pub longest_run: usize,
+}
+
+impl Replay {
+    /// The float data of every ring as named tensors (`replay.{skill}.obs`, ...), and the rest
+    /// of each ring, for a checkpoint.
+    pub(crate) fn save(&self, snap: &mut midl_core::snapshot::Snapshot) -> Vec<RingState> {
+        self.rings
+            .iter()
+            .zip(&self.skill_of)
+            .map(|(ring, &z)| {
+                let raw = ring.raw();
+                let (c, o, a) = ring.dims();
+                let m = |d: &[f32], cols| midl_core::Mat::from_fn(c, cols, |i, j| d[i * cols + j]);
+                snap.put(format!("replay.{z}.obs"), m(&raw.obs, o));
+                snap.put(format!("replay.{z}.next_obs"), m(&raw.next_obs, o));
+                snap.put(format!("replay.{z}.actions"), m(&raw.actions, a));
+                snap.put(format!("replay.{z}.rewards"), m(&raw.rewards, 1));
+                let [len, next, run, longest_run] = raw.counters;
+                RingState {
+                    skill: z,
+                    skills: raw.skills,
+                    episodes: raw.episodes,
+                    terminated: raw.terminated,
+                    len,
+                    next,
+                    run,
+                    longest_run,
+                }
+            })
+            .collect()
+    }
+
+    /// Restores what [`save`](Self::save) gave.
+    ///
+    /// # Errors
+    /// Why the saved replay does not fit this one, naming the ring or tensor.
+    pub(crate) fn restore(
+        &mut self,
+        snap: &mut midl_core::snapshot::Snapshot,
+        states: Vec<RingState>,
+    ) -> std::result::Result<(), String> {
+        if states.len() != self.rings.len()
+            || states
+                .iter()
+                .zip(&self.skill_of)
+                .any(|(s, &z)| s.skill != z)
+        {
+            return Err("its replay has other skills than this run's".into());
+        }
+        for (ring, st) in self.rings.iter_mut().zip(states) {
+            let (c, o, a) = ring.dims();
+            let z = st.skill;
+            let mut v = |name: &str, cols: usize| -> std::result::Result<Vec<f32>, String> {
+                let m = snap
+                    .take(&format!("replay.{z}.{name}"), (c, cols))
+                    .map_err(|e| e.0)?;
+                Ok((0..c)
+                    .flat_map(|i| (0..cols).map(move |j| (i, j)))
+                    .map(|(i, j)| m[(i, j)])
+                    .collect())
+            };
+            let raw = RawReplay {
+                obs: v("obs", o)?,
+                next_obs: v("next_obs", o)?,
+                actions: v("actions", a)?,
+                rewards: v("rewards", 1)?,
+                skills: st.skills,
+                episodes: st.episodes,
+                terminated: st.terminated,
+                counters: [st.len, st.next, st.run, st.longest_run],
+            };
+            ring.restore_raw(raw)?;
+        }
+        Ok(())
+    }
+}
+
+/// One skill's ring of agent steps, `D_z`.
+#[derive(Debug, Clone)]
+struct Ring {
+    obs_dim: usize,
+    action_dim: usize,
+    capacity: usize,
+    /// `s_t` of each slot: capacity × obs_dim.
+    obs: Vec<f32>,
+    /// `s_{t+1}` of each slot.
+    next_obs: Vec<f32>,
+    /// `a_t` of each slot, in `[-1, 1]`.
+    actions: Vec<f32>,
+    /// The task reward of the step (0 when reward-free).
+    rewards: Vec<f32>,
+    /// The skill that acted.
+    skills: Vec<usize>,
+    /// The episode each slot belongs to (a counter).
+    episodes: Vec<u64>,
+    /// Whether the step ended in a terminal state.
+    terminated: Vec<bool>,
+    len: usize,
+    next: usize,
+    /// Steps of the episode the last push belongs to, pushed consecutively so far.
+    run: usize,
+    /// The longest such run seen: a window of up to this many steps exists (the caller keeps
+    /// the capacity above two episodes, so the last whole episode is never overwritten).
+    longest_run: usize,
+}
+
+impl Ring {
+    /// An empty replay of `capacity` agent steps.
+    fn new(capacity: usize, obs_dim: usize, action_dim: usize) -> Self {
+        Ring {
+            obs_dim,
+            action_dim,
+            capacity,
+            obs: vec![0.0; capacity * obs_dim],
+            next_obs: vec![0.0; capacity * obs_dim],
+            actions: vec![0.0; capacity * action_dim],
+            rewards: vec![0.0; capacity],
+            skills: vec![0; capacity],
+            episodes: vec![0; capacity],
+            terminated: vec![false; capacity],
+            len: 0,
+            next: 0,
+            run: 0,
+            longest_run: 0,
+        }
+    }
+
+    /// Stores one agent step of episode `episode` (a counter the caller increments per
+    /// episode), overwriting the oldest when full.
+    #[allow(clippy::too_many_arguments)]
+    fn push(
+        &mut self,
+        episode: u64,
+        skill: usize,
+        obs: &[f64],
+        action: &[f64],
+        reward: f64,
+        next_obs: &[f64],
+        terminated: bool,
+    ) {
+        let (o, a, i) = (self.obs_dim, self.action_dim, self.next);
+        let same = self.len > 0
+            && self.episodes[(i + self.capacity - 1) % self.capacity] == episode
+            && !self.terminated[(i + self.capacity - 1) % self.capacity];
+        self.run = if same { self.run + 1 } else { 1 };
+        self.longest_run = self.longest_run.max(self.run);
+        for (dst, &src) in self.obs[i * o..(i + 1) * o].iter_mut().zip(obs) {
+            *dst = src as f32;
+        }
+        for (dst, &src) in self.next_obs[i * o..(i + 1) * o].iter_mut().zip(next_obs) {
+            *dst = src as f32;
+        }
+        for (dst, &src) in self.actions[i * a..(i + 1) * a].iter_mut().zip(action) {
+            *dst = src as f32;
+        }
+        self.rewards[i] = reward as f32;
+        self.skills[i] = skill;
+        self.episodes[i] = episode;
+        self.terminated[i] = terminated;
+        self.next = (i + 1) % self.capacity;
+        self.len = (self.len + 1).min(self.capacity);
+    }
+
+    /// The slot of the `k`-th oldest step.
+    fn slot(&self, k: usize) -> usize {
+        let oldest = if self.len < self.capacity {
+            0
+        } else {
+            self.next
+        };
+        (oldest + k) % self.capacity
+    }
+
+    /// Whether some window of `horizon` steps lies within one episode (in constant time: some
+    /// episode has had that many consecutive steps).
+    fn can_sample(&self, horizon: usize) -> bool {
+        self.longest_run >= horizon
+    }
+
+    /// Whether the `horizon` steps from the `k`-th oldest lie in one episode, with no terminal
+    /// state before the last.
+    fn window_ok(&self, k: usize, horizon: usize) -> bool {
+        if k + horizon > self.len {
+            return false;
+        }
+        let first = self.slot(k);
+        let episode = self.episodes[first];
+        (0..horizon).all(|t| {
+            let s = self.slot(k + t);
+            self.episodes[s] == episode && (t + 1 == horizon || !self.terminated[s])
+        })
+    }
+
+    /// Writes one window of `h` steps drawn uniformly among those within one episode into
+    /// sequence `i` of `batch`: `s_0 .. s_h`, `a_0 .. a_{h−1}`, the stored rewards, and the
+    /// window's skill. The caller checked [`can_sample`](Self::can_sample).
+    fn sample_window(&self, rng: &mut Rng, batch: &mut SequenceBatch, i: usize, h: usize) {
+        let b = batch.batch_size();
+        assert_eq!(batch.obs.ncols(), self.obs_dim, "replay: obs width");
+        assert_eq!(
+            batch.actions.ncols(),
+            self.action_dim,
+            "replay: action width"
+        );
+        let (o, a) = (self.obs_dim, self.action_dim);
+        let mut k = below(rng, self.len + 1 - h);
+        let mut tries = 0;
+        while !self.window_ok(k, h) {
+            tries += 1;
+            assert!(
+                tries < 10_000,
+                "replay: no window of {h} steps within one episode"
+            );
+            k = below(rng, self.len + 1 - h);
+        }
+        batch.skills[i] = self.skills[self.slot(k)];
+        for t in 0..h {
+            let s = self.slot(k + t);
+            for j in 0..o {
+                batch.obs[(t * b + i, j)] = self.obs[s * o + j];
+            }
+            for j in 0..a {
+                batch.actions[(t * b + i, j)] = self.actions[s * a + j];
+            }
+            batch.rewards[t * b + i] = self.rewards[s];
+            if t + 1 == h {
+                for j in 0..o {
+                    batch.obs[(h * b + i, j)] = self.next_obs[s * o + j];
+                }
+            }
+        }
+    }
+
+    /// Copies the `k`-th oldest step into row `i` of `batch`; returns its `not_done` (0 after
+    /// a terminal state).
+    fn copy_transition(&self, k: usize, batch: &mut Batch, i: usize) -> f32 {
+        let (o, a) = (self.obs_dim, self.action_dim);
+        let s = self.slot(k);
+        for j in 0..o {
+            batch.s[(i, j)] = self.obs[s * o + j];
+            batch.s_next[(i, j)] = self.next_obs[s * o + j];
+        }
+        for j in 0..a {
+            batch.a[(i, j)] = self.actions[s * a + j];
+        }
+        batch.z[i] = self.skills[s];
+        if self.terminated[s] {
+            0.0
+        } else {
+            1.0
+        }
+    }
+}
+
+/// Everything of a [`Ring`] a checkpoint holds.
+#[derive(Debug, Clone, PartialEq)]
+struct RawReplay {
+    pub obs: Vec<f32>,
+    pub next_obs: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub skills: Vec<usize>,
+    pub episodes: Vec<u64>,
+    pub terminated: Vec<bool>,
+    /// `len, next, run, longest_run`.
+    pub counters: [usize; 4],
+}
+
+impl Ring {
+    /// `(capacity, obs_dim, action_dim)`.
+    fn dims(&self) -> (usize, usize, usize) {
+        (self.capacity, self.obs_dim, self.action_dim)
+    }
+
+    /// A copy of the whole ring and its counters, for a checkpoint.
+    fn raw(&self) -> RawReplay {
+        RawReplay {
+            obs: self.obs.clone(),
+            next_obs: self.next_obs.clone(),
+            actions: self.actions.clone(),
+            rewards: self.rewards.clone(),
+            skills: self.skills.clone(),
+            episodes: self.episodes.clone(),
+            terminated: self.terminated.clone(),
+            counters: [self.len, self.next, self.run, self.longest_run],
+        }
+    }
+
+    /// Restores what [`raw`](Self::raw) gave, or says why it does not fit this replay.
+    fn restore_raw(&mut self, raw: RawReplay) -> std::result::Result<(), String> {
+        let c = self.capacity;
+        let [len, next, run, longest] = raw.counters;
+        let fits = raw.obs.len() == self.obs.len()
+            && raw.next_obs.len() == self.next_obs.len()
+            && raw.actions.len() == self.actions.len()
+            && [
+                raw.rewards.len(),
+                raw.skills.len(),
+                raw.episodes.len(),
+                raw.terminated.len(),
+            ]
+            .iter()
+            .all(|&n| n == c)
+            && len <= c
+            && next < c
+            && run <= longest;
+        if !fits {
+            return Err("the replay's sizes or counters do not fit this run".into());
+        }
+        self.obs = raw.obs;
+        self.next_obs = raw.next_obs;
+        self.actions = raw.actions;
+        self.rewards = raw.rewards;
+        self.skills = raw.skills;
+        self.episodes = raw.episodes;
+        self.terminated = raw.terminated;
+        (self.len, self.next, self.run, self.longest_run) = (len, next, run, longest);
+        Ok(())
     }
 }
 
 #[cfg(test)]
 mod tests {
+    use super::*;
     use midl_core::rng::Seeds;
 
-    use super::*;
+    /// Episodes of `episode_len` steps, episode `e` by skill `e % skills`, into rings of
+    /// `capacity` each; step `t` observes `t`.
+    fn filled(skills: usize, capacity: usize, episode_len: usize, steps: usize) -> Replay {
+        let all: Vec<usize> = (0..skills).collect();
+        let mut r = Replay::new(&all, skills, skills * capacity, 1, 1);
+        for t in 0..steps {
+            let ep = (t / episode_len) as u64;
+            let x = t as f64;
+            r.push(
+                ep,
+                ep as usize % skills,
+                &[x],
+                &[x / 1000.0],
+                x,
+                &[x + 1.0],
+                false,
+            );
+        }
+        r
+    }
 
-    #[test]
-    fn rows_keep_their_skill_and_sampling_covers_the_union() {
-        let mut replay = SkillReplay::new(3, 4, 2, 1);
-        for k in 0..5 {
-            let v = k as f64;
-            replay.push(k % 3, &[v, -v], &[0.5 * v], &[v + 1.0, -v - 1.0], k == 4);
+    fn check_windows(r: &Replay, skills: usize, h: usize, oldest: f32) {
+        let b = 64;
+        let mut batch = SequenceBatch::zeros(h, b, 1, 1);
+        let mut rng = Seeds::new(0).fork("replay", 0);
+        r.sample_sequences(&mut rng, &mut batch);
+        for i in 0..b {
+            let s0 = batch.obs[(i, 0)];
+            let ep = (s0 as usize) / 7;
+            assert!(s0 >= oldest, "a sampled step was overwritten: {s0}");
+            for t in 0..=h {
+                assert_eq!(batch.obs[(t * b + i, 0)], s0 + t as f32);
+                assert_eq!(
+                    (batch.obs[(t * b + i, 0)] as usize - usize::from(t == h)) / 7,
+                    ep
+                );
+            }
+            for t in 0..h {
+                assert_eq!(batch.rewards[t * b + i], s0 + t as f32);
+            }
+            assert_eq!(batch.skills[i], ep % skills);
         }
-        assert_eq!(
-            (replay.len_of(0), replay.len_of(1), replay.len_of(2)),
-            (2, 2, 1)
-        );
-        let mut batch = Batch::zeros(200, 2, 1);
-        let mut not_done = vec![0.0; 200];
-        replay.sample(
-            &mut Seeds::new(0).fork("replay", 0),
-            &mut batch,
-            &mut not_done,
-        );
-        let mut seen = [false; 5];
-        for (row, &nd) in not_done.iter().enumerate() {
-            let k = batch.s[(row, 0)] as usize;
-            seen[k] = true;
-            assert_eq!(batch.z[row], k % 3);
-            assert_eq!(batch.s[(row, 1)], -(k as f32));
-            assert_eq!(batch.a[(row, 0)], 0.5 * k as f32);
-            assert_eq!(batch.s_next[(row, 0)], k as f32 + 1.0);
-            assert_eq!(nd, if k == 4 { 0.0 } else { 1.0 });
-        }
-        assert!(
-            seen.iter().all(|&s| s),
-            "every stored transition is drawn: {seen:?}"
-        );
     }
 
     #[test]
-    fn a_full_sub_buffer_overwrites_its_oldest_transition() {
-        let mut replay = SkillReplay::new(1, 3, 1, 1);
-        for k in 0..5 {
-            replay.push(0, &[k as f64], &[0.0], &[0.0], false);
+    fn windows_are_consecutive_steps_of_one_episode() {
+        // Episodes of 7 steps in a ring of 20 that has wrapped: every window must be
+        // s_t, s_{t+1}, ... of one episode, with its rewards and skill.
+        check_windows(&filled(1, 20, 7, 53), 1, 3, 33.0);
+        // Three skills, one ring each: windows come from every ring, within episodes.
+        let r = filled(3, 20, 7, 53);
+        check_windows(&r, 3, 3, 0.0);
+        assert_eq!((r.len_of(0), r.len_of(1), r.len_of(2)), (20, 18, 14));
+    }
+
+    #[test]
+    fn transitions_are_drawn_from_every_ring_with_their_skills() {
+        let r = filled(3, 20, 7, 53);
+        let mut batch = Batch::zeros(256, 1, 1);
+        let mut nd = vec![0.0; 256];
+        r.sample_transitions(&mut Seeds::new(1).fork("replay", 0), &mut batch, &mut nd);
+        let mut seen = [0; 3];
+        for i in 0..256 {
+            let t = batch.s[(i, 0)] as usize;
+            assert_eq!(batch.z[i], (t / 7) % 3);
+            assert_eq!(batch.s_next[(i, 0)], batch.s[(i, 0)] + 1.0);
+            seen[batch.z[i]] += 1;
         }
-        assert_eq!(replay.len(), 3);
-        assert_eq!(replay.states_of(0), vec![2.0, 3.0, 4.0]);
+        assert!(seen.iter().all(|&n| n > 40), "{seen:?}");
+        assert!(nd.iter().all(|&x| x == 1.0));
+    }
+
+    #[test]
+    fn no_window_fits_in_episodes_shorter_than_the_horizon() {
+        let r = filled(1, 50, 2, 50);
+        assert!(!r.can_sample(3, 1));
+        assert!(r.can_sample(2, 1));
+        assert!(!r.can_sample(2, 51));
+    }
+
+    #[test]
+    fn a_saved_replay_restores_exactly_and_a_foreign_one_is_refused() {
+        let r = filled(3, 20, 7, 53);
+        let mut snap = midl_core::snapshot::Snapshot::new();
+        let states = r.save(&mut snap);
+        let mut back = Replay::new(&[0, 1, 2], 3, 60, 1, 1);
+        back.restore(&mut snap.clone(), states.clone()).unwrap();
+        assert_eq!(format!("{back:?}"), format!("{r:?}"));
+        let mut other = Replay::new(&[0, 1], 3, 40, 1, 1);
+        assert!(other.restore(&mut snap, states).is_err());
     }
 }

@@ -1,169 +1,127 @@
-//! A pretraining run with its output folder: what `midl pretrain` does.
+//! A run with its output folder: what `midl pretrain` and `midl finetune` do, for every
+//! domain, backbone and method.
 //!
 //! The folder receives, each file written atomically:
 //!
-//! - `config.toml`: the fully resolved config (every key), written before training starts;
-//! - `metrics.csv`: one row per episode ([`MetricsRow::HEADER`](crate::MetricsRow::HEADER)),
-//!   appended and flushed at each episode's end (not atomic: a resume cuts it back to its
-//!   checkpoint's rows); no timings, so that two runs of one config give the same bytes;
+//! - `launch.json`: the phase and the pretraining folder a finetuning run starts from, so that
+//!   a run killed before its first checkpoint resumes from the start;
+//! - `config.toml`: the fully resolved config (every key; for finetuning with the pretrained
+//!   run's backbone settings), written before training starts;
+//! - `metrics.csv`: one row per episode ([`Row`](crate::Row)), appended and flushed at each
+//!   episode's end (not atomic: a resume cuts it back to its checkpoint's rows); no timings, so
+//!   that two runs of one config give the same bytes;
 //! - `checkpoint/`: with `checkpoint_every = N`, everything a resume needs, replaced as a whole
-//!   every N steps ([`crate::checkpoint`]; [`resume_pretrain`] continues from it);
-//! - `visits.csv`: `skill,x,y`, states each skill visited (for the figure);
+//!   ([`crate::checkpoint`]; [`resume`] continues from it);
+//! - at the end, the backbone's stores as `model.safetensors` (and TOLD's
+//!   `target.safetensors`), PyTorch's names and layout; `visits.csv` (`skill,x,y`) when
+//!   `pretrain.visits_per_skill` asks for it;
 //! - `result.json`: the [`RunResult`], the last file written, so its presence marks a finished
 //!   run.
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
-use midl_envs::point_mass_wind::quadrant;
+use midl_core::checkpoint;
+use midl_core::rng::Seeds;
 use serde::{Deserialize, Serialize};
 
-use crate::checkpoint;
+use crate::checkpoint::Machine;
+use crate::config::RunConfig;
 use crate::output::RunDir;
-use crate::pretrain::{MetricsRow, PretrainOutcome, Pretrainer};
-use crate::{Error, ExperimentConfig, Result};
+use crate::trainer::{build_backbone, Phase, Trainer};
+use crate::{Error, Result};
 
 /// The summary of a finished run, written as `result.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunResult {
-    /// `ump`, `euclid` or `midl`.
+    /// `pretrain` or `finetune`.
+    pub phase: String,
+    /// The method's name.
     pub method: String,
+    /// `state` or `told`.
+    pub backbone: String,
     /// `skill`, `em`, `ot` or `shared`.
     pub matching: String,
+    /// The domain.
+    pub domain: String,
+    /// The task (the reward-free one when pretraining).
+    pub task: String,
     /// The run's seed.
     pub seed: u64,
-    /// Environment steps.
+    /// Environment steps done.
     pub steps: usize,
-    /// The environment's winds, quadrants I to IV.
-    pub true_winds: Vec<[f64; 2]>,
-    /// Each member's learned wind, in member order (`null` without wind members).
-    pub learned_winds: Option<Vec<[f64; 2]>>,
-    /// For each true wind, the member matched with it one-to-one (`null` if unmatched).
-    pub member_of_wind: Vec<Option<usize>>,
-    /// For each true wind, the distance to its matched member (`null` if unmatched).
-    pub wind_distance: Vec<Option<f64>>,
-    /// True winds matched by a member within [`RECOVERY_TOLERANCE`](crate::RECOVERY_TOLERANCE).
-    pub winds_recovered: usize,
-    /// Whether all four winds are recovered.
-    pub recovered: bool,
-    /// The gate's accuracy against the true quadrant on the last update batch (`null` if none).
-    pub gate_accuracy: Option<f64>,
-    /// Transitions collected by each skill, `z'` last.
+    /// Training episodes done.
+    pub episodes: usize,
+    /// The pretraining run a finetuning run started from (its folder as given), if any.
+    pub pretrained_from: Option<String>,
+    /// Returns of the evaluation episodes at the end of a finetuning run (none when
+    /// pretraining).
+    pub eval_returns: Vec<f64>,
+    /// Their mean (absent when pretraining).
+    pub eval_return: Option<f64>,
+    /// Agent steps each skill collected, in skill order (`z' = |Z|` last).
     pub transitions_per_skill: Vec<usize>,
-    /// For each skill, `z'` last, the quadrant (0 = I, ..., 3 = IV) that holds most of the
-    /// states in its sub-buffer at the end (the states of `visits.csv`; `null` for a skill
-    /// without data).
-    pub skill_quadrants: Vec<Option<usize>>,
-    /// How many different quadrants the skills of `Z` (not `z'`) hold: 4 when each of four
-    /// skills ends in a quadrant of its own, as the paper's Figure 2 shows MIDL's skills; 0
-    /// for UMP, which has no skills but `z'`.
-    pub distinct_skill_quadrants: usize,
-    /// Wall-clock seconds of the pretraining (setup included, writing the files excluded).
+    /// Wall-clock seconds of the run (setup included, writing the files excluded).
     pub seconds: f64,
     /// Environment steps per second.
     pub steps_per_second: f64,
     /// Threads midl-core used.
     pub threads: usize,
+    /// The CPU the run finished on, and the CPU of the checkpoint it resumed from when that
+    /// was another.
+    pub machine: Machine,
+    /// The CPU a resumed run's checkpoint was written on, when it differs from this one's
+    /// (the products' rounding can differ between CPU kinds, so the run is no longer the bytes
+    /// of one run on one machine).
+    pub resumed_from_machine: Option<Machine>,
+    /// The domain evaluation's fields ([`crate::evaluate`]; the toy's winds).
+    #[serde(flatten)]
+    pub evaluation: serde_json::Map<String, serde_json::Value>,
 }
 
-impl RunResult {
-    /// The summary of `outcome`, a run of `config`.
-    pub fn new(config: &ExperimentConfig, outcome: &PretrainOutcome) -> Self {
-        let m = outcome.wind_match.as_ref();
-        let gate_accuracy = outcome
-            .metrics
-            .rows
-            .last()
-            .map(|r| r.gate_accuracy)
-            .filter(|a| a.is_finite());
-        let skill_quadrants = skill_quadrants(config, outcome);
-        RunResult {
-            method: config.method.name().to_owned(),
-            matching: serde_plain(&config.matching),
-            seed: config.seed,
-            steps: config.steps,
-            true_winds: outcome.true_winds.to_vec(),
-            learned_winds: outcome.learned_winds.clone(),
-            member_of_wind: m.map_or_else(|| vec![None; 4], |m| m.member_of_wind.clone()),
-            wind_distance: m.map_or_else(
-                || vec![None; 4],
-                |m| {
-                    m.distance
-                        .iter()
-                        .map(|&d| d.is_finite().then_some(d))
-                        .collect()
-                },
-            ),
-            winds_recovered: m.map_or(0, |m| m.recovered_count),
-            recovered: m.is_some_and(|m| m.recovered),
-            gate_accuracy,
-            transitions_per_skill: outcome.transitions_per_skill.clone(),
-            distinct_skill_quadrants: distinct_quadrants(config, &skill_quadrants),
-            skill_quadrants,
-            seconds: outcome.seconds,
-            steps_per_second: config.steps as f64 / outcome.seconds.max(1e-12),
-            threads: config.threads,
-        }
-    }
-}
-
-/// The majority quadrant of each acting skill's visited states, `z'` last (see
-/// [`RunResult::skill_quadrants`]).
-fn skill_quadrants(config: &ExperimentConfig, outcome: &PretrainOutcome) -> Vec<Option<usize>> {
-    majority_quadrants(&config.skills(), &outcome.visits)
-}
-
-/// How many different quadrants the skills of `Z` hold, from `quadrants` (one per acting
-/// skill, in [`ExperimentConfig::skills`] order); `z'` is left out.
-fn distinct_quadrants(config: &ExperimentConfig, quadrants: &[Option<usize>]) -> usize {
-    let mut held: Vec<usize> = config
-        .skills()
-        .into_iter()
-        .zip(quadrants)
-        .filter(|&(z, _)| z < config.ensemble.num_members)
-        .filter_map(|(_, &q)| q)
-        .collect();
-    held.sort_unstable();
-    held.dedup();
-    held.len()
-}
-
-/// For each of `skills`, the quadrant holding most of its `visits` (`(skill, x, y)`), the lower
-/// quadrant on a tie, `None` without visits.
-fn majority_quadrants(skills: &[usize], visits: &[(usize, f32, f32)]) -> Vec<Option<usize>> {
-    let num_skills = skills.iter().max().map_or(0, |&z| z + 1);
-    let mut counts = vec![[0usize; 4]; num_skills];
-    for &(z, x, y) in visits {
-        counts[z][quadrant([f64::from(x), f64::from(y)])] += 1;
-    }
-    skills
-        .iter()
-        .map(|&z| {
-            let c = counts[z];
-            let best = (0..4).max_by_key(|&q| (c[q], std::cmp::Reverse(q)))?;
-            (c[best] > 0).then_some(best)
-        })
-        .collect()
-}
-
-/// A unit enum's serde name (`"em"`).
-fn serde_plain<E: Serialize>(e: &E) -> String {
-    serde_json::to_value(e)
-        .ok()
-        .and_then(|v| v.as_str().map(str::to_owned))
-        .unwrap_or_default()
-}
-
-/// How far [`run_pretrain_with`] and [`resume_pretrain`] go: a test hook.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+/// How far a run goes and what it shows: the CLI's and the tests' hooks.
+#[derive(Debug, Clone, Default)]
 pub struct RunControl {
-    /// Stop after this many environment steps (after the checkpoint of that step, if one is
-    /// due), leaving the folder as a kill between two steps would: what was written so far and
-    /// no `result.json`. `None` runs to the end. For the tests of resume.
+    /// Stop after the first episode that ends at or past this many environment steps (after
+    /// its checkpoint, if one is due), leaving the folder as a kill between two episodes would:
+    /// what was written so far and no `result.json`. `None` runs to the end. For the tests of
+    /// resume.
     pub stop_after: Option<usize>,
     /// Show a progress line on stderr (steps done, steps per second, the time left, the latest
     /// episode's return), redrawn at most five times a second; only when stderr is a terminal,
     /// so that logs and pipes get none. The `midl` binary turns it on.
     pub progress: bool,
+    /// When set (by a signal handler), the run finishes the step it is in, writes a
+    /// checkpoint, and returns [`Outcome::Stopped`].
+    pub stop: Option<Arc<AtomicBool>>,
+}
+
+/// How a run ended.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Outcome {
+    /// It ran to its end and wrote `result.json`.
+    Finished(Box<RunResult>),
+    /// [`RunControl::stop_after`] or [`RunControl::stop`] stopped it; the folder resumes.
+    Stopped,
+}
+
+impl Outcome {
+    /// The result of a finished run.
+    pub fn finished(self) -> Option<RunResult> {
+        match self {
+            Outcome::Finished(r) => Some(*r),
+            Outcome::Stopped => None,
+        }
+    }
+}
+
+/// `launch.json`: what a resume needs to restart a run killed before its first checkpoint.
+#[derive(Debug, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Launch {
+    phase: String,
+    pretrained_from: Option<String>,
 }
 
 /// The progress line of [`RunControl::progress`].
@@ -243,88 +201,6 @@ fn progress_line(
     format!("[{bar}] {step}/{total} steps, {rate:.0} steps/s, ETA {eta}, last return {ret}")
 }
 
-/// Validates `config`, builds every component, creates `out`, writes the resolved config,
-/// pretrains, and writes the metrics, the visited states and the result. Nothing is written when
-/// a setting is refused.
-///
-/// # Errors
-/// A config error (before anything is written), a training failure, or an output file that
-/// cannot be written.
-pub fn run_pretrain(config: &ExperimentConfig, out: &Path) -> Result<RunResult> {
-    Ok(run_pretrain_with(config, out, RunControl::default())?
-        .expect("a run without a stop runs to the end"))
-}
-
-/// [`run_pretrain`] with a [`RunControl`]; `None` when the control stopped the run early.
-///
-/// `metrics.csv` is written as the run goes, one row at each episode's end; with
-/// `checkpoint_every = N` the folder `checkpoint/` is replaced every N steps
-/// ([`crate::checkpoint`]). A previous run's checkpoint and result in `out` are removed first.
-///
-/// # Errors
-/// As [`run_pretrain`].
-pub fn run_pretrain_with(
-    config: &ExperimentConfig,
-    out: &Path,
-    control: RunControl,
-) -> Result<Option<RunResult>> {
-    config.validate()?;
-    // The folder is created only once every component has accepted its settings.
-    let run = Pretrainer::new(config)?;
-    let dir = RunDir::create(out)?;
-    for stale in [checkpoint::DIR, "checkpoint.old", "checkpoint.tmp"] {
-        let path = out.join(stale);
-        if path.exists() {
-            std::fs::remove_dir_all(&path).map_err(|source| Error::Io { path, source })?;
-        }
-    }
-    let result = out.join("result.json");
-    if result.exists() {
-        std::fs::remove_file(&result).map_err(|source| Error::Io {
-            path: result.clone(),
-            source,
-        })?;
-    }
-    dir.write("config.toml", config.to_toml().as_bytes())?;
-    let metrics = MetricsFile::create(&out.join("metrics.csv"), MetricsRow::HEADER)?;
-    drive(run, &dir, metrics, control)
-}
-
-/// Continues the killed run in `out` from `out/config.toml` and the newest complete checkpoint
-/// in `out` ([`crate::checkpoint::latest`]), or from the start if the run was killed before its
-/// first checkpoint. `metrics.csv` is first cut back to the checkpoint's rows, then appended
-/// to; the run ends as [`run_pretrain`] does. With one thread, the files are then the bytes an
-/// uninterrupted run writes (the timings of `result.json` aside). `None` when the control
-/// stopped the run early.
-///
-/// # Errors
-/// [`Error::Resume`] if `out` has no `config.toml` or already holds a `result.json`;
-/// [`Error::Checkpoint`] for a truncated or mismatched checkpoint, naming the file; then as
-/// [`run_pretrain`].
-pub fn resume_pretrain(out: &Path, control: RunControl) -> Result<Option<RunResult>> {
-    let resume = |reason: &str| Error::Resume {
-        path: out.to_owned(),
-        reason: reason.to_owned(),
-    };
-    let text = std::fs::read_to_string(out.join("config.toml"))
-        .map_err(|_| resume("it has no readable config.toml, so it is no run folder"))?;
-    if out.join("result.json").exists() {
-        return Err(resume("the run finished (result.json exists)"));
-    }
-    let config = ExperimentConfig::load(&text, &[])?;
-    let mut run = Pretrainer::new(&config)?;
-    let dir = RunDir::create(out)?;
-    let path = out.join("metrics.csv");
-    let metrics = match checkpoint::latest(out) {
-        Some(ck) => {
-            let bytes = run.restore_checkpoint(&ck)?;
-            MetricsFile::open_at(&path, bytes)?
-        }
-        None => MetricsFile::create(&path, MetricsRow::HEADER)?,
-    };
-    drive(run, &dir, metrics, control)
-}
-
 /// `metrics.csv`, appended to one row at a time (the toy's and the latent runs').
 pub(crate) struct MetricsFile {
     path: std::path::PathBuf,
@@ -401,58 +277,405 @@ impl MetricsFile {
     }
 }
 
-/// Runs `run` to its end (or the control's stop), appending each episode's row to `metrics`
-/// and writing the checkpoints, then the closing files.
-fn drive(
-    mut run: Pretrainer<'_>,
-    dir: &RunDir,
-    mut metrics: MetricsFile,
-    control: RunControl,
-) -> Result<Option<RunResult>> {
-    let every = run.config.checkpoint_every;
-    let mut progress = Progress::new(control.progress, run.steps_done, run.config.steps);
-    while !run.is_done() {
-        if run.step()? {
-            let row = run
-                .metrics
-                .rows
-                .last()
-                .expect("a finished episode has its row");
-            metrics.append_line(&row.to_csv())?;
-        }
-        let n = run.steps_done;
-        if every > 0 && n.is_multiple_of(every) && !run.is_done() {
-            metrics.sync()?;
-            run.save_checkpoint(dir.path(), metrics.bytes)?;
-        }
-        if let Some(p) = progress.as_mut() {
-            p.update(n, run.metrics.rows.last().map(|r| r.episode_return));
-        }
-        if control.stop_after == Some(n) {
-            return Ok(None);
+/// The observation and action sizes of `config`'s environment.
+fn dims(config: &RunConfig, phase: Phase) -> Result<(usize, usize)> {
+    let env = crate::env::make(&config.env, phase, false)?;
+    Ok((env.spec().observation.dim(), env.spec().action.dim()))
+}
+
+/// Creates the folder once everything accepted its settings, and writes the launch record and
+/// the resolved config.
+fn prepare(
+    config: &RunConfig,
+    launch: &Launch,
+    header: &str,
+    out: &Path,
+) -> Result<(RunDir, MetricsFile)> {
+    let dir = RunDir::create(out)?;
+    for stale in [crate::checkpoint::DIR, "checkpoint.old", "checkpoint.tmp"] {
+        let path = out.join(stale);
+        if path.exists() {
+            std::fs::remove_dir_all(&path).map_err(|source| Error::Io { path, source })?;
         }
     }
-    if let Some(p) = &progress {
+    let result = out.join("result.json");
+    if result.exists() {
+        std::fs::remove_file(&result).map_err(|source| Error::Io {
+            path: result.clone(),
+            source,
+        })?;
+    }
+    let json = serde_json::to_string_pretty(launch).expect("a launch record serialises");
+    dir.write("launch.json", json.as_bytes())?;
+    dir.write("config.toml", config.to_toml().as_bytes())?;
+    let metrics = MetricsFile::create(&out.join("metrics.csv"), header)?;
+    Ok((dir, metrics))
+}
+
+/// Runs `trainer` to the end (or `control`'s stop), writing rows as episodes end and
+/// checkpoints as they fall due; `false` when stopped early.
+fn drive(
+    trainer: &mut Trainer,
+    dir: &RunDir,
+    metrics: &mut MetricsFile,
+    control: &RunControl,
+) -> Result<bool> {
+    let total = trainer.total_steps();
+    let mut progress = Progress::new(control.progress, trainer.env_steps(), total);
+    let mut last_return = trainer.rows().last().map(|r| r.episode_return);
+    let stop_requested = || {
+        control
+            .stop
+            .as_ref()
+            .is_some_and(|s| s.load(Ordering::Relaxed))
+    };
+    loop {
+        if let Some(row) = trainer.step()? {
+            metrics.append_line(&row.to_csv())?;
+            last_return = Some(row.episode_return);
+            if trainer.is_done() {
+                break;
+            }
+            let stop =
+                stop_requested() || control.stop_after.is_some_and(|s| trainer.env_steps() >= s);
+            if trainer.checkpoint_due() || (stop && control.stop.is_some()) {
+                metrics.sync()?;
+                trainer.save_checkpoint(dir.path(), metrics.bytes)?;
+            }
+            if stop {
+                if let Some(p) = &progress {
+                    p.finish();
+                }
+                return Ok(false);
+            }
+        } else if stop_requested() && trainer.rows().is_empty() && control.stop.is_some() {
+            // Stopped before the first episode ended: nothing to checkpoint, the folder
+            // resumes from the start.
+            if let Some(p) = &progress {
+                p.finish();
+            }
+            return Ok(false);
+        }
+        if let Some(p) = &mut progress {
+            p.update(trainer.env_steps().min(total), last_return);
+        }
+    }
+    if let Some(p) = &mut progress {
+        p.update(total, last_return);
         p.finish();
     }
     metrics.sync()?;
-    let config = run.config;
-    let outcome = run.finish();
-    let mut visits = String::from("skill,x,y\n");
-    for (z, x, y) in &outcome.visits {
-        visits.push_str(&format!("{z},{x},{y}\n"));
+    Ok(true)
+}
+
+/// Drives `trainer` to its end and writes what a finished run writes: for finetuning the
+/// evaluation episodes first; then the model files, `visits.csv` and `result.json`.
+fn complete(
+    mut trainer: Trainer,
+    launch: &Launch,
+    dir: RunDir,
+    mut metrics: MetricsFile,
+    control: &RunControl,
+    resumed_from: Option<Machine>,
+) -> Result<Outcome> {
+    if !drive(&mut trainer, &dir, &mut metrics, control)? {
+        return Ok(Outcome::Stopped);
     }
-    dir.write("visits.csv", visits.as_bytes())?;
-    let result = RunResult::new(config, &outcome);
-    let json = serde_json::to_string_pretty(&result).expect("a run result serialises") + "\n";
-    dir.write("result.json", json.as_bytes())?;
-    Ok(Some(result))
+    let phase = trainer.phase();
+    let eval_returns = match phase {
+        Phase::Finetune => trainer.evaluate(trainer.config().finetune.eval_episodes)?,
+        Phase::Pretrain => Vec::new(),
+    };
+    let seconds = trainer.seconds();
+    for (name, store) in trainer.backbone().stores() {
+        checkpoint::save(
+            store,
+            dir.path().join(format!("{name}.safetensors")),
+            &checkpoint::Metadata::new(),
+        )?;
+    }
+    let config = trainer.config().clone();
+    let per = config.pretrain.visits_per_skill;
+    if phase == Phase::Pretrain && per > 0 {
+        let mut visits = String::from("skill,x,y\n");
+        for &z in trainer.skills() {
+            let states = trainer.replay().states_of(z, 2);
+            let n = states.len();
+            let keep = per.min(n);
+            for j in 0..keep {
+                // Evenly spaced, ending at the most recent state.
+                let s = &states[n - 1 - (j * n) / keep.max(1)];
+                let y = s.get(1).copied().unwrap_or(0.0);
+                visits.push_str(&format!("{z},{},{y}\n", s[0]));
+            }
+        }
+        dir.write("visits.csv", visits.as_bytes())?;
+    }
+    let eval_return = (!eval_returns.is_empty())
+        .then(|| eval_returns.iter().sum::<f64>() / eval_returns.len() as f64);
+    let k = trainer.backbone().num_members();
+    let method = trainer.method();
+    let machine = Machine::this();
+    let result = RunResult {
+        phase: phase.name().into(),
+        method: method.name.into(),
+        backbone: config.backbone.name().into(),
+        matching: plain(&config.matching_for(method)),
+        domain: config.env.domain.clone(),
+        task: crate::env::task(&config.env, phase)?,
+        seed: config.seed,
+        steps: trainer.env_steps(),
+        episodes: trainer.rows().len(),
+        pretrained_from: launch.pretrained_from.clone(),
+        eval_returns,
+        eval_return,
+        transitions_per_skill: (0..=k).map(|z| trainer.replay().len_of(z)).collect(),
+        seconds,
+        steps_per_second: trainer.env_steps() as f64 / seconds.max(1e-12),
+        threads: config.threads,
+        resumed_from_machine: resumed_from.filter(|m| *m != machine),
+        machine,
+        evaluation: trainer.evaluation_result(),
+    };
+    let text = serde_json::to_string_pretty(&result).expect("a result serialises") + "\n";
+    dir.write("result.json", text.as_bytes())?;
+    Ok(Outcome::Finished(Box::new(result)))
+}
+
+/// A unit enum's serde name (`"em"`).
+fn plain<E: Serialize>(e: &E) -> String {
+    serde_json::to_value(e)
+        .ok()
+        .and_then(|v| v.as_str().map(str::to_owned))
+        .unwrap_or_default()
+}
+
+/// Pretrains (Algorithm 1) as `config` says on its domain's reward-free task and writes the
+/// folder `out`.
+///
+/// # Errors
+/// A config error (before anything is written), a training failure, an output file that cannot
+/// be written.
+pub fn pretrain(config: &RunConfig, out: &Path, control: &RunControl) -> Result<Outcome> {
+    config.validate()?;
+    let method = config.method_row()?;
+    let (obs_dim, action_dim) = dims(config, Phase::Pretrain)?;
+    let backbone = build_backbone(
+        config,
+        method,
+        config.ensemble.num_members,
+        obs_dim,
+        action_dim,
+        &Seeds::new(config.seed).child("backbone"),
+    )?;
+    let trainer = Trainer::new(config, Phase::Pretrain, backbone)?;
+    let launch = Launch {
+        phase: Phase::Pretrain.name().into(),
+        pretrained_from: None,
+    };
+    let (dir, metrics) = prepare(config, &launch, &trainer.header(), out)?;
+    complete(trainer, &launch, dir, metrics, control, None)
+}
+
+/// The finetuning config of a run from the pretraining folder `from`: `config` with the
+/// pretrained run's method and backbone settings (`method`, `backbone`, `matching`,
+/// `ensemble`, `told`, `matching_settings`), which decide the model it loads; the written
+/// `config.toml` and `result.json` show them.
+fn from_pretrained(config: &RunConfig, from: &Path) -> Result<RunConfig> {
+    let read = |name: &str| {
+        let path = from.join(name);
+        std::fs::read_to_string(&path).map_err(|source| Error::Io { path, source })
+    };
+    let pre = RunConfig::load(&read("config.toml")?, &[]).map_err(|e| Error::Checkpoint {
+        path: from.join("config.toml"),
+        reason: format!("it is not a run's config: {e}"),
+    })?;
+    let result: RunResult =
+        serde_json::from_str(&read("result.json")?).map_err(|e| Error::Checkpoint {
+            path: from.join("result.json"),
+            reason: format!("it is not a finished run's result: {e}"),
+        })?;
+    if result.phase != Phase::Pretrain.name() {
+        return Err(Error::Checkpoint {
+            path: from.join("result.json"),
+            reason: "it is not a pretraining run".into(),
+        });
+    }
+    if config.env.domain != pre.env.domain {
+        return Err(Error::config(
+            "env.domain",
+            format!(
+                "`{}` differs from the pretraining run's `{}` in {}",
+                config.env.domain,
+                pre.env.domain,
+                from.display()
+            ),
+        ));
+    }
+    Ok(RunConfig {
+        method: pre.method,
+        backbone: pre.backbone,
+        matching: pre.matching,
+        ensemble: pre.ensemble,
+        told: pre.told,
+        matching_settings: pre.matching_settings,
+        ..config.clone()
+    })
+}
+
+/// The backbone a finetuning run of `config` trains: the pretrained one in `from` with fresh
+/// task heads, or for a method that finetunes from scratch (the Oracle) a fresh backbone of
+/// its members.
+fn finetune_backbone(
+    config: &RunConfig,
+    from: Option<&Path>,
+) -> Result<Box<dyn midl_models::Backbone>> {
+    let method = config.method_row()?;
+    let (obs_dim, action_dim) = dims(config, Phase::Finetune)?;
+    let seeds = Seeds::new(config.seed).child("backbone");
+    match (from, method.from_scratch_members) {
+        (Some(from), _) => {
+            let members = config.ensemble.num_members;
+            let mut backbone = build_backbone(config, method, members, obs_dim, action_dim, &seeds)?;
+            for (name, store) in backbone.stores_mut() {
+                checkpoint::load(store, from.join(format!("{name}.safetensors")))?;
+            }
+            backbone
+                .reset_task_heads(&seeds)
+                .map_err(crate::error::models_key)?;
+            Ok(backbone)
+        }
+        (None, Some(members)) => build_backbone(config, method, members, obs_dim, action_dim, &seeds),
+        (None, None) => Err(Error::config(
+            "method",
+            format!(
+                "`{}` finetunes a pretrained model: give its pretraining folder with --from DIR, or set method = \"oracle\" for TD-MPC from scratch",
+                method.name
+            ),
+        )),
+    }
+}
+
+/// Finetunes (Algorithm 2) on `config`'s task, from the pretraining run in `from` or, for the
+/// Oracle, from scratch, and writes the folder `out`; ends with `finetune.eval_episodes`
+/// evaluation episodes.
+///
+/// # Errors
+/// A config error or an unreadable pretraining folder (before anything is written), a training
+/// failure, an output file that cannot be written.
+pub fn finetune(
+    config: &RunConfig,
+    from: Option<&Path>,
+    out: &Path,
+    control: &RunControl,
+) -> Result<Outcome> {
+    config.validate()?;
+    let config = match from {
+        Some(from) => {
+            if config.method_row()?.from_scratch_members.is_some() {
+                return Err(Error::config(
+                    "method",
+                    format!(
+                        "`{}` trains from scratch: it takes no --from",
+                        config.method
+                    ),
+                ));
+            }
+            from_pretrained(config, from)?
+        }
+        None => config.clone(),
+    };
+    crate::env::task(&config.env, Phase::Finetune)?;
+    let backbone = finetune_backbone(&config, from)?;
+    let trainer = Trainer::new(&config, Phase::Finetune, backbone)?;
+    let launch = Launch {
+        phase: Phase::Finetune.name().into(),
+        pretrained_from: from.map(|p| p.display().to_string()),
+    };
+    let (dir, metrics) = prepare(&config, &launch, &trainer.header(), out)?;
+    complete(trainer, &launch, dir, metrics, control, None)
+}
+
+/// Continues the killed run in `out` from its `config.toml`, `launch.json` and newest complete
+/// checkpoint, or from the start if it was killed before its first checkpoint. `metrics.csv` is
+/// first cut back to the checkpoint's rows, then appended to; with one thread the files end as
+/// the bytes of a run never interrupted (the timings of `result.json` aside).
+///
+/// # Errors
+/// [`Error::Resume`] for a folder without `config.toml` or `launch.json`, or one whose run
+/// finished; [`Error::Checkpoint`] for a truncated or mismatched checkpoint, naming the file;
+/// then as the run itself.
+pub fn resume(out: &Path, control: &RunControl) -> Result<Outcome> {
+    let resume = |reason: &str| Error::Resume {
+        path: out.to_owned(),
+        reason: reason.to_owned(),
+    };
+    let read = |name: &str| {
+        std::fs::read_to_string(out.join(name)).map_err(|_| {
+            resume(&format!(
+                "it has no readable {name}, so it is no run folder"
+            ))
+        })
+    };
+    let config = RunConfig::load(&read("config.toml")?, &[])?;
+    if out.join("result.json").exists() {
+        return Err(resume("the run finished (result.json exists)"));
+    }
+    let launch: Launch =
+        serde_json::from_str(&read("launch.json")?).map_err(|e| Error::Checkpoint {
+            path: out.join("launch.json"),
+            reason: format!("not a run's launch record: {e}"),
+        })?;
+    let phase = Phase::from_name(&launch.phase).ok_or_else(|| Error::Checkpoint {
+        path: out.join("launch.json"),
+        reason: format!("unknown phase `{}`", launch.phase),
+    })?;
+    let from = launch.pretrained_from.as_deref().map(PathBuf::from);
+    let Some(ckpt) = crate::checkpoint::latest(out) else {
+        return match phase {
+            Phase::Pretrain => pretrain(&config, out, control),
+            Phase::Finetune => {
+                // config.toml already holds the pretrained run's backbone settings.
+                let backbone = finetune_backbone(&config, from.as_deref())?;
+                let trainer = Trainer::new(&config, phase, backbone)?;
+                let (dir, metrics) = prepare(&config, &launch, &trainer.header(), out)?;
+                complete(trainer, &launch, dir, metrics, control, None)
+            }
+        };
+    };
+    let method = config.method_row()?;
+    let (obs_dim, action_dim) = dims(&config, phase)?;
+    let members = match (phase, from.as_ref(), method.from_scratch_members) {
+        (Phase::Finetune, None, Some(m)) => m,
+        _ => config.ensemble.num_members,
+    };
+    let backbone = build_backbone(
+        &config,
+        method,
+        members,
+        obs_dim,
+        action_dim,
+        &Seeds::new(config.seed).child("backbone"),
+    )?;
+    let mut trainer = Trainer::new(&config, phase, backbone)?;
+    let (bytes, machine) = trainer.restore_checkpoint(&ckpt)?;
+    if machine != Machine::this() {
+        eprintln!(
+            "note: {} was checkpointed on another CPU ({}{}); this one is {}: the run goes on, but \
+             its numbers are no longer those of one uninterrupted run on one machine",
+            out.display(),
+            machine.cpu,
+            if machine.avx512 { ", AVX-512" } else { ", no AVX-512" },
+            Machine::this().cpu
+        );
+    }
+    let dir = RunDir::create(out)?;
+    let metrics = MetricsFile::open_at(&out.join("metrics.csv"), bytes)?;
+    complete(trainer, &launch, dir, metrics, control, Some(machine))
 }
 
 #[cfg(test)]
 mod tests {
-    use super::majority_quadrants;
-
     #[test]
     fn the_progress_line_shows_rate_eta_and_return() {
         let line = super::progress_line(1500, 500, 5000, 2.0, Some(-1.25));
@@ -462,41 +685,5 @@ mod tests {
         );
         let line = super::progress_line(0, 0, 10, 0.0, None);
         assert!(line.ends_with("0 steps/s, ETA ?, last return -"), "{line}");
-    }
-
-    #[test]
-    fn each_skill_gets_the_quadrant_of_most_of_its_states() {
-        let visits = [
-            (0, 1.0, 2.0),
-            (0, -1.0, 2.0),
-            (0, 3.0, 0.0), // on the axis: quadrant I
-            (1, -1.0, -1.0),
-            (2, 0.5, -4.0),
-            (2, -0.5, -4.0),
-        ];
-        assert_eq!(
-            majority_quadrants(&[0, 1, 2, 3], &visits),
-            vec![Some(0), Some(2), Some(2), None],
-            "a tie goes to the lower quadrant; a skill without data has none"
-        );
-        assert_eq!(majority_quadrants(&[3], &visits), vec![None]);
-    }
-
-    #[test]
-    fn distinct_quadrants_count_the_skills_of_z_only() {
-        use super::distinct_quadrants;
-        use crate::{ExperimentConfig, Method};
-        let midl = ExperimentConfig::default();
-        let q = [Some(0), Some(2), Some(2), Some(3), Some(1)];
-        assert_eq!(distinct_quadrants(&midl, &q), 3, "z' (last) is left out");
-        let ump = ExperimentConfig {
-            method: Method::Ump,
-            ..ExperimentConfig::default()
-        };
-        assert_eq!(
-            distinct_quadrants(&ump, &[Some(1)]),
-            0,
-            "UMP acts with z' alone"
-        );
     }
 }

@@ -2,31 +2,24 @@
 //! config, and hands it to midl-agents; all the work is in library functions.
 //!
 //! ```text
-//! midl pretrain configs/toy.toml --set method=ump --set matching=shared --out runs/ump-0
+//! midl pretrain configs/toy.toml --set method=ump --out runs/ump-0
 //! midl pretrain --resume runs/ump-0
-//! midl pretrain configs/cartpole.toml --out runs/cartpole-midl-0
-//! midl finetune configs/cartpole.toml --set env.task=swingup --from runs/cartpole-midl-0 --out runs/ft-0
-//! midl finetune configs/cartpole.toml --set env.task=swingup --out runs/oracle-0
+//! midl pretrain configs/native.toml --set env.domain=cartpole --out runs/cartpole-midl-0
+//! midl finetune configs/native.toml --set env.domain=cartpole --set env.task=swingup \
+//!     --from runs/cartpole-midl-0 --out runs/ft-0
+//! midl finetune configs/native.toml --set method=oracle --set env.task=swingup --out runs/oracle-0
 //! midl envs list
 //! midl envs rollout --env walker --task walk --seed 0 --actions a.csv --out traj.csv
 //! ```
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use midl_agents::latent::Backbone;
-use midl_agents::{resume_pretrain, run_pretrain_with, ExperimentConfig, RunControl};
+use midl_agents::{Outcome, RunConfig, RunControl, RunResult};
 
 mod envs;
-mod latent;
-
-/// Runs go to their end with a progress line on stderr when it is a terminal.
-const PROGRESS: RunControl = RunControl {
-    stop_after: None,
-    progress: true,
-};
 
 /// Mutual Information Dynamics Learning: reward-free pretraining of skills and a dynamics
 /// ensemble.
@@ -39,15 +32,17 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Pretrains without rewards (Algorithm 1) as the config says and writes config.toml,
-    /// metrics.csv (as it goes), visits.csv and result.json into the output folder, and with
-    /// `checkpoint_every` > 0 a checkpoint/ folder; or continues a killed run with --resume.
+    /// Pretrains without rewards (Algorithm 1) on the domain's reward-free task as the config
+    /// says and writes config.toml, metrics.csv (as it goes), the model files and result.json
+    /// into the output folder, and with `pretrain.checkpoint_every` > 0 a checkpoint/ folder;
+    /// or continues a killed run with --resume.
     Pretrain {
         /// The run's TOML config (e.g. configs/toy.toml); missing keys take their defaults.
         #[arg(required_unless_present = "resume")]
         config: Option<PathBuf>,
-        /// Overrides a config key with a TOML value, e.g. `--set env.action_bound=0.5` or
+        /// Overrides a config key with a TOML value, e.g. `--set env.domain=walker` or
         /// `--set 'env.winds=[[0.3,0.3],[-0.3,0.3],[-0.3,-0.3],[0.3,-0.3]]'`; may repeat.
+        /// `--set preset=NAME` picks one of the file's `[presets.NAME]` tables.
         #[arg(long = "set", value_name = "KEY=VALUE")]
         sets: Vec<String>,
         /// The folder to write into; created if missing. Nothing is written if the config is
@@ -59,18 +54,19 @@ enum Command {
         #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "sets", "out"])]
         resume: Option<PathBuf>,
     },
-    /// Finetunes on a task reward (Algorithm 2) from a pretraining folder of a `backbone =
-    /// "told"` config, or without --from trains the Oracle (TD-MPC from scratch); writes
-    /// config.toml, metrics.csv (as it goes), model.safetensors, target.safetensors and
-    /// result.json (with the final evaluation returns) into the output folder.
+    /// Finetunes on a task reward (Algorithm 2) from a pretraining folder, or trains the
+    /// Oracle (`method = "oracle"`: TD-MPC from scratch); writes config.toml, metrics.csv (as
+    /// it goes), model.safetensors, target.safetensors and result.json (with the final
+    /// evaluation returns) into the output folder.
     Finetune {
-        /// The run's TOML config with `backbone = "told"` (e.g. configs/cartpole.toml).
+        /// The run's TOML config (e.g. configs/native.toml).
         #[arg(required_unless_present = "resume")]
         config: Option<PathBuf>,
         /// Overrides a config key with a TOML value, e.g. `--set env.task=swingup`; may repeat.
         #[arg(long = "set", value_name = "KEY=VALUE")]
         sets: Vec<String>,
-        /// The pretraining run to start from (its TOLD settings replace the config's).
+        /// The pretraining run to start from: its method and backbone settings replace the
+        /// config's.
         #[arg(long, value_name = "DIR")]
         from: Option<PathBuf>,
         /// The folder to write into; created if missing. Nothing is written if the config is
@@ -100,6 +96,51 @@ fn main() -> ExitCode {
     }
 }
 
+/// Runs go to their end with a progress line on stderr when it is a terminal.
+fn control() -> RunControl {
+    RunControl {
+        progress: true,
+        ..RunControl::default()
+    }
+}
+
+/// Reads and resolves a config file with its overrides.
+fn load(config: &Path, sets: &[String]) -> Result<RunConfig> {
+    let text =
+        std::fs::read_to_string(config).with_context(|| format!("reading {}", config.display()))?;
+    RunConfig::load(&text, sets).with_context(|| format!("config {}", config.display()))
+}
+
+/// The line a finished run prints; an error for a run that stopped.
+fn report(outcome: Outcome, out: &Path) -> Result<()> {
+    let Some(result) = outcome.finished() else {
+        anyhow::bail!(
+            "the run stopped before its end; continue it with --resume {}",
+            out.display()
+        );
+    };
+    eprintln!("{}; wrote {}", summary(&result), out.display());
+    Ok(())
+}
+
+/// What a finished run achieved, in one line.
+fn summary(r: &RunResult) -> String {
+    let eval = r
+        .eval_return
+        .map(|v| format!(", evaluation return {v:.1}"))
+        .unwrap_or_default();
+    let winds = r
+        .evaluation
+        .get("winds_recovered")
+        .and_then(|v| v.as_u64())
+        .map(|n| format!(", {n} of 4 winds recovered"))
+        .unwrap_or_default();
+    format!(
+        "{} {} {} on {} {} seed {}: {} steps, {} episodes in {:.1} s{eval}{winds}",
+        r.phase, r.method, r.backbone, r.domain, r.task, r.seed, r.steps, r.episodes, r.seconds
+    )
+}
+
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
         Command::Pretrain {
@@ -107,46 +148,20 @@ fn run(cli: Cli) -> Result<()> {
             sets,
             out,
             resume,
-        } => {
-            let (result, out) = match (resume, config, out) {
-                (Some(dir), _, _) if dir.join("launch.json").is_file() => {
-                    return latent::resume(&dir, PROGRESS);
-                }
-                (Some(dir), _, _) => {
-                    let result = resume_pretrain(&dir, PROGRESS)
-                        .with_context(|| format!("resuming {}", dir.display()))?
-                        .context("the resumed run stopped early")?;
-                    (result, dir)
-                }
-                (None, Some(config), Some(out)) => {
-                    let text = std::fs::read_to_string(&config)
-                        .with_context(|| format!("reading {}", config.display()))?;
-                    let backbone = latent::backbone_of(&text, &sets)
-                        .with_context(|| format!("config {}", config.display()))?;
-                    if backbone == Backbone::Told {
-                        return latent::pretrain(&text, &sets, &out, PROGRESS)
-                            .with_context(|| format!("config {}", config.display()));
-                    }
-                    let cfg = ExperimentConfig::load(&text, &sets)
-                        .with_context(|| format!("config {}", config.display()))?;
-                    let result = run_pretrain_with(&cfg, &out, PROGRESS)
-                        .with_context(|| format!("pretraining into {}", out.display()))?
-                        .context("the run stopped early")?;
-                    (result, out)
-                }
-                _ => anyhow::bail!("give a config and --out, or --resume DIR"),
-            };
-            eprintln!(
-                "{} seed {}: {} steps in {:.2} s, {} of 4 winds recovered; wrote {}",
-                result.method,
-                result.seed,
-                result.steps,
-                result.seconds,
-                result.winds_recovered,
-                out.display()
-            );
-            Ok(())
-        }
+        } => match (resume, config, out) {
+            (Some(dir), _, _) => {
+                let outcome = midl_agents::resume(&dir, &control())
+                    .with_context(|| format!("resuming {}", dir.display()))?;
+                report(outcome, &dir)
+            }
+            (None, Some(config), Some(out)) => {
+                let cfg = load(&config, &sets)?;
+                let outcome = midl_agents::pretrain(&cfg, &out, &control())
+                    .with_context(|| format!("pretraining into {}", out.display()))?;
+                report(outcome, &out)
+            }
+            _ => anyhow::bail!("give a config and --out, or --resume DIR"),
+        },
         Command::Finetune {
             config,
             sets,
@@ -154,12 +169,16 @@ fn run(cli: Cli) -> Result<()> {
             out,
             resume,
         } => match (resume, config, out) {
-            (Some(dir), _, _) => latent::resume(&dir, PROGRESS),
+            (Some(dir), _, _) => {
+                let outcome = midl_agents::resume(&dir, &control())
+                    .with_context(|| format!("resuming {}", dir.display()))?;
+                report(outcome, &dir)
+            }
             (None, Some(config), Some(out)) => {
-                let text = std::fs::read_to_string(&config)
-                    .with_context(|| format!("reading {}", config.display()))?;
-                latent::finetune(&text, &sets, from.as_deref(), &out, PROGRESS)
-                    .with_context(|| format!("config {}", config.display()))
+                let cfg = load(&config, &sets)?;
+                let outcome = midl_agents::finetune(&cfg, from.as_deref(), &out, &control())
+                    .with_context(|| format!("finetuning into {}", out.display()))?;
+                report(outcome, &out)
             }
             _ => anyhow::bail!("give a config and --out, or --resume DIR"),
         },

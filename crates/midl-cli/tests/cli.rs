@@ -47,9 +47,10 @@ fn pretrain(config: &std::path::Path, sets: &[&str], out: &std::path::Path) -> (
 fn bad_configs_are_refused_naming_the_key_and_write_nothing() {
     let cases: &[(&[&str], &str)] = &[
         (
-            &["env.action_bnd=0.5"],
-            "unknown config key `env.action_bnd`; the closest valid key is `env.action_bound`",
+            &["pretrain.step=5"],
+            "unknown config key `pretrain.step`; the closest valid key is `pretrain.steps`",
         ),
+        (&["env.action_bnd=0.5"], "`env.action_bnd`"),
         (
             &["env.winds=[[0.2,0.2],[-0.2,0.2],[-0.2,-0.2]]"],
             "`env.winds`",
@@ -97,11 +98,17 @@ fn a_short_run_writes_every_output() {
     let out = scratch("good");
     let (ok, stderr) = pretrain(
         &toy_config(),
-        &["steps=300", "pretrain.batch_size=32", "seed=3"],
+        &["pretrain.steps=300", "pretrain.batch_size=32", "seed=3"],
         &out,
     );
     assert!(ok, "{stderr}");
-    for name in ["config.toml", "metrics.csv", "visits.csv", "result.json"] {
+    for name in [
+        "config.toml",
+        "metrics.csv",
+        "visits.csv",
+        "model.safetensors",
+        "result.json",
+    ] {
         assert!(out.join(name).is_file(), "{name} is missing");
     }
     let metrics = std::fs::read_to_string(out.join("metrics.csv")).unwrap();
@@ -164,8 +171,8 @@ fn kill_while_running(out: &std::path::Path, mut delay: u64, make: impl Fn() -> 
 fn a_run_killed_at_a_random_moment_resumes_to_the_same_bytes() {
     let root = scratch("kill");
     let sets = [
-        "steps=4000",
-        "checkpoint_every=250",
+        "pretrain.steps=4000",
+        "pretrain.checkpoint_every=250",
         "pretrain.batch_size=32",
         "seed=7",
         "threads=1",
@@ -243,30 +250,33 @@ fn a_run_killed_at_a_random_moment_resumes_to_the_same_bytes() {
 }
 
 #[test]
-fn a_killed_latent_finetuning_run_resumes_to_the_same_bytes() {
+fn a_killed_finetuning_run_resumes_to_the_same_bytes() {
     // The TD-MPC backbone: pretrain UMP briefly, then finetune with checkpoints; kill the
     // finetuning run at a random moment, resume it, and compare with an uninterrupted run.
     let root = scratch("latent-kill");
-    let config = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/cartpole.toml");
+    let config = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../configs/native.toml");
     let tiny = [
         "env.episode_length=200",
         "env.action_repeat=4",
         "told.latent_dim=8",
         "told.enc_dim=16",
         "told.mlp_dim=16",
-        "told.gate.hidden=[8]",
-        "train.batch_size=16",
-        "train.seed_steps=200",
-        "train.replay_capacity=4000",
-        "train.eval_episodes=1",
-        "plan.num_samples=32",
-        "plan.num_elites=8",
-        "plan.iterations=2",
+        "ensemble.gate.hidden=[8]",
+        "pretrain.batch_size=16",
+        "pretrain.seed_steps=200",
+        "pretrain.replay_capacity=4000",
+        "finetune.batch_size=16",
+        "finetune.seed_steps=200",
+        "finetune.replay_capacity=4000",
+        "finetune.eval_episodes=1",
+        "planner.num_samples=32",
+        "planner.num_elites=8",
+        "planner.iterations=2",
         "threads=1",
     ];
     let pre = root.join("pre");
     let mut sets: Vec<&str> = tiny.to_vec();
-    sets.extend(["method=ump", "steps=400"]);
+    sets.extend(["method=ump", "pretrain.steps=400"]);
     let (ok, stderr) = pretrain(&config, &sets, &pre);
     assert!(ok, "{stderr}");
 
@@ -274,8 +284,8 @@ fn a_killed_latent_finetuning_run_resumes_to_the_same_bytes() {
         let mut cmd = midl();
         cmd.arg("finetune").arg(&config);
         for s in tiny.iter().chain(&[
-            "steps=4000",
-            "checkpoint_every=400",
+            "finetune.steps=4000",
+            "finetune.checkpoint_every=400",
             "env.task=swingup",
             "seed=3",
         ]) {

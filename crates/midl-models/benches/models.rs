@@ -9,7 +9,7 @@ use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use midl_core::rng::{below, uniform, Seeds};
 use midl_models::{
     Batch, Ensemble, EnsembleConfig, MatchingConfig, MatchingSettings, MemberConfig, OptimConfig,
-    RewardConfig, RewardSettings, WindMemberConfig,
+    RewardConfig, RewardSettings, TransitionScores, WindMemberConfig,
 };
 
 const BATCH: usize = 256;
@@ -71,12 +71,25 @@ fn bench(c: &mut Criterion) {
         ("reward_euclid", RewardConfig::Euclid),
     ] {
         let mut reward = kind
-            .build(&RewardSettings::default(), &ens, &Seeds::new(0))
+            .build(
+                &RewardSettings::default(),
+                ens.state_dim(),
+                ens.num_members(),
+                &Seeds::new(0),
+            )
             .expect("valid settings");
         let mut out = vec![0.0f32; BATCH];
+        let mut scores = TransitionScores::new();
+        // A reward is the backbone's scores of the batch, then the reward's own pass.
         group.bench_function(name, |b| {
             b.iter(|| {
-                reward.reward(&ens, &batch, &mut out).expect("reward");
+                ens.evaluate(
+                    batch.s.as_ref(),
+                    batch.a.as_ref(),
+                    batch.s_next.as_ref(),
+                    &mut scores,
+                );
+                reward.reward(&scores, &batch, &mut out).expect("reward");
                 black_box(out[0])
             })
         });

@@ -1,0 +1,1075 @@
+//! [`Trainer`]: the one training loop of midl, for every domain, backbone and method, stepped
+//! one agent step at a time. Pretraining (Algorithm 1) and finetuning (Algorithm 2, and the
+//! Oracle) are its two [`Phase`]s.
+//!
+//! # Pretraining (Algorithm 1)
+//!
+//! Each episode draws the acting skill uniformly from the method's skills (and again every
+//! `pretrain.skill_every` agent steps); the first `pretrain.seed_steps` environment steps act
+//! uniformly at random. Then every agent step:
+//!
+//! - **acting** (line 5): a skill `z ∈ Z` acts by the skill-conditioned DDPG policy `π(a|s,
+//!   z)` of URLB on raw observations; the exploration skill `z'` acts by the backbone's own
+//!   policy `π(z_t, std)` with TD-MPC's std schedule where it has one (TOLD), else by the DDPG
+//!   policy with `z'`'s one-hot (the state-space ensemble);
+//! - **the backbone** (lines 6–7): every `pretrain.update_every` agent steps,
+//!   `pretrain.updates` updates on windows from the replay. Members and gate learn by the
+//!   matching; a backbone with a policy (TOLD) also fits its reward head, Q functions and
+//!   policy to `z'`'s intrinsic reward, the method's reward of each window transition for
+//!   `z'` (Disagreement for MIDL and UMP), so that its policy is `π(·|z')`;
+//! - **the skill policies** (line 8): every `pretrain.agent_update_every` agent steps, one
+//!   DDPG step on single transitions rewarded by the method's intrinsic reward (Eq. 8 for
+//!   MIDL) under the backbone's scores; each row's skill is relabelled as
+//!   `pretrain.relabel_skills` says.
+//!
+//! # Finetuning (Algorithm 2) and the Oracle
+//!
+//! The backbone (a pretrained one with fresh task heads, or for the Oracle a fresh one-member
+//! TOLD) runs TD-MPC on the task reward: after the seed steps every action is a plan of the
+//! configured planner over the backbone (TOLD's latent rollout through the gated mixture),
+//! guided by its policy `π(·|z')`, and every `finetune.update_every` agent steps
+//! `finetune.updates` updates of model and policy on the task reward (lines 4–6). A run ends
+//! with `finetune.eval_episodes` episodes planned without exploration noise.
+//!
+//! All randomness comes from the run's seed through named streams ([`Streams::NAMES`]), so a
+//! run is a function of its config; with one thread it is reproducible bit for bit.
+
+use std::time::Instant;
+
+use midl_core::rng::{below, uniform, unit_f64, Rng, Seeds};
+use midl_core::Mat;
+use midl_envs::Env;
+use midl_models::{
+    Backbone, Batch, IntrinsicReward, SequenceBatch, StateBackbone, Told, TransitionScores,
+    UpdateStats,
+};
+use midl_plan::{Mode, Planner};
+
+use crate::config::{BackboneKind, RunConfig};
+use crate::ddpg::{Ddpg, DdpgStats};
+use crate::evaluate::{self, EvalContext, Evaluation};
+use crate::methods::Method;
+use crate::replay::Replay;
+use crate::{Error, Result};
+
+/// Which algorithm a [`Trainer`] runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Phase {
+    /// Algorithm 1 on the domain's reward-free task.
+    Pretrain,
+    /// Algorithm 2 (or the Oracle) on a task reward.
+    Finetune,
+}
+
+impl Phase {
+    /// `pretrain` or `finetune`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Phase::Pretrain => "pretrain",
+            Phase::Finetune => "finetune",
+        }
+    }
+
+    /// The phase called `name`.
+    pub fn from_name(name: &str) -> Option<Self> {
+        match name {
+            "pretrain" => Some(Phase::Pretrain),
+            "finetune" => Some(Phase::Finetune),
+            _ => None,
+        }
+    }
+}
+
+/// The settings of one phase, read from its table of the config.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct PhaseSettings {
+    pub steps: usize,
+    pub seed_steps: usize,
+    pub batch_size: usize,
+    pub replay_capacity: usize,
+    pub update_every: usize,
+    pub updates: usize,
+    pub checkpoint_every: usize,
+}
+
+impl PhaseSettings {
+    pub(crate) fn of(config: &RunConfig, phase: Phase) -> Self {
+        match phase {
+            Phase::Pretrain => {
+                let p = &config.pretrain;
+                Self {
+                    steps: p.steps,
+                    seed_steps: p.seed_steps,
+                    batch_size: p.batch_size,
+                    replay_capacity: p.replay_capacity,
+                    update_every: p.update_every,
+                    updates: p.updates,
+                    checkpoint_every: p.checkpoint_every,
+                }
+            }
+            Phase::Finetune => {
+                let f = &config.finetune;
+                Self {
+                    steps: f.steps,
+                    seed_steps: f.seed_steps,
+                    batch_size: f.batch_size,
+                    replay_capacity: f.replay_capacity,
+                    update_every: f.update_every,
+                    updates: f.updates,
+                    checkpoint_every: f.checkpoint_every,
+                }
+            }
+        }
+    }
+}
+
+/// One row of `metrics.csv`, written at the end of each training episode. Quantities a run
+/// does not have (a loss before the first update, the skill policies' losses when finetuning)
+/// are NaN and written as empty cells.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Row {
+    /// Environment steps done at the end of the episode.
+    pub step: usize,
+    /// Episodes done, this one included.
+    pub episode: usize,
+    /// The skill drawn at the episode's start (`z' = |Z|`); `None` when finetuning.
+    pub skill: Option<usize>,
+    /// Σ of the task reward over the episode (0 on the reward-free task).
+    pub episode_return: f64,
+    /// Σ of the method's intrinsic reward over the episode's transitions, each for the skill
+    /// that acted, under the models at the episode's end (pretraining; NaN when finetuning).
+    pub intrinsic_return: f64,
+    /// The last backbone update's statistics.
+    pub update: UpdateStats,
+    /// The skill policies' last critic loss.
+    pub critic_loss: f64,
+    /// The skill policies' last actor loss.
+    pub actor_loss: f64,
+    /// The mean intrinsic reward of the skill policies' last batch.
+    pub skill_reward: f64,
+    /// The domain evaluation's columns ([`crate::evaluate`]), in its order.
+    pub extra: Vec<f64>,
+}
+
+impl Row {
+    /// The columns every run writes, in [`to_csv`](Self::to_csv)'s order; the domain
+    /// evaluation's columns follow.
+    pub const COLUMNS: [&'static str; 13] = [
+        "step",
+        "episode",
+        "skill",
+        "episode_return",
+        "intrinsic_return",
+        "member_loss",
+        "gate_loss",
+        "log_likelihood",
+        "reward_loss",
+        "value_loss",
+        "pi_loss",
+        "critic_loss",
+        "actor_loss",
+    ];
+
+    /// The CSV header with the evaluation's `extra` columns.
+    pub fn header(extra: &[&str]) -> String {
+        let mut cols: Vec<&str> = Self::COLUMNS.to_vec();
+        cols.push("skill_reward");
+        cols.extend(extra);
+        cols.join(",")
+    }
+
+    /// The row as CSV (no newline); NaN as an empty field.
+    pub fn to_csv(&self) -> String {
+        let f = |v: f64| {
+            if v.is_finite() {
+                format!("{v}")
+            } else {
+                String::new()
+            }
+        };
+        let u = &self.update;
+        let mut fields = vec![
+            self.step.to_string(),
+            self.episode.to_string(),
+            self.skill.map_or_else(String::new, |z| z.to_string()),
+            f(self.episode_return),
+            f(self.intrinsic_return),
+            f(u.member_loss),
+            f(u.gate_loss),
+            f(u.log_likelihood),
+            f(u.reward_loss),
+            f(u.value_loss),
+            f(u.pi_loss),
+            f(self.critic_loss),
+            f(self.actor_loss),
+            f(self.skill_reward),
+        ];
+        fields.extend(self.extra.iter().map(|&v| f(v)));
+        fields.join(",")
+    }
+}
+
+/// The named random streams of a run, each forked from the run's seed.
+#[derive(Debug)]
+pub(crate) struct Streams {
+    pub env: Rng,
+    pub act: Rng,
+    pub skill: Rng,
+    pub replay: Rng,
+    pub update: Rng,
+    pub plan: Rng,
+    pub relabel: Rng,
+    pub agent: Rng,
+    pub eval: Rng,
+}
+
+impl Streams {
+    /// The streams' names, in [`all_mut`](Self::all_mut)'s order.
+    pub const NAMES: [&'static str; 9] = [
+        "env", "act", "skill", "replay", "update", "plan", "relabel", "agent", "eval",
+    ];
+
+    /// Every stream, in [`NAMES`](Self::NAMES)' order.
+    pub fn all_mut(&mut self) -> [&mut Rng; 9] {
+        [
+            &mut self.env,
+            &mut self.act,
+            &mut self.skill,
+            &mut self.replay,
+            &mut self.update,
+            &mut self.plan,
+            &mut self.relabel,
+            &mut self.agent,
+            &mut self.eval,
+        ]
+    }
+
+    fn new(seeds: &Seeds) -> Self {
+        let f = |name| seeds.fork(name, 0);
+        Streams {
+            env: f("env"),
+            act: f("act"),
+            skill: f("skill"),
+            replay: f("replay"),
+            update: f("update"),
+            plan: f("plan"),
+            relabel: f("relabel"),
+            agent: f("agent"),
+            eval: f("eval"),
+        }
+    }
+}
+
+/// What the last updates reported, kept for the metrics rows.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) struct Last {
+    pub update: UpdateStats,
+    pub agent: Option<DdpgStats>,
+    pub skill_reward: f64,
+}
+
+impl Default for Last {
+    fn default() -> Self {
+        Self {
+            update: UpdateStats::NAN,
+            agent: None,
+            skill_reward: f64::NAN,
+        }
+    }
+}
+
+/// The transitions of the current episode, for its intrinsic return.
+#[derive(Debug)]
+pub(crate) struct EpisodeLog {
+    pub batch: Batch,
+    pub len: usize,
+}
+
+impl EpisodeLog {
+    fn new(obs_dim: usize, action_dim: usize) -> Self {
+        Self {
+            batch: Batch::zeros(0, obs_dim, action_dim),
+            len: 0,
+        }
+    }
+
+    fn push(&mut self, z: usize, s: &[f64], a: &[f64], s_next: &[f64]) {
+        if self.len == self.batch.len() {
+            let (n, ds, da) = (self.len, self.batch.state_dim(), self.batch.action_dim());
+            let mut bigger = Batch::zeros((2 * n).max(64), ds, da);
+            bigger
+                .s
+                .as_mut()
+                .subrows_mut(0, n)
+                .copy_from(self.batch.s.as_ref());
+            bigger
+                .a
+                .as_mut()
+                .subrows_mut(0, n)
+                .copy_from(self.batch.a.as_ref());
+            bigger
+                .s_next
+                .as_mut()
+                .subrows_mut(0, n)
+                .copy_from(self.batch.s_next.as_ref());
+            bigger.z[..n].copy_from_slice(&self.batch.z[..n]);
+            self.batch = bigger;
+        }
+        let i = self.len;
+        for (j, (&sj, &nj)) in s.iter().zip(s_next).enumerate() {
+            self.batch.s[(i, j)] = sj as f32;
+            self.batch.s_next[(i, j)] = nj as f32;
+        }
+        for (j, &aj) in a.iter().enumerate() {
+            self.batch.a[(i, j)] = aj as f32;
+        }
+        self.batch.z[i] = z;
+        self.len += 1;
+    }
+}
+
+/// Builds the backbone `config` asks for, with `members` members, for observations of
+/// `obs_dim` and actions of `action_dim` features, drawn from `seeds`: the one place the
+/// config's `backbone` becomes an implementation.
+///
+/// # Errors
+/// A setting the backbone refuses, naming its key.
+pub fn build_backbone(
+    config: &RunConfig,
+    method: &Method,
+    members: usize,
+    obs_dim: usize,
+    action_dim: usize,
+    seeds: &Seeds,
+) -> Result<Box<dyn Backbone>> {
+    let matching = config.matching_for(method);
+    let ensemble = midl_models::EnsembleConfig {
+        num_members: members,
+        ..config.ensemble.clone()
+    };
+    Ok(match config.backbone {
+        BackboneKind::State => Box::new(
+            StateBackbone::new(
+                &ensemble,
+                matching,
+                &config.matching_settings,
+                obs_dim,
+                action_dim,
+                seeds,
+            )
+            .map_err(crate::error::models_key)?,
+        ),
+        BackboneKind::Told => {
+            let told = midl_models::ToldConfig {
+                num_members: ensemble.num_members,
+                gate: ensemble.gate.clone(),
+                matching,
+                em: config.matching_settings.em.clone(),
+                sigma: ensemble.sigma,
+                gate_logit_penalty: config.matching_settings.optim.gate_logit_penalty,
+                ..config.told.clone()
+            };
+            Box::new(
+                Told::new(&told, obs_dim, action_dim, seeds).map_err(crate::error::models_key)?,
+            )
+        }
+    })
+}
+
+/// Pretraining or finetuning, stepped by the caller ([`step`](Self::step) until
+/// [`is_done`](Self::is_done)). See the [module docs](self).
+#[derive(Debug)]
+pub struct Trainer {
+    pub(crate) phase: Phase,
+    pub(crate) config: RunConfig,
+    pub(crate) method: &'static Method,
+    pub(crate) settings: PhaseSettings,
+    pub(crate) env: Box<dyn Env>,
+    pub(crate) backbone: Box<dyn Backbone>,
+    /// The skill policies `π(a|s, z)` for the skills that act by them (pretraining only).
+    pub(crate) agent: Option<Ddpg>,
+    /// The method's intrinsic reward (pretraining only).
+    pub(crate) reward: Option<Box<dyn IntrinsicReward>>,
+    pub(crate) planner: Option<Box<dyn Planner + Send>>,
+    pub(crate) replay: Replay,
+    pub(crate) rng: Streams,
+    pub(crate) evaluation: Option<Box<dyn Evaluation>>,
+    /// The skills an episode can draw (`z' = |Z|`).
+    pub(crate) skills: Vec<usize>,
+    /// The skills that act by the skill policies (what relabelling draws from).
+    pub(crate) policy_skills: Vec<usize>,
+    action_low: Vec<f64>,
+    action_high: Vec<f64>,
+    // The agent's state.
+    pub(crate) obs: Vec<f64>,
+    next_obs: Vec<f64>,
+    action: Vec<f64>,
+    action32: Vec<f32>,
+    latent: Mat<f32>,
+    latent_vec: Vec<f32>,
+    obs_row: Mat<f32>,
+    action_row: Mat<f32>,
+    pub(crate) skill: usize,
+    pub(crate) episode_skill: usize,
+    pub(crate) episode_agent_steps: usize,
+    pub(crate) env_steps: usize,
+    pub(crate) agent_steps: u64,
+    pub(crate) episodes: usize,
+    episode_return: f64,
+    pub(crate) last: Last,
+    // Update buffers.
+    seq: SequenceBatch,
+    seq_scores: TransitionScores,
+    seq_batch: Batch,
+    seq_rewards: Vec<f32>,
+    pub(crate) transitions: Batch,
+    pub(crate) not_done: Vec<f32>,
+    scores: TransitionScores,
+    rewards: Vec<f32>,
+    pub(crate) episode_log: EpisodeLog,
+    episode_rewards: Vec<f32>,
+    pub(crate) rows: Vec<Row>,
+    started: Instant,
+    /// Seconds of the run before a resume.
+    pub(crate) prior_seconds: f64,
+    /// The environment step of the last checkpoint (0 before the first).
+    pub(crate) checkpointed_at: usize,
+}
+
+impl Trainer {
+    /// Builds the loop of `phase` on `backbone` (already holding any pretrained weights, with
+    /// fresh task heads for finetuning) and resets the environment.
+    ///
+    /// # Errors
+    /// A config error naming the key (a method that does not run in this phase or on this
+    /// backbone, a replay too small for two episodes, an environment whose actions the
+    /// backbone cannot plan).
+    pub fn new(config: &RunConfig, phase: Phase, backbone: Box<dyn Backbone>) -> Result<Self> {
+        config.validate()?;
+        let method = config.method_row()?;
+        let settings = PhaseSettings::of(config, phase);
+        let env = crate::env::make(&config.env, phase, backbone.has_policy())?;
+        let spec = env.spec().clone();
+        let (obs_dim, action_dim) = (spec.observation.dim(), spec.action.dim());
+        assert_eq!(
+            (
+                backbone.obs_dim(),
+                midl_plan::Rollout::action_dim(backbone.as_ref())
+            ),
+            (obs_dim, action_dim),
+            "Trainer: the backbone was built for another environment"
+        );
+        let k = backbone.num_members();
+        let has_policy = backbone.has_policy();
+        let symmetric = spec
+            .action
+            .low
+            .iter()
+            .zip(&spec.action.high)
+            .all(|(l, h)| *l == -*h && *h > 0.0);
+        if !symmetric {
+            return Err(Error::config(
+                "env.domain",
+                format!("{}'s action bounds are not symmetric about 0", spec.name),
+            ));
+        }
+        let unit = spec.action.high.iter().all(|&h| h == 1.0);
+        let seeds = Seeds::new(config.seed);
+        let (skills, agent, reward, planner) = match phase {
+            Phase::Pretrain => {
+                let Some(reward_kind) = method.reward else {
+                    return Err(Error::config(
+                        "method",
+                        format!(
+                            "`{}` does not pretrain ({}); finetune it with `midl finetune`",
+                            method.name, method.summary
+                        ),
+                    ));
+                };
+                if matches!(
+                    method.skills,
+                    crate::methods::Skills::ZAndExplore | crate::methods::Skills::Z
+                ) && k < 2
+                {
+                    return Err(Error::config(
+                        "ensemble.num_members",
+                        format!("{} needs at least two members, one per skill", method.name),
+                    ));
+                }
+                let skills = method.skills.list(k);
+                let by_policy: Vec<usize> = skills
+                    .iter()
+                    .copied()
+                    .filter(|&z| z < k || !has_policy)
+                    .collect();
+                let agent = (!by_policy.is_empty()).then(|| {
+                    let num_skills = if has_policy { k } else { k + 1 };
+                    Ddpg::new(
+                        config.agent.clone(),
+                        obs_dim,
+                        action_dim,
+                        num_skills,
+                        spec.action.high[0],
+                        &mut seeds.fork("agent_init", 0),
+                    )
+                });
+                let reward = reward_kind
+                    .build(&config.reward_settings, obs_dim, k, &seeds.child("reward"))
+                    .map_err(crate::error::models_key)?;
+                (skills, agent, Some(reward), None)
+            }
+            Phase::Finetune => {
+                if !has_policy {
+                    return Err(Error::config(
+                        "backbone",
+                        format!(
+                            "finetuning plans with the backbone's reward and value heads, which `{}` has not; finetune with backbone = \"told\"",
+                            backbone.name()
+                        ),
+                    ));
+                }
+                if !unit {
+                    return Err(Error::config(
+                        "env.domain",
+                        format!(
+                            "{}'s actions are not in [-1, 1], which the planner samples",
+                            spec.name
+                        ),
+                    ));
+                }
+                let planner = config
+                    .planner
+                    .build(midl_plan::Rollout::state_dim(backbone.as_ref()), action_dim)?;
+                (vec![k], None, None, Some(planner))
+            }
+        };
+        let policy_skills: Vec<usize> = skills
+            .iter()
+            .copied()
+            .filter(|&z| agent.is_some() && (z < k || !has_policy))
+            .collect();
+        let per_skill = settings.replay_capacity / skills.len();
+        let episode_steps = crate::env::episode_agent_steps(&config.env, phase)?;
+        let table = match phase {
+            Phase::Pretrain => "pretrain",
+            Phase::Finetune => "finetune",
+        };
+        if per_skill < 2 * episode_steps {
+            return Err(Error::config(
+                format!("{table}.replay_capacity"),
+                format!(
+                    "{} agent steps shared by {} skill(s) give each {per_skill}, fewer than two episodes ({} agent steps)",
+                    settings.replay_capacity,
+                    skills.len(),
+                    2 * episode_steps
+                ),
+            ));
+        }
+        let h = backbone.horizon();
+        if episode_steps <= h {
+            return Err(Error::config(
+                "env.episode_length",
+                format!(
+                    "an episode of {episode_steps} agent steps must be longer than the backbone's horizon {h}"
+                ),
+            ));
+        }
+        let nb = config.pretrain.agent_batch_size;
+        let evaluation = evaluate::for_domain(config)?;
+        let latent_dim = midl_plan::Rollout::state_dim(backbone.as_ref());
+        let mut trainer = Trainer {
+            phase,
+            config: config.clone(),
+            method,
+            settings,
+            env,
+            backbone,
+            agent,
+            reward,
+            planner,
+            replay: Replay::new(
+                &skills,
+                k + 1,
+                settings.replay_capacity,
+                obs_dim,
+                action_dim,
+            ),
+            rng: Streams::new(&seeds),
+            evaluation,
+            skills,
+            policy_skills,
+            action_low: spec.action.low.clone(),
+            action_high: spec.action.high.clone(),
+            obs: vec![0.0; obs_dim],
+            next_obs: vec![0.0; obs_dim],
+            action: vec![0.0; action_dim],
+            action32: vec![0.0; action_dim],
+            latent: Mat::zeros(1, latent_dim),
+            latent_vec: vec![0.0; latent_dim],
+            obs_row: Mat::zeros(1, obs_dim),
+            action_row: Mat::zeros(1, action_dim),
+            skill: k,
+            episode_skill: k,
+            episode_agent_steps: 0,
+            env_steps: 0,
+            agent_steps: 0,
+            episodes: 0,
+            episode_return: 0.0,
+            last: Last::default(),
+            seq: SequenceBatch::zeros(h, settings.batch_size, obs_dim, action_dim),
+            seq_scores: TransitionScores::new(),
+            seq_batch: Batch::zeros(h * settings.batch_size, obs_dim, action_dim),
+            seq_rewards: vec![0.0; h * settings.batch_size],
+            transitions: Batch::zeros(nb, obs_dim, action_dim),
+            not_done: vec![1.0; nb],
+            scores: TransitionScores::new(),
+            rewards: vec![0.0; nb],
+            episode_log: EpisodeLog::new(obs_dim, action_dim),
+            episode_rewards: Vec::new(),
+            rows: Vec::new(),
+            started: Instant::now(),
+            prior_seconds: 0.0,
+            checkpointed_at: 0,
+        };
+        trainer.begin_episode()?;
+        Ok(trainer)
+    }
+
+    /// Whether the run has done its environment steps (it stops at the end of the episode
+    /// under way, so every row is a whole episode).
+    pub fn is_done(&self) -> bool {
+        self.env_steps >= self.settings.steps
+    }
+
+    /// Environment steps the run is to do.
+    pub fn total_steps(&self) -> usize {
+        self.settings.steps
+    }
+
+    /// Environment steps done.
+    pub fn env_steps(&self) -> usize {
+        self.env_steps
+    }
+
+    /// The rows written so far, one per finished episode.
+    pub fn rows(&self) -> &[Row] {
+        &self.rows
+    }
+
+    /// The backbone.
+    pub fn backbone(&self) -> &dyn Backbone {
+        self.backbone.as_ref()
+    }
+
+    /// Whether this run pretrains or finetunes.
+    pub fn phase(&self) -> Phase {
+        self.phase
+    }
+
+    /// The method's row.
+    pub fn method(&self) -> &'static Method {
+        self.method
+    }
+
+    /// The config the run was built from.
+    pub fn config(&self) -> &RunConfig {
+        &self.config
+    }
+
+    /// The replay.
+    pub fn replay(&self) -> &Replay {
+        &self.replay
+    }
+
+    /// The skills an episode can draw.
+    pub fn skills(&self) -> &[usize] {
+        &self.skills
+    }
+
+    /// The CSV header of this run's `metrics.csv`.
+    pub fn header(&self) -> String {
+        Row::header(self.evaluation.as_ref().map_or(&[], |e| e.columns()))
+    }
+
+    /// Seconds of training so far (those before a resume included).
+    pub fn seconds(&self) -> f64 {
+        self.prior_seconds + self.started.elapsed().as_secs_f64()
+    }
+
+    /// Whether a checkpoint is due now: checkpoints are on, an episode just ended (and the
+    /// next one began), and `checkpoint_every` steps passed since the last.
+    pub(crate) fn checkpoint_due(&self) -> bool {
+        let every = self.settings.checkpoint_every;
+        every > 0 && !self.is_done() && self.env_steps - self.checkpointed_at >= every
+    }
+
+    fn draw_skill(&mut self) {
+        self.skill = self.skills[below(&mut self.rng.skill, self.skills.len())];
+    }
+
+    pub(crate) fn begin_episode(&mut self) -> Result<()> {
+        self.env.reset(&mut self.rng.env, &mut self.obs)?;
+        self.draw_skill();
+        self.episode_skill = self.skill;
+        self.episode_agent_steps = 0;
+        if let Some(p) = &mut self.planner {
+            p.reset();
+        }
+        self.episode_return = 0.0;
+        self.episode_log.len = 0;
+        Ok(())
+    }
+
+    fn encode_obs(&mut self, obs: &[f64]) {
+        for (j, &x) in obs.iter().enumerate() {
+            self.obs_row[(0, j)] = x as f32;
+        }
+        self.backbone
+            .encode(self.obs_row.as_ref(), self.latent.as_mut());
+    }
+
+    /// Chooses the action of the current step into `self.action`.
+    fn act(&mut self) -> Result<()> {
+        if self.env_steps < self.settings.seed_steps {
+            for ((a, &lo), &hi) in self
+                .action
+                .iter_mut()
+                .zip(&self.action_low)
+                .zip(&self.action_high)
+            {
+                *a = uniform(&mut self.rng.act, lo, hi);
+            }
+            return Ok(());
+        }
+        let k = self.backbone.num_members();
+        let obs = std::mem::take(&mut self.obs);
+        let acted = match self.phase {
+            Phase::Pretrain if self.skill < k || !self.backbone.has_policy() => {
+                let agent = self
+                    .agent
+                    .as_mut()
+                    .expect("skills of Z act by the skill policies");
+                agent.act(&obs, self.skill, true, &mut self.rng.act, &mut self.action);
+                Ok(())
+            }
+            Phase::Pretrain => {
+                // z' acts by the backbone's policy with TD-MPC's exploration std.
+                self.encode_obs(&obs);
+                let std = self.config.schedules.std_at(self.agent_steps);
+                self.backbone.act(
+                    self.latent.as_ref(),
+                    std,
+                    self.action_row.as_mut(),
+                    &mut self.rng.act,
+                );
+                for (j, dst) in self.action.iter_mut().enumerate() {
+                    *dst = f64::from(self.action_row[(0, j)]);
+                }
+                Ok(())
+            }
+            Phase::Finetune => self.plan(&obs, Mode::Train),
+        };
+        self.obs = obs;
+        acted?;
+        if self.action.iter().any(|a| !a.is_finite()) {
+            return Err(Error::NonFinite { what: "action" });
+        }
+        Ok(())
+    }
+
+    /// Plans from `obs` with the planner over the backbone (TD-MPC's schedules at the current
+    /// agent step) into `self.action`: in [`Mode::Train`] with exploration noise from the
+    /// `plan` stream, in [`Mode::Eval`] without, from the `eval` stream.
+    fn plan(&mut self, obs: &[f64], mode: Mode) -> Result<()> {
+        self.encode_obs(obs);
+        let planner = self.planner.as_mut().expect("finetuning plans");
+        self.config
+            .schedules
+            .apply(planner.as_mut(), self.agent_steps)
+            .map_err(|e| Error::config("schedules", e.to_string()))?;
+        for (j, z) in self.latent_vec.iter_mut().enumerate() {
+            *z = self.latent[(0, j)];
+        }
+        let rng = match mode {
+            Mode::Train => &mut self.rng.plan,
+            Mode::Eval => &mut self.rng.eval,
+        };
+        planner
+            .plan(
+                &self.latent_vec,
+                self.backbone.as_mut(),
+                rng,
+                mode,
+                &mut self.action32,
+            )
+            .map_err(|e| Error::config("planner", e.to_string()))?;
+        for (dst, &a) in self.action.iter_mut().zip(&self.action32) {
+            *dst = f64::from(a);
+        }
+        Ok(())
+    }
+
+    /// The method's reward for `z'` of every transition of the windows in `self.seq`, into
+    /// its rewards: what a backbone with a policy learns `π(·|z')` from in pretraining.
+    fn relabel_windows(&mut self) -> Result<()> {
+        let (b, h) = (self.seq.batch_size(), self.backbone.horizon());
+        let k = self.backbone.num_members();
+        let obs = self.seq.obs.as_ref();
+        self.backbone.score(
+            obs.subrows(0, h * b),
+            self.seq.actions.as_ref(),
+            obs.subrows(b, h * b),
+            &mut self.seq_scores,
+        );
+        self.seq_batch.z.fill(k);
+        let reward = self.reward.as_mut().expect("pretraining has a reward");
+        reward.reward(&self.seq_scores, &self.seq_batch, &mut self.seq_rewards)?;
+        self.seq.rewards.copy_from_slice(&self.seq_rewards);
+        Ok(())
+    }
+
+    /// `settings.updates` backbone updates on windows from the replay.
+    fn update_backbone(&mut self) -> Result<()> {
+        for _ in 0..self.settings.updates {
+            self.replay
+                .sample_sequences(&mut self.rng.replay, &mut self.seq);
+            if self.phase == Phase::Pretrain && self.backbone.has_policy() {
+                self.relabel_windows()?;
+            }
+            let stats = self.backbone.update(&self.seq, &mut self.rng.update)?;
+            if !stats.total.is_finite() {
+                return Err(Error::NonFinite {
+                    what: "backbone loss",
+                });
+            }
+            self.last.update = stats;
+        }
+        Ok(())
+    }
+
+    /// Gives rows of `transitions` a skill drawn uniformly from the policy skills: always for
+    /// a row whose skill does not act by the skill policies, else with probability
+    /// `pretrain.relabel_skills`.
+    fn relabel_skills(&mut self) {
+        let fraction = self.config.pretrain.relabel_skills;
+        let skills = &self.policy_skills;
+        for z in &mut self.transitions.z {
+            let foreign = !skills.contains(z);
+            if foreign
+                || fraction >= 1.0
+                || (fraction > 0.0 && unit_f64(&mut self.rng.relabel) < fraction)
+            {
+                *z = skills[below(&mut self.rng.relabel, skills.len())];
+            }
+        }
+    }
+
+    /// One DDPG step of the skill policies on the method's intrinsic reward.
+    fn update_skills(&mut self) -> Result<()> {
+        self.replay.sample_transitions(
+            &mut self.rng.replay,
+            &mut self.transitions,
+            &mut self.not_done,
+        );
+        let reward = self.reward.as_mut().expect("pretraining has a reward");
+        reward.update(&self.transitions)?;
+        self.relabel_skills();
+        self.backbone.score(
+            self.transitions.s.as_ref(),
+            self.transitions.a.as_ref(),
+            self.transitions.s_next.as_ref(),
+            &mut self.scores,
+        );
+        let reward = self.reward.as_mut().expect("pretraining has a reward");
+        reward.reward(&self.scores, &self.transitions, &mut self.rewards)?;
+        self.last.skill_reward =
+            self.rewards.iter().map(|&r| f64::from(r)).sum::<f64>() / self.rewards.len() as f64;
+        let agent = self
+            .agent
+            .as_mut()
+            .expect("skills act by the skill policies");
+        self.last.agent = Some(agent.update(
+            &self.transitions,
+            &self.rewards,
+            &self.not_done,
+            &mut self.rng.agent,
+        )?);
+        Ok(())
+    }
+
+    /// Σ of the method's intrinsic reward over the episode's transitions.
+    fn intrinsic_return(&mut self) -> Result<f64> {
+        let n = self.episode_log.len;
+        let Some(reward) = self.reward.as_mut() else {
+            return Ok(f64::NAN);
+        };
+        if n == 0 {
+            return Ok(0.0);
+        }
+        let b = &self.episode_log.batch;
+        let view = Batch {
+            s: b.s.as_ref().subrows(0, n).to_owned(),
+            a: b.a.as_ref().subrows(0, n).to_owned(),
+            s_next: b.s_next.as_ref().subrows(0, n).to_owned(),
+            z: b.z[..n].to_vec(),
+        };
+        self.backbone.score(
+            view.s.as_ref(),
+            view.a.as_ref(),
+            view.s_next.as_ref(),
+            &mut self.seq_scores,
+        );
+        self.episode_rewards.resize(n, 0.0);
+        reward.reward(&self.seq_scores, &view, &mut self.episode_rewards)?;
+        Ok(self.episode_rewards.iter().map(|&r| f64::from(r)).sum())
+    }
+
+    /// One agent step: act, step the environment, store, update. Returns the row of an
+    /// episode that ended with this step.
+    ///
+    /// # Errors
+    /// A non-finite action, loss or reward, or an environment failure, with the step.
+    pub fn step(&mut self) -> Result<Option<Row>> {
+        let step = self.env_steps;
+        let at = move |e: Error| Error::AtStep {
+            step,
+            source: Box::new(e),
+        };
+        if self.phase == Phase::Pretrain
+            && self.episode_agent_steps > 0
+            && self
+                .episode_agent_steps
+                .is_multiple_of(self.config.pretrain.skill_every)
+        {
+            self.draw_skill();
+        }
+        self.act().map_err(at)?;
+        let outcome = self
+            .env
+            .step(&self.action, &mut self.next_obs)
+            .map_err(|e| at(e.into()))?;
+        self.env_steps += self.env_repeat();
+        self.agent_steps += 1;
+        self.episode_agent_steps += 1;
+        self.episode_return += outcome.reward;
+        self.replay.push(
+            self.episodes as u64,
+            self.skill,
+            &self.obs,
+            &self.action,
+            outcome.reward,
+            &self.next_obs,
+            outcome.terminated,
+        );
+        if self.phase == Phase::Pretrain {
+            self.episode_log
+                .push(self.skill, &self.obs, &self.action, &self.next_obs);
+        }
+        let h = self.backbone.horizon();
+        let due = self
+            .agent_steps
+            .is_multiple_of(self.settings.update_every as u64);
+        if due
+            && self.env_steps > self.settings.seed_steps
+            && self.replay.can_sample(h, self.settings.batch_size)
+        {
+            self.update_backbone().map_err(at)?;
+        }
+        if self.phase == Phase::Pretrain
+            && self.agent.is_some()
+            && self.env_steps > self.settings.seed_steps
+            && self.replay.len() >= self.config.pretrain.agent_batch_size
+            && self
+                .agent_steps
+                .is_multiple_of(self.config.pretrain.agent_update_every as u64)
+        {
+            self.update_skills().map_err(at)?;
+        }
+        if !outcome.done() {
+            std::mem::swap(&mut self.obs, &mut self.next_obs);
+            return Ok(None);
+        }
+        self.episodes += 1;
+        let intrinsic_return = self.intrinsic_return().map_err(at)?;
+        let extra = match &mut self.evaluation {
+            Some(e) => {
+                let mut ctx = EvalContext {
+                    backbone: self.backbone.as_mut(),
+                    replay: &self.replay,
+                    skills: &self.skills,
+                    batch: self.last.agent.is_some().then_some(&self.transitions),
+                };
+                e.row(&mut ctx)
+            }
+            None => Vec::new(),
+        };
+        let agent = self.last.agent;
+        let row = Row {
+            step: self.env_steps,
+            episode: self.episodes,
+            skill: (self.phase == Phase::Pretrain).then_some(self.episode_skill),
+            episode_return: self.episode_return,
+            intrinsic_return,
+            update: self.last.update,
+            critic_loss: agent.map_or(f64::NAN, |a| f64::from(a.critic_loss)),
+            actor_loss: agent.map_or(f64::NAN, |a| f64::from(a.actor_loss)),
+            skill_reward: self.last.skill_reward,
+            extra,
+        };
+        self.rows.push(row.clone());
+        if !self.is_done() {
+            self.begin_episode().map_err(at)?;
+        }
+        Ok(Some(row))
+    }
+
+    /// Environment steps per agent step.
+    fn env_repeat(&self) -> usize {
+        crate::env::action_repeat(&self.config.env).unwrap_or(1)
+    }
+
+    /// Runs `episodes` evaluation episodes with the planner in [`Mode::Eval`] (no exploration
+    /// noise, TD-MPC's `eval_mode`) on a fresh copy of the environment, and returns their
+    /// returns. Nothing is stored or updated.
+    ///
+    /// # Errors
+    /// An environment or planner failure.
+    pub fn evaluate(&mut self, episodes: usize) -> Result<Vec<f64>> {
+        let mut env = crate::env::make(&self.config.env, Phase::Finetune, true)?;
+        let mut returns = Vec::with_capacity(episodes);
+        let mut obs = vec![0.0; self.obs.len()];
+        let mut next = vec![0.0; self.obs.len()];
+        for _ in 0..episodes {
+            env.reset(&mut self.rng.eval, &mut obs)?;
+            self.planner.as_mut().expect("finetuning plans").reset();
+            let mut ret = 0.0;
+            loop {
+                self.plan(&obs, Mode::Eval)?;
+                let outcome = env.step(&self.action, &mut next)?;
+                ret += outcome.reward;
+                std::mem::swap(&mut obs, &mut next);
+                if outcome.done() {
+                    break;
+                }
+            }
+            returns.push(ret);
+        }
+        Ok(returns)
+    }
+
+    /// The domain evaluation's fields for `result.json`, if the domain has one.
+    pub fn evaluation_result(&mut self) -> serde_json::Map<String, serde_json::Value> {
+        match &mut self.evaluation {
+            Some(e) => {
+                let mut ctx = EvalContext {
+                    backbone: self.backbone.as_mut(),
+                    replay: &self.replay,
+                    skills: &self.skills,
+                    batch: self.last.agent.is_some().then_some(&self.transitions),
+                };
+                e.result(&mut ctx)
+            }
+            None => serde_json::Map::new(),
+        }
+    }
+}
