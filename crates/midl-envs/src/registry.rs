@@ -134,6 +134,14 @@ impl EnvConfig {
     pub fn build(&self) -> Result<Box<dyn Env>> {
         find(&self.domain)?.build(&self.request)
     }
+
+    /// The config with every default filled in ([`Domain::resolve`]).
+    pub fn resolve(&self) -> Result<EnvConfig> {
+        Ok(EnvConfig {
+            domain: self.domain.clone(),
+            request: find(&self.domain)?.resolve(&self.request)?,
+        })
+    }
 }
 
 /// A request with the row's defaults filled in and the task checked: what a row's build
@@ -145,6 +153,22 @@ struct Build<'a> {
     episode_length: usize,
     action_repeat: usize,
     options: &'a toml::Table,
+}
+
+/// What a row's build function returns: the environment, and the domain's options with every
+/// key written out (the config struct's defaults included).
+struct Built {
+    env: Box<dyn Env>,
+    options: toml::Table,
+}
+
+/// The options of a domain's config struct as a table, the request's own fields left out.
+fn resolved_options(config: &impl Serialize) -> toml::Table {
+    let mut table = toml::Table::try_from(config).expect("a domain config serialises to TOML");
+    for key in ["task", "episode_length", "action_repeat"] {
+        table.remove(key);
+    }
+    table
 }
 
 /// One row of the registry: a domain and everything a run needs to know about it.
@@ -173,7 +197,7 @@ pub struct Domain {
     /// The cargo feature of midl-envs the domain needs (`mujoco`), if any.
     pub feature: Option<&'static str>,
     #[serde(skip)]
-    build: fn(&Build) -> Result<Box<dyn Env>>,
+    build: fn(&Build) -> Result<Built>,
 }
 
 /// The tasks of the MuJoCo domains, kept here rather than in their feature-gated modules so
@@ -364,6 +388,29 @@ impl Domain {
     /// below 1, an option key of the domain's config (`env.winds`, with what it accepts) or a
     /// value its config refuses.
     pub fn build(&self, request: &EnvRequest) -> Result<Box<dyn Env>> {
+        Ok(self.build_resolved(request)?.0.env)
+    }
+
+    /// `request` with every default filled in: the task, the episode length, the action repeat
+    /// and every option of the domain's config struct, so that a run can write down the whole
+    /// environment it ran. Building the result gives the same environment. The errors are
+    /// [`build`](Domain::build)'s (it builds the environment to check the request).
+    pub fn resolve(&self, request: &EnvRequest) -> Result<EnvRequest> {
+        let (built, build) = self.build_resolved(request)?;
+        Ok(EnvRequest {
+            task: Some(build.0.to_owned()),
+            episode_length: Some(build.1),
+            action_repeat: Some(build.2),
+            options: built.options,
+        })
+    }
+
+    /// [`build`](Domain::build), also returning the resolved options and the (task, episode
+    /// length, action repeat) it used.
+    fn build_resolved<'a>(
+        &self,
+        request: &'a EnvRequest,
+    ) -> Result<(Built, (&'a str, usize, usize))> {
         if !self.available() {
             return Err(needs_feature(self));
         }
@@ -400,13 +447,14 @@ impl Domain {
                 });
             }
         }
-        (self.build)(&Build {
+        let built = (self.build)(&Build {
             domain: self,
             task,
             episode_length,
             action_repeat,
             options: &request.options,
-        })
+        })?;
+        Ok((built, (task, episode_length, action_repeat)))
     }
 }
 
@@ -490,7 +538,7 @@ fn under_env(err: Error) -> Error {
     }
 }
 
-fn build_toy(b: &Build) -> Result<Box<dyn Env>> {
+fn build_toy(b: &Build) -> Result<Built> {
     let config = PointMassWindConfig {
         task: b.task.to_owned(),
         episode_length: b.episode_length,
@@ -498,9 +546,13 @@ fn build_toy(b: &Build) -> Result<Box<dyn Env>> {
     };
     let env = config.make().map_err(under_env)?;
     // Without repeats the toy is exactly the environment the state-space loop has always run.
-    Ok(match b.action_repeat {
+    let env: Box<dyn Env> = match b.action_repeat {
         1 => Box::new(env),
         n => Box::new(ActionRepeat::new(env, n)),
+    };
+    Ok(Built {
+        env,
+        options: resolved_options(&config),
     })
 }
 
@@ -509,14 +561,17 @@ fn build_toy(b: &Build) -> Result<Box<dyn Env>> {
 /// repeat).
 macro_rules! native {
     ($name:ident, $config:ident) => {
-        fn $name(b: &Build) -> Result<Box<dyn Env>> {
+        fn $name(b: &Build) -> Result<Built> {
             let config = $config {
                 task: b.task.to_owned(),
                 episode_length: b.episode_length,
                 action_repeat: b.action_repeat,
                 ..options(b.options)?
             };
-            Ok(Box::new(config.make().map_err(under_env)?))
+            Ok(Built {
+                env: Box::new(config.make().map_err(under_env)?),
+                options: resolved_options(&config),
+            })
         }
     };
 }
@@ -536,7 +591,7 @@ struct NoOptions {}
 /// [`RewardFree`] over it, the task selected, then the time limit (at most dm_control's own)
 /// under the action repeat.
 #[cfg(feature = "mujoco")]
-fn build_mujoco(b: &Build) -> Result<Box<dyn Env>> {
+fn build_mujoco(b: &Build) -> Result<Built> {
     use crate::mujoco::{self, MujocoError};
     use crate::{RewardFree, TimeLimit};
 
@@ -560,15 +615,18 @@ fn build_mujoco(b: &Build) -> Result<Box<dyn Env>> {
     }
     let mut env = RewardFree::new(env, primal)?;
     env.set_task(b.task)?;
-    Ok(Box::new(ActionRepeat::new(
-        TimeLimit::new(env, b.episode_length),
-        b.action_repeat,
-    )))
+    Ok(Built {
+        env: Box::new(ActionRepeat::new(
+            TimeLimit::new(env, b.episode_length),
+            b.action_repeat,
+        )),
+        options: toml::Table::new(),
+    })
 }
 
 /// Without the feature [`Domain::build`] refuses the MuJoCo rows before getting here.
 #[cfg(not(feature = "mujoco"))]
-fn build_mujoco(b: &Build) -> Result<Box<dyn Env>> {
+fn build_mujoco(b: &Build) -> Result<Built> {
     Err(needs_feature(b.domain))
 }
 
@@ -754,6 +812,25 @@ mod tests {
         assert_eq!(env.spec().time_limit, Some(500));
         let back: EnvConfig = toml::from_str(&toml::to_string(&config).unwrap()).unwrap();
         assert_eq!(back, config);
+        // Resolved, every key is written out, and the result builds the same environment.
+        let full = config.resolve().unwrap();
+        assert_eq!(full.request.episode_length, Some(1000));
+        assert_eq!(full.request.action_repeat, Some(2));
+        let keys: Vec<&String> = full.request.options.keys().collect();
+        assert_eq!(keys, ["hinge_damping", "rail", "slider_damping"]);
+        assert_eq!(full.request.options["rail"].as_str(), Some("inelastic"));
+        assert_eq!(full.resolve().unwrap(), full);
+        assert_eq!(full.build().unwrap().spec(), env.spec());
+        for d in domains().iter().filter(|d| d.available()) {
+            let full = d.resolve(&EnvRequest::default()).unwrap();
+            assert_eq!(full.task.as_deref(), Some(REWARD_FREE));
+            assert_eq!(d.resolve(&full).unwrap(), full, "{}", d.name);
+        }
+        let toy = find("point_mass_wind")
+            .unwrap()
+            .resolve(&EnvRequest::default())
+            .unwrap();
+        assert!(toy.options.contains_key("winds") && !toy.options.contains_key("task"));
     }
 
     #[test]
