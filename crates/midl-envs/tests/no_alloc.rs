@@ -192,3 +192,46 @@ fn stepping_the_native_domains_allocates_nothing() {
         assert!(sum.is_finite() && sum >= 0.0, "{name}: {sum}");
     }
 }
+
+/// Every domain of the registry this build can make, as the registry stacks it (time limit,
+/// action repeat, and the reward-free wrapper on the MuJoCo domains), switching tasks as it
+/// goes.
+#[test]
+fn stepping_every_registry_domain_allocates_nothing() {
+    use midl_envs::registry::{self, EnvRequest};
+    use rand::Rng;
+    for domain in registry::domains().iter().filter(|d| d.available()) {
+        let request = EnvRequest {
+            episode_length: Some(120),
+            ..EnvRequest::default()
+        };
+        let mut env = domain.build(&request).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+        let mut obs = vec![0.0; env.obs_dim()];
+        let mut action = vec![0.0; env.action_dim()];
+        let mut state = vec![0.0; env.state_dim()];
+        let bounds = env.spec().action.clone();
+        let tasks = env.spec().tasks.clone();
+        env.reset(&mut rng, &mut obs).unwrap();
+        let before = allocations();
+        let mut sum = 0.0;
+        for t in 0..300 {
+            for (i, a) in action.iter_mut().enumerate() {
+                *a = rng.random_range(bounds.low[i]..=bounds.high[i]);
+            }
+            let out = env.step(&action, &mut obs).unwrap();
+            sum += out.reward;
+            env.state(&mut state);
+            env.set_state(&state).unwrap();
+            if t % 50 == 0 {
+                env.set_task(&tasks[(t / 50) % tasks.len()]).unwrap();
+            }
+            if out.done() {
+                env.reset(&mut rng, &mut obs).unwrap();
+            }
+        }
+        let used = allocations() - before;
+        assert_eq!(used, 0, "{}: {used} allocations in 300 steps", domain.name);
+        assert!(sum.is_finite(), "{}: return {sum}", domain.name);
+    }
+}
