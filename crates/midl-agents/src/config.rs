@@ -232,6 +232,10 @@ pub struct FinetuneConfig {
     pub eval_episodes: usize,
     /// Environment steps between checkpoints; 0 for none. Default 0.
     pub checkpoint_every: usize,
+    /// The backbone's learning rate while finetuning; positive. Default the one it was built
+    /// with (`told.lr`); paper Table 9 finetunes at 1e-3 after pretraining at 1e-4.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lr: Option<f64>,
 }
 
 impl Default for FinetuneConfig {
@@ -245,6 +249,7 @@ impl Default for FinetuneConfig {
             updates: 1,
             eval_episodes: 3,
             checkpoint_every: 0,
+            lr: None,
         }
     }
 }
@@ -342,6 +347,7 @@ const SCHEMA: Schema = Schema {
         "env.task",
         "env.action_repeat",
         "env.episode_length",
+        "finetune.lr",
     ],
     open: &["env"],
 };
@@ -421,6 +427,14 @@ impl RunConfig {
         positive("finetune.update_every", f.update_every)?;
         positive("finetune.updates", f.updates)?;
         positive("finetune.eval_episodes", f.eval_episodes)?;
+        if let Some(lr) = f.lr {
+            if !(lr.is_finite() && lr > 0.0) {
+                return Err(Error::config(
+                    "finetune.lr",
+                    format!("{lr} must be positive and finite"),
+                ));
+            }
+        }
         self.agent.validate("agent")?;
         // The members' own settings depend on the environment's sizes: the backbone checks
         // them when it is built, before anything is written.

@@ -444,8 +444,11 @@ impl Trainer {
     /// A config error naming the key (a method that does not run in this phase or on this
     /// backbone, a replay too small for two episodes, an environment whose actions the
     /// backbone cannot plan).
-    pub fn new(config: &RunConfig, phase: Phase, backbone: Box<dyn Backbone>) -> Result<Self> {
+    pub fn new(config: &RunConfig, phase: Phase, mut backbone: Box<dyn Backbone>) -> Result<Self> {
         config.validate()?;
+        if let (Phase::Finetune, Some(lr)) = (phase, config.finetune.lr) {
+            backbone.set_learning_rate(lr);
+        }
         let method = config.method_row()?;
         let settings = PhaseSettings::of(config, phase);
         let env = crate::env::make(&config.env, phase, backbone.has_policy())?;

@@ -136,6 +136,12 @@ pub trait Backbone: Rollout + Send + std::fmt::Debug {
         Ok(())
     }
 
+    /// Sets the learning rate of every optimiser the backbone trains with (TOLD: its model's
+    /// and its policy's Adam; the state-space ensemble: its members' and its gate's), for a
+    /// phase whose rate differs from the one it was built with (paper Table 9: 1e-4 in
+    /// pretraining, 1e-3 in finetuning).
+    fn set_learning_rate(&mut self, lr: f64);
+
     /// The parameter stores by file name (`model`, and TOLD's `target`): what a finished run
     /// writes as `{name}.safetensors` and a finetuning run loads.
     fn stores(&self) -> Vec<(&'static str, &ParamStore<f32>)>;

@@ -162,6 +162,12 @@ impl Backbone for StateBackbone {
         self.ensemble.evaluate(obs, actions, next_obs, out);
     }
 
+    fn set_learning_rate(&mut self, lr: f64) {
+        for opt in self.matching.optimisers_mut() {
+            opt.set_lr(lr);
+        }
+    }
+
     fn stores(&self) -> Vec<(&'static str, &ParamStore<f32>)> {
         vec![("model", self.ensemble.store())]
     }

@@ -98,6 +98,11 @@ impl Backbone for Told {
         Ok(())
     }
 
+    fn set_learning_rate(&mut self, lr: f64) {
+        self.model_opt.set_lr(lr);
+        self.pi_opt.set_lr(lr);
+    }
+
     fn stores(&self) -> Vec<(&'static str, &ParamStore<f32>)> {
         vec![("model", &self.store), ("target", &self.target)]
     }
