@@ -40,9 +40,9 @@ commands:
                          benchmarks run, midl's and PyTorch's alike: a core shared with
                          another process, to see how the threads of each cope with it
         --quick          criterion's quick mode: few samples, for a smoke run
-        --torch PYTHON   also runs the PyTorch reference (shared/bench/torch_<NAME>.py beside
-                         the repository) with this interpreter, prints both side by side and
-                         writes target/bench/torch_<NAME>.json
+        --torch PYTHON   also runs the PyTorch reference of core and told (bench/torch_<NAME>.py)
+                         with this interpreter, which needs torch 2.15.0 (see bench/README.md),
+                         prints both side by side and writes target/bench/torch_<NAME>.json
   ci
       Runs .ci/run: format check, clippy, tests (the same as CI).
   reproduce toy [--seeds N] [--jobs J] [--paper-only]
@@ -88,23 +88,14 @@ struct BenchSpec {
     /// The cases that must be present after a run, in the order they are printed. Any other case
     /// found under the group is reported after them.
     cases: &'static [&'static str],
-    /// The PyTorch script in `shared/bench/` that measures the same cases, if there is one.
+    /// The PyTorch reference in [`TORCH_DIR`] that times the same cases under the same names,
+    /// if there is one. It takes `--threads N` (and `--quick`) and prints one JSON object
+    /// `{"threads": N, "<case>": median_ms, ...}` on its last line of output.
     torch_script: Option<&'static str>,
-    /// Extra arguments for the PyTorch script (besides `--threads N`).
-    torch_args: &'static [&'static str],
-    /// How the PyTorch script prints its figures.
-    torch_output: TorchOutput,
 }
 
-/// The output format of a PyTorch reference script.
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum TorchOutput {
-    /// One flat JSON object `{"<case>": median_ms, ...}` on the last line (`torch_core.py`).
-    FlatLastLine,
-    /// One indented JSON object for the whole output, the medians under
-    /// `torch.threads_<N>.<case>.median_ms` (`torch_anchor.py`).
-    Anchor,
-}
+/// The folder of the PyTorch references, relative to the workspace root.
+const TORCH_DIR: &str = "bench";
 
 /// Every benchmark the xtask knows.
 const BENCHES: &[BenchSpec] = &[
@@ -122,8 +113,6 @@ const BENCHES: &[BenchSpec] = &[
             "matmul_512x1024x1024",
         ],
         torch_script: Some("torch_core.py"),
-        torch_args: &[],
-        torch_output: TorchOutput::FlatLastLine,
     },
     BenchSpec {
         name: "told",
@@ -137,14 +126,7 @@ const BENCHES: &[BenchSpec] = &[
             "mppi_plan",
             "mppi_plan_single",
         ],
-        torch_script: Some("torch_anchor.py"),
-        torch_args: &[
-            "--only",
-            "told_update,ensemble_update,mppi_plan,mppi_plan_single",
-            "--skip-numpy",
-            "--skip-cpu",
-        ],
-        torch_output: TorchOutput::Anchor,
+        torch_script: Some("torch_told.py"),
     },
     BenchSpec {
         name: "plan",
@@ -154,8 +136,6 @@ const BENCHES: &[BenchSpec] = &[
         group: "plan",
         cases: &["mppi_tdmpc_537x5x6_s50_a6", "cem_512x5x6_s50_a6"],
         torch_script: None,
-        torch_args: &[],
-        torch_output: TorchOutput::FlatLastLine,
     },
     BenchSpec {
         name: "envs",
@@ -176,8 +156,6 @@ const BENCHES: &[BenchSpec] = &[
             "swimmer_raw",
         ],
         torch_script: None,
-        torch_args: &[],
-        torch_output: TorchOutput::FlatLastLine,
     },
 ];
 
@@ -414,7 +392,7 @@ fn bench(args: &BenchArgs) -> Result<()> {
             // other has just warmed (or heated).
             let torch_first = round % 2 == 1;
             if let (true, Some(python)) = (torch_first, torch_python) {
-                torch_rounds.push(run_torch(&root, python, spec, args.threads)?);
+                torch_rounds.push(run_torch(&root, python, spec, args.threads, args.quick)?);
             }
             let medians = run_criterion(&root, &criterion_dir, spec, args)?;
             if args.rounds > 1 {
@@ -428,7 +406,7 @@ fn bench(args: &BenchArgs) -> Result<()> {
             }
             midl_rounds.push(medians);
             if let (false, Some(python)) = (torch_first, torch_python) {
-                torch_rounds.push(run_torch(&root, python, spec, args.threads)?);
+                torch_rounds.push(run_torch(&root, python, spec, args.threads, args.quick)?);
             }
         }
 
@@ -774,7 +752,7 @@ fn median_table(medians: &[(String, f64)]) -> String {
 }
 
 /// The CPU's model name, as the first `model name` line of `/proc/cpuinfo` gives it (figures
-/// differ by CPU: sessions here have run on more than one kind), or "CPU unknown".
+/// differ by CPU, and so do midl/PyTorch ratios), or "CPU unknown".
 fn cpu_model() -> String {
     fs::read_to_string("/proc/cpuinfo")
         .ok()
@@ -832,58 +810,41 @@ fn case_width<'a>(cases: impl Iterator<Item = &'a str>) -> usize {
     cases.map(str::len).max().unwrap_or(0).max("case".len())
 }
 
-/// Runs `shared/bench/<script>` (the `shared` folder lies beside the repository) and returns the
-/// JSON object it prints last.
+/// Runs `spec`'s PyTorch reference (`bench/<script>`) with `python` at `threads` threads and
+/// returns the JSON object it prints last. MKL's and OpenMP's thread counts are set in its
+/// environment too, as the script itself sets them before it loads PyTorch.
 fn run_torch(
     root: &Path,
     python: &str,
     spec: &BenchSpec,
     threads: usize,
+    quick: bool,
 ) -> Result<serde_json::Map<String, Value>> {
     let script = spec
         .torch_script
         .with_context(|| format!("`{}` has no PyTorch reference", spec.name))?;
-    let path = root.join("..").join("shared").join("bench").join(script);
+    let path = root.join(TORCH_DIR).join(script);
     ensure!(
         path.is_file(),
-        "the PyTorch reference {} is missing (shared/ must lie beside the repository)",
+        "the PyTorch reference {} is missing",
         path.display()
     );
     let mut cmd = Command::new(python);
     cmd.arg(&path)
         .args(["--threads", &threads.to_string()])
-        .args(spec.torch_args);
+        .env("OMP_NUM_THREADS", threads.to_string())
+        .env("MKL_NUM_THREADS", threads.to_string());
+    if quick {
+        cmd.arg("--quick");
+    }
     let line = format!("{cmd:?}");
     let output = cmd
         .stderr(process::Stdio::inherit())
         .output()
-        .with_context(|| format!("starting {line}"))?;
+        .with_context(|| format!("starting {line} (is `{python}` a Python interpreter?)"))?;
     ensure!(output.status.success(), "{line} failed ({})", output.status);
-    let stdout = String::from_utf8_lossy(&output.stdout);
-    match spec.torch_output {
-        TorchOutput::FlatLastLine => parse_torch_output(&stdout),
-        TorchOutput::Anchor => parse_anchor_output(&stdout, threads),
-    }
-    .with_context(|| format!("reading the output of {line}"))
-}
-
-/// The medians of `torch_anchor.py`'s output for `threads`, flattened to
-/// `{"threads": N, "<case>": median_ms, ...}`.
-fn parse_anchor_output(stdout: &str, threads: usize) -> Result<serde_json::Map<String, Value>> {
-    let all: Value =
-        serde_json::from_str(stdout.trim()).context("its output is not one JSON object")?;
-    let key = format!("threads_{threads}");
-    let Some(Value::Object(cases)) = all.get("torch").and_then(|t| t.get(&key)) else {
-        bail!("its output has no `torch.{key}` object");
-    };
-    let mut flat = serde_json::Map::new();
-    flat.insert("threads".into(), Value::from(threads));
-    for (case, v) in cases {
-        if let Some(ms) = v.get("median_ms").and_then(Value::as_f64) {
-            flat.insert(case.clone(), Value::from(ms));
-        }
-    }
-    Ok(flat)
+    parse_torch_output(&String::from_utf8_lossy(&output.stdout))
+        .with_context(|| format!("reading the output of {line}"))
 }
 
 /// The last non-empty line of the script's output, which must be a JSON object.
@@ -968,8 +929,6 @@ mod tests {
         group: "core",
         cases: &["b_case", "a_case"],
         torch_script: None,
-        torch_args: &[],
-        torch_output: TorchOutput::FlatLastLine,
     };
 
     #[test]
@@ -1178,27 +1137,6 @@ mod tests {
     }
 
     #[test]
-    fn anchor_output_gives_the_medians_of_the_thread_count() {
-        let out = r#"{
- "meta": {"torch": "2.15"},
- "torch": {
-  "threads_2": {"threads": 2, "told_update": {"median_ms": 700.0}},
-  "threads_1": {"threads": 1, "rounds": 2,
-                "told_update": {"median_ms": 1215.5, "samples_ms": [1, 2]},
-                "mppi_plan": {"median_ms": 1945.0}}
- }
-}"#;
-        let flat = parse_anchor_output(out, 1).unwrap();
-        assert_eq!(flat["threads"], 1);
-        assert_eq!(flat["told_update"], 1215.5);
-        assert_eq!(flat["mppi_plan"], 1945.0);
-        assert_eq!(flat.len(), 3, "{flat:?}");
-        let err = parse_anchor_output(out, 4).unwrap_err().to_string();
-        assert!(err.contains("torch.threads_4"), "{err}");
-        assert!(parse_anchor_output("not json", 1).is_err());
-    }
-
-    #[test]
     fn torch_output_is_its_last_json_line() {
         let out = "warming up\n{\"threads\": 1, \"b_case\": 2.0}\n\n";
         let map = parse_torch_output(out).unwrap();
@@ -1220,6 +1158,48 @@ mod tests {
             "{table}"
         );
         assert!(lines[2].trim_end().ends_with('-'), "{table}");
+    }
+
+    #[test]
+    fn every_pytorch_reference_is_in_the_repository_and_times_every_case() {
+        let mut references = 0;
+        for spec in BENCHES {
+            let Some(script) = spec.torch_script else {
+                continue;
+            };
+            references += 1;
+            let path = repo_root().join(TORCH_DIR).join(script);
+            let text = fs::read_to_string(&path)
+                .unwrap_or_else(|e| panic!("reading {}: {e}", path.display()));
+            for case in spec.cases {
+                assert!(
+                    text.contains(&format!("\"{case}\"")),
+                    "{} does not name the case `{case}`",
+                    path.display()
+                );
+            }
+        }
+        assert_eq!(references, 2, "core and told have PyTorch references");
+    }
+
+    #[test]
+    fn a_missing_pytorch_reference_is_an_error_naming_it() {
+        let tmp = TempDir::new();
+        let spec = BenchSpec {
+            torch_script: Some("torch_demo.py"),
+            ..SPEC
+        };
+        let err = run_torch(&tmp.0, "python3", &spec, 1, false)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("torch_demo.py") && err.contains("missing"),
+            "{err}"
+        );
+        let err = run_torch(&tmp.0, "python3", &SPEC, 1, false)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("no PyTorch reference"), "{err}");
     }
 
     #[test]

@@ -2,7 +2,7 @@
 //! dynamics MLP `(50+6)->1024->1024->50` with ELU, trained with MSE and Adam.
 //!
 //! Every case lives in the criterion group `core` under the names `cargo xtask bench` expects and
-//! that the PyTorch reference (`torch_core.py` in the shared bench folder) prints. Throughput is
+//! that the PyTorch reference (`bench/torch_core.py` in the repository) prints. Throughput is
 //! the number of matmul FLOPs per call, so criterion's "elem/s" reads as FLOP/s.
 //!
 //! `MIDL_THREADS` (default 1) sets the threads midl's products may use. The `matmul_*` cases

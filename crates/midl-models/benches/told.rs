@@ -1,21 +1,16 @@
-//! TOLD's benchmark cases at the shapes of the shared PyTorch anchor (`torch_anchor.py`, which
-//! takes them from MIDL's Table 9): observations 24, actions 6, latent 50, encoder 256, MLPs
-//! 1024, gate 256, batch 512, horizon 5.
+//! TOLD's benchmark cases at MIDL's Table 9 shapes, as the PyTorch reference
+//! (`bench/torch_told.py` in the repository) times them: observations 24, actions 6, latent 50,
+//! encoder 256, MLPs 1024, gate 256, batch 512, horizon 5.
 //!
-//! Criterion group `told`, with the anchor's case names:
+//! Criterion group `told`, with the reference's case names:
 //!
 //! - `told_update`: one TD-MPC update ([`Told::update`]) with a single dynamics model;
 //! - `ensemble_update`: the same with 4 latent dynamics members and the gate, `skill`
-//!   matching, each quarter of the batch from one skill (the anchor's "row i of quarter k
-//!   uses expert k");
+//!   matching, each quarter of the batch from one skill (member k rolls out quarter k);
 //! - `mppi_plan`: one plan call of midl-plan's [`Mppi`] from an encoded observation on the
 //!   gated 4-member mixture (6 iterations, 512 sequences of which 24 follow the policy,
-//!   horizon 5, 64 elites, temperature 0.5), the encoding included, as the anchor's `plan`;
+//!   horizon 5, 64 elites, temperature 0.5), the encoding included;
 //! - `mppi_plan_single`: the same on the single dynamics model of `told_update`.
-//!
-//! Differences from the anchor's update that cost time: none of substance. The anchor EMAs the
-//! target encoder and Qs every update, this model every second one (paper Table 9); the anchor
-//! has no logit penalty on the gate (a `(2560, 4)` square here).
 //!
 //! `MIDL_THREADS` (default 1) sets the threads faer may use. Before a case is timed, the bench
 //! checks that its second call allocates nothing on the calling thread (with one thread; with
@@ -65,7 +60,7 @@ fn threads() -> usize {
         .unwrap_or(1)
 }
 
-/// The anchor's batch: standard normal observations, uniform actions in [-1, 1], standard
+/// The reference's batch: standard normal observations, uniform actions in [-1, 1], standard
 /// normal rewards; sequence `i` from skill `i / (B / 4)` (for the ensemble).
 fn batch() -> SequenceBatch {
     let mut rng = Seeds::new(0).fork("data", 0);
@@ -108,7 +103,7 @@ fn bench_told(c: &mut Criterion) {
     }
 
     // Planning: 488 Gaussian sequences plus int(mixture_coef · 488) = 24 policy sequences,
-    // 512 in all, as the anchor's MPPI_SAMPLES and MPPI_PI_TRAJS.
+    // 512 in all, as the reference's GAUSSIAN and PI_TRAJS.
     let mppi_cfg = MppiConfig {
         num_samples: 488,
         mixture_coef: 24.5 / 488.0,
@@ -132,7 +127,7 @@ fn bench_told(c: &mut Criterion) {
         let mut action = vec![0.0f32; ACTION_DIM];
         let mut rng = Seeds::new(0).fork("plan", 0);
         let mut plan = || {
-            // The first call of an episode, as the anchor's (no warm start).
+            // The first call of an episode, as the reference's (no warm start).
             mppi.reset();
             told.encode(obs.as_ref(), z.as_mut());
             for (j, s) in state.iter_mut().enumerate() {
