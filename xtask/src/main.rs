@@ -17,6 +17,7 @@ use serde_json::Value;
 
 mod mujoco;
 mod native;
+mod plot;
 mod reproduce;
 
 const USAGE: &str = "\

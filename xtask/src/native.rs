@@ -517,45 +517,84 @@ fn summary_md(
     let _ = writeln!(
         md,
         "`curves.png`: one panel per task, in the table's order, left to right; each line is the \
-         training-episode return against environment steps (0 to {}; y from 0 to 1000), mean \
-         over seeds: MIDL blue, UMP orange, Oracle green. Training episodes plan with exploration \
-         noise, so they sit below the evaluation returns.",
+         training-episode return against environment steps (0 to {}), mean over seeds: MIDL \
+         blue, UMP orange, Oracle green, as its legend says. Training episodes plan with \
+         exploration noise, so they sit below the evaluation returns.",
         s.finetune_steps
     );
     md
 }
 
+/// The methods' colours in [`METHODS`]' order, and their names in the legend.
+const METHOD_STYLES: [(RGBColor, &str); 3] = [
+    (RGBColor(31, 119, 180), "MIDL"),
+    (RGBColor(255, 127, 14), "UMP"),
+    (RGBColor(44, 160, 44), "Oracle (TD-MPC from scratch)"),
+];
+
+/// Writes `curves.png`: a title and a legend across the top, then one panel per task (titled
+/// `domain / task`) of the training-episode return against environment steps (0 to `max_step`),
+/// mean over seeds, one line per method.
+///
+/// # Errors
+/// When the font cannot be loaded ([`crate::plot::load_font`]) or the file cannot be written.
 fn draw_curves(
     path: &Path,
     results: &BTreeMap<(&str, &str, &str), Vec<Finetuned>>,
     max_step: f64,
 ) -> Result<()> {
-    let colours = [
-        RGBColor(31, 119, 180),
-        RGBColor(255, 127, 14),
-        RGBColor(44, 160, 44),
-    ];
+    use crate::plot::{self, Mark};
+    const PANEL: (u32, u32) = (340, 260);
+    const TOP: u32 = 44 + 36;
+    plot::load_font()?;
     let panels: Vec<(&str, &str)> = DOMAINS
         .iter()
         .flat_map(|(d, ts)| ts.iter().map(move |t| (*d, *t)))
         .collect();
     let cols = 4;
     let rows = panels.len().div_ceil(cols);
-    let root = BitMapBackend::new(path, (300 * cols as u32, 220 * rows as u32)).into_drawing_area();
+    let size = (PANEL.0 * cols as u32, TOP + PANEL.1 * rows as u32);
+    let root = BitMapBackend::new(path, size).into_drawing_area();
     let err = |e: String| anyhow::anyhow!("drawing {}: {e}", path.display());
     root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
-    let areas = root.split_evenly((rows, cols));
+    let (top, grid) = root.split_vertically(TOP);
+    let (title, legend) = top.split_vertically(44);
+    let seeds = results.values().map(Vec::len).max().unwrap_or(0);
+    let heading = format!(
+        "Native domains: training-episode return while finetuning, mean over {seeds} seed{}",
+        if seeds == 1 { "" } else { "s" }
+    );
+    plot::title(&title, &heading).map_err(|e| err(e.to_string()))?;
+    let entries: Vec<(Mark, &str)> = METHOD_STYLES
+        .iter()
+        .map(|&(c, name)| (Mark::Line(c, 3), name))
+        .collect();
+    plot::legend(&legend, &entries).map_err(|e| err(e.to_string()))?;
+    let areas = grid.split_evenly((rows, cols));
     for ((domain, task), area) in panels.iter().zip(&areas) {
         let mut chart = ChartBuilder::on(area)
-            .margin(12)
+            .margin(8)
+            .margin_right(18)
+            .caption(
+                format!("{domain} / {task}"),
+                plot::text(plot::PANEL_TITLE_SIZE),
+            )
+            .x_label_area_size(40)
+            .y_label_area_size(52)
             .build_cartesian_2d(0.0..max_step, 0.0..1000.0)
             .map_err(|e| err(e.to_string()))?;
         chart
             .configure_mesh()
-            .disable_x_mesh()
-            .disable_y_mesh()
-            .x_labels(0)
-            .y_labels(0)
+            .light_line_style(RGBColor(235, 235, 235))
+            .bold_line_style(RGBColor(215, 215, 215))
+            .x_labels(6)
+            .y_labels(6)
+            .x_label_formatter(&|x| plot::steps_label(*x))
+            .y_label_formatter(&|y| format!("{y:.0}"))
+            .label_style(plot::text(plot::TICK_SIZE))
+            .axis_desc_style(plot::text(plot::LABEL_SIZE))
+            .x_desc("environment steps")
+            .y_desc("episode return")
             .draw()
             .map_err(|e| err(e.to_string()))?;
         for (m, method) in METHODS.iter().enumerate() {
@@ -571,7 +610,7 @@ fn draw_curves(
                 })
                 .collect();
             chart
-                .draw_series(LineSeries::new(line, colours[m].stroke_width(2)))
+                .draw_series(LineSeries::new(line, METHOD_STYLES[m].0.stroke_width(2)))
                 .map_err(|e| err(e.to_string()))?;
         }
     }
@@ -609,6 +648,34 @@ mod tests {
         let e = parse_args(&args(&["--scale", "huge"])).unwrap_err();
         assert!(e.to_string().contains("unknown scale `huge`"), "{e}");
         assert!(parse_args(&args(&["--seeds", "0"])).is_err());
+    }
+
+    #[test]
+    fn draws_the_curves_with_their_text() {
+        let dir = std::env::temp_dir().join(format!("xtask-curves-test-{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("curves.png");
+        let run = |slope: f64| Finetuned {
+            eval_return: 0.0,
+            early_return: 0.0,
+            curve: (1..=10)
+                .map(|i| (i as f64 * 1000.0, slope * i as f64))
+                .collect(),
+            seconds: 1.0,
+        };
+        let mut results = BTreeMap::new();
+        for (domain, tasks) in DOMAINS {
+            for task in tasks {
+                for (m, method) in METHODS.iter().enumerate() {
+                    let slope = 30.0 * (m + 1) as f64;
+                    results.insert((domain, *task, *method), vec![run(slope), run(slope + 5.0)]);
+                }
+            }
+        }
+        draw_curves(&path, &results, 10_000.0).unwrap();
+        let bytes = fs::read(&path).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG");
+        fs::remove_dir_all(dir).unwrap();
     }
 
     #[test]

@@ -519,11 +519,12 @@ fn summary_md(
     let _ = writeln!(
         s,
         "`toy.png` has one panel per row of the first table, in its order, four to a line, each from \
-         seed 0. Small grey arrows: the true wind field. Dots: the states each skill visited (the \
-         latest in its sub-buffer), in the skill's colour: skill 1 blue, 2 orange, 3 green, 4 red, \
-         the exploration skill z' grey. In each quadrant, the thick dark grey arrow is the true wind \
+         seed 0 and titled with the row's experiment; the legend runs across the top. Small light \
+         grey arrows: the true wind field. Dots: the states each skill visited (the latest in its \
+         sub-buffer), in the skill's colour: skill 1 blue, 2 orange, 3 green, 4 red, the \
+         exploration skill z' grey. In each quadrant, the thick dark grey arrow is the true wind \
          and the coloured arrows are the learned winds of the members nearest to it, member k in \
-         skill k's colour. The figure has no text."
+         skill k's colour."
     );
     let _ = writeln!(s, "\n## Reading the paper\n");
     let _ = writeln!(
@@ -565,6 +566,7 @@ fn figure_panels(
             debug_assert_eq!(r.seed, 0);
             let visits = read_visits(&r.dir.join("visits.csv"))?;
             Ok(figure::Panel {
+                title: exp.label.clone(),
                 true_winds: r.true_winds.clone(),
                 learned: r.learned.clone(),
                 visits,

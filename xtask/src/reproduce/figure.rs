@@ -1,11 +1,12 @@
 //! The toy's figure: one panel per experiment (seed 0), drawn with plotters' bitmap backend.
 //!
-//! Each panel shows the plane around the origin with the quadrant axes; the true wind field as
-//! small grey arrows; the states each skill visited as dots in the skill's colour (`z'` in grey);
-//! and, in each quadrant, the true wind as a thick grey arrow with the learned wind of every
-//! member matched nearest to it drawn over it in the member's colour (member `k` shares skill
-//! `k`'s colour). The figure has no text, so it renders without any font on any machine; the
-//! summary's caption explains the colours.
+//! A title and a legend run across the top. Each panel, titled with its experiment's row of the
+//! summary, shows the plane around the origin (position x and y, with tick values) with the
+//! quadrant axes; the true wind field as small light grey arrows; the states each skill visited
+//! as dots in the skill's colour (`z'` in grey); and, in each quadrant, the true wind as a thick
+//! dark grey arrow with the learned wind of every member matched nearest to it drawn over it in
+//! the member's colour (member `k` shares skill `k`'s colour). Text uses the font of
+//! [`crate::plot`].
 
 use std::path::Path;
 
@@ -13,9 +14,13 @@ use anyhow::{Context, Result};
 use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
+use crate::plot::{self, Mark};
+
 /// One panel's data.
 #[derive(Debug, Clone)]
 pub struct Panel {
+    /// The panel's title: the experiment's row label.
+    pub title: String,
     /// True winds, quadrants I to IV.
     pub true_winds: Vec<[f64; 2]>,
     /// Each member's learned wind.
@@ -32,8 +37,14 @@ pub const SKILL_COLOURS: [RGBColor; 4] = [
     RGBColor(214, 39, 40),
 ];
 const GREY: RGBColor = RGBColor(150, 150, 150);
-const PANEL: u32 = 320;
+const FIELD: RGBColor = RGBColor(200, 200, 200);
+const TRUE_WIND: RGBColor = RGBColor(90, 90, 90);
+/// A panel's size in pixels: its plotting area is about square.
+const PANEL: (u32, u32) = (400, 430);
 const COLUMNS: usize = 4;
+/// The bands above the panels: the title, then the legend.
+const TITLE_BAND: u32 = 44;
+const LEGEND_BAND: u32 = 36;
 
 fn colour(skill: usize, num_members: usize) -> RGBColor {
     if skill >= num_members {
@@ -44,13 +55,39 @@ fn colour(skill: usize, num_members: usize) -> RGBColor {
 }
 
 /// Writes the figure as a PNG.
+///
+/// # Errors
+/// When the font cannot be loaded ([`plot::load_font`]) or the file cannot be written.
 pub fn draw(path: &Path, panels: &[Panel]) -> Result<()> {
+    plot::load_font()?;
+    let columns = panels.len().clamp(1, COLUMNS);
     let rows = panels.len().div_ceil(COLUMNS).max(1);
-    let size = (PANEL * COLUMNS as u32, PANEL * rows as u32);
+    let size = (
+        PANEL.0 * columns as u32,
+        TITLE_BAND + LEGEND_BAND + PANEL.1 * rows as u32,
+    );
     let root = BitMapBackend::new(path, size).into_drawing_area();
     let err = |e: String| anyhow::anyhow!("drawing {}: {e}", path.display());
     root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
-    let areas = root.split_evenly((rows, COLUMNS));
+    let (top, grid) = root.split_vertically(TITLE_BAND + LEGEND_BAND);
+    let (title, legend) = top.split_vertically(TITLE_BAND);
+    plot::title(
+        &title,
+        "Quadrant-wind toy, seed 0: the learned wind of each member against the true winds",
+    )
+    .map_err(|e| err(e.to_string()))?;
+    let mut entries: Vec<(Mark, String)> = SKILL_COLOURS
+        .iter()
+        .enumerate()
+        .map(|(k, &c)| (Mark::Dot(c), format!("skill & member {}", k + 1)))
+        .collect();
+    entries.push((Mark::Dot(GREY), "z' (exploration)".into()));
+    entries.push((Mark::Arrow(TRUE_WIND, 4), "true wind".into()));
+    entries.push((Mark::Arrow(SKILL_COLOURS[0], 2), "learned wind".into()));
+    entries.push((Mark::Arrow(FIELD, 1), "wind field".into()));
+    let entries: Vec<(Mark, &str)> = entries.iter().map(|(m, l)| (*m, l.as_str())).collect();
+    plot::legend(&legend, &entries).map_err(|e| err(e.to_string()))?;
+    let areas = grid.split_evenly((rows, columns));
     for (panel, area) in panels.iter().zip(&areas) {
         draw_panel(area, panel).map_err(|e| err(e.to_string()))?;
     }
@@ -82,7 +119,23 @@ fn draw_panel(
         * 1.05;
     let mut chart: Chart = ChartBuilder::on(area)
         .margin(8)
+        .margin_right(16)
+        .caption(&panel.title, plot::text(plot::PANEL_TITLE_SIZE))
+        .x_label_area_size(40)
+        .y_label_area_size(48)
         .build_cartesian_2d(-half..half, -half..half)?;
+    chart
+        .configure_mesh()
+        .disable_mesh()
+        .x_labels(5)
+        .y_labels(5)
+        .x_label_formatter(&|v| format!("{v:.1}"))
+        .y_label_formatter(&|v| format!("{v:.1}"))
+        .label_style(plot::text(plot::TICK_SIZE))
+        .axis_desc_style(plot::text(plot::LABEL_SIZE))
+        .x_desc("position x")
+        .y_desc("position y")
+        .draw()?;
     let plot = chart.plotting_area();
     plot.draw(&Rectangle::new(
         [(-half, -half), (half, half)],
@@ -110,7 +163,7 @@ fn draw_panel(
                 &mut chart,
                 (x, y),
                 (w[0] * scale * 0.3, w[1] * scale * 0.3),
-                RGBColor(200, 200, 200),
+                FIELD,
                 1,
             )?;
         }
@@ -128,13 +181,7 @@ fn draw_panel(
     let centres = [(0.5, 0.5), (-0.5, 0.5), (-0.5, -0.5), (0.5, -0.5)];
     for (q, w) in panel.true_winds.iter().enumerate() {
         let c = (centres[q].0 * half, centres[q].1 * half);
-        arrow(
-            &mut chart,
-            c,
-            (w[0] * scale, w[1] * scale),
-            RGBColor(90, 90, 90),
-            7,
-        )?;
+        arrow(&mut chart, c, (w[0] * scale, w[1] * scale), TRUE_WIND, 7)?;
     }
     for (m, w) in panel.learned.iter().enumerate() {
         let q = (0..panel.true_winds.len())
@@ -196,12 +243,13 @@ mod tests {
     use super::*;
 
     #[test]
-    fn renders_a_png_without_fonts() {
+    fn renders_a_png_with_its_text() {
         let dir = std::env::temp_dir().join(format!("midl-figure-test-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let path = dir.join("toy.png");
         let winds = vec![[0.2, 0.2], [-0.2, 0.2], [-0.2, -0.2], [0.2, -0.2]];
         let panel = Panel {
+            title: "MIDL + EM, winds at 0°, 100°, 225° and 300°".into(),
             true_winds: winds.clone(),
             learned: vec![winds[2], winds[0], winds[0], [0.1, -0.25]],
             visits: (0..200)
