@@ -14,10 +14,9 @@ ELU and PyTorch's default initialisation, in float32.
   ``(m, k) @ (k, n)``.
 
 Adam is PyTorch's fused implementation (``fused=True``, one pass over each parameter's
-values, gradients and moments), the fastest of its three on the CPU: in an alternating
-measurement at one thread the default (a loop of tensor operations per parameter) took about
-1.3x as long on ``ensemble4_step_b512``. Inputs and targets are standard normal draws, made
-once; only the calls are timed.
+values, gradients and moments), the fastest of its implementations on the CPU
+(``docs/performance.md``). Inputs and targets are standard normal draws, made once; only the
+calls are timed.
 
     python bench/torch_core.py --threads 1
 """

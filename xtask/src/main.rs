@@ -548,8 +548,8 @@ fn medians_over_rounds(rounds: &[Vec<(String, f64)>]) -> Vec<(String, f64)> {
         .collect()
 }
 
-/// The PyTorch reference's figures over the rounds: each number the median of the rounds'
-/// (the other values as the first round has them).
+/// The PyTorch reference's figures over the rounds: each case's time the median of the rounds'
+/// (the other values, the thread count among them, as the first round has them).
 fn torch_medians_over_rounds(
     rounds: &[serde_json::Map<String, Value>],
 ) -> serde_json::Map<String, Value> {
@@ -559,7 +559,7 @@ fn torch_medians_over_rounds(
             .iter()
             .filter_map(|r| r.get(case).and_then(Value::as_f64))
             .collect();
-        if value.is_number() && !values.is_empty() {
+        if case != "threads" && value.is_number() && !values.is_empty() {
             *value = Value::from(median(&values));
         }
     }
@@ -1107,6 +1107,7 @@ mod tests {
             .collect();
         let pooled = torch_medians_over_rounds(&torch);
         assert_eq!(pooled.get("a").and_then(Value::as_f64), Some(20.0));
+        assert_eq!(pooled["threads"], serde_json::json!(1));
         // Per-round ratios of `a`: 0.5, 1.5, 0.5; `b` has no reference figure.
         let table = rounds_table(&medians_over_rounds(&midl), &midl, &torch);
         let row_a = table.lines().find(|l| l.starts_with("a ")).unwrap();

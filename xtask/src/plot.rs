@@ -137,6 +137,17 @@ pub fn legend(area: &Area<'_>, entries: &[(Mark, &str)]) -> DrawResult {
     Ok(())
 }
 
+/// A tick label for a coordinate: at most two decimals, no trailing zeros (`-20`, `0.5`, `1.25`).
+pub fn number_label(x: f64) -> String {
+    let s = format!("{x:.2}");
+    let s = s.trim_end_matches('0').trim_end_matches('.');
+    if s == "-0" {
+        "0".to_owned()
+    } else {
+        s.to_owned()
+    }
+}
+
 /// A tick label for a step count: `0`, `500`, `2.5k`, `10k`, `1.5M`.
 pub fn steps_label(x: f64) -> String {
     let (value, suffix) = if x.abs() >= 1e6 {
@@ -182,6 +193,15 @@ mod tests {
             "{err}"
         );
         fs::remove_dir_all(dir).unwrap();
+    }
+
+    #[test]
+    fn number_labels_drop_trailing_zeros() {
+        let labels: Vec<String> = [-20.0, 0.0, -0.001, 0.5, 1.25, 2.0 / 3.0]
+            .into_iter()
+            .map(number_label)
+            .collect();
+        assert_eq!(labels, ["-20", "0", "0", "0.5", "1.25", "0.67"]);
     }
 
     #[test]

@@ -83,7 +83,10 @@ pub fn draw(path: &Path, panels: &[Panel]) -> Result<()> {
         .collect();
     entries.push((Mark::Dot(GREY), "z' (exploration)".into()));
     entries.push((Mark::Arrow(TRUE_WIND, 4), "true wind".into()));
-    entries.push((Mark::Arrow(SKILL_COLOURS[0], 2), "learned wind".into()));
+    entries.push((
+        Mark::Arrow(SKILL_COLOURS[0], 2),
+        "learned wind (member's colour)".into(),
+    ));
     entries.push((Mark::Arrow(FIELD, 1), "wind field".into()));
     let entries: Vec<(Mark, &str)> = entries.iter().map(|(m, l)| (*m, l.as_str())).collect();
     plot::legend(&legend, &entries).map_err(|e| err(e.to_string()))?;
@@ -127,10 +130,10 @@ fn draw_panel(
     chart
         .configure_mesh()
         .disable_mesh()
-        .x_labels(5)
-        .y_labels(5)
-        .x_label_formatter(&|v| format!("{v:.1}"))
-        .y_label_formatter(&|v| format!("{v:.1}"))
+        .x_labels(7)
+        .y_labels(7)
+        .x_label_formatter(&|v| plot::number_label(*v))
+        .y_label_formatter(&|v| plot::number_label(*v))
         .label_style(plot::text(plot::TICK_SIZE))
         .axis_desc_style(plot::text(plot::LABEL_SIZE))
         .x_desc("position x")
