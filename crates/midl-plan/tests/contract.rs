@@ -66,13 +66,29 @@ fn every_planner_beats_random_actions_on_the_double_integrator() {
             x = sys.next(&x, &u);
         }
     }
+    // Doing nothing: zero actions for the whole episode.
+    let mut idle = 0.0;
+    let mut x = X0.to_vec();
+    for _ in 0..40 {
+        idle += sys.cost(&x, &[0.0, 0.0]);
+        x = sys.next(&x, &[0.0, 0.0]);
+    }
     let (optimal, _, _) = lqr_episode(&sys, &k, &X0, 40);
     for (name, mut planner) in planners(5) {
         let mut model = sys.rollout(Some(&p));
         let mut rng = Seeds::new(0).fork("plan", 0);
         let (cost, _) = planner_episode(&sys, planner.as_mut(), &mut model, &mut rng, &X0, 40);
-        eprintln!("{name}: cost {cost:.4}, random {random:.4}, LQR {optimal:.4}");
+        eprintln!(
+            "{name}: cost {cost:.4}, random {random:.4}, zero actions {idle:.4}, LQR {optimal:.4}"
+        );
         assert!(cost < 0.25 * random, "{name}: {cost} vs random {random}");
+        // A planner that does nothing meets the bound above; a planner must close nine tenths of the
+        // gap between doing nothing and the optimal controller (measured: MPPI 0.76, CEM 0.59,
+        // zero actions 7.2, LQR 0.58).
+        assert!(
+            cost < optimal + 0.1 * (idle - optimal),
+            "{name}: {cost}, zero actions {idle}, LQR {optimal}"
+        );
         assert!(
             cost >= optimal * (1.0 - 1e-6),
             "{name} beat LQR: {cost} < {optimal}"
