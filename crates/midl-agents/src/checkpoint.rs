@@ -94,6 +94,10 @@ struct LoopState {
     metrics_bytes: u64,
     /// Wall-clock seconds of the run so far, as `f64` bits.
     seconds: u64,
+    /// The kinds of CPU the run computed on, oldest first ([`crate::cpu`]; empty in
+    /// checkpoints written before they were recorded).
+    #[serde(default)]
+    cpus: Vec<crate::cpu::CpuKind>,
 }
 
 /// The newest complete checkpoint in the run folder `run`, if any (see the module docs).
@@ -482,6 +486,7 @@ impl Pretrainer<'_> {
             metrics: self.metrics.rows.iter().map(row_bits).collect(),
             metrics_bytes,
             seconds: self.seconds().to_bits(),
+            cpus: self.cpus.clone(),
         };
         let json = serde_json::to_vec(&state).expect("a checkpoint state serialises");
         finish_write(run, &tmp, &tensors, &json)
@@ -591,6 +596,8 @@ impl Pretrainer<'_> {
         self.last.ddpg.target_q = d[2];
         self.metrics.rows = st.metrics.iter().map(row_from_bits).collect();
         self.prior_seconds = f64::from_bits(st.seconds);
+        self.cpus = crate::cpu::resumed_on(st.cpus, crate::cpu::CpuKind::current());
+        crate::cpu::warn_if_moved(&self.cpus);
         Ok(st.metrics_bytes)
     }
 }

@@ -73,6 +73,16 @@ pub enum Error {
         /// Why, as a sentence fragment.
         reason: String,
     },
+    /// The run stopped because [`RunControl::stop`](crate::RunControl::stop) was set, after
+    /// writing a checkpoint at `step`: `midl pretrain --resume` (or `finetune --resume`) of its
+    /// folder continues it to the bytes of a run never stopped.
+    #[error("stopped on request at step {step}, checkpoint written to {}", path.display())]
+    Stopped {
+        /// The checkpoint folder.
+        path: PathBuf,
+        /// The environment steps done.
+        step: usize,
+    },
     /// An output file or folder could not be written.
     #[error("writing {path}: {source}")]
     Io {

@@ -101,6 +101,7 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod cpu;
 pub mod ddpg;
 mod error;
 pub mod eval;

@@ -199,6 +199,8 @@ pub(crate) struct Pretrainer<'c> {
     start: Instant,
     /// Seconds spent before this process resumed the run (0 for a fresh run).
     pub prior_seconds: f64,
+    /// The kinds of CPU the run computed on, oldest first ([`crate::cpu`]).
+    pub(crate) cpus: Vec<crate::cpu::CpuKind>,
     pub env: TimeLimit<PointMassWind>,
     true_winds: [[f64; 2]; 4],
     pub ensemble: Ensemble,
@@ -280,6 +282,7 @@ impl<'c> Pretrainer<'c> {
             config,
             start,
             prior_seconds: 0.0,
+            cpus: vec![crate::cpu::CpuKind::current()],
             env,
             true_winds,
             ensemble,

@@ -13,6 +13,8 @@
 //!   run.
 
 use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 use midl_envs::point_mass_wind::quadrant;
 use serde::{Deserialize, Serialize};
@@ -63,6 +65,10 @@ pub struct RunResult {
     pub steps_per_second: f64,
     /// Threads midl-core used.
     pub threads: usize,
+    /// Set when the run was resumed on another kind of CPU than it started on, saying which
+    /// ([`crate::cpu::note`]); absent otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cpu_note: Option<String>,
 }
 
 impl RunResult {
@@ -102,6 +108,7 @@ impl RunResult {
             seconds: outcome.seconds,
             steps_per_second: config.steps as f64 / outcome.seconds.max(1e-12),
             threads: config.threads,
+            cpu_note: None,
         }
     }
 }
@@ -153,8 +160,9 @@ fn serde_plain<E: Serialize>(e: &E) -> String {
         .unwrap_or_default()
 }
 
-/// How far [`run_pretrain_with`] and [`resume_pretrain`] go: a test hook.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+/// How far [`run_pretrain_with`] and [`resume_pretrain`] go (and the latent runs): a stop for
+/// tests, a stop on request, and the progress line.
+#[derive(Debug, Clone, Default)]
 pub struct RunControl {
     /// Stop after this many environment steps (after the checkpoint of that step, if one is
     /// due), leaving the folder as a kill between two steps would: what was written so far and
@@ -164,6 +172,20 @@ pub struct RunControl {
     /// episode's return), redrawn at most five times a second; only when stderr is a terminal,
     /// so that logs and pipes get none. The `midl` binary turns it on.
     pub progress: bool,
+    /// A stop request, set from elsewhere (the `midl` binary sets it on SIGTERM or SIGINT).
+    /// Checked between steps: once it is set, the toy stops after the step it is in, a latent
+    /// run at the end of the episode it is in (the only place its checkpoint can be taken),
+    /// writes a checkpoint there whether or not `checkpoint_every` asks for one, and returns
+    /// [`Error::Stopped`]; a resume then ends with the bytes of a run never stopped. A run
+    /// whose last step comes first finishes as usual.
+    pub stop: Option<Arc<AtomicBool>>,
+}
+
+impl RunControl {
+    /// Whether [`RunControl::stop`] is set.
+    pub(crate) fn stop_requested(&self) -> bool {
+        self.stop.as_ref().is_some_and(|s| s.load(Ordering::SeqCst))
+    }
 }
 
 /// The progress line of [`RunControl::progress`].
@@ -421,7 +443,9 @@ fn drive(
             metrics.append_line(&row.to_csv())?;
         }
         let n = run.steps_done;
-        if every > 0 && n.is_multiple_of(every) && !run.is_done() {
+        let due = every > 0 && n.is_multiple_of(every) && !run.is_done();
+        let stop = control.stop_requested() && !run.is_done();
+        if due || stop {
             metrics.sync()?;
             run.save_checkpoint(dir.path(), metrics.bytes)?;
         }
@@ -431,19 +455,32 @@ fn drive(
         if control.stop_after == Some(n) {
             return Ok(None);
         }
+        if stop {
+            if let Some(p) = &progress {
+                p.finish();
+            }
+            return Err(Error::Stopped {
+                path: dir.path().join(checkpoint::DIR),
+                step: n,
+            });
+        }
     }
     if let Some(p) = &progress {
         p.finish();
     }
     metrics.sync()?;
     let config = run.config;
+    let cpu_note = crate::cpu::note(&run.cpus);
     let outcome = run.finish();
     let mut visits = String::from("skill,x,y\n");
     for (z, x, y) in &outcome.visits {
         visits.push_str(&format!("{z},{x},{y}\n"));
     }
     dir.write("visits.csv", visits.as_bytes())?;
-    let result = RunResult::new(config, &outcome);
+    let result = RunResult {
+        cpu_note,
+        ..RunResult::new(config, &outcome)
+    };
     let json = serde_json::to_string_pretty(&result).expect("a run result serialises") + "\n";
     dir.write("result.json", json.as_bytes())?;
     Ok(Some(result))

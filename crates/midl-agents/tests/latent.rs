@@ -377,3 +377,40 @@ fn the_oracle_reaches_the_reacher_targets() {
     let mean = returns.iter().sum::<f64>() / 2.0;
     assert!(mean > 650.0, "reacher: the Oracle's mean return {mean:.1}");
 }
+
+#[test]
+fn a_stop_request_checkpoints_at_the_episode_end_and_resumes_to_the_same_bytes() {
+    // No `checkpoint_every`: the stop writes its own checkpoint at the end of the episode it
+    // comes in (200-step episodes): the first, then the second after a resume.
+    let cfg = config(&["steps=1000", "seed=4"]);
+    let root = scratch("stop");
+    let whole = untimed(
+        run_latent_pretrain(&cfg, &root.join("whole"), RunControl::default())
+            .unwrap()
+            .unwrap(),
+    );
+    let stop_now = || RunControl {
+        stop: Some(std::sync::Arc::new(std::sync::atomic::AtomicBool::new(
+            true,
+        ))),
+        ..RunControl::default()
+    };
+    let dir = root.join("run");
+    let err = run_latent_pretrain(&cfg, &dir, stop_now()).unwrap_err();
+    assert!(
+        matches!(&err, Error::Stopped { step: 200, path } if *path == dir.join("checkpoint")),
+        "{err}"
+    );
+    let err = resume_latent(&dir, stop_now()).unwrap_err();
+    assert!(matches!(err, Error::Stopped { step: 400, .. }), "{err}");
+    let resumed = resume_latent(&dir, RunControl::default()).unwrap().unwrap();
+    assert_eq!(resumed.cpu_note, None, "one kind of CPU");
+    assert_eq!(untimed(resumed), whole);
+    for file in ["metrics.csv", "model.safetensors", "target.safetensors"] {
+        assert!(
+            read(&dir, file) == read(&root.join("whole"), file),
+            "{file} differs after two stops"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&root);
+}

@@ -218,3 +218,71 @@ fn a_truncated_or_foreign_checkpoint_is_one_error_naming_the_file() {
     assert!(err.contains("state.json"), "{err}");
     std::fs::remove_dir_all(root).unwrap();
 }
+
+/// A control whose stop request is already set.
+fn stop_now() -> RunControl {
+    RunControl {
+        stop: Some(std::sync::Arc::new(std::sync::atomic::AtomicBool::new(
+            true,
+        ))),
+        ..RunControl::default()
+    }
+}
+
+#[test]
+fn a_stop_request_writes_a_checkpoint_and_the_resumed_run_ends_with_the_same_bytes() {
+    // Without `checkpoint_every` the stop still writes one, after the step the run is in.
+    let mut config = config(&["method=midl", "matching=em"]);
+    config.checkpoint_every = 0;
+    let root = scratch("stop");
+    let whole_dir = root.join("whole");
+    let whole = untimed(run_pretrain(&config, &whole_dir).unwrap());
+    let dir = root.join("run");
+    let err = run_pretrain_with(&config, &dir, stop_now()).unwrap_err();
+    assert!(
+        matches!(&err, Error::Stopped { step: 1, path } if *path == dir.join("checkpoint")),
+        "{err}"
+    );
+    assert!(dir.join("checkpoint/state.json").is_file());
+    let err = resume_pretrain(&dir, stop_now()).unwrap_err();
+    assert!(matches!(err, Error::Stopped { step: 2, .. }), "{err}");
+    // A request from another thread, at whatever step the run has reached by then (most
+    // likely inside an episode); the run may also finish first.
+    let flag = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let setter = {
+        let flag = std::sync::Arc::clone(&flag);
+        std::thread::spawn(move || {
+            std::thread::sleep(std::time::Duration::from_millis(30));
+            flag.store(true, std::sync::atomic::Ordering::SeqCst);
+        })
+    };
+    let control = RunControl {
+        stop: Some(flag),
+        ..RunControl::default()
+    };
+    let resumed = match resume_pretrain(&dir, control) {
+        Err(Error::Stopped { .. }) => resume_pretrain(&dir, RunControl::default()),
+        other => other,
+    };
+    setter.join().unwrap();
+    let resumed = resumed.unwrap().expect("the resumed run ends");
+    assert_eq!(resumed.cpu_note, None, "one kind of CPU");
+    assert_eq!(untimed(resumed), whole);
+    for file in ["metrics.csv", "visits.csv", "config.toml"] {
+        assert!(
+            read(&dir, file) == read(&whole_dir, file),
+            "{file} differs after two stops"
+        );
+    }
+    // A stop request that comes with the last step lets the run finish.
+    config.checkpoint_every = 333;
+    let last = root.join("last");
+    assert!(run_pretrain_with(&config, &last, stop_at(999))
+        .unwrap()
+        .is_none());
+    let finished = resume_pretrain(&last, stop_now())
+        .unwrap()
+        .expect("the last step ends the run");
+    assert_eq!(untimed(finished), whole);
+    std::fs::remove_dir_all(root).unwrap();
+}

@@ -63,6 +63,10 @@ struct LatentState {
     rows: Vec<[u64; 14]>,
     metrics_bytes: u64,
     seconds: u64,
+    /// The kinds of CPU the run computed on, oldest first ([`crate::cpu`]; empty in
+    /// checkpoints written before they were recorded).
+    #[serde(default)]
+    cpus: Vec<crate::cpu::CpuKind>,
 }
 
 fn losses_bits(l: &ToldLosses) -> [u64; 8] {
@@ -205,6 +209,7 @@ impl LatentTrainer {
             rows: self.rows.iter().map(row_bits).collect(),
             metrics_bytes,
             seconds: self.seconds().to_bits(),
+            cpus: self.cpus.clone(),
         };
         let json = serde_json::to_vec(&state).expect("a checkpoint state serialises");
         finish_write(run, &tmp, &tensors, &json)
@@ -292,6 +297,8 @@ impl LatentTrainer {
         self.intrinsic_sum = 0.0;
         self.intrinsic_count = 0;
         self.prior_seconds = f64::from_bits(st.seconds);
+        self.cpus = crate::cpu::resumed_on(st.cpus, crate::cpu::CpuKind::current());
+        crate::cpu::warn_if_moved(&self.cpus);
         Ok(st.metrics_bytes)
     }
 }

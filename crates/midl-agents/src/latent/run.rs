@@ -43,6 +43,10 @@ pub struct LatentResult {
     pub eval_return: Option<f64>,
     /// Wall time of the run in seconds.
     pub seconds: f64,
+    /// Set when the run was resumed on another kind of CPU than it started on, saying which
+    /// ([`crate::cpu::note`]); absent otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cpu_note: Option<String>,
 }
 
 /// `launch.json`: what a resume needs to restart a run killed before its first checkpoint.
@@ -54,7 +58,8 @@ struct Launch {
 }
 
 /// Runs `trainer` to the end (or `control`'s stop), writing rows as episodes end and
-/// checkpoints as they fall due; `false` when stopped early.
+/// checkpoints as they fall due; `false` when stopped early by `stop_after`; on a stop request
+/// a checkpoint at the end of the episode, then [`Error::Stopped`].
 fn drive(
     trainer: &mut LatentTrainer,
     dir: &RunDir,
@@ -76,9 +81,19 @@ fn drive(
             if trainer.is_done() {
                 break;
             }
-            if trainer.checkpoint_due() {
+            let stop = control.stop_requested();
+            if trainer.checkpoint_due() || stop {
                 metrics.sync()?;
                 trainer.save_checkpoint(dir.path(), metrics.bytes)?;
+            }
+            if stop {
+                if let Some(p) = &progress {
+                    p.finish();
+                }
+                return Err(Error::Stopped {
+                    path: dir.path().join(CHECKPOINT_DIR),
+                    step: trainer.env_steps(),
+                });
             }
         }
         if let Some(p) = &mut progress {
@@ -193,6 +208,7 @@ fn complete(
         eval_returns,
         eval_return,
         seconds: trainer.seconds(),
+        cpu_note: crate::cpu::note(&trainer.cpus),
     };
     write_result(&dir, &result)?;
     Ok(Some(result))

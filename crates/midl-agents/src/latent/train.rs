@@ -183,6 +183,8 @@ pub struct LatentTrainer {
     pub(super) prior_seconds: f64,
     /// The environment step of the last checkpoint (0 before the first).
     pub(super) checkpointed_at: usize,
+    /// The kinds of CPU the run computed on, oldest first ([`crate::cpu`]).
+    pub(crate) cpus: Vec<crate::cpu::CpuKind>,
 }
 
 impl LatentTrainer {
@@ -287,6 +289,7 @@ impl LatentTrainer {
             started: Instant::now(),
             prior_seconds: 0.0,
             checkpointed_at: 0,
+            cpus: vec![crate::cpu::CpuKind::current()],
         })
         .and_then(|mut t| {
             t.begin_episode()?;
