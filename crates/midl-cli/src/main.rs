@@ -20,12 +20,7 @@ use midl_agents::latent::Backbone;
 use midl_agents::{resume_pretrain, run_pretrain_with, ExperimentConfig, RunControl};
 
 mod latent;
-
-/// Runs go to their end with a progress line on stderr when it is a terminal.
-const PROGRESS: RunControl = RunControl {
-    stop_after: None,
-    progress: true,
-};
+mod signals;
 
 /// Mutual Information Dynamics Learning: reward-free pretraining of skills and a dynamics
 /// ensemble.
@@ -41,6 +36,8 @@ enum Command {
     /// Pretrains without rewards (Algorithm 1) as the config says and writes config.toml,
     /// metrics.csv (as it goes), visits.csv and result.json into the output folder, and with
     /// `checkpoint_every` > 0 a checkpoint/ folder; or continues a killed run with --resume.
+    /// SIGTERM or SIGINT stops the run after the step it is in with a checkpoint, and midl
+    /// exits with 143 or 130.
     Pretrain {
         /// The run's TOML config (e.g. configs/toy.toml); missing keys take their defaults.
         #[arg(required_unless_present = "resume")]
@@ -61,7 +58,9 @@ enum Command {
     /// Finetunes on a task reward (Algorithm 2) from a pretraining folder of a `backbone =
     /// "told"` config, or without --from trains the Oracle (TD-MPC from scratch); writes
     /// config.toml, metrics.csv (as it goes), model.safetensors, target.safetensors and
-    /// result.json (with the final evaluation returns) into the output folder.
+    /// result.json (with the final evaluation returns) into the output folder. SIGTERM or
+    /// SIGINT stops the run at the end of its episode with a checkpoint, and midl exits with
+    /// 143 or 130.
     Finetune {
         /// The run's TOML config with `backbone = "told"` (e.g. configs/cartpole.toml).
         #[arg(required_unless_present = "resume")]
@@ -125,16 +124,37 @@ enum EnvsCommand {
 }
 
 fn main() -> ExitCode {
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    // Runs go to their end with a progress line on stderr when it is a terminal, or stop with a
+    // checkpoint on SIGTERM or SIGINT.
+    let stop = match cli.command {
+        Command::Pretrain { .. } | Command::Finetune { .. } => match signals::Stop::install() {
+            Ok(stop) => Some(stop),
+            Err(err) => {
+                eprintln!("error: {err:#}");
+                return ExitCode::FAILURE;
+            }
+        },
+        Command::Envs { .. } => None,
+    };
+    let control = RunControl {
+        progress: true,
+        stop: stop.as_ref().map(signals::Stop::flag),
+        ..RunControl::default()
+    };
+    match run(cli, control) {
         Ok(()) => ExitCode::SUCCESS,
-        Err(err) => {
-            eprintln!("error: {err:#}");
-            ExitCode::FAILURE
-        }
+        Err(err) => match stop.as_ref().and_then(|s| s.report(&err)) {
+            Some(code) => ExitCode::from(code),
+            None => {
+                eprintln!("error: {err:#}");
+                ExitCode::FAILURE
+            }
+        },
     }
 }
 
-fn run(cli: Cli) -> Result<()> {
+fn run(cli: Cli, control: RunControl) -> Result<()> {
     match cli.command {
         Command::Pretrain {
             config,
@@ -144,10 +164,10 @@ fn run(cli: Cli) -> Result<()> {
         } => {
             let (result, out) = match (resume, config, out) {
                 (Some(dir), _, _) if dir.join("launch.json").is_file() => {
-                    return latent::resume(&dir, PROGRESS);
+                    return latent::resume(&dir, control);
                 }
                 (Some(dir), _, _) => {
-                    let result = resume_pretrain(&dir, PROGRESS)
+                    let result = resume_pretrain(&dir, control)
                         .with_context(|| format!("resuming {}", dir.display()))?
                         .context("the resumed run stopped early")?;
                     (result, dir)
@@ -158,12 +178,12 @@ fn run(cli: Cli) -> Result<()> {
                     let backbone = latent::backbone_of(&text, &sets)
                         .with_context(|| format!("config {}", config.display()))?;
                     if backbone == Backbone::Told {
-                        return latent::pretrain(&text, &sets, &out, PROGRESS)
+                        return latent::pretrain(&text, &sets, &out, control)
                             .with_context(|| format!("config {}", config.display()));
                     }
                     let cfg = ExperimentConfig::load(&text, &sets)
                         .with_context(|| format!("config {}", config.display()))?;
-                    let result = run_pretrain_with(&cfg, &out, PROGRESS)
+                    let result = run_pretrain_with(&cfg, &out, control)
                         .with_context(|| format!("pretraining into {}", out.display()))?
                         .context("the run stopped early")?;
                     (result, out)
@@ -188,11 +208,11 @@ fn run(cli: Cli) -> Result<()> {
             out,
             resume,
         } => match (resume, config, out) {
-            (Some(dir), _, _) => latent::resume(&dir, PROGRESS),
+            (Some(dir), _, _) => latent::resume(&dir, control),
             (None, Some(config), Some(out)) => {
                 let text = std::fs::read_to_string(&config)
                     .with_context(|| format!("reading {}", config.display()))?;
-                latent::finetune(&text, &sets, from.as_deref(), &out, PROGRESS)
+                latent::finetune(&text, &sets, from.as_deref(), &out, control)
                     .with_context(|| format!("config {}", config.display()))
             }
             _ => anyhow::bail!("give a config and --out, or --resume DIR"),

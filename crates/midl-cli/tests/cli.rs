@@ -331,3 +331,83 @@ fn a_killed_latent_finetuning_run_resumes_to_the_same_bytes() {
     );
     std::fs::remove_dir_all(root).unwrap();
 }
+
+/// Starts `midl pretrain` of the toy with `sets` into `out`, waits until its metrics.csv holds
+/// an episode's row, sends it `signal` (`TERM`, `INT`) and returns its exit status and stderr.
+#[cfg(unix)]
+fn signal_while_running(sets: &[&str], out: &std::path::Path, signal: &str) -> (i32, String) {
+    let mut cmd = midl();
+    cmd.arg("pretrain").arg(toy_config());
+    for s in sets {
+        cmd.arg("--set").arg(s);
+    }
+    let child = cmd
+        .arg("--out")
+        .arg(out)
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("the midl binary runs");
+    let rows = || std::fs::read_to_string(out.join("metrics.csv")).map_or(0, |t| t.lines().count());
+    let started = std::time::Instant::now();
+    while rows() < 3 {
+        assert!(started.elapsed().as_secs() < 60, "no episode ended in 60 s");
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    let sent = Command::new("kill")
+        .arg(format!("-{signal}"))
+        .arg(child.id().to_string())
+        .status()
+        .unwrap();
+    assert!(sent.success());
+    let output = child.wait_with_output().unwrap();
+    (
+        output.status.code().expect("midl exits by itself"),
+        String::from_utf8_lossy(&output.stderr).into_owned(),
+    )
+}
+
+#[cfg(unix)]
+#[test]
+fn sigterm_and_sigint_stop_with_a_checkpoint_and_the_resumed_run_has_the_same_bytes() {
+    let root = scratch("signal");
+    // Long enough to be running when the signal comes; no checkpoints but the stop's.
+    let sets = [
+        "steps=40000",
+        "pretrain.batch_size=32",
+        "seed=3",
+        "threads=1",
+    ];
+    let whole = root.join("whole");
+    let (ok, stderr) = pretrain(&toy_config(), &sets, &whole);
+    assert!(ok, "{stderr}");
+    let run = root.join("run");
+    let (code, stderr) = signal_while_running(&sets, &run, "TERM");
+    assert_eq!(code, 143, "{stderr}");
+    assert!(stderr.contains("stopped by SIGTERM at step"), "{stderr}");
+    assert!(stderr.contains("--resume"), "{stderr}");
+    assert!(run.join("checkpoint/state.json").is_file());
+    assert!(!run.join("result.json").exists());
+    let output = midl()
+        .arg("pretrain")
+        .arg("--resume")
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    for name in ["metrics.csv", "visits.csv", "config.toml"] {
+        assert!(
+            std::fs::read(whole.join(name)).unwrap() == std::fs::read(run.join(name)).unwrap(),
+            "{name} differs after SIGTERM and a resume"
+        );
+    }
+    let int = root.join("int");
+    let (code, stderr) = signal_while_running(&sets, &int, "INT");
+    assert_eq!(code, 130, "{stderr}");
+    assert!(stderr.contains("stopped by SIGINT"), "{stderr}");
+    assert!(int.join("checkpoint/state.json").is_file());
+    std::fs::remove_dir_all(root).unwrap();
+}
