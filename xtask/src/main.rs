@@ -18,6 +18,7 @@ use serde_json::Value;
 mod mujoco;
 mod native;
 mod reproduce;
+mod sweep;
 
 const USAGE: &str = "\
 usage: cargo xtask <command> [options]
@@ -45,20 +46,24 @@ commands:
                          writes target/bench/torch_<NAME>.json
   ci
       Runs .ci/run: format check, clippy, tests (the same as CI).
-  reproduce toy [--seeds N] [--jobs J] [--paper-only]
+  reproduce toy [--seeds N] [--paper-only] [--set KEY=VALUE]...
       Runs the quadrant-wind toy (paper Section 4.1) for UMP, EUCLID and MIDL (per-skill, EM,
-      OT matching), and MIDL with two other wind sets, over N seeds (default 10), J processes
-      at a time (default 2); writes results/toy/summary.md and results/toy/toy.png, and one
-      folder per run under results/toy/runs/.
+      OT matching), and MIDL with other winds and member starts, over N seeds (default 10);
+      writes results/toy/summary.md and results/toy/toy.png, and one folder per run under
+      results/toy/runs/.
         --paper-only     only the five method rows, not the changed-wind rows
-  reproduce native [--scale smoke|small] [--seeds N] [--jobs J] [--summary-only]
+        --set KEY=VALUE  a config override for every run, after the row's own (may repeat)
+  reproduce native [--scale smoke|small] [--seeds N]
       Pretrains MIDL and UMP without rewards on every native domain (pendulum, cartpole,
       reacher, point_mass) on the TD-MPC backbone, finetunes each on every task of its domain,
       and trains the Oracle (TD-MPC from scratch) with the same finetuning budget; writes
       results/native/summary.md (Table 3's layout) and results/native/curves.png. `small`
       (default: 3 seeds, 15k pretraining and 10k finetuning steps) takes about an hour on two
       cores; `smoke` (1 seed, 2k and 2k) a few minutes.
-        --summary-only   rewrites the summary and figure from the run folders of an earlier run
+REPRODUCE_OPTIONS  sweep status DIR
+      Says how many runs of the sweep in the results folder DIR are done, running, pending or
+      failed (each failure with its exit status and the last lines of its log), from the run
+      folders, and with what squeue lists where the sweep was submitted to Slurm.
   setup-mujoco
       Downloads the pinned mujoco 3.17.0, dm-control 1.0.50 and gymnasium 1.4.0 wheels with pip
       (by hash) and unpacks the MuJoCo library, dm_control's model files and Gymnasium's
@@ -68,6 +73,11 @@ commands:
   help
       Prints this message.
 ";
+
+/// The usage message, with the options that every reproduce target takes.
+fn usage() -> String {
+    USAGE.replace("REPRODUCE_OPTIONS", sweep::OPTIONS_HELP)
+}
 
 /// One criterion benchmark target and what the xtask reads from it.
 ///
@@ -187,6 +197,7 @@ enum Cmd {
     Bench(BenchArgs),
     Reproduce(reproduce::Args),
     ReproduceNative(native::Args),
+    Sweep(Vec<String>),
     SetupMujoco,
     Ci,
     Help,
@@ -215,19 +226,20 @@ fn main() {
     let cmd = match parse_args(&args) {
         Ok(cmd) => cmd,
         Err(err) => {
-            eprintln!("error: {err}\n\n{USAGE}");
+            eprintln!("error: {err}\n\n{}", usage());
             process::exit(2);
         }
     };
     let result = match cmd {
         Cmd::Help => {
-            print!("{USAGE}");
+            print!("{}", usage());
             Ok(())
         }
         Cmd::Bench(args) => bench(&args),
         Cmd::Ci => ci(),
         Cmd::Reproduce(args) => reproduce::reproduce(&args),
         Cmd::ReproduceNative(args) => native::reproduce(&args),
+        Cmd::Sweep(args) => sweep::status_command(&args),
         Cmd::SetupMujoco => mujoco::setup(&repo_root(), "python3"),
     };
     if let Err(err) = result {
@@ -252,6 +264,7 @@ fn parse_args(args: &[String]) -> Result<Cmd> {
             native::parse_args(&rest[1..]).map(Cmd::ReproduceNative)
         }
         "reproduce" => reproduce::parse_args(rest).map(Cmd::Reproduce),
+        "sweep" => Ok(Cmd::Sweep(rest.to_vec())),
         "setup-mujoco" => Ok(if mujoco::parse_args(rest)? {
             Cmd::Help
         } else {

@@ -2,14 +2,17 @@
 //! finetuning on the TD-MPC backbone for every native domain of midl-envs, in the layout of the
 //! paper's Table 3.
 //!
-//! It builds the release `midl` binary, then in two passes, `--jobs` processes at a time:
+//! Its [`manifest`] holds two phases, run by the sweep machinery ([`crate::sweep`]: here
+//! `--jobs` processes at a time, a finetuning run as soon as its pretraining run finished, or
+//! on Slurm):
 //! 1. `midl pretrain configs/native.toml` (reward-free) for MIDL and UMP on each domain and seed,
 //!    into `results/native/runs/pre-<domain>-<method>-s<seed>`;
 //! 2. `midl finetune` on every task of the domain from each pretraining folder, and the Oracle
 //!    (`midl finetune` without `--from`: TD-MPC from scratch) with the same finetuning budget,
 //!    into `results/native/runs/ft-<domain>-<task>-<method>-s<seed>`.
 //!
-//! It then reads every `result.json` and `metrics.csv` and writes
+//! It then reads every `result.json` and `metrics.csv` (marking the runs that left none) and
+//! writes
 //! `results/native/summary.md` (each task's final evaluation return, mean ± standard error over
 //! seeds, and each domain's total; the budgets and the wall time) and
 //! `results/native/curves.png` (training-episode returns against environment steps, mean over
@@ -19,15 +22,13 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::fs;
 use std::path::Path;
-use std::process::{Command, Stdio};
-use std::time::Instant;
 
 use anyhow::{bail, ensure, Context, Result};
 use plotters::prelude::*;
 use serde_json::Value;
 
-use crate::reproduce::{build_midl, run_pool};
-use crate::{repo_root, write_atomic};
+use crate::sweep::{self, Manifest, Phase, Run, Timing};
+use crate::write_atomic;
 
 /// The domains and their downstream tasks.
 const DOMAINS: [(&str, &[&str]); 4] = [
@@ -95,17 +96,15 @@ const SMALL: Scale = Scale {
 pub struct Args {
     scale: Scale,
     seeds: u64,
-    jobs: usize,
-    /// Only re-read the run folders of an earlier run and rewrite the summary and the figure.
-    summary_only: bool,
+    /// Where and how the runs run.
+    sweep: sweep::Options,
 }
 
 /// Parses the arguments after `reproduce native`.
 pub fn parse_args(rest: &[String]) -> Result<Args> {
     let mut scale = SMALL;
     let mut seeds = None;
-    let mut jobs = 2;
-    let mut summary_only = false;
+    let mut options = sweep::Options::default();
     let mut it = rest.iter();
     while let Some(arg) = it.next() {
         let (flag, inline) = match arg.split_once('=') {
@@ -133,28 +132,24 @@ pub fn parse_args(rest: &[String]) -> Result<Args> {
                     _ => bail!("`--seeds` must be a whole number of at least 1, got `{raw}`"),
                 });
             }
-            "--jobs" => {
-                let raw = value()?;
-                jobs = match raw.parse::<usize>() {
-                    Ok(n) if n >= 1 => n,
-                    _ => bail!("`--jobs` must be a whole number of at least 1, got `{raw}`"),
-                };
+            _ => {
+                if !options.take(flag, &mut value)? {
+                    bail!("unknown option `{arg}` for `reproduce native`");
+                }
             }
-            "--summary-only" => summary_only = true,
-            _ => bail!("unknown option `{arg}` for `reproduce native`"),
         }
     }
     Ok(Args {
         scale,
         seeds: seeds.unwrap_or(scale.seeds),
-        jobs,
-        summary_only,
+        sweep: options,
     })
 }
 
 /// One finished finetuning run.
 #[derive(Debug, Clone)]
 struct Finetuned {
+    seed: u64,
     eval_return: f64,
     /// Mean training-episode return over the episodes that end within the first half of the
     /// finetuning budget.
@@ -164,161 +159,145 @@ struct Finetuned {
     seconds: f64,
 }
 
-fn fresh(dir: &Path) -> Result<()> {
-    if dir.exists() {
-        fs::remove_dir_all(dir)
-            .with_context(|| format!("removing the old run {}", dir.display()))?;
-    }
-    Ok(())
+/// The methods that pretrain.
+const PRETRAINED: [&str; 2] = ["midl", "ump"];
+
+/// The id of the pretraining run of `method` on `domain` with `seed`.
+fn pre_id(domain: &str, method: &str, seed: u64) -> String {
+    format!("pre-{domain}-{method}-s{seed}")
 }
 
-fn midl_cmd(midl: &Path, root: &Path, verb: &str, sets: &[String], dir: &Path) -> Command {
-    let mut cmd = Command::new(midl);
-    cmd.current_dir(root).arg(verb).arg("configs/native.toml");
-    for s in sets {
-        cmd.arg("--set").arg(s);
-    }
-    cmd.arg("--out")
-        .arg(dir)
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped());
-    cmd
+/// The id of the finetuning run of `method` on `domain`'s `task` with `seed`.
+fn ft_id(domain: &str, task: &str, method: &str, seed: u64) -> String {
+    format!("ft-{domain}-{task}-{method}-s{seed}")
 }
 
-/// Runs the reproduction (see the [module docs](self)).
-pub fn reproduce(args: &Args) -> Result<()> {
-    let root = repo_root();
-    let midl = if args.summary_only {
-        std::path::PathBuf::new()
-    } else {
-        build_midl(&root)?
-    };
+/// The native sweep's runs: reward-free pretraining of MIDL and UMP per domain and seed, then
+/// finetuning from each on every task of its domain, and the Oracle per task and seed. Every
+/// command line of the target is built here.
+pub(crate) fn manifest(args: &Args, out: &Path) -> Manifest {
     let s = args.scale;
-    let out = root.join("results").join("native");
-    let runs = out.join("runs");
-    let started = Instant::now();
-    let load = fs::read_to_string("/proc/loadavg")
-        .ok()
-        .and_then(|t| t.split_whitespace().next().map(str::to_owned));
-
+    let runs_dir = out.join("runs");
     let common = |seed: u64, domain: &str| {
-        vec![
+        [
             format!("seed={seed}"),
             format!("env.domain={domain}"),
             format!("train.seed_steps={}", s.seed_steps),
             format!("train.eval_episodes={}", s.eval_episodes),
         ]
     };
-    let pre_dir =
-        |domain: &str, method: &str, seed: u64| runs.join(format!("pre-{domain}-{method}-s{seed}"));
-    let mut pre = Vec::new();
+    let midl_args = |sets: &[String]| {
+        let mut a = vec!["configs/native.toml".to_owned()];
+        for set in sets {
+            a.push("--set".into());
+            a.push(set.clone());
+        }
+        a
+    };
+    let mut runs = Vec::new();
     for (domain, _) in DOMAINS {
-        for method in ["midl", "ump"] {
+        for method in PRETRAINED {
             for seed in 0..args.seeds {
-                let dir = pre_dir(domain, method, seed);
-                if !args.summary_only {
-                    fresh(&dir)?;
-                }
-                let mut sets = common(seed, domain);
+                let mut sets = common(seed, domain).to_vec();
                 sets.extend([
                     format!("method={method}"),
                     "env.task=reward_free".into(),
                     format!("steps={}", s.pretrain_steps),
                 ]);
-                let cmd = midl_cmd(&midl, &root, "pretrain", &sets, &dir);
-                pre.push((format!("pretrain {domain} {method} seed {seed}"), cmd));
+                let id = pre_id(domain, method, seed);
+                let dir = runs_dir.join(&id);
+                runs.push(Run::new(id, Phase::Pretrain, midl_args(&sets), dir));
             }
         }
     }
-    let mut ft = Vec::new();
     for (domain, tasks) in DOMAINS {
         for task in tasks {
             for method in METHODS {
                 for seed in 0..args.seeds {
-                    let dir = runs.join(format!("ft-{domain}-{task}-{method}-s{seed}"));
-                    if !args.summary_only {
-                        fresh(&dir)?;
-                    }
-                    let mut sets = common(seed, domain);
+                    let mut sets = common(seed, domain).to_vec();
                     sets.extend([
                         format!("env.task={task}"),
                         format!("steps={}", s.finetune_steps),
                         format!("train.updates_per_step={}", s.finetune_updates),
                     ]);
-                    let mut cmd = midl_cmd(&midl, &root, "finetune", &sets, &dir);
-                    if method != "oracle" {
-                        cmd.arg("--from").arg(pre_dir(domain, method, seed));
-                    }
-                    ft.push(((domain, *task, method, seed), dir, cmd));
+                    let mut a = midl_args(&sets);
+                    let after = PRETRAINED.contains(&method).then(|| {
+                        let pre = pre_id(domain, method, seed);
+                        a.push("--from".into());
+                        a.push(runs_dir.join(&pre).display().to_string());
+                        pre
+                    });
+                    let id = ft_id(domain, task, method, seed);
+                    let dir = runs_dir.join(&id);
+                    let mut run = Run::new(id, Phase::Finetune, a, dir);
+                    run.after = after;
+                    runs.push(run);
                 }
             }
         }
     }
-    let timing_path = runs.join("timing.json");
-    let timing = if args.summary_only {
-        let text = fs::read_to_string(&timing_path)
-            .with_context(|| format!("reading {} (from the full run)", timing_path.display()))?;
-        serde_json::from_str::<Value>(&text)
-            .with_context(|| format!("parsing {}", timing_path.display()))?
-    } else {
-        eprintln!(
-            "pass 1: {} pretraining runs, {} at a time",
-            pre.len(),
-            args.jobs
-        );
-        run_pool(
-            pre.iter_mut().map(|(w, c)| (w.clone(), c)).collect(),
-            args.jobs,
-        )?;
-        let pretrain_seconds = started.elapsed().as_secs_f64();
-        eprintln!(
-            "pass 2: {} finetuning runs, {} at a time",
-            ft.len(),
-            args.jobs
-        );
-        run_pool(
-            ft.iter_mut()
-                .map(|((d, t, m, seed), _, c)| (format!("finetune {d} {t} {m} seed {seed}"), c))
-                .collect(),
-            args.jobs,
-        )?;
-        let wall = started.elapsed().as_secs_f64();
-        let timing = serde_json::json!({
-            "wall_seconds": wall,
-            "pretrain_seconds": pretrain_seconds,
-            "load_average": load,
-        });
-        write_atomic(&timing_path, &timing.to_string())?;
-        timing
-    };
-    let wall = timing["wall_seconds"].as_f64().unwrap_or(f64::NAN);
-    let pretrain_seconds = timing["pretrain_seconds"].as_f64().unwrap_or(f64::NAN);
-    let load = timing["load_average"].as_str().map(str::to_owned);
-
-    let mut results: BTreeMap<(&str, &str, &str), Vec<Finetuned>> = BTreeMap::new();
-    for ((domain, task, method, _), dir, _) in &ft {
-        results
-            .entry((domain, task, method))
-            .or_default()
-            .push(read_finetuned(dir, s.finetune_steps as f64 / 2.0)?);
+    Manifest {
+        target: "native".into(),
+        out: out.to_owned(),
+        runs,
+        aggregate: [
+            vec![
+                "reproduce".to_owned(),
+                "native".into(),
+                "--scale".into(),
+                s.name.into(),
+                "--seeds".into(),
+                args.seeds.to_string(),
+            ],
+            sweep::Options::aggregate_args(out),
+        ]
+        .concat(),
     }
-    let summary = summary_md(args, &results, wall, pretrain_seconds, load.as_deref());
-    fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+}
+
+/// Runs the reproduction (see the [module docs](self)).
+pub fn reproduce(args: &Args) -> Result<()> {
+    let out = args.sweep.out_dir("native")?;
+    let manifest = manifest(args, &out);
+    sweep::run_target(&manifest, &args.sweep, &|timing| {
+        aggregate(args, &manifest, timing)
+    })
+}
+
+/// Writes the summary and the figure from the finetuning runs' folders.
+fn aggregate(args: &Args, manifest: &Manifest, timing: Option<&Timing>) -> Result<()> {
+    let s = args.scale;
+    let out = &manifest.out;
+    let mut results: BTreeMap<(&str, &str, &str), Vec<Finetuned>> = BTreeMap::new();
+    for (domain, tasks) in DOMAINS {
+        for task in tasks {
+            for method in METHODS {
+                let runs = results.entry((domain, *task, method)).or_default();
+                for seed in 0..args.seeds {
+                    let dir = out.join("runs").join(ft_id(domain, task, method, seed));
+                    if dir.join("result.json").is_file() {
+                        runs.push(read_finetuned(&dir, seed, s.finetune_steps as f64 / 2.0)?);
+                    }
+                }
+            }
+        }
+    }
+    let summary = summary_md(args, &results, timing);
+    fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     write_atomic(&out.join("summary.md"), &summary)?;
     let tmp = out.join(".curves.tmp.png");
     draw_curves(&tmp, &results, s.finetune_steps as f64)?;
     let png = out.join("curves.png");
     fs::rename(&tmp, &png).with_context(|| format!("renaming {}", tmp.display()))?;
     eprintln!(
-        "wrote {} and {} ({} runs in {wall:.0} s)",
+        "wrote {} and {}",
         out.join("summary.md").display(),
-        png.display(),
-        pre.len() + ft.len()
+        png.display()
     );
     Ok(())
 }
 
-fn read_finetuned(dir: &Path, half: f64) -> Result<Finetuned> {
+fn read_finetuned(dir: &Path, seed: u64, half: f64) -> Result<Finetuned> {
     let path = dir.join("result.json");
     let text = fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
     let v: Value =
@@ -353,6 +332,7 @@ fn read_finetuned(dir: &Path, half: f64) -> Result<Finetuned> {
         path.display()
     );
     Ok(Finetuned {
+        seed,
         eval_return,
         early_return: early.iter().sum::<f64>() / early.len() as f64,
         curve,
@@ -371,10 +351,18 @@ fn mean_se(v: &[f64]) -> (f64, f64) {
     (mean, (var / n).sqrt())
 }
 
-/// A table cell: mean ± standard error, rounded to whole returns.
-fn cell(v: &[f64]) -> String {
+/// A table cell: mean ± standard error over the `seeds` runs, rounded to whole returns; the
+/// runs that left no result are marked (all of them: `–`).
+fn cell(v: &[f64], seeds: u64) -> String {
+    if v.is_empty() {
+        return "–".to_owned();
+    }
     let (m, se) = mean_se(v);
-    format!("{m:.0} ± {se:.0}")
+    if (v.len() as u64) < seeds {
+        format!("{m:.0} ± {se:.0} ({} of {seeds} runs)", v.len())
+    } else {
+        format!("{m:.0} ± {se:.0}")
+    }
 }
 
 /// One figure of each seed's run, per method in [`METHODS`]' order (empty where none ran).
@@ -399,10 +387,10 @@ fn best_mean(values: &[Vec<f64>; 3]) -> Option<usize> {
 }
 
 /// A task's row of a summary table.
-fn task_row(domain: &str, task: &str, values: &[Vec<f64>; 3]) -> String {
+fn task_row(domain: &str, task: &str, values: &[Vec<f64>; 3], seeds: u64) -> String {
     let mut row = format!("| {domain} | {task} |");
     for v in values {
-        let _ = write!(row, " {} |", cell(v));
+        let _ = write!(row, " {} |", cell(v, seeds));
     }
     row
 }
@@ -410,9 +398,7 @@ fn task_row(domain: &str, task: &str, values: &[Vec<f64>; 3]) -> String {
 fn summary_md(
     args: &Args,
     results: &BTreeMap<(&str, &str, &str), Vec<Finetuned>>,
-    wall: f64,
-    pretrain_seconds: f64,
-    load: Option<&str>,
+    timing: Option<&Timing>,
 ) -> String {
     let s = args.scale;
     let mut md = String::new();
@@ -449,27 +435,35 @@ fn summary_md(
     let mut wins = [0usize; 3];
     let mut tasks = 0;
     for (domain, ts) in DOMAINS {
-        // Per-seed domain totals, so the total's standard error is over seeds too.
-        let mut totals = vec![vec![0.0; args.seeds as usize]; 3];
         for task in ts {
             let values = per_method(results, domain, task, |f| f.eval_return);
-            for (total, v) in totals.iter_mut().zip(&values) {
-                for (t, x) in total.iter_mut().zip(v) {
-                    *t += x;
-                }
-            }
             if let Some(best) = best_mean(&values) {
                 wins[best] += 1;
             }
             tasks += 1;
-            let _ = writeln!(md, "{}", task_row(domain, task, &values));
+            let _ = writeln!(md, "{}", task_row(domain, task, &values, args.seeds));
         }
+        // Per-seed domain totals, so the total's standard error is over seeds too; a seed
+        // with a run missing on some task is left out of the total.
+        let totals = METHODS.map(|method| {
+            (0..args.seeds)
+                .filter_map(|seed| {
+                    ts.iter()
+                        .map(|task| {
+                            results.get(&(domain, *task, method)).and_then(|runs| {
+                                runs.iter().find(|f| f.seed == seed).map(|f| f.eval_return)
+                            })
+                        })
+                        .sum::<Option<f64>>()
+                })
+                .collect::<Vec<f64>>()
+        });
         let _ = writeln!(
             md,
             "| **{domain}** | **total** | **{}** | **{}** | **{}** |",
-            cell(&totals[0]),
-            cell(&totals[1]),
-            cell(&totals[2])
+            cell(&totals[0], args.seeds),
+            cell(&totals[1], args.seeds),
+            cell(&totals[2], args.seeds)
         );
     }
     let secs: Vec<f64> = results.values().flatten().map(|f| f.seconds).collect();
@@ -499,7 +493,7 @@ fn summary_md(
             if let Some(best) = best_mean(&values) {
                 early_wins[best] += 1;
             }
-            let _ = writeln!(md, "{}", task_row(domain, task, &values));
+            let _ = writeln!(md, "{}", task_row(domain, task, &values, args.seeds));
         }
     }
     let _ = writeln!(
@@ -507,13 +501,43 @@ fn summary_md(
         "\nHighest early mean per task (ties count for none): MIDL {} of {tasks}, UMP {}, Oracle {}.\n",
         early_wins[0], early_wins[1], early_wins[2]
     );
-    let _ = writeln!(
-        md,
-        "Wall time: {wall:.0} s in all ({pretrain_seconds:.0} s for the pretraining pass), {} \
-         processes at a time on this machine{}; one finetuning run took {ft_mean:.0} s on average.\n",
-        args.jobs,
-        load.map(|l| format!(" (load average {l} at the start)")).unwrap_or_default()
-    );
+    let expected = tasks as u64 * METHODS.len() as u64 * args.seeds;
+    let present = results.values().map(Vec::len).sum::<usize>() as u64;
+    if present < expected {
+        let _ = writeln!(
+            md,
+            "{} of the {expected} finetuning runs left no result: the cells say over how many \
+             runs they are (`–`: none), and a domain's total leaves out the seeds with a task \
+             missing.\n",
+            expected - present
+        );
+    }
+    match timing {
+        Some(t) => {
+            let _ = writeln!(
+                md,
+                "Wall time: {:.0} s in all for {} runs (the last pretraining run ended after {:.0} s), \
+                 {} processes at a time on this machine{}; one finetuning run took {ft_mean:.0} s on \
+                 average.\n",
+                t.wall_seconds,
+                t.ran,
+                t.phase_seconds.get("pretrain").copied().unwrap_or(0.0),
+                t.jobs,
+                t.load_average
+                    .as_ref()
+                    .map(|l| format!(" (load average {l} at the start)"))
+                    .unwrap_or_default()
+            );
+        }
+        None => {
+            let _ = writeln!(
+                md,
+                "No wall time of the whole sweep: its runs did not run here in one invocation (they \
+                 ran on Slurm, or the folders come from elsewhere); one finetuning run took \
+                 {ft_mean:.0} s on average.\n"
+            );
+        }
+    }
     let _ = writeln!(
         md,
         "`curves.png`: one panel per task, in the table's order, left to right; each line is the \
@@ -591,7 +615,7 @@ mod tests {
     fn parses_scale_seeds_and_jobs() {
         let a = parse_args(&args(&["--scale", "smoke"])).unwrap();
         assert_eq!(
-            (a.scale, a.seeds, a.jobs, a.summary_only),
+            (a.scale, a.seeds, a.sweep.jobs, a.sweep.summary_only),
             (SMOKE, 1, 2, false)
         );
         let a = parse_args(&args(&[
@@ -603,7 +627,7 @@ mod tests {
         ]))
         .unwrap();
         assert_eq!(
-            (a.scale, a.seeds, a.jobs, a.summary_only),
+            (a.scale, a.seeds, a.sweep.jobs, a.sweep.summary_only),
             (SMALL, 2, 1, true)
         );
         let e = parse_args(&args(&["--scale", "huge"])).unwrap_err();

@@ -2,24 +2,24 @@
 //! for every method over several seeds, aggregated into `results/toy/summary.md` and
 //! `results/toy/toy.png`.
 //!
-//! It builds the release `midl` binary, runs `midl pretrain configs/toy.toml` once per
-//! (experiment, seed), a few processes at a time, each into `results/toy/runs/<experiment>-s<seed>`
-//! (git-ignored), reads every `result.json`, and writes the summary: the learned winds of seed 0
-//! per method (Table 1's layout), how many seeds recovered all four winds, and the measured times.
-//! Besides the paper's default winds, MIDL also runs with two other wind sets, to show that the
-//! result does not hinge on the symmetric default.
+//! Its [`manifest`] is one `midl pretrain configs/toy.toml` per (experiment, seed), each into
+//! `results/toy/runs/<experiment>-s<seed>` (git-ignored), run by the sweep machinery
+//! ([`crate::sweep`]: here a few processes at a time, or on Slurm). The summary reads every
+//! `result.json`: the learned winds of seed 0 per method (Table 1's layout), how many seeds
+//! recovered all four winds, and the measured times, with the runs that are missing marked.
+//! Besides the paper's default winds, MIDL also runs with three other wind sets, to show that
+//! the result does not hinge on the symmetric default.
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::fs;
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
-use std::time::{Duration, Instant};
 
 use anyhow::{bail, ensure, Context, Result};
 use serde_json::Value;
 
-use crate::{cargo, repo_root, run, target_dir, write_atomic};
+use crate::sweep::{self, Manifest, Phase, Run, Timing};
+use crate::{cargo, run, target_dir, write_atomic};
 
 mod figure;
 
@@ -28,10 +28,12 @@ mod figure;
 pub struct Args {
     /// Seeds `0..seeds` per experiment.
     pub seeds: u64,
-    /// Runs at a time.
-    pub jobs: usize,
     /// Only the paper's five method rows, without the changed-wind rows.
     pub paper_only: bool,
+    /// `--set` overrides for every run, after each row's own.
+    pub sets: Vec<String>,
+    /// Where and how the runs run.
+    pub sweep: sweep::Options,
 }
 
 /// Parses the arguments after `reproduce`.
@@ -45,8 +47,9 @@ pub fn parse_args(args: &[String]) -> Result<Args> {
     );
     let mut parsed = Args {
         seeds: 10,
-        jobs: 2,
         paper_only: false,
+        sets: Vec::new(),
+        sweep: sweep::Options::default(),
     };
     let mut it = rest.iter();
     while let Some(arg) = it.next() {
@@ -68,15 +71,20 @@ pub fn parse_args(args: &[String]) -> Result<Args> {
                     _ => bail!("`--seeds` must be a whole number of at least 1, got `{raw}`"),
                 };
             }
-            "--jobs" => {
-                let raw = value()?;
-                parsed.jobs = match raw.parse::<usize>() {
-                    Ok(n) if n >= 1 => n,
-                    _ => bail!("`--jobs` must be a whole number of at least 1, got `{raw}`"),
-                };
-            }
             "--paper-only" => parsed.paper_only = true,
-            _ => bail!("unknown option `{arg}` for `reproduce toy`"),
+            "--set" => {
+                let set = value()?;
+                ensure!(
+                    set.contains('='),
+                    "`--set` takes KEY=VALUE, got `{set}`"
+                );
+                parsed.sets.push(set);
+            }
+            _ => {
+                if !parsed.sweep.take(flag, &mut value)? {
+                    bail!("unknown option `{arg}` for `reproduce toy`");
+                }
+            }
         }
     }
     Ok(parsed)
@@ -206,60 +214,86 @@ struct RunOutcome {
     dir: PathBuf,
 }
 
-/// Runs the toy reproduction (see the [module docs](self)).
-pub fn reproduce(args: &Args) -> Result<()> {
-    let root = repo_root();
-    let midl = build_midl(&root)?;
+/// Each experiment's runs by seed, `None` where a run left no result.
+type Results<'a> = BTreeMap<&'a str, Vec<Option<RunOutcome>>>;
 
-    let out = root.join("results").join("toy");
-    let runs = out.join("runs");
-    let exps = experiments(args.paper_only);
-    let mut jobs = Vec::new();
-    for exp in &exps {
+/// The id (and folder name) of the run of `experiment` with `seed`.
+fn run_id(experiment: &str, seed: u64) -> String {
+    format!("{experiment}-s{seed}")
+}
+
+/// The toy's runs: one `midl pretrain configs/toy.toml` per experiment and seed, with the
+/// experiment's overrides, the seed and `args.sets`. Every command line of the target is built
+/// here.
+pub(crate) fn manifest(args: &Args, out: &Path) -> Manifest {
+    let mut runs = Vec::new();
+    for exp in experiments(args.paper_only) {
         for seed in 0..args.seeds {
-            let dir = runs.join(format!("{}-s{seed}", exp.name));
-            if dir.exists() {
-                fs::remove_dir_all(&dir)
-                    .with_context(|| format!("removing the old run {}", dir.display()))?;
+            let id = run_id(&exp.name, seed);
+            let mut midl = vec!["configs/toy.toml".to_owned()];
+            let sets = exp.sets.iter().cloned().chain([format!("seed={seed}")]);
+            for set in sets.chain(args.sets.iter().cloned()) {
+                midl.push("--set".into());
+                midl.push(set);
             }
-            let mut cmd = Command::new(&midl);
-            cmd.current_dir(&root)
-                .arg("pretrain")
-                .arg("configs/toy.toml");
-            for s in exp.sets.iter().cloned().chain([format!("seed={seed}")]) {
-                cmd.arg("--set").arg(s);
-            }
-            cmd.arg("--out")
-                .arg(&dir)
-                .stdout(Stdio::null())
-                .stderr(Stdio::piped());
-            jobs.push((exp.name.as_str(), seed, dir, cmd));
+            let dir = out.join("runs").join(&id);
+            runs.push(Run::new(id, Phase::Pretrain, midl, dir));
         }
     }
-    eprintln!(
-        "running {} pretraining runs, {} at a time",
-        jobs.len(),
-        args.jobs
-    );
-    let load = load_average();
-    let started = Instant::now();
-    run_pool(
-        jobs.iter_mut()
-            .map(|(name, seed, _, cmd)| (format!("{name} seed {seed}"), cmd))
-            .collect(),
-        args.jobs,
-    )?;
-    let wall = started.elapsed().as_secs_f64();
-
-    let mut results: BTreeMap<&str, Vec<RunOutcome>> = BTreeMap::new();
-    for (name, seed, dir, _) in &jobs {
-        results
-            .entry(name)
-            .or_default()
-            .push(read_result(dir, *seed)?);
+    Manifest {
+        target: "toy".into(),
+        out: out.to_owned(),
+        runs,
+        aggregate: [
+            vec!["reproduce".into(), "toy".into()],
+            target_flags(args),
+            sweep::Options::aggregate_args(out),
+        ]
+        .concat(),
     }
-    let summary = summary_md(&exps, &results, args, wall, load.as_deref());
-    fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+}
+
+/// The flags of `args` that choose the runs (seeds, rows, overrides).
+fn target_flags(args: &Args) -> Vec<String> {
+    let mut flags = vec!["--seeds".to_owned(), args.seeds.to_string()];
+    if args.paper_only {
+        flags.push("--paper-only".into());
+    }
+    for set in &args.sets {
+        flags.push("--set".into());
+        flags.push(set.clone());
+    }
+    flags
+}
+
+/// Runs the toy reproduction (see the [module docs](self)).
+pub fn reproduce(args: &Args) -> Result<()> {
+    let out = args.sweep.out_dir("toy")?;
+    let manifest = manifest(args, &out);
+    sweep::run_target(&manifest, &args.sweep, &|timing| {
+        aggregate(args, &manifest, timing)
+    })
+}
+
+/// Writes the summary and the figure from the run folders of `manifest`.
+fn aggregate(args: &Args, manifest: &Manifest, timing: Option<&Timing>) -> Result<()> {
+    let exps = experiments(args.paper_only);
+    let mut results: Results = BTreeMap::new();
+    for exp in &exps {
+        let mut runs = Vec::new();
+        for seed in 0..args.seeds {
+            let dir = manifest.out.join("runs").join(run_id(&exp.name, seed));
+            runs.push(if dir.join("result.json").is_file() {
+                Some(read_result(&dir, seed)?)
+            } else {
+                None
+            });
+        }
+        results.insert(exp.name.as_str(), runs);
+    }
+    let out = &manifest.out;
+    let summary = summary_md(&exps, &results, args, timing);
+    fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     write_atomic(&out.join("summary.md"), &summary)?;
     let png = out.join("toy.png");
     // Drawn under a temporary name (plotters picks the format by the extension), then renamed.
@@ -268,10 +302,9 @@ pub fn reproduce(args: &Args) -> Result<()> {
     fs::rename(&tmp, &png)
         .with_context(|| format!("renaming {} to {}", tmp.display(), png.display()))?;
     eprintln!(
-        "wrote {} and {} ({} runs in {wall:.1} s)",
+        "wrote {} and {}",
         out.join("summary.md").display(),
-        png.display(),
-        jobs.len()
+        png.display()
     );
     Ok(())
 }
@@ -298,44 +331,6 @@ pub(crate) fn build_midl(root: &Path) -> Result<PathBuf> {
         midl.display()
     );
     Ok(midl)
-}
-
-/// Runs the commands, at most `jobs` at a time; fails on the first one that fails, with its
-/// stderr.
-pub(crate) fn run_pool(mut cmds: Vec<(String, &mut Command)>, jobs: usize) -> Result<()> {
-    cmds.reverse();
-    let mut running: Vec<(String, Child)> = Vec::new();
-    while !cmds.is_empty() || !running.is_empty() {
-        while running.len() < jobs {
-            let Some((what, cmd)) = cmds.pop() else { break };
-            let child = cmd.spawn().with_context(|| format!("starting {cmd:?}"))?;
-            running.push((what, child));
-        }
-        let mut i = 0;
-        while i < running.len() {
-            if let Some(status) = running[i].1.try_wait().context("waiting for a run")? {
-                let (what, child) = running.swap_remove(i);
-                if !status.success() {
-                    let output = child
-                        .wait_with_output()
-                        .context("reading a failed run's output")?;
-                    for (_, mut other) in running {
-                        // The run is stopped by its own id, one at a time.
-                        let _ = other.kill();
-                        let _ = other.wait();
-                    }
-                    bail!(
-                        "{what} failed ({status}): {}",
-                        String::from_utf8_lossy(&output.stderr).trim()
-                    );
-                }
-            } else {
-                i += 1;
-            }
-        }
-        std::thread::sleep(Duration::from_millis(5));
-    }
-    Ok(())
 }
 
 fn pairs(v: &Value, what: &str) -> Result<Vec<[f64; 2]>> {
@@ -384,10 +379,9 @@ fn read_result(dir: &Path, seed: u64) -> Result<RunOutcome> {
 
 fn summary_md(
     exps: &[Experiment],
-    results: &BTreeMap<&str, Vec<RunOutcome>>,
+    results: &Results,
     args: &Args,
-    wall: f64,
-    load: Option<&str>,
+    timing: Option<&Timing>,
 ) -> String {
     let mut s = String::new();
     let n = args.seeds;
@@ -395,14 +389,44 @@ fn summary_md(
         s,
         "# The quadrant-wind toy (paper Section 4.1, Table 1, Appendix H.2)\n"
     );
+    let extra = if args.sets.is_empty() {
+        String::new()
+    } else {
+        format!(" and then `{}` for every run", args.sets.join(" "))
+    };
+    let steps = if args.sets.iter().any(|s| s.starts_with("steps=")) {
+        String::new()
+    } else {
+        "5000 steps per run, ".to_owned()
+    };
     let _ = writeln!(
         s,
-        "Generated by `cargo xtask reproduce toy --seeds {n}`: `midl pretrain configs/toy.toml` with the \
-         overrides below, 5000 steps per run, seeds 0 to {}. A true wind counts as recovered when its \
+        "Generated by `cargo xtask reproduce toy {}`: `midl pretrain configs/toy.toml` with the \
+         overrides below{extra}, {steps}seeds 0 to {}. A true wind counts as recovered when its \
          one-to-one matched member lies within 0.02 of it (Euclidean); a run recovers the dynamics when \
          all four winds are recovered. The figure `toy.png` shows seed 0 of each row.\n",
+        target_flags(args).join(" "),
         n - 1
     );
+    let missing: Vec<String> = exps
+        .iter()
+        .flat_map(|e| {
+            results[e.name.as_str()]
+                .iter()
+                .enumerate()
+                .filter(|(_, r)| r.is_none())
+                .map(|(seed, _)| run_id(&e.name, seed as u64))
+        })
+        .collect();
+    if !missing.is_empty() {
+        let _ = writeln!(
+            s,
+            "**{} of {} runs left no result** and are marked – below: {}.\n",
+            missing.len(),
+            exps.len() as u64 * n,
+            missing.join(", ")
+        );
+    }
     let _ = writeln!(s, "## Runs that recovered all four winds\n");
     let _ = writeln!(
         s,
@@ -413,10 +437,22 @@ fn summary_md(
     let _ = writeln!(s, "| experiment | all four recovered | winds recovered per seed (0, 1, ...) | skills apart | mean s per run | overrides |");
     let _ = writeln!(s, "| --- | --- | --- | --- | --- | --- |");
     for exp in exps {
-        let runs = &results[exp.name.as_str()];
+        let all = &results[exp.name.as_str()];
+        let runs: Vec<&RunOutcome> = all.iter().flatten().collect();
+        let gone = all.len() - runs.len();
         let ok = runs.iter().filter(|r| r.recovered).count();
-        let per_seed: Vec<String> = runs.iter().map(|r| r.recovered_count.to_string()).collect();
-        let mean_s = runs.iter().map(|r| r.seconds).sum::<f64>() / runs.len() as f64;
+        let per_seed: Vec<String> = all
+            .iter()
+            .map(|r| r.as_ref().map_or("–".to_owned(), |r| r.recovered_count.to_string()))
+            .collect();
+        let mean_s = if runs.is_empty() {
+            "–".to_owned()
+        } else {
+            format!(
+                "{:.2}",
+                runs.iter().map(|r| r.seconds).sum::<f64>() / runs.len() as f64
+            )
+        };
         let apart = if runs.iter().all(|r| r.distinct_skill_quadrants == 0) {
             "–".to_string()
         } else {
@@ -426,9 +462,14 @@ fn summary_md(
                 .count();
             format!("{k} / {}", runs.len())
         };
+        let gone = if gone > 0 {
+            format!(" ({gone} missing)")
+        } else {
+            String::new()
+        };
         let _ = writeln!(
             s,
-            "| {} | {ok} / {} | {} | {apart} | {mean_s:.2} | `{}` |",
+            "| {} | {ok} / {}{gone} | {} | {apart} | {mean_s} | `{}` |",
             exp.label,
             runs.len(),
             per_seed.join(", "),
@@ -450,26 +491,31 @@ fn summary_md(
     }
     let _ = writeln!(s);
     let _ = writeln!(s, "|{}", " --- |".repeat(exps.len() + 1));
+    let seed0 = |e: &Experiment| results[e.name.as_str()][0].as_ref();
     let members = exps
         .iter()
-        .map(|e| results[e.name.as_str()][0].learned.len())
+        .filter_map(|e| seed0(e).map(|r| r.learned.len()))
         .max()
         .unwrap_or(0);
     for k in 0..members {
         let _ = write!(s, "| model {} |", k + 1);
         for exp in exps {
-            match results[exp.name.as_str()][0].learned.get(k) {
-                Some(w) => {
+            match seed0(exp).map(|r| r.learned.get(k)) {
+                Some(Some(w)) => {
                     let _ = write!(s, " ({:+.4}, {:+.4}) |", w[0], w[1]);
                 }
-                None => s.push_str(" |"),
+                Some(None) => s.push_str(" |"),
+                None => s.push_str(" – |"),
             }
         }
         let _ = writeln!(s);
     }
     let mut sets: Vec<(String, Vec<&str>)> = Vec::new();
     for exp in exps {
-        let t = &results[exp.name.as_str()][0].true_winds;
+        let Some(r) = results[exp.name.as_str()].iter().flatten().next() else {
+            continue;
+        };
+        let t = &r.true_winds;
         let text: Vec<String> = t
             .iter()
             .map(|w| format!("({:+.4}, {:+.4})", w[0], w[1]))
@@ -484,31 +530,47 @@ fn summary_md(
     for (winds, names) in sets {
         let _ = writeln!(s, "- True winds of {}: {winds}.", names.join(", "));
     }
-    let total: usize = results.values().map(Vec::len).sum();
-    let run_seconds: f64 = results.values().flatten().map(|r| r.seconds).sum();
-    let (fast, slow) = results
-        .values()
-        .flatten()
-        .map(|r| r.seconds)
-        .fold((f64::INFINITY, 0.0f64), |(lo, hi), x| {
-            (lo.min(x), hi.max(x))
-        });
+    let done: Vec<f64> = results.values().flatten().flatten().map(|r| r.seconds).collect();
+    let total = done.len();
+    let (fast, slow) = done
+        .iter()
+        .fold((f64::INFINITY, 0.0f64), |(lo, hi), &x| (lo.min(x), hi.max(x)));
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let _ = writeln!(s, "\n## Times\n");
-    let _ = writeln!(
-        s,
-        "- {total} runs, {} at a time on a machine with {cores} cores: {wall:.1} s wall clock for all runs \
-         (the release build before them not included).",
-        args.jobs
-    );
-    let _ = writeln!(
-        s,
-        "- One 5000-step run (release build, one thread, as measured inside the run): {:.2} s on average, \
-         {fast:.2} s to {slow:.2} s. The reference PyTorch toy (`shared/bench`, 5000 steps, one update per \
-         step) takes 11.8 s on one thread.",
-        run_seconds / total as f64
-    );
-    if let Some(load) = load {
+    match timing {
+        Some(t) => {
+            let _ = writeln!(
+                s,
+                "- {} runs, {} at a time on a machine with {cores} cores: {:.1} s wall clock for them \
+                 (the release build before them not included{}).",
+                t.ran,
+                t.jobs,
+                t.wall_seconds,
+                if t.ran < total {
+                    "; the other runs had finished in an earlier invocation"
+                } else {
+                    ""
+                }
+            );
+        }
+        None => {
+            let _ = writeln!(
+                s,
+                "- No wall clock of the whole sweep: its runs did not run here in one invocation (they \
+                 ran on Slurm, or the folders come from elsewhere)."
+            );
+        }
+    }
+    if total > 0 {
+        let _ = writeln!(
+            s,
+            "- One {}run (release build, one thread, as measured inside the run): {:.2} s on average, \
+             {fast:.2} s to {slow:.2} s.",
+            if steps.is_empty() { "" } else { "5000-step " },
+            done.iter().sum::<f64>() / total as f64
+        );
+    }
+    if let Some(load) = timing.and_then(|t| t.load_average.as_deref()) {
         let _ = writeln!(
             s,
             "- The machine's load average when the runs started: {load} (other work shares its cores, \
@@ -523,7 +585,8 @@ fn summary_md(
          latest in its sub-buffer), in the skill's colour: skill 1 blue, 2 orange, 3 green, 4 red, \
          the exploration skill z' grey. In each quadrant, the thick dark grey arrow is the true wind \
          and the coloured arrows are the learned winds of the members nearest to it, member k in \
-         skill k's colour. The figure has no text."
+         skill k's colour. A panel with the wind field alone stands for a seed-0 run that left \
+         no result. The figure has no text."
     );
     let _ = writeln!(s, "\n## Reading the paper\n");
     let _ = writeln!(
@@ -548,20 +611,22 @@ fn summary_md(
     s
 }
 
-/// The first number of `/proc/loadavg`, where the system has one.
-fn load_average() -> Option<String> {
-    let text = fs::read_to_string("/proc/loadavg").ok()?;
-    text.split_whitespace().next().map(str::to_owned)
-}
-
 /// The seed-0 run of every experiment, for the figure.
-fn figure_panels(
-    exps: &[Experiment],
-    results: &BTreeMap<&str, Vec<RunOutcome>>,
-) -> Result<Vec<figure::Panel>> {
+fn figure_panels(exps: &[Experiment], results: &Results) -> Result<Vec<figure::Panel>> {
     exps.iter()
         .map(|exp| {
-            let r = &results[exp.name.as_str()][0];
+            // A missing run leaves its panel with the true wind field alone.
+            let Some(r) = &results[exp.name.as_str()][0] else {
+                let true_winds = match results[exp.name.as_str()].iter().flatten().next() {
+                    Some(other) => other.true_winds.clone(),
+                    None => configured_winds(exp)?,
+                };
+                return Ok(figure::Panel {
+                    true_winds,
+                    learned: Vec::new(),
+                    visits: Vec::new(),
+                });
+            };
             debug_assert_eq!(r.seed, 0);
             let visits = read_visits(&r.dir.join("visits.csv"))?;
             Ok(figure::Panel {
@@ -571,6 +636,15 @@ fn figure_panels(
             })
         })
         .collect()
+}
+
+/// The winds `exp` sets (`env.winds=...`), else the toy's default ones.
+fn configured_winds(exp: &Experiment) -> Result<Vec<[f64; 2]>> {
+    match exp.sets.iter().find_map(|s| s.strip_prefix("env.winds=")) {
+        Some(text) => serde_json::from_str(text)
+            .with_context(|| format!("the winds of {} are not [x, y] pairs", exp.name)),
+        None => Ok(vec![[0.2, 0.2], [-0.2, 0.2], [-0.2, -0.2], [0.2, -0.2]]),
+    }
 }
 
 fn read_visits(path: &Path) -> Result<Vec<(usize, f64, f64)>> {
@@ -599,18 +673,25 @@ mod tests {
             parse_args(&args(&["toy"])).unwrap(),
             Args {
                 seeds: 10,
-                jobs: 2,
-                paper_only: false
+                paper_only: false,
+                sets: Vec::new(),
+                sweep: sweep::Options::default(),
             }
         );
-        assert_eq!(
-            parse_args(&args(&["toy", "--seeds", "3", "--jobs=4", "--paper-only"])).unwrap(),
-            Args {
-                seeds: 3,
-                jobs: 4,
-                paper_only: true
-            }
-        );
+        let a = parse_args(&args(&[
+            "toy",
+            "--seeds",
+            "3",
+            "--jobs=4",
+            "--paper-only",
+            "--set",
+            "steps=100",
+            "--slurm",
+        ]))
+        .unwrap();
+        assert_eq!((a.seeds, a.paper_only, a.sweep.jobs), (3, true, 4));
+        assert_eq!((a.sets, a.sweep.slurm), (vec!["steps=100".to_owned()], true));
+        assert!(parse_args(&args(&["toy", "--set", "steps"])).is_err());
         assert!(parse_args(&args(&["urlb"])).is_err());
         assert!(parse_args(&args(&["toy", "--seeds", "0"])).is_err());
         assert!(parse_args(&args(&["toy", "--fast"])).is_err());
