@@ -636,6 +636,41 @@ mod tests {
     }
 
     #[test]
+    fn finetuning_runs_start_from_their_own_pretraining_run_and_the_oracle_from_none() {
+        let a = parse_args(&args(&["--scale", "smoke", "--seeds", "2"])).unwrap();
+        let m = manifest(&a, Path::new("/r/out"));
+        m.check().unwrap();
+        let tasks: usize = DOMAINS.iter().map(|d| d.1.len()).sum();
+        assert_eq!(m.phase_count(Phase::Pretrain), DOMAINS.len() * 2 * 2);
+        assert_eq!(m.phase_count(Phase::Finetune), tasks * 3 * 2);
+        for run in m.runs.iter().filter(|r| r.phase == Phase::Finetune) {
+            let from = run.args.iter().position(|a| a == "--from");
+            match &run.after {
+                Some(pre) => {
+                    assert_eq!(
+                        run.args[from.unwrap() + 1],
+                        format!("/r/out/runs/{pre}"),
+                        "{}",
+                        run.id
+                    );
+                    assert!(run.id.replace("ft-", "").ends_with(&pre[pre.len() - 3..]));
+                }
+                None => assert!(run.id.contains("-oracle-") && from.is_none(), "{}", run.id),
+            }
+        }
+        let back = parse_args(&m.aggregate[2..]).unwrap();
+        assert_eq!((back.scale, back.seeds), (SMOKE, 2));
+        assert!(back.sweep.summary_only);
+    }
+
+    #[test]
+    fn a_cell_says_over_how_many_runs_it_is() {
+        assert_eq!(cell(&[1.0, 3.0], 2), "2 ± 1");
+        assert_eq!(cell(&[1.0, 3.0], 3), "2 ± 1 (2 of 3 runs)");
+        assert_eq!(cell(&[], 3), "–");
+    }
+
+    #[test]
     fn mean_and_standard_error() {
         let (m, se) = mean_se(&[1.0, 2.0, 3.0]);
         assert!((m - 2.0).abs() < 1e-12);

@@ -74,10 +74,7 @@ pub fn parse_args(args: &[String]) -> Result<Args> {
             "--paper-only" => parsed.paper_only = true,
             "--set" => {
                 let set = value()?;
-                ensure!(
-                    set.contains('='),
-                    "`--set` takes KEY=VALUE, got `{set}`"
-                );
+                ensure!(set.contains('='), "`--set` takes KEY=VALUE, got `{set}`");
                 parsed.sets.push(set);
             }
             _ => {
@@ -443,7 +440,10 @@ fn summary_md(
         let ok = runs.iter().filter(|r| r.recovered).count();
         let per_seed: Vec<String> = all
             .iter()
-            .map(|r| r.as_ref().map_or("–".to_owned(), |r| r.recovered_count.to_string()))
+            .map(|r| {
+                r.as_ref()
+                    .map_or("–".to_owned(), |r| r.recovered_count.to_string())
+            })
             .collect();
         let mean_s = if runs.is_empty() {
             "–".to_owned()
@@ -530,11 +530,16 @@ fn summary_md(
     for (winds, names) in sets {
         let _ = writeln!(s, "- True winds of {}: {winds}.", names.join(", "));
     }
-    let done: Vec<f64> = results.values().flatten().flatten().map(|r| r.seconds).collect();
+    let done: Vec<f64> = results
+        .values()
+        .flatten()
+        .flatten()
+        .map(|r| r.seconds)
+        .collect();
     let total = done.len();
-    let (fast, slow) = done
-        .iter()
-        .fold((f64::INFINITY, 0.0f64), |(lo, hi), &x| (lo.min(x), hi.max(x)));
+    let (fast, slow) = done.iter().fold((f64::INFINITY, 0.0f64), |(lo, hi), &x| {
+        (lo.min(x), hi.max(x))
+    });
     let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
     let _ = writeln!(s, "\n## Times\n");
     match timing {
@@ -690,11 +695,43 @@ mod tests {
         ]))
         .unwrap();
         assert_eq!((a.seeds, a.paper_only, a.sweep.jobs), (3, true, 4));
-        assert_eq!((a.sets, a.sweep.slurm), (vec!["steps=100".to_owned()], true));
+        assert_eq!(
+            (a.sets, a.sweep.slurm),
+            (vec!["steps=100".to_owned()], true)
+        );
         assert!(parse_args(&args(&["toy", "--set", "steps"])).is_err());
         assert!(parse_args(&args(&["urlb"])).is_err());
         assert!(parse_args(&args(&["toy", "--seeds", "0"])).is_err());
         assert!(parse_args(&args(&["toy", "--fast"])).is_err());
+    }
+
+    #[test]
+    fn the_manifest_has_one_run_per_row_and_seed_and_its_aggregation_parses_back() {
+        let a = parse_args(&args(&["toy", "--seeds", "2", "--set", "steps=100"])).unwrap();
+        let m = manifest(&a, Path::new("/r/out"));
+        m.check().unwrap();
+        assert_eq!(m.runs.len(), 20);
+        let run = m.runs.iter().find(|r| r.id == "midl-em-s1").unwrap();
+        assert_eq!(
+            run.start_args().join(" "),
+            "pretrain configs/toy.toml --set method=midl --set matching=em --set seed=1 \
+             --set steps=100 --out /r/out/runs/midl-em-s1"
+        );
+        assert!(m
+            .runs
+            .iter()
+            .all(|r| r.after.is_none() && r.outputs == ["result.json"]));
+        let back = parse_args(&m.aggregate[1..]).unwrap();
+        assert_eq!((back.seeds, &back.sets), (2, &a.sets));
+        assert!(back.sweep.summary_only);
+        assert_eq!(back.sweep.out.as_deref(), Some(Path::new("/r/out")));
+    }
+
+    #[test]
+    fn every_row_has_four_configured_winds() {
+        for exp in experiments(false) {
+            assert_eq!(configured_winds(&exp).unwrap().len(), 4, "{}", exp.name);
+        }
     }
 
     #[test]

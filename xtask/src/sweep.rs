@@ -266,7 +266,11 @@ impl Manifest {
                 .with_context(|| format!("`{what}` is not a string"))
         };
         let mut runs = Vec::new();
-        for r in v["runs"].as_array().context("no `runs` list").with_context(ctx)? {
+        for r in v["runs"]
+            .as_array()
+            .context("no `runs` list")
+            .with_context(ctx)?
+        {
             runs.push(Run {
                 id: text_of(&r["id"], "id").with_context(ctx)?,
                 phase: Phase::parse(&text_of(&r["phase"], "phase").with_context(ctx)?)
@@ -420,7 +424,8 @@ impl Options {
 
     /// The mode the options ask for, refusing combinations that make no sense.
     pub(crate) fn mode(&self) -> Result<Mode> {
-        let slurm_set = self.slurm_config.is_some() || self.slurm_flags != slurm::Settings::default();
+        let slurm_set =
+            self.slurm_config.is_some() || self.slurm_flags != slurm::Settings::default();
         ensure!(
             !self.submit || self.slurm,
             "`--submit` submits the Slurm scripts: give `--slurm` with it"
@@ -630,8 +635,7 @@ pub(crate) fn prepare(manifest: &Manifest, fresh: bool) -> Result<()> {
                     .with_context(|| format!("removing the old run {}", run.dir.display()))?;
             }
         }
-        fs::create_dir_all(&run.dir)
-            .with_context(|| format!("creating {}", run.dir.display()))?;
+        fs::create_dir_all(&run.dir).with_context(|| format!("creating {}", run.dir.display()))?;
         write_atomic(&run.dir.join("sweep.json"), &(record.to_string() + "\n"))?;
     }
     let text = serde_json::to_string_pretty(&manifest.to_json()).expect("a manifest serialises");
@@ -682,7 +686,11 @@ pub(crate) mod tests {
                     let mut run = Run::new(
                         id.into(),
                         phase,
-                        vec!["configs/x.toml".into(), "--set".into(), format!("seed={id}")],
+                        vec![
+                            "configs/x.toml".into(),
+                            "--set".into(),
+                            format!("seed={id}"),
+                        ],
                         out.join("runs").join(id),
                     );
                     run.after = after.map(str::to_owned);
@@ -696,9 +704,11 @@ pub(crate) mod tests {
     #[test]
     fn a_manifest_refuses_twice_an_id_and_a_run_before_the_one_it_starts_from() {
         use Phase::*;
-        assert!(manifest(&[("a", Pretrain, None), ("b", Finetune, Some("a"))])
-            .check()
-            .is_ok());
+        assert!(
+            manifest(&[("a", Pretrain, None), ("b", Finetune, Some("a"))])
+                .check()
+                .is_ok()
+        );
         let e = manifest(&[("a", Pretrain, None), ("a", Pretrain, None)])
             .check()
             .unwrap_err();
@@ -717,8 +727,14 @@ pub(crate) mod tests {
         let mut m = manifest(&[("p", Pretrain, None), ("f", Finetune, Some("p"))]);
         m.runs[1].args.insert(0, "env.winds=[[0.3,0.3]]".into());
         let text = m.listing(Path::new("/r"));
-        assert!(text.starts_with("# reproduce test: 2 runs (1 pretrain, 1 finetune), results in out\n"), "{text}");
-        assert!(text.contains("f  finetune  after: p  leaves: out/runs/f/result.json\n"), "{text}");
+        assert!(
+            text.starts_with("# reproduce test: 2 runs (1 pretrain, 1 finetune), results in out\n"),
+            "{text}"
+        );
+        assert!(
+            text.contains("f  finetune  after: p  leaves: out/runs/f/result.json\n"),
+            "{text}"
+        );
         assert!(
             text.contains("    midl finetune 'env.winds=[[0.3,0.3]]' configs/x.toml --set seed=f --out out/runs/f\n"),
             "{text}"
@@ -787,7 +803,10 @@ pub(crate) mod tests {
             fs::write(run.dir.join("result.json"), "{}").unwrap();
         }
         prepare(&m, false).unwrap();
-        assert!(m.runs.iter().all(Run::is_done), "the same command lines are kept");
+        assert!(
+            m.runs.iter().all(Run::is_done),
+            "the same command lines are kept"
+        );
         m.runs[0].args.push("--set".into());
         prepare(&m, false).unwrap();
         let done: Vec<bool> = m.runs.iter().map(Run::is_done).collect();

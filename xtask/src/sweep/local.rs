@@ -130,8 +130,14 @@ fn start(run: &Run, midl: &Path, root: &Path) -> Result<Child> {
         .append(true)
         .open(&log_path)
         .with_context(|| format!("opening {}", log_path.display()))?;
-    writeln!(log, "== {} on {}: midl {}", run.id, hostname(), args.join(" "))
-        .with_context(|| format!("writing {}", log_path.display()))?;
+    writeln!(
+        log,
+        "== {} on {}: midl {}",
+        run.id,
+        hostname(),
+        args.join(" ")
+    )
+    .with_context(|| format!("writing {}", log_path.display()))?;
     let err = log.try_clone().context("sharing the log file")?;
     let child = Command::new(midl)
         .args(&args)
@@ -152,7 +158,9 @@ fn start(run: &Run, midl: &Path, root: &Path) -> Result<Child> {
 /// Records how `run`'s attempt ended; `Err` with the failure when it did not finish.
 fn finish(run: &Run, status: ExitStatus) -> Result<(), Failure> {
     let _ = fs::remove_file(run.dir.join("attempt"));
-    let code = status.code().map_or_else(|| "signal".to_owned(), |c| c.to_string());
+    let code = status
+        .code()
+        .map_or_else(|| "signal".to_owned(), |c| c.to_string());
     let _ = fs::write(run.dir.join("exit-status"), code + "\n");
     let log = run.dir.join("midl.log");
     let failure = |what: String| Failure {
@@ -179,12 +187,23 @@ fn finish(run: &Run, status: ExitStatus) -> Result<(), Failure> {
 }
 
 /// Executes `manifest` with `jobs` processes of `midl`, each in `root` (see the module docs).
-pub(crate) fn execute(manifest: &Manifest, midl: &Path, root: &Path, jobs: usize) -> Result<Outcome> {
+pub(crate) fn execute(
+    manifest: &Manifest,
+    midl: &Path,
+    root: &Path,
+    jobs: usize,
+) -> Result<Outcome> {
     let index = manifest.index();
     let mut states: Vec<State> = manifest
         .runs
         .iter()
-        .map(|r| if r.is_done() { State::Done } else { State::Waiting })
+        .map(|r| {
+            if r.is_done() {
+                State::Done
+            } else {
+                State::Waiting
+            }
+        })
         .collect();
     let mut outcome = Outcome {
         skipped: states.iter().filter(|s| matches!(s, State::Done)).count(),
@@ -329,7 +348,10 @@ mod tests {
         assert_eq!(done, [true, false, true, false, false, true]);
         let err = outcome.into_result().unwrap_err().to_string();
         assert!(err.contains("b failed (exit status 3)"), "{err}");
-        assert!(err.contains("left out, since the run they start from failed: b1, b2"), "{err}");
+        assert!(
+            err.contains("left out, since the run they start from failed: b1, b2"),
+            "{err}"
+        );
 
         // Again, with b fixed: only b and the runs after it run; b resumes its folder if it
         // got as far as a config.

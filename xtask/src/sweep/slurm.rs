@@ -123,7 +123,12 @@ impl Settings {
                     Some(n) if n >= 1 => u32::try_from(n).ok(),
                     _ => None,
                 }
-                .with_context(|| format!("`slurm.{key}` must be a whole number of at least 1 {}", ctx()))
+                .with_context(|| {
+                    format!(
+                        "`slurm.{key}` must be a whole number of at least 1 {}",
+                        ctx()
+                    )
+                })
             };
             match key.as_str() {
                 "partition" => s.partition = Some(text()?),
@@ -268,9 +273,7 @@ fn is_time(t: &str) -> bool {
         None => (None, t),
     };
     let parts: Vec<&str> = rest.split(':').collect();
-    days.is_none_or(digits)
-        && parts.iter().all(|p| digits(p))
-        && parts.len() <= 3
+    days.is_none_or(digits) && parts.iter().all(|p| digits(p)) && parts.len() <= 3
 }
 
 /// One job array.
@@ -444,7 +447,11 @@ fn array_script(
         manifest.out.join("manifest.json").display(),
     );
     let _ = writeln!(s, "set -u");
-    let _ = writeln!(s, "cd {} || exit 1", shell_quote(&paths.root.display().to_string()));
+    let _ = writeln!(
+        s,
+        "cd {} || exit 1",
+        shell_quote(&paths.root.display().to_string())
+    );
     let _ = writeln!(s, "midl={}", shell_quote(&paths.midl.display().to_string()));
     let _ = writeln!(
         s,
@@ -639,13 +646,19 @@ pub(crate) fn render(manifest: &Manifest, settings: &Settings, paths: &Paths) ->
 /// the old binary keeps it.
 fn install(from: &Path, to: &Path) -> Result<()> {
     let tmp = to.with_extension("tmp");
-    fs::copy(from, &tmp).with_context(|| format!("copying {} to {}", from.display(), tmp.display()))?;
+    fs::copy(from, &tmp)
+        .with_context(|| format!("copying {} to {}", from.display(), tmp.display()))?;
     fs::rename(&tmp, to).with_context(|| format!("renaming {}", tmp.display()))
 }
 
 /// Writes the scripts of `manifest` into `DIR/slurm/`, with copies of `midl` and of the
 /// running xtask in `DIR/slurm/bin/`.
-pub(crate) fn write(manifest: &Manifest, settings: &Settings, root: &Path, midl: &Path) -> Result<Written> {
+pub(crate) fn write(
+    manifest: &Manifest,
+    settings: &Settings,
+    root: &Path,
+    midl: &Path,
+) -> Result<Written> {
     let dir = manifest.out.join("slurm");
     let bin = dir.join("bin");
     fs::create_dir_all(bin.clone()).with_context(|| format!("creating {}", bin.display()))?;
@@ -794,7 +807,16 @@ mod tests {
         };
         let w = render(&m, &settings, &paths()).unwrap();
         let names: Vec<&str> = w.arrays.iter().map(|a| a.name.as_str()).collect();
-        assert_eq!(names, ["pretrain", "finetune-1", "finetune-2", "finetune-3", "finetune-4"]);
+        assert_eq!(
+            names,
+            [
+                "pretrain",
+                "finetune-1",
+                "finetune-2",
+                "finetune-3",
+                "finetune-4"
+            ]
+        );
         let files: Vec<&str> = w.files.iter().map(|f| f.0.as_str()).collect();
         assert_eq!(
             files,
@@ -812,7 +834,10 @@ mod tests {
         assert_eq!(w.arrays[0].tasks.len(), 120);
         assert_eq!(w.arrays[0].spec(), "0-119");
         for a in &w.arrays[1..] {
-            assert_eq!((a.after, a.tasks.len(), a.spec().as_str()), (Some(0), 120, "0-119"));
+            assert_eq!(
+                (a.after, a.tasks.len(), a.spec().as_str()),
+                (Some(0), 120, "0-119")
+            );
             // Task k of each finetuning array starts from task k of the pretraining array.
             for &(task, r) in &a.tasks {
                 let parent = m.runs[r].after.as_deref().unwrap();
@@ -820,7 +845,11 @@ mod tests {
             }
         }
         // Every run is one task of one array.
-        let mut all: Vec<usize> = w.arrays.iter().flat_map(|a| a.tasks.iter().map(|t| t.1)).collect();
+        let mut all: Vec<usize> = w
+            .arrays
+            .iter()
+            .flat_map(|a| a.tasks.iter().map(|t| t.1))
+            .collect();
         all.sort_unstable();
         assert_eq!(all, (0..600).collect::<Vec<_>>());
 
@@ -844,7 +873,10 @@ mod tests {
         assert!(ft.contains("  0) id=ft-walker-t2-m0-s0 "), "{ft}");
         assert!(ft.contains("args=(finetune --resume \"$dir\")"));
         let submit = script(&w, "submit.sh");
-        assert!(submit.contains("pretrain=$(submit pretrain.sh)\n"), "{submit}");
+        assert!(
+            submit.contains("pretrain=$(submit pretrain.sh)\n"),
+            "{submit}"
+        );
         for k in 1..=4 {
             let line = format!(
                 "finetune_{k}=$(submit --dependency=aftercorr:$pretrain --kill-on-invalid-dep=yes finetune-{k}.sh)\n"
@@ -854,10 +886,20 @@ mod tests {
         assert!(submit.contains(
             "aggregate=$(submit --dependency=afterany:$pretrain:$finetune_1:$finetune_2:$finetune_3:$finetune_4 aggregate.sh)\n"
         ), "{submit}");
-        assert_eq!(submit.matches("$(submit ").count(), 6, "five arrays and the aggregation");
+        assert_eq!(
+            submit.matches("$(submit ").count(),
+            6,
+            "five arrays and the aggregation"
+        );
         let agg = script(&w, "aggregate.sh");
-        assert!(agg.contains("exec /out/slurm/bin/xtask reproduce urlb --summary-only\n"), "{agg}");
-        assert!(agg.contains("#SBATCH --cpus-per-task=1\n") && !agg.contains("--array"), "{agg}");
+        assert!(
+            agg.contains("exec /out/slurm/bin/xtask reproduce urlb --summary-only\n"),
+            "{agg}"
+        );
+        assert!(
+            agg.contains("#SBATCH --cpus-per-task=1\n") && !agg.contains("--array"),
+            "{agg}"
+        );
     }
 
     #[test]
@@ -894,7 +936,10 @@ mod tests {
         );
         let w = render(&m, &Settings::default(), &paths()).unwrap();
         let submit = script(&w, "submit.sh");
-        assert!(submit.contains("finetune=$(submit finetune.sh)"), "{submit}");
+        assert!(
+            submit.contains("finetune=$(submit finetune.sh)"),
+            "{submit}"
+        );
         assert!(submit.contains("--dependency=afterany:$pretrain:$finetune_1:$finetune_2:$finetune_3:$finetune aggregate.sh"), "{submit}");
     }
 
@@ -909,18 +954,53 @@ mod tests {
         assert_eq!(s.partition.as_deref(), Some("cpu"));
         assert_eq!(
             s.lines(Some(1)),
-            ["--partition=cpu", "--time=4:00:00", "--cpus-per-task=2", "--constraint=avx2"]
+            [
+                "--partition=cpu",
+                "--time=4:00:00",
+                "--cpus-per-task=2",
+                "--constraint=avx2"
+            ]
         );
         let e = Settings::from_toml("[slurm]\npartiton = \"cpu\"\n", path).unwrap_err();
-        assert!(e.to_string().contains("unknown key `slurm.partiton`"), "{e}");
+        assert!(
+            e.to_string().contains("unknown key `slurm.partiton`"),
+            "{e}"
+        );
         assert!(Settings::from_toml("[slurm]\ncpus_per_task = 0\n", path).is_err());
-        assert!(Settings::from_toml("x = 1\n", path).unwrap_err().to_string().contains("no [slurm]"));
+        assert!(Settings::from_toml("x = 1\n", path)
+            .unwrap_err()
+            .to_string()
+            .contains("no [slurm]"));
 
         for (bad, what) in [
-            (Settings { time: Some("4h".into()), ..Settings::default() }, "time"),
-            (Settings { mem: Some("8GB".into()), ..Settings::default() }, "mem"),
-            (Settings { partition: Some("a b".into()), ..Settings::default() }, "partition"),
-            (Settings { extra: vec!["--a\n--b".into()], ..Settings::default() }, "extra"),
+            (
+                Settings {
+                    time: Some("4h".into()),
+                    ..Settings::default()
+                },
+                "time",
+            ),
+            (
+                Settings {
+                    mem: Some("8GB".into()),
+                    ..Settings::default()
+                },
+                "mem",
+            ),
+            (
+                Settings {
+                    partition: Some("a b".into()),
+                    ..Settings::default()
+                },
+                "partition",
+            ),
+            (
+                Settings {
+                    extra: vec!["--a\n--b".into()],
+                    ..Settings::default()
+                },
+                "extra",
+            ),
         ] {
             let e = bad.check().unwrap_err();
             assert!(e.to_string().contains(what), "{e}");
@@ -931,7 +1011,9 @@ mod tests {
         let mut flags = Settings::default();
         assert!(flags.take("--time", &mut || Ok("1:00:00".into())).unwrap());
         assert!(!flags.take("--seeds", &mut || Ok("1".into())).unwrap());
-        assert!(flags.take("--cpus-per-task", &mut || Ok("0".into())).is_err());
+        assert!(flags
+            .take("--cpus-per-task", &mut || Ok("0".into()))
+            .is_err());
     }
 
     #[test]

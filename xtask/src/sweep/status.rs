@@ -54,7 +54,8 @@ pub(crate) struct SlurmView {
 /// The sweep's jobs and what `squeue` lists of them; `None` when the sweep was not submitted.
 pub(crate) fn squeue(out: &Path) -> Option<SlurmView> {
     let dir = out.join("slurm");
-    let jobs: Value = serde_json::from_str(&fs::read_to_string(dir.join("jobs.json")).ok()?).ok()?;
+    let jobs: Value =
+        serde_json::from_str(&fs::read_to_string(dir.join("jobs.json")).ok()?).ok()?;
     let arrays: Value =
         serde_json::from_str(&fs::read_to_string(dir.join("arrays.json")).ok()?).ok()?;
     let jobs: Vec<(String, String)> = jobs
@@ -87,7 +88,8 @@ pub(crate) fn squeue(out: &Path) -> Option<SlurmView> {
         Ok(o) if o.status.success() => {
             for line in String::from_utf8_lossy(&o.stdout).lines() {
                 let mut parts = line.split_whitespace();
-                let (Some(job), Some(task), Some(state)) = (parts.next(), parts.next(), parts.next())
+                let (Some(job), Some(task), Some(state)) =
+                    (parts.next(), parts.next(), parts.next())
                 else {
                     continue;
                 };
@@ -253,7 +255,11 @@ impl Report {
         let _ = writeln!(s, "  pending  {pending:>5}{why}");
         let _ = writeln!(s, "  failed   {failed:>5}");
         if let Some(view) = &self.slurm {
-            let jobs: Vec<String> = view.jobs.iter().map(|(n, id)| format!("{n} {id}")).collect();
+            let jobs: Vec<String> = view
+                .jobs
+                .iter()
+                .map(|(n, id)| format!("{n} {id}"))
+                .collect();
             let _ = writeln!(
                 s,
                 "Slurm jobs: {}; squeue lists {} of the runs{}",
@@ -318,15 +324,24 @@ mod tests {
             run.dir = root.join(&run.id);
             fs::create_dir_all(&run.dir).unwrap();
         }
-        let file = |id: &str, name: &str, text: &str| fs::write(root.join(id).join(name), text).unwrap();
+        let file =
+            |id: &str, name: &str, text: &str| fs::write(root.join(id).join(name), text).unwrap();
         file("done", "result.json", "{}");
         file("failed", "exit-status", "101\n");
-        file("failed", "midl.log", "== failed\nerror: config key `x`: bad\n");
+        file(
+            "failed",
+            "midl.log",
+            "== failed\nerror: config key `x`: bad\n",
+        );
         file("stopped", "exit-status", "143\n");
         file("stopped", "config.toml", "");
         file("killed", "config.toml", "");
         file("killed", "attempt", &format!("{} 999999999\n", hostname()));
-        file("here", "attempt", &format!("{} {}\n", hostname(), std::process::id()));
+        file(
+            "here",
+            "attempt",
+            &format!("{} {}\n", hostname(), std::process::id()),
+        );
         let slurm = SlurmView {
             jobs: vec![("pretrain".into(), "12".into())],
             states: [("queued".to_owned(), "PD".to_owned())].into(),
@@ -341,7 +356,10 @@ mod tests {
             "{text}"
         );
         assert!(text.contains("failed failed (exit status 101); the last lines of its midl.log:\n    == failed\n    error: config key `x`: bad"), "{text}");
-        assert!(text.contains("Slurm jobs: pretrain 12; squeue lists 1 of the runs"), "{text}");
+        assert!(
+            text.contains("Slurm jobs: pretrain 12; squeue lists 1 of the runs"),
+            "{text}"
+        );
         assert!(text.contains("running: here on this machine"), "{text}");
         fs::remove_dir_all(root).unwrap();
     }
