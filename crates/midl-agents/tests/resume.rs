@@ -286,3 +286,35 @@ fn a_stop_request_writes_a_checkpoint_and_the_resumed_run_ends_with_the_same_byt
     assert_eq!(untimed(finished), whole);
     std::fs::remove_dir_all(root).unwrap();
 }
+
+#[test]
+fn a_resume_on_another_kind_of_cpu_says_so_in_the_result() {
+    let config = config(&["method=midl", "matching=em"]);
+    let root = scratch("cpu");
+    let dir = root.join("run");
+    assert!(run_pretrain_with(&config, &dir, stop_at(300))
+        .unwrap()
+        .is_none());
+    // The checkpoint records this CPU; make it another one's.
+    let state = dir.join("checkpoint/state.json");
+    let mut v: serde_json::Value =
+        serde_json::from_slice(&read(&dir, "checkpoint/state.json")).unwrap();
+    let here = midl_agents::cpu::CpuKind::current();
+    assert_eq!(v["cpus"], serde_json::json!([here]));
+    v["cpus"] = serde_json::json!([{ "model": "Other CPU 9000", "kernel": "generic" }]);
+    std::fs::write(&state, serde_json::to_vec(&v).unwrap()).unwrap();
+    let resumed = resume_pretrain(&dir, RunControl::default())
+        .unwrap()
+        .unwrap();
+    let note = resumed.cpu_note.expect("the move is noted");
+    assert!(
+        note.contains("Other CPU 9000 (generic products), then"),
+        "{note}"
+    );
+    let json = String::from_utf8(read(&dir, "result.json")).unwrap();
+    assert!(
+        json.contains("\"cpu_note\": \"this run was resumed on another kind of CPU"),
+        "{json}"
+    );
+    std::fs::remove_dir_all(root).unwrap();
+}
