@@ -150,6 +150,18 @@ counts() {
     on && /^\|/{print $2 "|" $3 "|" $4 "|" $5; next} on{exit}' "$1/summary.md"
 }
 
+# ---- 0. without sbatch on PATH, --submit says so --------------------------------------------
+
+cargo build --release --locked -p xtask 2>/dev/null
+cargo_dir=$(dirname "$(command -v cargo)")
+if env PATH="$cargo_dir" cargo xtask reproduce toy --seeds 1 --slurm --submit --out "$tmp/nosbatch" \
+  >/dev/null 2>"$tmp/nosbatch.log"; then
+  fail "--submit without sbatch on PATH succeeded"
+fi
+grep -q "needs Slurm's \`sbatch\`, and there is none on PATH" "$tmp/nosbatch.log" ||
+  fail "--submit without sbatch did not say so: $(cat "$tmp/nosbatch.log")"
+say "without sbatch on PATH, --submit says so and fails"
+
 # ---- 1. the local runner and Slurm give the same sweep --------------------------------------
 
 say "building, then the toy's sweep with the local runner"
@@ -256,4 +268,27 @@ done
 grep -q 'requeued; it continues from its checkpoint' "$tmp"/requeue/slurm/logs/pretrain-*_1.out ||
   fail "task 1's script did not requeue itself: $(cat "$tmp"/requeue/slurm/logs/pretrain-*_1.out)"
 say "both stopped runs' metrics.csv, visits.csv, config.toml and result.json equal uninterrupted runs'"
+
+# ---- 3. a failed run is reported, and the summary is written with it marked -----------------
+
+say "a sweep with a run that fails, submitted by its submit.sh"
+cargo xtask reproduce toy --seeds 1 --paper-only --slurm --out "$tmp/failing" 2>"$tmp/failing.log" || {
+  cat "$tmp/failing.log" >&2
+  fail "writing the scripts failed"
+}
+# Task 1's run gets a config value that midl refuses.
+sed -i '/^     start=(pretrain .*euclid-s0) ;;$/s/ --out / --set steps=0 --out /' "$tmp/failing/slurm/pretrain.sh"
+grep -q 'steps=0' "$tmp/failing/slurm/pretrain.sh" || fail "could not break task 1 of $tmp/failing/slurm/pretrain.sh"
+bash "$tmp/failing/slurm/submit.sh" >"$tmp/failing.out"
+aggregate=$(awk '$1 == "aggregate" { print $2 }' "$tmp/failing.out")
+wait_job "$aggregate" 300
+grep -q '^\*\*1 of 5 runs left no result\*\* and are marked – below: euclid-s0\.' "$tmp/failing/summary.md" ||
+  fail "the summary does not mark the failed run: $(head -8 "$tmp/failing/summary.md")"
+grep -q 'euclid-s0 failed (exit status 1); the last lines of its midl.log:' "$tmp"/failing/slurm/logs/aggregate-*.out ||
+  fail "the aggregation job did not report the failure: $(cat "$tmp"/failing/slurm/logs/aggregate-*.out)"
+grep -q 'config key `steps`' "$tmp"/failing/slurm/logs/aggregate-*.out || fail "the report lacks midl's error"
+cargo xtask sweep status "$tmp/failing" 2>/dev/null >"$tmp/failing-status.out"
+grep -q '^  failed       1$' "$tmp/failing-status.out" || fail "sweep status: $(cat "$tmp/failing-status.out")"
+grep -q '^  done         4$' "$tmp/failing-status.out" || fail "sweep status: $(cat "$tmp/failing-status.out")"
+say "the failed run is marked in the summary, reported with its log by the aggregation job and by sweep status"
 say "passed"
