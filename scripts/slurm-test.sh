@@ -241,6 +241,9 @@ stop_task() {
 }
 # A requeue from outside: Slurm sends SIGTERM to the task's processes and requeues it.
 stop_task 0 scontrol requeue "${pretrain}_0"
+cargo xtask sweep status "$tmp/requeue" 2>/dev/null >"$tmp/requeue-status.out"
+grep -q 'squeue lists [1-9]' "$tmp/requeue-status.out" && grep -q '^  running *[1-9]' "$tmp/requeue-status.out" ||
+  fail "sweep status during the sweep: $(cat "$tmp/requeue-status.out")"
 # What Slurm does before a time limit (--signal=B:USR1@...): SIGUSR1 to the task's script,
 # which stops midl with a checkpoint and requeues the task itself.
 stop_task 1 scancel --batch --signal=USR1 "${pretrain}_1"

@@ -13,8 +13,9 @@
 //!   random stream's position ([`RngState`]), the environment's state (`Env::state`, the time
 //!   limit's step count included), the current observation, the acting skill and the episode's
 //!   skill, the optimisers' step counts, the latest update's statistics, the metrics rows so far
-//!   and the byte length of `metrics.csv` that holds them. Every `f64` is stored as its IEEE-754
-//!   bits, so that nothing is rounded on the way.
+//!   and the byte length of `metrics.csv` that holds them, and the kinds of CPU the run computed
+//!   on ([`crate::cpu`]). Every `f64` is stored as its IEEE-754 bits, so that nothing is rounded
+//!   on the way.
 //!
 //! Writing goes to `DIR/checkpoint.tmp/`, each file flushed to disk, the folder too; then the
 //! previous `checkpoint/` is renamed to `checkpoint.old/`, the new one renamed into place and

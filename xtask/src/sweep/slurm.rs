@@ -660,6 +660,13 @@ pub(crate) fn write(
     midl: &Path,
 ) -> Result<Written> {
     let dir = manifest.out.join("slurm");
+    for path in [root, &manifest.out] {
+        ensure!(
+            !path.display().to_string().contains(char::is_whitespace),
+            "the Slurm scripts cannot name {}: #SBATCH lines take no folder with spaces",
+            path.display()
+        );
+    }
     let bin = dir.join("bin");
     fs::create_dir_all(bin.clone()).with_context(|| format!("creating {}", bin.display()))?;
     fs::create_dir_all(dir.join("logs")).with_context(|| format!("creating {}", dir.display()))?;

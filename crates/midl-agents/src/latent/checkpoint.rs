@@ -14,7 +14,8 @@
 //!   from, every counter, every random stream's position, the environment's state after the
 //!   reset and its observation, the acting skill, the replay's labels and counters, the
 //!   optimisers' step counts, the last losses, the rows so far and the byte length of
-//!   `metrics.csv` that holds them; every float as its IEEE-754 bits.
+//!   `metrics.csv` that holds them, the kinds of CPU the run computed on ([`crate::cpu`]);
+//!   every float as its IEEE-754 bits.
 
 use std::collections::BTreeMap;
 use std::path::Path;
