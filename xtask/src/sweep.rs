@@ -368,8 +368,7 @@ impl Default for Options {
 }
 
 /// The help text of the options of [`Options`], for the usage message.
-pub(crate) const OPTIONS_HELP: &str = "\
-      Every reproduce target also takes:
+pub(crate) const OPTIONS_HELP: &str = "      Every reproduce target also takes:
         --jobs J           runs at a time here (default 2); a run starts once the run it
                            starts from has finished
         --out DIR          the results folder (default results/<target>)
