@@ -1,10 +1,12 @@
-//! `cargo xtask reproduce native [--scale smoke|small] [--seeds N] [--jobs J]`: pretraining and
+//! `cargo xtask reproduce native [--scale smoke|small] [--seeds N]`: pretraining and
 //! finetuning on the TD-MPC backbone for every native domain of midl-envs, in the layout of the
 //! paper's Table 3.
 //!
-//! Its [`manifest`] holds two phases, run by the sweep machinery ([`crate::sweep`]: here
-//! `--jobs` processes at a time, a finetuning run as soon as its pretraining run finished, or
-//! on Slurm):
+//! It builds the release `midl` binary and reads the domains from midl's environment registry
+//! (`midl envs list --json`: the rows of suite `native`, each with its benchmark tasks, kept in
+//! `results/native/runs/domains.json`). Its [`manifest`] holds two phases, run by the sweep
+//! machinery ([`crate::sweep`]: here `--jobs` processes at a time, a finetuning run as soon as
+//! its pretraining run finished, or on Slurm):
 //! 1. `midl pretrain configs/native.toml` (reward-free) for MIDL and UMP on each domain and seed,
 //!    into `results/native/runs/pre-<domain>-<method>-s<seed>`;
 //! 2. `midl finetune` on every task of the domain from each pretraining folder, and the Oracle
@@ -22,37 +24,73 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::fs;
 use std::path::Path;
+use std::process::{Command, Stdio};
 
 use anyhow::{bail, ensure, Context, Result};
 use plotters::prelude::*;
 use serde_json::Value;
 
+use crate::reproduce::build_midl;
 use crate::sweep::{self, Manifest, Phase, Run, Timing};
-use crate::write_atomic;
+use crate::{repo_root, write_atomic};
 
-/// The domains and their downstream tasks.
-const DOMAINS: [(&str, &[&str]); 4] = [
-    ("pendulum", &["swingup"]),
-    ("cartpole", &["balance", "swingup"]),
-    (
-        "reacher",
-        &[
-            "reach_top_left",
-            "reach_top_right",
-            "reach_bottom_left",
-            "reach_bottom_right",
-        ],
-    ),
-    (
-        "point_mass",
-        &[
-            "reach_top_left",
-            "reach_top_right",
-            "reach_bottom_left",
-            "reach_bottom_right",
-        ],
-    ),
-];
+/// A row of the table's domains: a domain and the tasks its benchmark reports.
+#[derive(Debug, Clone, PartialEq)]
+struct Domain {
+    name: String,
+    tasks: Vec<String>,
+}
+
+/// The native domains of midl's environment registry with their benchmark tasks, in the
+/// registry's order, from the JSON of `midl envs list --json`: the rows of suite `native`.
+fn native_domains(json: &str) -> Result<Vec<Domain>> {
+    let v: Value = serde_json::from_str(json).context("parsing `midl envs list --json`")?;
+    let rows = v["domains"]
+        .as_array()
+        .context("`midl envs list --json` has no `domains` list")?;
+    let strings = |row: &Value, key: &str| -> Result<Vec<String>> {
+        row[key]
+            .as_array()
+            .with_context(|| format!("a row of `midl envs list --json` has no `{key}` list"))?
+            .iter()
+            .map(|t| {
+                t.as_str()
+                    .map(str::to_owned)
+                    .context("a task that is not a string")
+            })
+            .collect()
+    };
+    let mut domains = Vec::new();
+    for row in rows.iter().filter(|r| r["suite"] == "native") {
+        let name = row["name"]
+            .as_str()
+            .context("a row of `midl envs list --json` has no name")?
+            .to_owned();
+        let tasks = strings(row, "benchmark_tasks")?;
+        ensure!(
+            !tasks.is_empty(),
+            "the registry gives `{name}` no benchmark task"
+        );
+        domains.push(Domain { name, tasks });
+    }
+    ensure!(!domains.is_empty(), "the registry lists no native domain");
+    Ok(domains)
+}
+
+/// Runs `midl envs list --json`.
+fn envs_list_json(midl: &Path) -> Result<String> {
+    let out = Command::new(midl)
+        .args(["envs", "list", "--json"])
+        .stderr(Stdio::inherit())
+        .output()
+        .with_context(|| format!("running {} envs list --json", midl.display()))?;
+    ensure!(
+        out.status.success(),
+        "`midl envs list --json` failed ({})",
+        out.status
+    );
+    String::from_utf8(out.stdout).context("`midl envs list --json` wrote non-UTF-8")
+}
 
 /// The methods of the table, in column order; the Oracle has no pretraining.
 const METHODS: [&str; 3] = ["midl", "ump", "oracle"];
@@ -172,10 +210,10 @@ fn ft_id(domain: &str, task: &str, method: &str, seed: u64) -> String {
     format!("ft-{domain}-{task}-{method}-s{seed}")
 }
 
-/// The native sweep's runs: reward-free pretraining of MIDL and UMP per domain and seed, then
-/// finetuning from each on every task of its domain, and the Oracle per task and seed. Every
-/// command line of the target is built here.
-pub(crate) fn manifest(args: &Args, out: &Path) -> Manifest {
+/// The native sweep's runs on `domains`: reward-free pretraining of MIDL and UMP per domain and
+/// seed, then finetuning from each on every task of its domain, and the Oracle per task and
+/// seed. Every command line of the target is built here.
+fn manifest(args: &Args, out: &Path, domains: &[Domain]) -> Manifest {
     let s = args.scale;
     let runs_dir = out.join("runs");
     let common = |seed: u64, domain: &str| {
@@ -195,7 +233,7 @@ pub(crate) fn manifest(args: &Args, out: &Path) -> Manifest {
         a
     };
     let mut runs = Vec::new();
-    for (domain, _) in DOMAINS {
+    for domain in domains.iter().map(|d| d.name.as_str()) {
         for method in PRETRAINED {
             for seed in 0..args.seeds {
                 let mut sets = common(seed, domain).to_vec();
@@ -210,7 +248,11 @@ pub(crate) fn manifest(args: &Args, out: &Path) -> Manifest {
             }
         }
     }
-    for (domain, tasks) in DOMAINS {
+    for Domain {
+        name: domain,
+        tasks,
+    } in domains
+    {
         for task in tasks {
             for method in METHODS {
                 for seed in 0..args.seeds {
@@ -255,26 +297,49 @@ pub(crate) fn manifest(args: &Args, out: &Path) -> Manifest {
     }
 }
 
+/// The domains of the sweep into `out`: from the registry of a freshly built `midl`, kept in
+/// `out/runs/domains.json`; with `--summary-only`, the ones kept there by the sweep.
+fn domains(args: &Args, out: &Path) -> Result<Vec<Domain>> {
+    let runs = out.join("runs");
+    let path = runs.join("domains.json");
+    let json = if args.sweep.summary_only {
+        fs::read_to_string(&path)
+            .with_context(|| format!("reading {} (from the sweep)", path.display()))?
+    } else {
+        let json = envs_list_json(&build_midl(&repo_root())?)?;
+        fs::create_dir_all(&runs).with_context(|| format!("creating {}", runs.display()))?;
+        write_atomic(&path, &json)?;
+        json
+    };
+    native_domains(&json)
+}
+
 /// Runs the reproduction (see the [module docs](self)).
 pub fn reproduce(args: &Args) -> Result<()> {
     let out = args.sweep.out_dir("native")?;
-    let manifest = manifest(args, &out);
+    let domains = domains(args, &out)?;
+    let manifest = manifest(args, &out, &domains);
     sweep::run_target(&manifest, &args.sweep, &|timing| {
-        aggregate(args, &manifest, timing)
+        aggregate(args, &domains, &manifest, timing)
     })
 }
 
 /// Writes the summary and the figure from the finetuning runs' folders.
-fn aggregate(args: &Args, manifest: &Manifest, timing: Option<&Timing>) -> Result<()> {
+fn aggregate(
+    args: &Args,
+    domains: &[Domain],
+    manifest: &Manifest,
+    timing: Option<&Timing>,
+) -> Result<()> {
     let s = args.scale;
     let out = &manifest.out;
     let mut results: BTreeMap<(&str, &str, &str), Vec<Finetuned>> = BTreeMap::new();
-    for (domain, tasks) in DOMAINS {
+    for Domain { name, tasks } in domains {
         for task in tasks {
             for method in METHODS {
-                let runs = results.entry((domain, *task, method)).or_default();
+                let runs = results.entry((name, task, method)).or_default();
                 for seed in 0..args.seeds {
-                    let dir = out.join("runs").join(ft_id(domain, task, method, seed));
+                    let dir = out.join("runs").join(ft_id(name, task, method, seed));
                     if dir.join("result.json").is_file() {
                         runs.push(read_finetuned(&dir, seed, s.finetune_steps as f64 / 2.0)?);
                     }
@@ -282,11 +347,11 @@ fn aggregate(args: &Args, manifest: &Manifest, timing: Option<&Timing>) -> Resul
             }
         }
     }
-    let summary = summary_md(args, &results, timing);
+    let summary = summary_md(args, domains, &results, timing);
     fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     write_atomic(&out.join("summary.md"), &summary)?;
     let tmp = out.join(".curves.tmp.png");
-    draw_curves(&tmp, &results, s.finetune_steps as f64)?;
+    draw_curves(&tmp, domains, &results, s.finetune_steps as f64)?;
     let png = out.join("curves.png");
     fs::rename(&tmp, &png).with_context(|| format!("renaming {}", tmp.display()))?;
     eprintln!(
@@ -397,6 +462,7 @@ fn task_row(domain: &str, task: &str, values: &[Vec<f64>; 3], seeds: u64) -> Str
 
 fn summary_md(
     args: &Args,
+    domains: &[Domain],
     results: &BTreeMap<(&str, &str, &str), Vec<Finetuned>>,
     timing: Option<&Timing>,
 ) -> String {
@@ -434,7 +500,11 @@ fn summary_md(
     );
     let mut wins = [0usize; 3];
     let mut tasks = 0;
-    for (domain, ts) in DOMAINS {
+    for Domain {
+        name: domain,
+        tasks: ts,
+    } in domains
+    {
         for task in ts {
             let values = per_method(results, domain, task, |f| f.eval_return);
             if let Some(best) = best_mean(&values) {
@@ -450,9 +520,11 @@ fn summary_md(
                 .filter_map(|seed| {
                     ts.iter()
                         .map(|task| {
-                            results.get(&(domain, *task, method)).and_then(|runs| {
-                                runs.iter().find(|f| f.seed == seed).map(|f| f.eval_return)
-                            })
+                            results
+                                .get(&(domain.as_str(), task.as_str(), method))
+                                .and_then(|runs| {
+                                    runs.iter().find(|f| f.seed == seed).map(|f| f.eval_return)
+                                })
                         })
                         .sum::<Option<f64>>()
                 })
@@ -487,7 +559,11 @@ fn summary_md(
         "| Domain | Task | MIDL | UMP | Oracle |\n|---|---|---|---|---|"
     );
     let mut early_wins = [0usize; 3];
-    for (domain, ts) in DOMAINS {
+    for Domain {
+        name: domain,
+        tasks: ts,
+    } in domains
+    {
         for task in ts {
             let values = per_method(results, domain, task, |f| f.early_return);
             if let Some(best) = best_mean(&values) {
@@ -551,6 +627,7 @@ fn summary_md(
 
 fn draw_curves(
     path: &Path,
+    domains: &[Domain],
     results: &BTreeMap<(&str, &str, &str), Vec<Finetuned>>,
     max_step: f64,
 ) -> Result<()> {
@@ -559,9 +636,9 @@ fn draw_curves(
         RGBColor(255, 127, 14),
         RGBColor(44, 160, 44),
     ];
-    let panels: Vec<(&str, &str)> = DOMAINS
+    let panels: Vec<(&str, &str)> = domains
         .iter()
-        .flat_map(|(d, ts)| ts.iter().map(move |t| (*d, *t)))
+        .flat_map(|d| d.tasks.iter().map(|t| (d.name.as_str(), t.as_str())))
         .collect();
     let cols = 4;
     let rows = panels.len().div_ceil(cols);
@@ -638,11 +715,18 @@ mod tests {
     #[test]
     fn finetuning_runs_start_from_their_own_pretraining_run_and_the_oracle_from_none() {
         let a = parse_args(&args(&["--scale", "smoke", "--seeds", "2"])).unwrap();
-        let m = manifest(&a, Path::new("/r/out"));
+        let d = |name: &str, tasks: &[&str]| Domain {
+            name: name.into(),
+            tasks: tasks.iter().map(|t| t.to_string()).collect(),
+        };
+        let domains = [
+            d("pendulum", &["swingup"]),
+            d("cartpole", &["balance", "swingup"]),
+        ];
+        let m = manifest(&a, Path::new("/r/out"), &domains);
         m.check().unwrap();
-        let tasks: usize = DOMAINS.iter().map(|d| d.1.len()).sum();
-        assert_eq!(m.phase_count(Phase::Pretrain), DOMAINS.len() * 2 * 2);
-        assert_eq!(m.phase_count(Phase::Finetune), tasks * 3 * 2);
+        assert_eq!(m.phase_count(Phase::Pretrain), 2 * 2 * 2);
+        assert_eq!(m.phase_count(Phase::Finetune), 3 * 3 * 2);
         for run in m.runs.iter().filter(|r| r.phase == Phase::Finetune) {
             let from = run.args.iter().position(|a| a == "--from");
             match &run.after {
@@ -653,7 +737,7 @@ mod tests {
                         "{}",
                         run.id
                     );
-                    assert!(run.id.replace("ft-", "").ends_with(&pre[pre.len() - 3..]));
+                    assert!(run.id.ends_with(&pre[pre.len() - 3..]), "{}", run.id);
                 }
                 None => assert!(run.id.contains("-oracle-") && from.is_none(), "{}", run.id),
             }
@@ -668,6 +752,43 @@ mod tests {
         assert_eq!(cell(&[1.0, 3.0], 2), "2 ± 1");
         assert_eq!(cell(&[1.0, 3.0], 3), "2 ± 1 (2 of 3 runs)");
         assert_eq!(cell(&[], 3), "–");
+    }
+
+    #[test]
+    fn native_domains_are_the_registrys_native_rows_and_benchmark_tasks() {
+        let json = r#"{"domains": [
+            {"name": "point_mass_wind", "suite": "toy", "tasks": ["reach_origin"],
+             "benchmark_tasks": ["reach_origin"]},
+            {"name": "cartpole", "suite": "native", "tasks": ["balance", "balance_sparse"],
+             "benchmark_tasks": ["balance"]},
+            {"name": "pendulum", "suite": "native", "tasks": ["swingup"],
+             "benchmark_tasks": ["swingup"]},
+            {"name": "walker", "suite": "urlb", "tasks": ["stand"], "benchmark_tasks": ["stand"]}
+        ]}"#;
+        let domains = native_domains(json).unwrap();
+        let d = |name: &str, tasks: &[&str]| Domain {
+            name: name.into(),
+            tasks: tasks.iter().map(|t| t.to_string()).collect(),
+        };
+        assert_eq!(
+            domains,
+            [d("cartpole", &["balance"]), d("pendulum", &["swingup"])]
+        );
+        for (bad, expected) in [
+            ("[]", "no `domains` list"),
+            (r#"{"domains": []}"#, "no native domain"),
+            (
+                r#"{"domains": [{"name": "x", "suite": "native", "benchmark_tasks": []}]}"#,
+                "gives `x` no benchmark task",
+            ),
+            (
+                r#"{"domains": [{"name": "x", "suite": "native"}]}"#,
+                "no `benchmark_tasks` list",
+            ),
+        ] {
+            let e = format!("{:#}", native_domains(bad).unwrap_err());
+            assert!(e.contains(expected), "{bad}: {e}");
+        }
     }
 
     #[test]
