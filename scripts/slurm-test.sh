@@ -268,7 +268,7 @@ for task in 0 1; do
   untimed() { grep -v '"seconds"\|"steps_per_second"' "$1/result.json"; }
   diff <(untimed "$dir") <(untimed "$whole") || fail "$id: result.json differs (timings aside)"
 done
-grep -q 'requeued; it continues from its checkpoint' "$tmp"/requeue/slurm/logs/pretrain-*_1.out ||
+grep -q 'requeued before the time limit' "$tmp/requeue/runs/$(run_of 1)/midl.log" ||
   fail "task 1's script did not requeue itself: $(cat "$tmp"/requeue/slurm/logs/pretrain-*_1.out)"
 say "both stopped runs' metrics.csv, visits.csv, config.toml and result.json equal uninterrupted runs'"
 

@@ -525,7 +525,10 @@ case $status in
   130|143)
     echo "$id stopped with a checkpoint (exit status $status)"
     if [ "$requeue" = 1 ]; then
-      scontrol requeue "$SLURM_JOB_ID" && echo "$id requeued; it continues from its checkpoint"
+      # The requeue sends this script SIGTERM too; it has nothing left to do but exit.
+      trap '' TERM
+      echo "== $id: requeued before the time limit; it continues from its checkpoint" | tee -a "$log"
+      scontrol requeue "$SLURM_JOB_ID"
     fi
     exit "$status" ;;
   *)
