@@ -14,8 +14,8 @@
 //!   the counters, every random stream's position, the environment's state and observation,
 //!   the replay rings' labels and counters, the snapshot's counters, the latest updates'
 //!   statistics, the metrics rows so far and the byte length of `metrics.csv` that holds them,
-//!   and the machine that wrote it. Every float is stored as its IEEE-754 bits, so nothing is
-//!   rounded on the way and NaN survives.
+//!   and the kinds of CPU the run has computed on ([`crate::cpu`]). Every float is stored as its
+//!   IEEE-754 bits, so nothing is rounded on the way and NaN survives.
 //!
 //! Writing goes to `DIR/checkpoint.tmp/`, each file flushed to disk, the folder too; then the
 //! previous `checkpoint/` is renamed to `checkpoint.old/`, the new one renamed into place and the
@@ -35,6 +35,7 @@ use midl_core::snapshot::Snapshot;
 use midl_models::UpdateStats;
 use serde::{Deserialize, Serialize};
 
+use crate::cpu::CpuKind;
 use crate::replay::RingState;
 use crate::trainer::{Last, Row, Streams, Trainer};
 use crate::{Error, Result};
@@ -200,34 +201,6 @@ impl From<RowState> for Row {
     }
 }
 
-/// The machine a checkpoint was written on: a resume elsewhere says so, since the products'
-/// rounding can differ between CPU kinds.
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct Machine {
-    /// The CPU's model name.
-    pub cpu: String,
-    /// Whether it has AVX-512 (the own product kernel's instruction set).
-    pub avx512: bool,
-}
-
-impl Machine {
-    /// This machine.
-    pub fn this() -> Self {
-        let info = fs::read_to_string("/proc/cpuinfo").unwrap_or_default();
-        let cpu = info
-            .lines()
-            .find_map(|l| l.strip_prefix("model name"))
-            .and_then(|l| l.split_once(':'))
-            .map_or_else(|| "unknown".to_owned(), |(_, v)| v.trim().to_owned());
-        #[cfg(target_arch = "x86_64")]
-        let avx512 = std::arch::is_x86_feature_detected!("avx512f");
-        #[cfg(not(target_arch = "x86_64"))]
-        let avx512 = false;
-        Machine { cpu, avx512 }
-    }
-}
-
 /// `state.json`: everything of a checkpoint that is not a tensor; see the [module docs](self).
 #[derive(Debug, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -262,7 +235,8 @@ pub(crate) struct State {
     metrics_bytes: u64,
     #[serde(with = "bits")]
     seconds: f64,
-    machine: Machine,
+    /// The kinds of CPU the run has computed on, oldest first ([`crate::cpu`]).
+    cpus: Vec<CpuKind>,
 }
 
 /// The newest complete checkpoint in the run folder `run`, if any (see the module docs).
@@ -359,7 +333,7 @@ impl Trainer {
             rows: self.rows.iter().map(RowState::from).collect(),
             metrics_bytes,
             seconds: self.seconds(),
-            machine: Machine::this(),
+            cpus: self.cpus.clone(),
         };
         let refs: Vec<(&str, _)> = snap
             .tensors
@@ -388,9 +362,10 @@ impl Trainer {
     }
 
     /// Restores the run from the checkpoint folder `dir`; returns the byte length of
-    /// `metrics.csv` at the checkpoint and the machine that wrote it. The trainer must have
-    /// been built from the config and phase the checkpoint was written with.
-    pub(crate) fn restore_checkpoint(&mut self, dir: &Path) -> Result<(u64, Machine)> {
+    /// `metrics.csv` at the checkpoint. The trainer must have been built from the config and
+    /// phase the checkpoint was written with. A resume on another kind of CPU than the
+    /// checkpoint's says so on stderr (and the run's result in `cpu_note`).
+    pub(crate) fn restore_checkpoint(&mut self, dir: &Path) -> Result<u64> {
         let state_path = dir.join(STATE);
         let text = fs::read(&state_path).map_err(io(&state_path))?;
         let st: State = serde_json::from_slice(&text)
@@ -492,6 +467,8 @@ impl Trainer {
         self.rows = st.rows.into_iter().map(Row::from).collect();
         self.episode_log.len = 0;
         self.prior_seconds = st.seconds;
-        Ok((st.metrics_bytes, st.machine))
+        self.cpus = crate::cpu::resumed_on(st.cpus, CpuKind::current());
+        crate::cpu::warn_if_moved(&self.cpus);
+        Ok(st.metrics_bytes)
     }
 }

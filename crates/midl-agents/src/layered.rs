@@ -295,18 +295,20 @@ fn join(prefix: &str, key: &str) -> String {
 /// the key itself).
 fn message(err: &impl std::fmt::Display) -> String {
     let text = err.to_string();
+    // Lines of the excerpt: `|`-led, `NN |`-led, and the "parse error at" heading.
+    let excerpt = |l: &str| {
+        l.starts_with('|')
+            || l.starts_with("TOML parse error")
+            || l.split_once('|').is_some_and(|(n, _)| {
+                let n = n.trim();
+                !n.is_empty() && n.chars().all(|c| c.is_ascii_digit())
+            })
+    };
+    let key_suffix = |l: &str| l.starts_with("in `") && l.ends_with('`');
     let reasons: Vec<&str> = text
         .lines()
         .map(str::trim)
-        .filter(|l| {
-            !l.is_empty()
-                && !l.starts_with('|')
-                && !l.starts_with("TOML parse error")
-                && !(l.starts_with("in `") && l.ends_with('`'))
-                && !l.split_once('|').is_some_and(|(n, _)| {
-                    n.trim().chars().all(|c| c.is_ascii_digit()) && !n.trim().is_empty()
-                })
-        })
+        .filter(|l| !l.is_empty() && !excerpt(l) && !key_suffix(l))
         .collect();
     if reasons.is_empty() {
         text

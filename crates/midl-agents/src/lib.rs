@@ -48,6 +48,7 @@
 
 pub mod checkpoint;
 pub mod config;
+pub mod cpu;
 pub mod ddpg;
 pub mod env;
 mod error;

@@ -26,7 +26,6 @@ use midl_core::checkpoint;
 use midl_core::rng::Seeds;
 use serde::{Deserialize, Serialize};
 
-use crate::checkpoint::Machine;
 use crate::config::RunConfig;
 use crate::output::RunDir;
 use crate::trainer::{build_backbone, Phase, Trainer};
@@ -68,13 +67,11 @@ pub struct RunResult {
     pub steps_per_second: f64,
     /// Threads midl-core used.
     pub threads: usize,
-    /// The CPU the run finished on, and the CPU of the checkpoint it resumed from when that
-    /// was another.
-    pub machine: Machine,
-    /// The CPU a resumed run's checkpoint was written on, when it differs from this one's
-    /// (the products' rounding can differ between CPU kinds, so the run is no longer the bytes
-    /// of one run on one machine).
-    pub resumed_from_machine: Option<Machine>,
+    /// Set when the run was resumed on another kind of CPU than it started on, saying which
+    /// ([`crate::cpu::note`]): the products may round differently there, so its numbers may
+    /// differ from those of a run on one kind of CPU. Absent otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cpu_note: Option<String>,
     /// The domain evaluation's fields ([`crate::evaluate`]; the toy's winds).
     #[serde(flatten)]
     pub evaluation: serde_json::Map<String, serde_json::Value>,
@@ -92,8 +89,11 @@ pub struct RunControl {
     /// episode's return), redrawn at most five times a second; only when stderr is a terminal,
     /// so that logs and pipes get none. The `midl` binary turns it on.
     pub progress: bool,
-    /// When set (by a signal handler), the run finishes the step it is in, writes a
-    /// checkpoint, and returns [`Outcome::Stopped`].
+    /// A stop request, set from elsewhere (the `midl` binary sets it on SIGTERM or SIGINT).
+    /// Checked after every step: once it is set, the run goes on to the end of the episode it
+    /// is in (where a checkpoint can be taken), writes a checkpoint there whether or not
+    /// `checkpoint_every` asks for one, and returns [`Error::Stopped`]; a resume then ends with
+    /// the bytes of a run never stopped. A run whose last episode ends first finishes as usual.
     pub stop: Option<Arc<AtomicBool>>,
 }
 
@@ -102,7 +102,7 @@ pub struct RunControl {
 pub enum Outcome {
     /// It ran to its end and wrote `result.json`.
     Finished(Box<RunResult>),
-    /// [`RunControl::stop_after`] or [`RunControl::stop`] stopped it; the folder resumes.
+    /// [`RunControl::stop_after`] stopped it; the folder resumes.
     Stopped,
 }
 
@@ -327,7 +327,7 @@ fn drive(
         control
             .stop
             .as_ref()
-            .is_some_and(|s| s.load(Ordering::Relaxed))
+            .is_some_and(|s| s.load(Ordering::SeqCst))
     };
     loop {
         if let Some(row) = trainer.step()? {
@@ -336,25 +336,24 @@ fn drive(
             if trainer.is_done() {
                 break;
             }
-            let stop =
-                stop_requested() || control.stop_after.is_some_and(|s| trainer.env_steps() >= s);
-            if trainer.checkpoint_due() || (stop && control.stop.is_some()) {
+            let requested = stop_requested();
+            if trainer.checkpoint_due() || requested {
                 metrics.sync()?;
                 trainer.save_checkpoint(dir.path(), metrics.bytes)?;
             }
+            let stop = requested || control.stop_after.is_some_and(|s| trainer.env_steps() >= s);
             if stop {
                 if let Some(p) = &progress {
                     p.finish();
                 }
+                if requested {
+                    return Err(Error::Stopped {
+                        path: dir.path().join(crate::checkpoint::DIR),
+                        step: trainer.env_steps(),
+                    });
+                }
                 return Ok(false);
             }
-        } else if stop_requested() && trainer.rows().is_empty() && control.stop.is_some() {
-            // Stopped before the first episode ended: nothing to checkpoint, the folder
-            // resumes from the start.
-            if let Some(p) = &progress {
-                p.finish();
-            }
-            return Ok(false);
         }
         if let Some(p) = &mut progress {
             p.update(trainer.env_steps().min(total), last_return);
@@ -376,7 +375,6 @@ fn complete(
     dir: RunDir,
     mut metrics: MetricsFile,
     control: &RunControl,
-    resumed_from: Option<Machine>,
 ) -> Result<Outcome> {
     if !drive(&mut trainer, &dir, &mut metrics, control)? {
         return Ok(Outcome::Stopped);
@@ -415,7 +413,6 @@ fn complete(
         .then(|| eval_returns.iter().sum::<f64>() / eval_returns.len() as f64);
     let k = trainer.backbone().num_members();
     let method = trainer.method();
-    let machine = Machine::this();
     let result = RunResult {
         phase: phase.name().into(),
         method: method.name.into(),
@@ -433,8 +430,7 @@ fn complete(
         seconds,
         steps_per_second: trainer.env_steps() as f64 / seconds.max(1e-12),
         threads: config.threads,
-        resumed_from_machine: resumed_from.filter(|m| *m != machine),
-        machine,
+        cpu_note: trainer.cpu_note(),
         evaluation: trainer.evaluation_result(),
     };
     let text = serde_json::to_string_pretty(&result).expect("a result serialises") + "\n";
@@ -474,7 +470,7 @@ pub fn pretrain(config: &RunConfig, out: &Path, control: &RunControl) -> Result<
         pretrained_from: None,
     };
     let (dir, metrics) = prepare(config, &launch, &trainer.header(), out)?;
-    complete(trainer, &launch, dir, metrics, control, None)
+    complete(trainer, &launch, dir, metrics, control)
 }
 
 /// The finetuning config of a run from the pretraining folder `from`: `config` with the
@@ -593,7 +589,7 @@ pub fn finetune(
         pretrained_from: from.map(|p| p.display().to_string()),
     };
     let (dir, metrics) = prepare(&config, &launch, &trainer.header(), out)?;
-    complete(trainer, &launch, dir, metrics, control, None)
+    complete(trainer, &launch, dir, metrics, control)
 }
 
 /// Continues the killed run in `out` from its `config.toml`, `launch.json` and newest complete
@@ -639,7 +635,7 @@ pub fn resume(out: &Path, control: &RunControl) -> Result<Outcome> {
                 let backbone = finetune_backbone(&config, from.as_deref())?;
                 let trainer = Trainer::new(&config, phase, backbone)?;
                 let (dir, metrics) = prepare(&config, &launch, &trainer.header(), out)?;
-                complete(trainer, &launch, dir, metrics, control, None)
+                complete(trainer, &launch, dir, metrics, control)
             }
         };
     };
@@ -658,20 +654,10 @@ pub fn resume(out: &Path, control: &RunControl) -> Result<Outcome> {
         &Seeds::new(config.seed).child("backbone"),
     )?;
     let mut trainer = Trainer::new(&config, phase, backbone)?;
-    let (bytes, machine) = trainer.restore_checkpoint(&ckpt)?;
-    if machine != Machine::this() {
-        eprintln!(
-            "note: {} was checkpointed on another CPU ({}{}); this one is {}: the run goes on, but \
-             its numbers are no longer those of one uninterrupted run on one machine",
-            out.display(),
-            machine.cpu,
-            if machine.avx512 { ", AVX-512" } else { ", no AVX-512" },
-            Machine::this().cpu
-        );
-    }
+    let bytes = trainer.restore_checkpoint(&ckpt)?;
     let dir = RunDir::create(out)?;
     let metrics = MetricsFile::open_at(&out.join("metrics.csv"), bytes)?;
-    complete(trainer, &launch, dir, metrics, control, Some(machine))
+    complete(trainer, &launch, dir, metrics, control)
 }
 
 #[cfg(test)]

@@ -434,6 +434,8 @@ pub struct Trainer {
     pub(crate) prior_seconds: f64,
     /// The environment step of the last checkpoint (0 before the first).
     pub(crate) checkpointed_at: usize,
+    /// The kinds of CPU the run has computed on, oldest first ([`crate::cpu`]).
+    pub(crate) cpus: Vec<crate::cpu::CpuKind>,
 }
 
 impl Trainer {
@@ -633,6 +635,7 @@ impl Trainer {
             started: Instant::now(),
             prior_seconds: 0.0,
             checkpointed_at: 0,
+            cpus: vec![crate::cpu::CpuKind::current()],
         };
         trainer.begin_episode()?;
         Ok(trainer)
@@ -1058,6 +1061,11 @@ impl Trainer {
             returns.push(ret);
         }
         Ok(returns)
+    }
+
+    /// The note `result.json` carries when the run computed on more than one kind of CPU.
+    pub fn cpu_note(&self) -> Option<String> {
+        crate::cpu::note(&self.cpus)
     }
 
     /// The domain evaluation's fields for `result.json`, if the domain has one.

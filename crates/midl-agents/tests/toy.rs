@@ -234,3 +234,115 @@ fn the_toy_does_not_finetune_and_its_result_holds_the_wind_evaluation() {
     assert!(!root.join("ft").exists());
     std::fs::remove_dir_all(root).unwrap();
 }
+
+/// A control whose stop request is already set.
+fn stop_now() -> RunControl {
+    RunControl {
+        stop: Some(std::sync::Arc::new(std::sync::atomic::AtomicBool::new(
+            true,
+        ))),
+        ..RunControl::default()
+    }
+}
+
+#[test]
+fn a_stop_request_writes_a_checkpoint_and_the_resumed_run_ends_with_the_same_bytes() {
+    // Without `checkpoint_every` the stop still writes one, at the end of the episode the run
+    // is in.
+    let mut config = short(&["method=midl", "matching=em"]);
+    config.pretrain.checkpoint_every = 0;
+    let root = scratch("stop");
+    let whole_dir = root.join("whole");
+    let whole = untimed(finished(
+        pretrain(&config, &whole_dir, &RunControl::default()).unwrap(),
+    ));
+    let dir = root.join("run");
+    let err = pretrain(&config, &dir, &stop_now()).unwrap_err();
+    assert!(
+        matches!(&err, Error::Stopped { step: 50, path } if *path == dir.join("checkpoint")),
+        "{err}"
+    );
+    assert!(dir.join("checkpoint/state.json").is_file());
+    let err = resume(&dir, &stop_now()).unwrap_err();
+    assert!(matches!(err, Error::Stopped { step: 100, .. }), "{err}");
+    // A request from another thread, at whatever step the run has reached by then; the run may
+    // also finish first.
+    let flag = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let setter = {
+        let flag = std::sync::Arc::clone(&flag);
+        std::thread::spawn(move || {
+            std::thread::sleep(std::time::Duration::from_millis(30));
+            flag.store(true, std::sync::atomic::Ordering::SeqCst);
+        })
+    };
+    let control = RunControl {
+        stop: Some(flag),
+        ..RunControl::default()
+    };
+    let resumed = match resume(&dir, &control) {
+        Err(Error::Stopped { .. }) => resume(&dir, &RunControl::default()),
+        other => other,
+    };
+    setter.join().unwrap();
+    let resumed = finished(resumed.unwrap());
+    assert_eq!(resumed.cpu_note, None, "one kind of CPU");
+    assert_eq!(untimed(resumed), whole);
+    for file in [
+        "metrics.csv",
+        "visits.csv",
+        "config.toml",
+        "model.safetensors",
+    ] {
+        assert!(
+            read(&dir, file) == read(&whole_dir, file),
+            "{file} differs after two stops"
+        );
+    }
+    // A stop request that comes with the last episode lets the run finish: the folder's
+    // checkpoint is at step 950, and the resumed run's first episode is its last.
+    config.pretrain.checkpoint_every = 50;
+    let last = root.join("last");
+    assert_eq!(
+        pretrain(&config, &last, &stop_at(950)).unwrap(),
+        Outcome::Stopped
+    );
+    let done = finished(resume(&last, &stop_now()).unwrap());
+    assert_eq!(
+        untimed(done),
+        untimed(finished(
+            pretrain(&config, &root.join("w2"), &RunControl::default()).unwrap()
+        ))
+    );
+    std::fs::remove_dir_all(root).unwrap();
+}
+
+#[test]
+fn a_resume_on_another_kind_of_cpu_says_so_in_the_result() {
+    let config = short(&["method=midl", "matching=em"]);
+    let root = scratch("cpu");
+    let dir = root.join("run");
+    assert_eq!(
+        pretrain(&config, &dir, &stop_at(300)).unwrap(),
+        Outcome::Stopped
+    );
+    // The checkpoint records this CPU; make it another one's.
+    let state = dir.join("checkpoint/state.json");
+    let mut v: serde_json::Value =
+        serde_json::from_slice(&read(&dir, "checkpoint/state.json")).unwrap();
+    let here = midl_agents::cpu::CpuKind::current();
+    assert_eq!(v["cpus"], serde_json::json!([here]));
+    v["cpus"] = serde_json::json!([{ "model": "Other CPU 9000", "kernel": "generic" }]);
+    std::fs::write(&state, serde_json::to_vec(&v).unwrap()).unwrap();
+    let resumed = finished(resume(&dir, &RunControl::default()).unwrap());
+    let note = resumed.cpu_note.expect("the move is noted");
+    assert!(
+        note.contains("Other CPU 9000 (generic products), then"),
+        "{note}"
+    );
+    let json = String::from_utf8(read(&dir, "result.json")).unwrap();
+    assert!(
+        json.contains("\"cpu_note\": \"this run was resumed on another kind of CPU"),
+        "{json}"
+    );
+    std::fs::remove_dir_all(root).unwrap();
+}

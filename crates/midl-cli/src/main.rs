@@ -20,6 +20,7 @@ use clap::{Parser, Subcommand};
 use midl_agents::{Outcome, RunConfig, RunControl, RunResult};
 
 mod envs;
+mod signals;
 
 /// Mutual Information Dynamics Learning: reward-free pretraining of skills and a dynamics
 /// ensemble.
@@ -35,7 +36,8 @@ enum Command {
     /// Pretrains without rewards (Algorithm 1) on the domain's reward-free task as the config
     /// says and writes config.toml, metrics.csv (as it goes), the model files and result.json
     /// into the output folder, and with `pretrain.checkpoint_every` > 0 a checkpoint/ folder;
-    /// or continues a killed run with --resume.
+    /// or continues a killed run with --resume. SIGTERM or SIGINT stops the run at the end of
+    /// its episode with a checkpoint, and midl exits with 143 or 130.
     Pretrain {
         /// The run's TOML config (e.g. configs/toy.toml); missing keys take their defaults.
         #[arg(required_unless_present = "resume")]
@@ -57,7 +59,8 @@ enum Command {
     /// Finetunes on a task reward (Algorithm 2) from a pretraining folder, or trains the
     /// Oracle (`method = "oracle"`: TD-MPC from scratch); writes config.toml, metrics.csv (as
     /// it goes), model.safetensors, target.safetensors and result.json (with the final
-    /// evaluation returns) into the output folder.
+    /// evaluation returns) into the output folder. SIGTERM or SIGINT stops the run at the end
+    /// of its episode with a checkpoint, and midl exits with 143 or 130.
     Finetune {
         /// The run's TOML config (e.g. configs/native.toml).
         #[arg(required_unless_present = "resume")]
@@ -87,20 +90,33 @@ enum Command {
 }
 
 fn main() -> ExitCode {
-    match run(Cli::parse()) {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(err) => {
-            eprintln!("error: {err:#}");
-            ExitCode::FAILURE
-        }
-    }
-}
-
-/// Runs go to their end with a progress line on stderr when it is a terminal.
-fn control() -> RunControl {
-    RunControl {
+    let cli = Cli::parse();
+    // Runs go to their end with a progress line on stderr when it is a terminal, or stop with a
+    // checkpoint on SIGTERM or SIGINT.
+    let stop = match cli.command {
+        Command::Pretrain { .. } | Command::Finetune { .. } => match signals::Stop::install() {
+            Ok(stop) => Some(stop),
+            Err(err) => {
+                eprintln!("error: {err:#}");
+                return ExitCode::FAILURE;
+            }
+        },
+        Command::Envs { .. } => None,
+    };
+    let control = RunControl {
         progress: true,
+        stop: stop.as_ref().map(signals::Stop::flag),
         ..RunControl::default()
+    };
+    match run(cli, &control) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(err) => match stop.as_ref().and_then(|s| s.report(&err)) {
+            Some(code) => ExitCode::from(code),
+            None => {
+                eprintln!("error: {err:#}");
+                ExitCode::FAILURE
+            }
+        },
     }
 }
 
@@ -141,7 +157,7 @@ fn summary(r: &RunResult) -> String {
     )
 }
 
-fn run(cli: Cli) -> Result<()> {
+fn run(cli: Cli, control: &RunControl) -> Result<()> {
     match cli.command {
         Command::Pretrain {
             config,
@@ -150,13 +166,13 @@ fn run(cli: Cli) -> Result<()> {
             resume,
         } => match (resume, config, out) {
             (Some(dir), _, _) => {
-                let outcome = midl_agents::resume(&dir, &control())
+                let outcome = midl_agents::resume(&dir, control)
                     .with_context(|| format!("resuming {}", dir.display()))?;
                 report(outcome, &dir)
             }
             (None, Some(config), Some(out)) => {
                 let cfg = load(&config, &sets)?;
-                let outcome = midl_agents::pretrain(&cfg, &out, &control())
+                let outcome = midl_agents::pretrain(&cfg, &out, control)
                     .with_context(|| format!("pretraining into {}", out.display()))?;
                 report(outcome, &out)
             }
@@ -170,13 +186,13 @@ fn run(cli: Cli) -> Result<()> {
             resume,
         } => match (resume, config, out) {
             (Some(dir), _, _) => {
-                let outcome = midl_agents::resume(&dir, &control())
+                let outcome = midl_agents::resume(&dir, control)
                     .with_context(|| format!("resuming {}", dir.display()))?;
                 report(outcome, &dir)
             }
             (None, Some(config), Some(out)) => {
                 let cfg = load(&config, &sets)?;
-                let outcome = midl_agents::finetune(&cfg, from.as_deref(), &out, &control())
+                let outcome = midl_agents::finetune(&cfg, from.as_deref(), &out, control)
                     .with_context(|| format!("finetuning into {}", out.display()))?;
                 report(outcome, &out)
             }
