@@ -289,7 +289,7 @@ grep -q '^\*\*1 of 5 runs left no result\*\* and are marked – below: euclid-s0
   fail "the summary does not mark the failed run: $(head -8 "$tmp/failing/summary.md")"
 grep -q 'euclid-s0 failed (exit status 1); the last lines of its midl.log:' "$tmp"/failing/slurm/logs/aggregate-*.out ||
   fail "the aggregation job did not report the failure: $(cat "$tmp"/failing/slurm/logs/aggregate-*.out)"
-grep -q 'config key `steps`' "$tmp"/failing/slurm/logs/aggregate-*.out || fail "the report lacks midl's error"
+grep -q 'config key `pretrain.steps`' "$tmp"/failing/slurm/logs/aggregate-*.out || fail "the report lacks midl's error"
 cargo xtask sweep status "$tmp/failing" 2>/dev/null >"$tmp/failing-status.out"
 grep -q '^  failed       1$' "$tmp/failing-status.out" || fail "sweep status: $(cat "$tmp/failing-status.out")"
 grep -q '^  done         4$' "$tmp/failing-status.out" || fail "sweep status: $(cat "$tmp/failing-status.out")"
