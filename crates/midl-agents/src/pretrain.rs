@@ -21,7 +21,7 @@ use std::time::Instant;
 use midl_core::rng::{below, uniform, Rng, Seeds};
 use midl_envs::point_mass_wind::quadrant;
 use midl_envs::{Env, PointMassWind, TimeLimit};
-use midl_models::{Batch, Ensemble, IntrinsicReward, Matching, MatchingStats};
+use midl_models::{Batch, Ensemble, EnsembleTrainer, IntrinsicReward, MatchingStats};
 use serde::Serialize;
 
 use crate::ddpg::{Ddpg, DdpgStats};
@@ -202,7 +202,7 @@ pub(crate) struct Pretrainer<'c> {
     pub env: TimeLimit<PointMassWind>,
     true_winds: [[f64; 2]; 4],
     pub ensemble: Ensemble,
-    pub matching: Box<dyn Matching>,
+    pub matching: EnsembleTrainer,
     pub(crate) reward: Box<dyn IntrinsicReward>,
     skills: Vec<usize>,
     num_skills: usize,
@@ -246,9 +246,7 @@ impl<'c> Pretrainer<'c> {
 
         let ensemble = Ensemble::new(&config.ensemble, ds, da, &seeds.child("ensemble"))?;
         let k = ensemble.num_members();
-        let matching = config
-            .matching
-            .build(&config.matching_settings, &ensemble)?;
+        let matching = EnsembleTrainer::new(config.matching, &config.matching_settings, &ensemble)?;
         let reward =
             config
                 .method

@@ -8,8 +8,8 @@ use std::hint::black_box;
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use midl_core::rng::{below, uniform, Seeds};
 use midl_models::{
-    Batch, Ensemble, EnsembleConfig, MatchingConfig, MatchingSettings, MemberConfig, OptimConfig,
-    RewardConfig, RewardSettings, WindMemberConfig,
+    Batch, Ensemble, EnsembleConfig, EnsembleTrainer, MatchingConfig, MatchingSettings,
+    MemberConfig, OptimConfig, RewardConfig, RewardSettings, TransitionScores, WindMemberConfig,
 };
 
 const BATCH: usize = 256;
@@ -59,7 +59,7 @@ fn bench(c: &mut Criterion) {
         ("update_shared", MatchingConfig::Shared),
     ] {
         let mut ens = ensemble();
-        let mut matching = kind.build(&settings, &ens).expect("valid settings");
+        let mut matching = EnsembleTrainer::new(kind, &settings, &ens).expect("valid settings");
         group.bench_function(name, |b| {
             b.iter(|| black_box(matching.update(&mut ens, &batch).expect("update")))
         });
@@ -71,12 +71,24 @@ fn bench(c: &mut Criterion) {
         ("reward_euclid", RewardConfig::Euclid),
     ] {
         let mut reward = kind
-            .build(&RewardSettings::default(), &ens, &Seeds::new(0))
+            .build(
+                &RewardSettings::default(),
+                2,
+                ens.num_members(),
+                &Seeds::new(0),
+            )
             .expect("valid settings");
         let mut out = vec![0.0f32; BATCH];
+        let mut scores = TransitionScores::new();
         group.bench_function(name, |b| {
             b.iter(|| {
-                reward.reward(&ens, &batch, &mut out).expect("reward");
+                ens.evaluate(
+                    batch.s.as_ref(),
+                    batch.a.as_ref(),
+                    batch.s_next.as_ref(),
+                    &mut scores,
+                );
+                reward.reward(&scores, &batch, &mut out).expect("reward");
                 black_box(out[0])
             })
         });

@@ -23,9 +23,9 @@
 //! ```
 //! use midl_core::rng::Seeds;
 //! use midl_models::{
-//!     Batch, Ensemble, EnsembleConfig, IntrinsicReward, MatchingConfig, MatchingSettings,
-//!     MemberConfig, MidlReward, MidlRewardConfig, OptimConfig, TransitionScores,
-//!     WindMemberConfig,
+//!     Batch, Ensemble, EnsembleConfig, EnsembleTrainer, IntrinsicReward, MatchingConfig,
+//!     MatchingSettings, MemberConfig, MidlReward, MidlRewardConfig, OptimConfig,
+//!     TransitionScores, WindMemberConfig,
 //! };
 //!
 //! // The toy: four wind members in 2-D, one per skill.
@@ -38,7 +38,7 @@
 //!     optim: OptimConfig { member_lr: 1e-2, gate_lr: 1e-2, ..OptimConfig::default() },
 //!     ..MatchingSettings::default()
 //! };
-//! let mut matching = MatchingConfig::Skill.build(&settings, &ensemble)?;
+//! let mut matching = EnsembleTrainer::new(MatchingConfig::Skill, &settings, &ensemble)?;
 //!
 //! // Skill z collected its data in quadrant z, where the wind is 0.2 (sign x, sign y).
 //! let signs = [[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]];
@@ -127,8 +127,9 @@ pub use batch::Batch;
 pub use ensemble::{Ensemble, EnsembleConfig, GateConfig};
 pub use error::{Error, Result};
 pub use matching::{
-    Em, EmConfig, Matching, MatchingConfig, MatchingSettings, MatchingStats, OptimConfig, Ot,
-    OtConfig, PerSkill, PerSkillConfig, Shared, SharedConfig, SharedLoss,
+    Assignment, Em, EmConfig, EnsembleTrainer, GateObjective, MatchInput, Matching, MatchingConfig,
+    MatchingSettings, MatchingStats, OptimConfig, Ot, OtConfig, PerSkill, PerSkillConfig, Shared,
+    SharedConfig, SharedLoss,
 };
 pub use member::{
     Member, MemberConfig, MemberWorkspace, MlpMember, MlpMemberConfig, WindMember, WindMemberConfig,

@@ -9,8 +9,8 @@ use rand::RngCore;
 
 use crate::backbone::{Backbone, UpdateStats};
 use crate::{
-    Batch, Ensemble, EnsembleConfig, Matching, MatchingConfig, MatchingSettings, Result,
-    SequenceBatch, TransitionScores,
+    Batch, Ensemble, EnsembleConfig, EnsembleTrainer, Matching, MatchingConfig, MatchingSettings,
+    Result, SequenceBatch, TransitionScores,
 };
 
 /// The state-space backbone: `|Z|` members and the gate on raw states, trained by a matching
@@ -21,7 +21,7 @@ use crate::{
 #[derive(Debug)]
 pub struct StateBackbone {
     ensemble: Ensemble<f32>,
-    matching: Box<dyn Matching<f32>>,
+    trainer: EnsembleTrainer<f32>,
     /// The update's transitions, cut from its window batch.
     batch: Batch<f32>,
     /// Rollout buffers: each member's prediction and the gate's log-probabilities.
@@ -44,11 +44,11 @@ impl StateBackbone {
         seeds: &Seeds,
     ) -> Result<Self> {
         let ensemble = Ensemble::new(cfg, obs_dim, action_dim, seeds)?;
-        let matching = matching.build(settings, &ensemble)?;
+        let trainer = EnsembleTrainer::new(matching, settings, &ensemble)?;
         let k = ensemble.num_members();
         Ok(Self {
             ensemble,
-            matching,
+            trainer,
             batch: Batch::zeros(0, obs_dim, action_dim),
             preds: (0..k).map(|_| Mat::new()).collect(),
             log_gate: Mat::new(),
@@ -62,7 +62,12 @@ impl StateBackbone {
 
     /// The matching variant.
     pub fn matching(&self) -> &dyn Matching<f32> {
-        self.matching.as_ref()
+        self.trainer.matching()
+    }
+
+    /// The trainer of the members and the gate (its optimisers, the last assignment).
+    pub fn trainer(&self) -> &EnsembleTrainer<f32> {
+        &self.trainer
     }
 }
 
@@ -140,7 +145,7 @@ impl Backbone for StateBackbone {
         t.s_next.copy_from(batch.obs.as_ref().subrows(b, b));
         t.a.copy_from(batch.actions.as_ref());
         t.z.copy_from_slice(&batch.skills);
-        let m = self.matching.update(&mut self.ensemble, t)?;
+        let m = self.trainer.update(&mut self.ensemble, t)?;
         Ok(UpdateStats {
             member_loss: m.member_loss,
             gate_loss: m.gate_loss,
@@ -174,7 +179,7 @@ impl Backbone for StateBackbone {
         let mut snap = Snapshot::new();
         let store = self.ensemble.store();
         snap.put_store("model", store);
-        let [member_opt, gate_opt] = self.matching.optimisers();
+        let [member_opt, gate_opt] = self.trainer.optimisers();
         snap.put_adam("member_opt", member_opt, store);
         snap.put_adam("gate_opt", gate_opt, store);
         snap
@@ -183,7 +188,7 @@ impl Backbone for StateBackbone {
     fn restore(&mut self, snap: &mut Snapshot) -> std::result::Result<(), SnapshotError> {
         snap.take_store("model", self.ensemble.store_mut())?;
         let store = self.ensemble.store().clone();
-        let [member_opt, gate_opt] = self.matching.optimisers_mut();
+        let [member_opt, gate_opt] = self.trainer.optimisers_mut();
         snap.take_adam("member_opt", member_opt, &store)?;
         snap.take_adam("gate_opt", gate_opt, &store)
     }

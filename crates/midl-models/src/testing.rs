@@ -85,10 +85,19 @@ pub(crate) fn set_winds<T: Float>(ensemble: &mut Ensemble<T>, winds: &[[f64; 2]]
     }
 }
 
+/// A trainer of `ensemble` by the variant `matching`, with Adam as `optim` says.
+pub(crate) fn trainer<T: Float>(
+    matching: impl crate::Matching<T> + 'static,
+    optim: &crate::OptimConfig,
+    ensemble: &Ensemble<T>,
+) -> crate::EnsembleTrainer<T> {
+    crate::EnsembleTrainer::with_matching(Box::new(matching), optim, ensemble)
+}
+
 /// Runs `steps` updates of `matching` on fresh quadrant batches of `n` rows drawn from
 /// `seeds.fork("data", 0)`; returns the final wind error and matching ([`wind_error`]).
 pub(crate) fn train_on_quadrants<T: Float>(
-    matching: &mut dyn crate::Matching<T>,
+    matching: &mut crate::EnsembleTrainer<T>,
     ensemble: &mut Ensemble<T>,
     labelled: bool,
     n: usize,

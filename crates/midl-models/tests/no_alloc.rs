@@ -7,9 +7,9 @@
 use midl_core::alloc_count::{self, Counting};
 use midl_core::rng::Seeds;
 use midl_models::{
-    Batch, EmConfig, Ensemble, EnsembleConfig, GateConfig, MatchingConfig, MatchingSettings,
-    MemberConfig, MlpMemberConfig, RewardConfig, RewardSettings, TransitionScores,
-    WindMemberConfig,
+    Batch, EmConfig, Ensemble, EnsembleConfig, EnsembleTrainer, GateConfig, MatchingConfig,
+    MatchingSettings, MemberConfig, MlpMemberConfig, RewardConfig, RewardSettings,
+    TransitionScores, WindMemberConfig,
 };
 
 #[global_allocator]
@@ -70,8 +70,7 @@ fn updates_and_rewards_allocate_nothing_after_warm_up() {
                 RewardConfig::Disagreement,
                 RewardConfig::Euclid,
             ] {
-                let mut m = matching
-                    .build(&MatchingSettings::default(), &ensemble)
+                let mut m = EnsembleTrainer::new(matching, &MatchingSettings::default(), &ensemble)
                     .unwrap();
                 let mut r = reward
                     .build(&RewardSettings::default(), 2, cfg.num_members, &seeds)
@@ -120,7 +119,7 @@ fn reseeding_updates_allocate_nothing_after_warm_up() {
             },
             ..MatchingSettings::default()
         };
-        let mut m = MatchingConfig::Em.build(&settings, &ensemble).unwrap();
+        let mut m = EnsembleTrainer::new(MatchingConfig::Em, &settings, &ensemble).unwrap();
         let mut batch = Batch::zeros(64, 2, 2);
         // The first update takes no check (no step done yet); the second re-seeds.
         for t in 0..3 {

@@ -1,13 +1,12 @@
 //! Expectation-maximisation matching (paper G.1): the skill labels are ignored, and each row is
-//! shared among the members by its posterior (Eq. 30).
+//! shared among the members by its posterior (Eq. 30), on either backbone.
 
 use midl_core::Float;
 use serde::{Deserialize, Serialize};
 
-use super::reseed::Reseed;
-use super::{Forward, Matching, MatchingStats, OptimConfig, Trainer};
+use super::{posterior, Assignment, GateObjective, MatchInput, Matching};
 use crate::error::invalid;
-use crate::{Batch, Ensemble, Result};
+use crate::Result;
 
 /// Settings of [`Em`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -21,7 +20,7 @@ pub struct EmConfig {
     /// Updates between two checks for a split-and-merge re-seeding of the members (see
     /// [`Em`]); `0` turns it off. Not in the paper (G.1 has no re-seeding): default `0`, G.1 as
     /// written. The toy's config turns it on (`configs/toy.toml` says with what, and why).
-    /// Read by [`Em`] only: the TOLD's latent EM, which shares this table, does not re-seed.
+    /// Both backbones read it: on TOLD the latent members are re-seeded alike.
     pub reseed_every: usize,
     /// The net gain, in nats per row of the batch, that a re-seeding must promise: the split
     /// gain of one member minus the merge loss of another, a negative merge loss counted as
@@ -77,146 +76,64 @@ impl EmConfig {
 /// (generalised EM):
 ///
 /// - E-step: the responsibilities `p(z|s,a,s',θ) = q_θ(s'|s,a,z) q_ψ(z|s,a) / q_{θ,ψ}(s'|s,a)`
-///   (Eq. 30) with the members and the gate before this step (`ψ_{k−1}`), held constant.
+///   (Eq. 30) with the members and the gate before this step (`ψ_{k−1}`), held constant: each
+///   row's shares `r_iz`, with `ρ_i = 1/n`.
 /// - Gate: one step on `mean_i KL(q_ψ(·|s_i,a_i) ‖ p(·|s_i,a_i,s'_i))` (Eq. 29; see
 ///   [`EmConfig::reverse_kl`]).
 /// - M-step: one step of the members on `mean_i Σ_z p(z|s_i,a_i,s'_i) ‖f_θz(s_i,a_i) − s'_i‖²`
-///   (Eq. 31 with F.2's squared error for `−log q_θ`).
+///   (Eq. 31 with F.2's squared error for `−log q_θ`); on TOLD, the posterior weights each
+///   member's share of the rollout and of the consistency term.
 ///
 /// The batch's skill labels play no part (rows of `z'` included).
 ///
 /// **Split-and-merge re-seeding** (not in the paper; off unless [`EmConfig::reseed_every`] is
-/// set). Generalised EM cannot leave a local optimum of the likelihood, such as two members on
-/// one wind of the toy while a third sits between two winds. Every `reseed_every` updates
-/// (counted by the members' Adam step count, so a resumed run checks at the same updates), the
-/// update first estimates on its batch, after the idea of SMEM (Ueda, Nakano, Ghahramani &
-/// Hinton 2000), how much the likelihood would gain if one member were split in two and how
-/// much it would lose if another were merged away. When the net gain reaches
-/// [`EmConfig::reseed_min_gain`], the merged member becomes a copy of the split one, the two
-/// share its gate weight, and each is pushed a little toward its own part of the data; the
-/// update then goes on as usual. The criteria, the step and their sources are in the `reseed`
-/// module's docs. Deterministic given the batch and the parameters; works for any member kind.
-/// [`MatchingStats::reseeds`] counts the re-seedings of an update.
+/// set), on either backbone. Generalised EM cannot leave a local optimum of the likelihood,
+/// such as two members on one wind of the toy while a third sits between two winds. Every
+/// `reseed_every` updates (counted by the backbone's update count, so a resumed run checks at
+/// the same updates), the update first estimates on its batch, after the idea of SMEM (Ueda,
+/// Nakano, Ghahramani & Hinton 2000), how much the likelihood would gain if one member were
+/// split in two and how much it would lose if another were merged away. When the net gain
+/// reaches [`EmConfig::reseed_min_gain`], the merged member becomes a copy of the split one,
+/// the two share its gate weight, and each is pushed a little toward its own part of the data;
+/// the update then goes on as usual. The criteria, the step and their sources are in the
+/// `reseed` module's docs. Deterministic given the batch and the parameters; works for any
+/// member kind. [`MatchingStats::reseeds`](super::MatchingStats::reseeds) counts the
+/// re-seedings of an update.
 #[derive(Debug)]
-pub struct Em<T: Float = f32> {
+pub struct Em {
     cfg: EmConfig,
-    trainer: Trainer<T>,
-    reseed: Reseed<T>,
 }
 
-impl<T: Float> Em<T> {
-    /// EM matching for `ensemble`, with Adam as `optim` says.
-    pub fn new(ensemble: &Ensemble<T>, optim: &OptimConfig, cfg: &EmConfig) -> Self {
-        Self {
-            cfg: cfg.clone(),
-            trainer: Trainer::new(ensemble, optim),
-            reseed: Reseed::new(),
-        }
-    }
-
-    /// Records the forward pass on `batch` and runs the E-step (Eq. 30): `trainer.aux` holds
-    /// `log p(z|s,a,s')`, `trainer.weights` `p / n`. Returns the pass and the batch's mean
-    /// log-likelihood.
-    fn e_step(&mut self, ensemble: &Ensemble<T>, batch: &Batch<T>) -> Result<(Forward, f64)> {
-        let f = self.trainer.forward(ensemble, batch)?;
-        let log_likelihood = self.trainer.log_likelihood(&f);
-        let (n, k) = (batch.len(), ensemble.num_members());
-        // In the log domain: log p = log q_θ + log q_ψ − logsumexp(·).
-        let Trainer {
-            tape, weights, aux, ..
-        } = &mut self.trainer;
-        let (lq, lg) = (tape.value(f.log_q), tape.value(f.log_gate));
-        weights.resize_with(n, k, |_, _| T::ZERO);
-        aux.resize_with(n, k, |_, _| T::ZERO);
-        let inv_n = T::of(1.0 / n.max(1) as f64);
-        for i in 0..n {
-            let mut max = -T::infinity();
-            for z in 0..k {
-                max = max.max(lq[(i, z)] + lg[(i, z)]);
-            }
-            let sum: T = (0..k).map(|z| (lq[(i, z)] + lg[(i, z)] - max).exp()).sum();
-            let lse = max + sum.ln();
-            for z in 0..k {
-                let log_post = lq[(i, z)] + lg[(i, z)] - lse;
-                aux[(i, z)] = log_post;
-                weights[(i, z)] = log_post.exp() * inv_n;
-            }
-        }
-        Ok((f, log_likelihood))
+impl Em {
+    /// EM matching with `cfg`.
+    pub fn new(cfg: &EmConfig) -> Self {
+        Self { cfg: cfg.clone() }
     }
 }
 
-impl<T: Float> Matching<T> for Em<T> {
-    fn update(&mut self, ensemble: &mut Ensemble<T>, batch: &Batch<T>) -> Result<MatchingStats> {
-        // E-step (Eq. 30), with the members and the gate before this step.
-        let (mut f, mut log_likelihood) = self.e_step(ensemble, batch)?;
-        let every = self.cfg.reseed_every as u64;
-        let done = self.trainer.optimisers()[0].step_count();
-        let mut reseeds = 0;
-        if every > 0 && done > 0 && done.is_multiple_of(every) {
-            let tape = &self.trainer.tape;
-            let plan = self.reseed.plan(
-                ensemble,
-                batch,
-                &self.trainer.aux,
-                tape.value(f.log_q),
-                tape.value(f.log_gate),
-                self.cfg.reseed_min_gain,
-            );
-            if let Some(plan) = plan {
-                self.reseed.apply(
-                    plan,
-                    ensemble,
-                    &mut self.trainer,
-                    batch,
-                    self.cfg.reseed_push,
-                )?;
-                (f, log_likelihood) = self.e_step(ensemble, batch)?;
-                reseeds = 1;
-            }
-        }
-        let inv_n = T::of(1.0 / batch.len().max(1) as f64);
-
-        // M-step for the members (Eq. 31).
-        let member_loss = self.trainer.weighted_member_loss(&f);
-
-        // The gate toward the posterior (Eq. 29).
-        let tape = &mut self.trainer.tape;
-        let gate_loss = if self.cfg.reverse_kl {
-            let log_post = tape.constant(self.trainer.aux.as_ref());
-            let q = tape.exp(f.log_gate);
-            let log_ratio = tape.sub(f.log_gate, log_post);
-            let kl = tape.mul(q, log_ratio);
-            let total = tape.sum(kl);
-            tape.scale(total, inv_n)
-        } else {
-            // The weights already hold p / n, flushed of subnormals.
-            let post = tape.constant(self.trainer.weights.as_ref());
-            let ce = tape.mul(post, f.log_gate);
-            let total = tape.sum(ce);
-            tape.neg(total)
-        };
-
-        let (member_loss, gate_loss) = self.trainer.step(ensemble, &f, member_loss, gate_loss)?;
-        Ok(MatchingStats {
-            member_loss,
-            gate_loss,
-            log_likelihood,
-            sinkhorn: None,
-            reseeds,
-        })
-    }
-
+impl<T: Float> Matching<T> for Em {
     fn name(&self) -> &'static str {
         "em"
     }
 
-    fn optimisers(&self) -> [&midl_core::optim::Adam<T>; 2] {
-        self.trainer.optimisers()
+    fn assign(&mut self, input: &MatchInput<'_, T>, out: &mut Assignment<T>) -> Result<()> {
+        let (n, k) = input.shape()?;
+        out.reset(n, k);
+        // E-step (Eq. 30), with the members and the gate before this step.
+        posterior(input, &mut out.log_posterior, &mut out.responsibilities);
+        let inv_n = T::of(1.0 / n.max(1) as f64);
+        out.member_weights.fill(inv_n);
+        out.gate_weights.fill(inv_n);
+        out.gate = if self.cfg.reverse_kl {
+            GateObjective::ReverseKl
+        } else {
+            GateObjective::CrossEntropy
+        };
+        Ok(())
     }
 
-    fn optimisers_mut(&mut self) -> [&mut midl_core::optim::Adam<T>; 2] {
-        self.trainer.optimisers_mut()
+    fn reseeding(&self) -> Option<&EmConfig> {
+        (self.cfg.reseed_every > 0).then_some(&self.cfg)
     }
 }
 
@@ -227,9 +144,11 @@ mod tests {
 
     use super::*;
     use crate::testing::{
-        fill_quadrant_batch, set_winds, train_on_quadrants, wind_ensemble, wind_error,
+        fill_quadrant_batch, set_winds, train_on_quadrants, trainer, wind_ensemble, wind_error,
     };
-    use crate::{EnsembleConfig, GateConfig, MemberConfig, MlpMemberConfig};
+    use crate::{
+        Batch, Ensemble, EnsembleConfig, GateConfig, MemberConfig, MlpMemberConfig, OptimConfig,
+    };
 
     const SIGMA: f64 = std::f64::consts::FRAC_1_SQRT_2;
 
@@ -244,7 +163,7 @@ mod tests {
             gate_lr: 1e-2,
             ..OptimConfig::default()
         };
-        let mut matching = Em::new(&ens, &optim, &EmConfig::default());
+        let mut matching = trainer(Em::new(&EmConfig::default()), &optim, &ens);
         let (err, _) = train_on_quadrants(&mut matching, &mut ens, false, 256, 1500, 0);
         assert!(
             err < 0.02,
@@ -261,7 +180,7 @@ mod tests {
                 reverse_kl,
                 ..EmConfig::default()
             };
-            let mut matching = Em::new(&ens, &OptimConfig::default(), &cfg);
+            let mut matching = trainer(Em::new(&cfg), &OptimConfig::default(), &ens);
             let mut batch = Batch::zeros(256, 2, 2);
             fill_quadrant_batch(&mut batch, false, &mut Seeds::new(seed).fork("data", 0));
             let mut last = f64::NEG_INFINITY;
@@ -302,7 +221,7 @@ mod tests {
             reseed_every,
             ..EmConfig::default()
         };
-        let mut matching = Em::new(&ens, &optim, &cfg);
+        let mut matching = trainer(Em::new(&cfg), &optim, &ens);
         let mut batch = Batch::zeros(256, 2, 2);
         fill_quadrant_batch(&mut batch, false, &mut Seeds::new(7).fork("data", 0));
         let mut reseeds = 0;
@@ -341,7 +260,7 @@ mod tests {
             reseed_every: 5,
             ..EmConfig::default()
         };
-        let mut matching = Em::new(&ens, &OptimConfig::default(), &cfg);
+        let mut matching = trainer(Em::new(&cfg), &OptimConfig::default(), &ens);
         let mut batch = Batch::zeros(64, 2, 2);
         let mut rng = Seeds::new(8).fork("data", 0);
         for it in 0..300 {
@@ -375,7 +294,7 @@ mod tests {
             reseed_min_gain: -1e9,
             ..EmConfig::default()
         };
-        let mut em = Em::new(&ens, &OptimConfig::default(), &em_cfg);
+        let mut em = trainer(Em::new(&em_cfg), &OptimConfig::default(), &ens);
         let mut batch = Batch::zeros(64, 2, 2);
         fill_quadrant_batch(&mut batch, false, &mut Seeds::new(9).fork("data", 0));
         for _ in 0..20 {
@@ -389,24 +308,11 @@ mod tests {
             .map(|id| ens.store().value(id).clone())
             .collect();
 
-        let (f, _) = em.e_step(&ens, &batch).unwrap();
-        let tape = &em.trainer.tape;
         let plan = em
-            .reseed
-            .plan(
-                &ens,
-                &batch,
-                &em.trainer.aux,
-                tape.value(f.log_q),
-                tape.value(f.log_gate),
-                em_cfg.reseed_min_gain,
-            )
+            .reseed_for_test(&mut ens, &batch, em_cfg.reseed_min_gain, 1e-9)
             .unwrap();
         let (k, b) = (plan.split, plan.merge);
         assert_ne!(k, b);
-        em.reseed
-            .apply(plan, &mut ens, &mut em.trainer, &batch, 1e-9)
-            .unwrap();
 
         // Member b is k's copy (up to the push of 1e-9 of the way), every other member as it was.
         for z in 0..4 {

@@ -2,12 +2,12 @@
 //! cost `−log q_θ(s'|s,a,z)` with uniform marginals, and each member learns from its share.
 
 use midl_core::ot::{Sinkhorn, SinkhornConfig};
-use midl_core::{Float, Mat, MatRef};
+use midl_core::{Float, Mat};
 use serde::{Deserialize, Serialize};
 
-use super::{Matching, MatchingStats, OptimConfig, Trainer};
+use super::{flush_tiny, Assignment, GateObjective, MatchInput, Matching};
 use crate::error::invalid;
-use crate::{Batch, Ensemble, Result};
+use crate::Result;
 
 /// Settings of [`Ot`]: the Sinkhorn solve of the transport plan (midl-core's
 /// [`SinkhornConfig`], with a looser default tolerance).
@@ -83,38 +83,38 @@ impl OtConfig {
 /// Each update solves the entropic transport problem of Eq. 34/38,
 /// `min_γ Σ_iz γ_iz C_iz − ε H(γ)` with `C_iz = ‖f_θz(s_i,a_i) − s'_i‖²`, which is
 /// `−log q_θ(s'_i|s_i,a_i,z)` up to its constant and the factor `1/(2σ²)` (F.2's replacement;
-/// the factor would only rescale `ε`, so `σ` plays no part here), over plans whose rows sum to `B(s,a) = 1/|B|` and whose columns sum to
-/// `p(z) = 1/|Z|`, by midl-core's log-domain Sinkhorn. Then:
+/// the factor would only rescale `ε`, so `σ` plays no part here), over plans whose rows sum to
+/// `B(s,a) = 1/n` and whose columns sum to `p(z) = 1/|Z|`, by midl-core's log-domain Sinkhorn.
+/// Then:
 ///
-/// - members: one step on `Σ_iz γ_iz ‖f_θz(s_i,a_i) − s'_i‖²` (Eq. 38 with F.2's squared
-///   error), the plan held constant; `p^ot(z|s,a) = γ / B(s,a)` (Eq. 35) is the share of row i
-///   that member z learns from;
+/// - members: row i's shares are `p^ot(z|s_i,a_i) = γ_iz / B(s_i,a_i) = n γ_iz` (Eq. 35), with
+///   `ρ_i = 1/n`, so that the state backbone's members take one step on `Σ_iz γ_iz
+///   ‖f_θz(s_i,a_i) − s'_i‖²` (Eq. 38 with F.2's squared error), the plan held constant; on
+///   TOLD the shares weight the rollout and the consistency term of the `H·B` latent rows;
 /// - gate: Eq. 28, as in [`crate::PerSkill`] (G.2 replaces the members' objective, Eq. 9, and
 ///   leaves the gate's, Eq. 10, as it is).
 ///
 /// The batch's skill labels play no part. A solve that misses the marginals is an error, and
 /// the parameters are left unchanged.
 #[derive(Debug)]
-pub struct Ot<T: Float = f32> {
+pub struct Ot {
     cfg: OtConfig,
-    trainer: Trainer<T>,
     solver: Option<Sinkhorn>,
-    cost: Mat<T>,
-    plan: Mat<T>,
-    row_marginal: Vec<T>,
-    col_marginal: Vec<T>,
+    cost: Mat<f64>,
+    plan: Mat<f64>,
+    row_marginal: Vec<f64>,
+    col_marginal: Vec<f64>,
 }
 
-impl<T: Float> Ot<T> {
-    /// Optimal-transport matching for `ensemble`, with Adam as `optim` says.
+impl Ot {
+    /// Optimal-transport matching with `cfg`.
     ///
     /// # Errors
     /// [`crate::Error::InvalidConfig`] for Sinkhorn settings out of range.
-    pub fn new(ensemble: &Ensemble<T>, optim: &OptimConfig, cfg: &OtConfig) -> Result<Self> {
+    pub fn new(cfg: &OtConfig) -> Result<Self> {
         cfg.validate("matching_settings.ot")?;
         Ok(Self {
             cfg: cfg.clone(),
-            trainer: Trainer::new(ensemble, optim),
             solver: None,
             cost: Mat::new(),
             plan: Mat::new(),
@@ -122,30 +122,28 @@ impl<T: Float> Ot<T> {
             col_marginal: Vec::new(),
         })
     }
-
-    /// The transport plan `γ` of the last update: (n, K), rows summing to `1/n`, columns to
-    /// `1/K` (within the Sinkhorn tolerance).
-    pub fn plan(&self) -> MatRef<'_, T> {
-        self.plan.as_ref()
-    }
 }
 
-impl<T: Float> Matching<T> for Ot<T> {
-    fn update(&mut self, ensemble: &mut Ensemble<T>, batch: &Batch<T>) -> Result<MatchingStats> {
-        let f = self.trainer.forward(ensemble, batch)?;
-        let log_likelihood = self.trainer.log_likelihood(&f);
-        let (n, k) = (batch.len(), ensemble.num_members());
+impl<T: Float> Matching<T> for Ot {
+    fn name(&self) -> &'static str {
+        "ot"
+    }
 
+    fn assign(&mut self, input: &MatchInput<'_, T>, out: &mut Assignment<T>) -> Result<()> {
+        let (n, k) = input.shape()?;
         // A solver sized for this batch; sized once unless the batch size changes.
         if self.solver.as_ref().is_none_or(|s| s.shape() != (n, k)) {
             self.solver = Some(Sinkhorn::new(n, k, self.cfg.sinkhorn()));
-            self.row_marginal = vec![T::of(1.0 / n as f64); n];
-            self.col_marginal = vec![T::of(1.0 / k as f64); k];
+            self.row_marginal = vec![1.0 / n as f64; n];
+            self.col_marginal = vec![1.0 / k as f64; k];
         }
-        let sq = self.trainer.tape.value(f.sq_err);
-        self.cost.resize_with(n, k, |_, _| T::ZERO);
-        self.cost.copy_from(sq);
-        self.plan.resize_with(n, k, |_, _| T::ZERO);
+        self.cost.resize_with(n, k, |_, _| 0.0);
+        for z in 0..k {
+            for i in 0..n {
+                self.cost[(i, z)] = input.sq_err[(i, z)].to_f64();
+            }
+        }
+        self.plan.resize_with(n, k, |_, _| 0.0);
         let solver = self.solver.as_mut().expect("sized above");
         let stats = solver.solve(
             self.cost.as_ref(),
@@ -153,31 +151,25 @@ impl<T: Float> Matching<T> for Ot<T> {
             &self.col_marginal,
             self.plan.as_mut(),
         )?;
-
-        self.trainer.weights.resize_with(n, k, |_, _| T::ZERO);
-        self.trainer.weights.copy_from(&self.plan);
-        let member_loss = self.trainer.weighted_member_loss(&f);
-        let gate_loss = self.trainer.gate_bound_loss(&f);
-        let (member_loss, gate_loss) = self.trainer.step(ensemble, &f, member_loss, gate_loss)?;
-        Ok(MatchingStats {
-            member_loss,
-            gate_loss,
-            log_likelihood,
-            sinkhorn: Some(stats),
-            reseeds: 0,
-        })
-    }
-
-    fn name(&self) -> &'static str {
-        "ot"
-    }
-
-    fn optimisers(&self) -> [&midl_core::optim::Adam<T>; 2] {
-        self.trainer.optimisers()
-    }
-
-    fn optimisers_mut(&mut self) -> [&mut midl_core::optim::Adam<T>; 2] {
-        self.trainer.optimisers_mut()
+        out.reset(n, k);
+        out.gate = GateObjective::Bound;
+        // Eq. 35: p^ot(z|s,a) = γ / B(s,a).
+        let inv_n = 1.0 / n as f64;
+        for z in 0..k {
+            for (r, &g) in out
+                .responsibilities
+                .col_as_slice_mut(z)
+                .iter_mut()
+                .zip(self.plan.col_as_slice(z))
+            {
+                *r = T::of(g / inv_n);
+            }
+        }
+        flush_tiny(&mut out.responsibilities);
+        out.member_weights.fill(T::of(inv_n));
+        out.gate_weights.fill(T::of(inv_n));
+        out.sinkhorn = Some(stats);
+        Ok(())
     }
 }
 
@@ -187,14 +179,19 @@ mod tests {
     use proptest::prelude::*;
 
     use super::*;
-    use crate::testing::{fill_quadrant_batch, train_on_quadrants, wind_ensemble};
+    use crate::testing::{fill_quadrant_batch, train_on_quadrants, trainer, wind_ensemble};
+    use crate::{Batch, OptimConfig};
 
     const SIGMA: f64 = std::f64::consts::FRAC_1_SQRT_2;
 
     #[test]
     fn assigns_the_members_one_to_one_to_the_winds_without_skill_labels() {
         let mut ens = wind_ensemble::<f32>(0, SIGMA);
-        let mut matching = Ot::new(&ens, &OptimConfig::default(), &OtConfig::default()).unwrap();
+        let mut matching = trainer(
+            Ot::new(&OtConfig::default()).unwrap(),
+            &OptimConfig::default(),
+            &ens,
+        );
         let (err, _) = train_on_quadrants(&mut matching, &mut ens, false, 256, 1500, 0);
         assert!(
             err < 0.02,
@@ -210,26 +207,28 @@ mod tests {
         fn every_plan_meets_both_marginals(seed in 0u64..1000, n in 8usize..200, steps in 1usize..4) {
             let mut ens = wind_ensemble::<f32>(seed, SIGMA);
             let cfg = OtConfig::default();
-            let mut matching = Ot::new(&ens, &OptimConfig::default(), &cfg).unwrap();
+            let mut matching = trainer(Ot::new(&cfg).unwrap(), &OptimConfig::default(), &ens);
             let mut batch = Batch::zeros(n, 2, 2);
             let mut rng = Seeds::new(seed).fork("data", 0);
             for _ in 0..steps {
                 fill_quadrant_batch(&mut batch, false, &mut rng);
                 let stats = matching.update(&mut ens, &batch).unwrap().sinkhorn.unwrap();
                 prop_assert!(stats.marginal_error <= cfg.tolerance);
-                let plan = matching.plan();
+                // γ = r / n.
+                let r = &matching.assignment().responsibilities;
+                let plan = |i: usize, z: usize| r[(i, z)] as f64 / n as f64;
                 let (mut rows, mut cols) = (0.0f64, 0.0f64);
                 for i in 0..n {
-                    let r: f64 = (0..4).map(|z| plan[(i, z)] as f64).sum();
+                    let r: f64 = (0..4).map(|z| plan(i, z)).sum();
                     rows += (r - 1.0 / n as f64).abs();
                 }
                 for z in 0..4 {
-                    let c: f64 = (0..n).map(|i| plan[(i, z)] as f64).sum();
+                    let c: f64 = (0..n).map(|i| plan(i, z)).sum();
                     cols += (c - 0.25).abs();
                 }
-                prop_assert!((0..n).all(|i| (0..4).all(|z| plan[(i, z)] >= 0.0)));
-                prop_assert!(rows <= cfg.tolerance + 1e-6, "row marginal off by {rows}");
-                prop_assert!(cols <= cfg.tolerance + 1e-6, "column marginal off by {cols}");
+                prop_assert!((0..n).all(|i| (0..4).all(|z| plan(i, z) >= 0.0)));
+                prop_assert!(rows <= cfg.tolerance + 1e-5, "row marginal off by {rows}");
+                prop_assert!(cols <= cfg.tolerance + 1e-5, "column marginal off by {cols}");
             }
         }
     }

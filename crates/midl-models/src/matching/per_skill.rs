@@ -4,8 +4,8 @@
 use midl_core::Float;
 use serde::{Deserialize, Serialize};
 
-use super::{Matching, MatchingStats, OptimConfig, Trainer};
-use crate::{Batch, Ensemble, Result};
+use super::{Assignment, GateObjective, MatchInput, Matching};
+use crate::Result;
 
 /// Settings of [`PerSkill`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -25,91 +25,61 @@ impl Default for PerSkillConfig {
     }
 }
 
-/// Member z minimises `E_{D_z} ‖f_θz(s,a) − s'‖²` on the batch rows of skill z (Eq. 26, the
-/// expectation over z uniform, so the loss is `(1/|Z|) Σ_z mean_{rows of z}`); the gate minimises
+/// Member z learns from the rows of skill z alone, `E_{D_z} ‖f_θz(s,a) − s'‖²` (Eq. 26, the
+/// expectation over z uniform, so the loss is `(1/|Z|) Σ_z mean_{rows of z}`: `r_iz = 1` on
+/// row i's skill and `ρ_i = 1/(|Z| · n_z)`); rows of `z'` have no member. The gate minimises
 /// `E_D Σ_z q_ψ(z|s,a) ‖f_θz(s,a) − s'‖²` with the members fixed (Eq. 28). A member with no row
-/// in the batch gets no gradient in that step.
+/// in the batch gets no gradient in that step. On TOLD, member z alone rolls out the sequences
+/// of skill z, and those of `z'` are rolled out by the gate (see the [module docs](super)).
 #[derive(Debug)]
-pub struct PerSkill<T: Float = f32> {
+pub struct PerSkill {
     cfg: PerSkillConfig,
-    trainer: Trainer<T>,
     counts: Vec<usize>,
 }
 
-impl<T: Float> PerSkill<T> {
-    /// Per-skill matching for `ensemble`, with Adam as `optim` says.
-    pub fn new(ensemble: &Ensemble<T>, optim: &OptimConfig, cfg: &PerSkillConfig) -> Self {
+impl PerSkill {
+    /// Per-skill matching with `cfg`.
+    pub fn new(cfg: &PerSkillConfig) -> Self {
         Self {
             cfg: cfg.clone(),
-            trainer: Trainer::new(ensemble, optim),
             counts: Vec::new(),
         }
     }
 }
 
-impl<T: Float> Matching<T> for PerSkill<T> {
-    fn update(&mut self, ensemble: &mut Ensemble<T>, batch: &Batch<T>) -> Result<MatchingStats> {
-        let f = self.trainer.forward(ensemble, batch)?;
-        let log_likelihood = self.trainer.log_likelihood(&f);
-        let (n, k) = (batch.len(), ensemble.num_members());
-
-        // Eq. 26: weight 1 / (|Z| · |D_z ∩ batch|) on the rows of skill z, in member z's column.
-        self.counts.clear();
-        self.counts.resize(k + 1, 0);
-        batch.z.iter().for_each(|&z| self.counts[z] += 1);
-        let w = &mut self.trainer.weights;
-        w.resize_with(n, k, |_, _| T::ZERO);
-        w.fill(T::ZERO);
-        for (i, &z) in batch.z.iter().enumerate() {
-            if z < k {
-                w[(i, z)] = T::of(1.0 / (k * self.counts[z]) as f64);
-            }
-        }
-        let member_loss = self.trainer.weighted_member_loss(&f);
-
-        // Eq. 28 over all rows, or over the skills' rows alone.
-        let gate_loss = if self.cfg.gate_on_exploration_rows || self.counts[k] == 0 {
-            self.trainer.gate_bound_loss(&f)
-        } else {
-            let tape = &mut self.trainer.tape;
-            let q = tape.exp(f.log_gate);
-            let err = tape.stop_grad(f.sq_err);
-            let weighted = tape.mul(q, err);
-            let per_row = tape.row_sum(weighted);
-            let aux = &mut self.trainer.aux;
-            aux.resize_with(n, 1, |_, _| T::ZERO);
-            let skill_rows = n - self.counts[k];
-            for (i, &z) in batch.z.iter().enumerate() {
-                aux[(i, 0)] = if z < k {
-                    T::of(1.0 / skill_rows.max(1) as f64)
-                } else {
-                    T::ZERO
-                };
-            }
-            let mask = tape.constant(aux.as_ref());
-            let masked = tape.mul(per_row, mask);
-            tape.sum(masked)
-        };
-        let (member_loss, gate_loss) = self.trainer.step(ensemble, &f, member_loss, gate_loss)?;
-        Ok(MatchingStats {
-            member_loss,
-            gate_loss,
-            log_likelihood,
-            sinkhorn: None,
-            reseeds: 0,
-        })
-    }
-
+impl<T: Float> Matching<T> for PerSkill {
     fn name(&self) -> &'static str {
         "skill"
     }
 
-    fn optimisers(&self) -> [&midl_core::optim::Adam<T>; 2] {
-        self.trainer.optimisers()
-    }
-
-    fn optimisers_mut(&mut self) -> [&mut midl_core::optim::Adam<T>; 2] {
-        self.trainer.optimisers_mut()
+    fn assign(&mut self, input: &MatchInput<'_, T>, out: &mut Assignment<T>) -> Result<()> {
+        let (n, k) = input.shape()?;
+        out.reset(n, k);
+        out.gate = GateObjective::Bound;
+        self.counts.clear();
+        self.counts.resize(k + 1, 0);
+        input.skills.iter().for_each(|&z| self.counts[z] += 1);
+        // Eq. 26: weight 1 / (|Z| · |D_z ∩ batch|) on the rows of skill z, in member z's column.
+        for (i, &z) in input.skills.iter().enumerate() {
+            if z < k {
+                out.responsibilities[(i, z)] = T::ONE;
+                out.member_weights[i] = T::of(1.0 / (k * self.counts[z]) as f64);
+            }
+        }
+        // Eq. 28 over all rows, or over the skills' rows alone.
+        if self.cfg.gate_on_exploration_rows || self.counts[k] == 0 {
+            out.gate_weights.fill(T::of(1.0 / n.max(1) as f64));
+        } else {
+            let skill_rows = (n - self.counts[k]).max(1);
+            for (g, &z) in out.gate_weights.iter_mut().zip(input.skills) {
+                *g = if z < k {
+                    T::of(1.0 / skill_rows as f64)
+                } else {
+                    T::ZERO
+                };
+            }
+        }
+        Ok(())
     }
 }
 
@@ -118,7 +88,8 @@ mod tests {
     use midl_core::Mat;
 
     use super::*;
-    use crate::testing::{fill_quadrant_batch, train_on_quadrants, wind_ensemble};
+    use crate::testing::{fill_quadrant_batch, train_on_quadrants, trainer, wind_ensemble};
+    use crate::{Batch, OptimConfig};
 
     const SIGMA: f64 = std::f64::consts::FRAC_1_SQRT_2;
 
@@ -131,7 +102,7 @@ mod tests {
             member_lr: 1e-2,
             ..OptimConfig::default()
         };
-        let mut matching = PerSkill::new(&ens, &optim, &PerSkillConfig::default());
+        let mut matching = trainer(PerSkill::new(&PerSkillConfig::default()), &optim, &ens);
         let (err, assignment) = train_on_quadrants(&mut matching, &mut ens, true, 256, 400, 0);
         assert!(
             err < 0.02,
@@ -153,7 +124,7 @@ mod tests {
             gate_lr: 1e-2,
             ..OptimConfig::default()
         };
-        let mut matching = PerSkill::new(&ens, &optim, &PerSkillConfig::default());
+        let mut matching = trainer(PerSkill::new(&PerSkillConfig::default()), &optim, &ens);
         train_on_quadrants(&mut matching, &mut ens, true, 256, 600, 1);
         let mut batch = Batch::zeros(400, 2, 2);
         fill_quadrant_batch(
@@ -177,7 +148,11 @@ mod tests {
     #[test]
     fn rows_of_the_exploration_skill_train_the_gate_and_no_member() {
         let mut ens = wind_ensemble::<f64>(2, SIGMA);
-        let mut matching = PerSkill::new(&ens, &OptimConfig::default(), &PerSkillConfig::default());
+        let mut matching = trainer(
+            PerSkill::new(&PerSkillConfig::default()),
+            &OptimConfig::default(),
+            &ens,
+        );
         let mut batch = Batch::zeros(32, 2, 2);
         fill_quadrant_batch(
             &mut batch,
@@ -203,7 +178,7 @@ mod tests {
         let cfg = PerSkillConfig {
             gate_on_exploration_rows: false,
         };
-        let mut matching = PerSkill::new(&ens, &OptimConfig::default(), &cfg);
+        let mut matching = trainer(PerSkill::new(&cfg), &OptimConfig::default(), &ens);
         batch.z[0] = 0;
         let before = ens.store().clone();
         matching.update(&mut ens, &batch).unwrap();
@@ -218,7 +193,11 @@ mod tests {
     #[test]
     fn a_skill_beyond_the_exploration_skill_is_an_error() {
         let mut ens = wind_ensemble::<f32>(0, SIGMA);
-        let mut matching = PerSkill::new(&ens, &OptimConfig::default(), &PerSkillConfig::default());
+        let mut matching = trainer(
+            PerSkill::new(&PerSkillConfig::default()),
+            &OptimConfig::default(),
+            &ens,
+        );
         let mut batch = Batch::zeros(4, 2, 2);
         batch.z[2] = 5;
         let err = matching.update(&mut ens, &batch).unwrap_err();

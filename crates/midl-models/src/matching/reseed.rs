@@ -1,5 +1,5 @@
-//! Split-and-merge re-seeding of [`Em`](super::Em)'s members: an addition to paper G.1, which
-//! has none.
+//! Split-and-merge re-seeding of the members under [`Em`](super::Em) matching, on either
+//! backbone: an addition to paper G.1, which has none.
 //!
 //! Generalised EM (one gradient step per update) cannot leave a local optimum of the mixture
 //! likelihood. On the quadrant-wind toy the usual one has two members on one wind while a third
@@ -30,24 +30,32 @@
 //! 2. The gate's output unit of `b` becomes a copy of `k`'s, and both biases drop by `ln 2`:
 //!    the copies share `k`'s gate weight, and the weight `b` had is spread over the others by
 //!    the softmax. Where `b` had no weight, the mixture is unchanged up to step 3.
-//! 3. Each copy moves a small step toward its own cluster: a gradient step on its cluster's
-//!    weighted squared error, sized so that a member predicting a constant offset (a wind) moves
-//!    the fraction [`EmConfig::reseed_push`](super::EmConfig::reseed_push) of the way to the
-//!    centre. A wind member's step is tangent to its sphere, so it keeps its fixed norm.
-//! 4. The Adam moments of both copies' parameters and of their gate units are reset.
+//! 3. Each copy moves a small step toward its own cluster: its predictions shift by the
+//!    fraction [`EmConfig::reseed_push`](super::EmConfig::reseed_push) of the cluster's centre
+//!    `c_j` (the weighted mean of its residuals). On the state backbone this is a gradient step
+//!    on the cluster's weighted squared error, sized so that a member predicting a constant
+//!    offset (a wind) moves exactly that far; a wind member's step is tangent to its sphere, so
+//!    it keeps its fixed norm. TOLD's latent members are MLPs whose output layer's bias is such
+//!    an offset, so the copy's output bias moves by `push · c_j`: the same shift, exactly.
+//! 4. The Adam moments of both copies' parameters and of their gate units are reset (TOLD: in
+//!    its one model Adam; the state backbone: in the members' and the gate's).
 //!
 //! EM then separates the copies. Nothing here is random: the step comes from the batch, so a
-//! run stays reproducible and a checkpoint needs no extra state.
+//! run stays reproducible and a checkpoint needs no extra state. On TOLD the rows are the
+//! update's `H·B` real latent transitions `(h⁻(s_t), a_t) → h⁻(s_{t+1})`, the residuals latent
+//! ones, and `σ` the latent members' (the encoder is left as it is: the split concerns the
+//! dynamics, not the latent space).
 //!
 //! A known weakness: a member whose region is missing from the batch has a merge loss of about
 //! zero, like a duplicate, and a member that is only passing between two winds shows a split
 //! gain; a check that sees both merges a good member away (on the toy: 2 of 300 runs, late in the
 //! run, with too few updates left to recover).
 
-use midl_core::{Float, Mat};
+use midl_core::nn::Linear;
+use midl_core::optim::Adam;
+use midl_core::{Float, Mat, MatRef, ParamId, ParamStore};
 
-use super::Trainer;
-use crate::{Batch, Ensemble, Result};
+use crate::{Batch, Ensemble};
 
 /// The pair to re-seed.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -67,8 +75,11 @@ type Moments<T> = (Vec<Mat<T>>, Vec<Mat<T>>);
 /// update.
 #[derive(Debug)]
 pub(crate) struct Reseed<T: Float> {
-    /// Each member's prediction on the batch: |Z| matrices (n, d).
-    preds: Vec<Mat<T>>,
+    /// Each member's prediction on the batch, for a backbone that has none at hand (the state
+    /// one): |Z| matrices (n, d).
+    pub preds: Vec<Mat<T>>,
+    /// The parameters of the member to split (`[0]`) and of the one to merge away (`[1]`).
+    pub ids: [Vec<ParamId>; 2],
     /// The 2-means cluster (0 or 1) of each row, for the member last clustered.
     assign: Vec<u8>,
     /// The residual mean `c̄` and the two centres `c_0, c_1`, each d values.
@@ -83,8 +94,8 @@ pub(crate) struct Reseed<T: Float> {
     losses: Vec<f64>,
     /// A column of a parameter in transit between members.
     column: Vec<T>,
-    /// Adam moments in transit (first and second), one pair of lists per optimiser (members',
-    /// gate's), so that neither list changes length.
+    /// Adam moments in transit (first and second), one pair of lists per optimiser slot, so
+    /// that neither list changes length.
     moments: [Moments<T>; 2],
 }
 
@@ -98,6 +109,7 @@ impl<T: Float> Reseed<T> {
     pub fn new() -> Self {
         Self {
             preds: Vec::new(),
+            ids: [Vec::new(), Vec::new()],
             assign: Vec::new(),
             mean: Vec::new(),
             centres: [Vec::new(), Vec::new()],
@@ -111,30 +123,37 @@ impl<T: Float> Reseed<T> {
         }
     }
 
-    /// The best pair to re-seed on `batch`, if its net gain reaches `min_gain`. `log_post` is
-    /// the E-step's `log p(z|s,a,s')` (Eq. 30), `log_q` and `log_gate` the recorded `log q_θ`
-    /// and `log q_ψ`, all (n, K) under the current parameters.
+    /// The state ensemble's predictions on `batch` into [`preds`](Self::preds).
+    pub fn predict(&mut self, ens: &Ensemble<T>, batch: &Batch<T>) {
+        self.preds.resize_with(ens.num_members(), Mat::new);
+        ens.predictions(batch.s.as_ref(), batch.a.as_ref(), &mut self.preds);
+        crate::simd::end_wide_vector_state();
+    }
+
+    /// The best pair to re-seed, if its net gain reaches `min_gain`, from the members'
+    /// predictions `preds` (|Z| matrices (n, d)) of the `targets: (n, d)`. `log_post` is the
+    /// E-step's `log p(z|s,a,s')` (Eq. 30), `log_q` and `log_gate` `log q_θ` (up to a constant
+    /// per row) and `log q_ψ`, all (n, K) under the current parameters; `sigma` the members'
+    /// `σ`.
+    #[allow(clippy::too_many_arguments)]
     pub fn plan(
         &mut self,
-        ens: &Ensemble<T>,
-        batch: &Batch<T>,
+        preds: &[Mat<T>],
+        targets: MatRef<'_, T>,
         log_post: &Mat<T>,
         log_q: &Mat<T>,
         log_gate: &Mat<T>,
+        sigma: f64,
         min_gain: f64,
     ) -> Option<Plan> {
-        let k = ens.num_members();
-        if k < 2 || batch.is_empty() {
+        let k = preds.len();
+        if k < 2 || targets.nrows() == 0 {
             return None;
         }
-        self.preds.resize_with(k, Mat::new);
-        ens.predictions(batch.s.as_ref(), batch.a.as_ref(), &mut self.preds);
-        crate::simd::end_wide_vector_state();
-        let sigma = ens.sigma().to_f64();
         self.gains.resize(k, 0.0);
         self.losses.resize(k, 0.0);
-        for z in 0..k {
-            self.gains[z] = self.two_means(z, batch, log_post, sigma);
+        for (z, pred) in preds.iter().enumerate() {
+            self.gains[z] = self.cluster(z, pred.as_ref(), targets, log_post, sigma);
             self.losses[z] = merge_loss(z, log_q, log_gate);
         }
         let mut best: Option<Plan> = None;
@@ -154,12 +173,19 @@ impl<T: Float> Reseed<T> {
         best.filter(|p| p.net_gain >= min_gain)
     }
 
-    /// The split gain of member `z` (see the [module docs](self)), in nats per row; leaves the
-    /// rows' clusters in `assign` and the centres in `centres`.
-    fn two_means(&mut self, z: usize, batch: &Batch<T>, log_post: &Mat<T>, sigma: f64) -> f64 {
-        let (n, d) = (batch.len(), batch.state_dim());
-        let pred = &self.preds[z];
-        let res = |i: usize, j: usize| (batch.s_next[(i, j)] - pred[(i, j)]).to_f64();
+    /// The split gain of member `z`, whose predictions are `pred` (see the [module
+    /// docs](self)), in nats per row; leaves the rows' clusters in `assign` and the centres in
+    /// `centres`.
+    pub fn cluster(
+        &mut self,
+        z: usize,
+        pred: MatRef<'_, T>,
+        targets: MatRef<'_, T>,
+        log_post: &Mat<T>,
+        sigma: f64,
+    ) -> f64 {
+        let (n, d) = (targets.nrows(), targets.ncols());
+        let res = |i: usize, j: usize| (targets[(i, j)] - pred[(i, j)]).to_f64();
         let p = |i: usize| log_post[(i, z)].to_f64().exp();
         self.assign.resize(n, 0);
         self.mean.resize(d, 0.0);
@@ -257,149 +283,73 @@ impl<T: Float> Reseed<T> {
         gain / (2.0 * sigma * sigma * n as f64)
     }
 
-    /// Re-seeds `plan.merge` as a second copy of `plan.split` (see the [module docs](self)),
-    /// with the rows of `batch` and the posterior `trainer.aux` the plan was made from. Records
-    /// on the trainer's tape (the caller records its forward pass again afterwards).
-    pub fn apply(
-        &mut self,
-        plan: Plan,
-        ens: &mut Ensemble<T>,
-        trainer: &mut Trainer<T>,
-        batch: &Batch<T>,
-        push: f64,
-    ) -> Result<()> {
-        let (k, b) = (plan.split, plan.merge);
-        // Recompute k's clusters (the plan's last call clustered another member).
-        let sigma = ens.sigma().to_f64();
-        self.two_means(k, batch, &trainer.aux, sigma);
+    /// The centre `c_side` of the last [`cluster`](Self::cluster)ed member's residuals: side 0
+    /// is the merged member's copy's, side 1 the split member's.
+    pub fn centre(&self, side: usize) -> &[f64] {
+        &self.centres[side]
+    }
 
-        // The members: b := k.
-        let count = ens.members()[k].params().len();
+    /// Copies the values of the parameters `ids[0]` into `ids[1]` (the same layout).
+    pub fn copy_member(&mut self, store: &mut ParamStore<T>) {
+        let [src, dst] = &self.ids;
         assert_eq!(
-            count,
-            ens.members()[b].params().len(),
+            src.len(),
+            dst.len(),
             "re-seeding: members of one ensemble have the same layout"
         );
-        for j in 0..count {
-            let (pk, pb) = (ens.members()[k].params()[j], ens.members()[b].params()[j]);
-            for c in 0..ens.store().value(pk).ncols() {
+        for (&pk, &pb) in src.iter().zip(dst) {
+            for c in 0..store.value(pk).ncols() {
                 self.column.clear();
                 self.column
-                    .extend_from_slice(ens.store().value(pk).col_as_slice(c));
-                let dst = ens.store_mut().value_mut(pb);
+                    .extend_from_slice(store.value(pk).col_as_slice(c));
+                let dst = store.value_mut(pb);
                 dst.col_as_slice_mut(c).copy_from_slice(&self.column);
             }
         }
+    }
 
-        // The gate: b's output unit := k's, both biases lowered by ln 2.
-        let last = *ens
-            .gate()
-            .linears()
-            .last()
-            .expect("the gate has an output layer");
-        let ln2 = T::of(std::f64::consts::LN_2);
-        let w = ens.store_mut().value_mut(last.weight);
-        for j in 0..w.ncols() {
-            w[(b, j)] = w[(k, j)];
-        }
-        let bias = ens.store_mut().value_mut(last.bias);
-        bias[(0, k)] -= ln2;
-        bias[(0, b)] = bias[(0, k)];
-
-        // The push: b toward cluster 0, k toward cluster 1, one scaled gradient step each.
-        let n = batch.len();
+    /// The weights of the state backbone's push, into `weights: (n, K)` (zero beforehand):
+    /// `p(k|·)/n` of each row of the last clustering, in the column of its cluster's copy (`b`
+    /// for cluster 0, `k` for 1), with `pred_k` the split member's predictions. Returns each
+    /// cluster's drop `Σ_i p_ik (‖r_i‖² − ‖r_i − c_side‖²)/n`, what a step's size is computed
+    /// from ([`gradient_push`]).
+    pub fn push_weights(
+        &self,
+        k: usize,
+        b: usize,
+        pred_k: MatRef<'_, T>,
+        targets: MatRef<'_, T>,
+        log_post: &Mat<T>,
+        weights: &mut Mat<T>,
+    ) -> [f64; 2] {
+        let n = targets.nrows();
         let inv_n = 1.0 / n as f64;
-        let f = trainer.forward(ens, batch)?;
-        trainer
-            .weights
-            .resize_with(n, ens.num_members(), |_, _| T::ZERO);
-        trainer.weights.fill(T::ZERO);
         let mut drop = [0.0f64; 2];
         for i in 0..n {
             let side = usize::from(self.assign[i]);
-            let p = trainer.aux[(i, k)].to_f64().exp() * inv_n;
-            trainer.weights[(i, [b, k][side])] = T::of(p);
-            let (c, pred) = (&self.centres[side], &self.preds[k]);
+            let p = log_post[(i, k)].to_f64().exp() * inv_n;
+            weights[(i, [b, k][side])] = T::of(p);
+            let c = &self.centres[side];
             let (mut before, mut after) = (0.0, 0.0);
             for (j, cj) in c.iter().enumerate() {
-                let r = (batch.s_next[(i, j)] - pred[(i, j)]).to_f64();
+                let r = (targets[(i, j)] - pred_k[(i, j)]).to_f64();
                 before += r * r;
                 after += (r - cj).powi(2);
             }
             drop[side] += p * (before - after);
         }
-        let loss = trainer.weighted_member_loss(&f);
-        trainer.tape.backward(loss);
-        crate::simd::end_wide_vector_state();
-        let store = ens.store_mut();
-        store.zero_grads();
-        trainer.tape.accumulate_grads(store);
-        for (side, member) in [(0, b), (1, k)] {
-            let params = ens.members()[member].params();
-            let store = ens.store();
-            let g2: f64 = params
-                .iter()
-                .map(|&id| {
-                    let g = store.grad(id);
-                    let mut s = 0.0;
-                    for c in 0..g.ncols() {
-                        s += g
-                            .col_as_slice(c)
-                            .iter()
-                            .map(|x| x.to_f64().powi(2))
-                            .sum::<f64>();
-                    }
-                    s
-                })
-                .sum();
-            if !(g2 > 0.0 && drop[side] > 0.0) {
-                continue;
-            }
-            // For a constant offset Δ with L(Δ) = Σ w ‖r − Δ‖², this step gives Δ = push · c.
-            let eta = T::of(2.0 * push * drop[side] / g2);
-            for j in 0..params.len() {
-                let id = ens.members()[member].params()[j];
-                let (value, grad) = ens.store_mut().value_and_grad_mut(id);
-                for c in 0..value.ncols() {
-                    for (x, g) in value
-                        .col_as_slice_mut(c)
-                        .iter_mut()
-                        .zip(grad.col_as_slice(c))
-                    {
-                        *x -= eta * *g;
-                    }
-                }
-            }
-        }
-        ens.store_mut().zero_grads();
-
-        // Fresh Adam moments for the copies and their gate units.
-        let [member_opt, gate_opt] = trainer.optimisers_mut();
-        self.reset_moments(0, member_opt, |id, m| {
-            let mine = |z: usize| ens.members()[z].params().contains(&id);
-            if mine(k) || mine(b) {
-                m.fill(T::ZERO);
-            }
-        });
-        self.reset_moments(1, gate_opt, |id, m| {
-            if id == last.weight {
-                for j in 0..m.ncols() {
-                    (m[(k, j)], m[(b, j)]) = (T::ZERO, T::ZERO);
-                }
-            } else if id == last.bias {
-                (m[(0, k)], m[(0, b)]) = (T::ZERO, T::ZERO);
-            }
-        });
-        Ok(())
+        drop
     }
 
-    /// Applies `edit` to both moments of every parameter of `opt`, through the buffers
-    /// `moments[slot]`.
-    fn reset_moments(
+    /// Resets both Adam moments of `opt` (through the buffers of `slot`) for the parameters of
+    /// both copies (`ids`) and for the gate units `k` and `b` of its output layer `last`.
+    pub fn reset_moments(
         &mut self,
         slot: usize,
-        opt: &mut midl_core::optim::Adam<T>,
-        mut edit: impl FnMut(midl_core::ParamId, &mut Mat<T>),
+        opt: &mut Adam<T>,
+        last: &Linear,
+        k: usize,
+        b: usize,
     ) {
         let (step, m, v) = opt.state();
         let (bm, bv) = &mut self.moments[slot];
@@ -410,11 +360,83 @@ impl<T: Float> Reseed<T> {
                 d.copy_from(s);
             }
         }
-        for (k, &id) in opt.params().iter().enumerate() {
-            edit(id, &mut bm[k]);
-            edit(id, &mut bv[k]);
+        let copied = |id: ParamId| self.ids.iter().any(|ids| ids.contains(&id));
+        for (j, &id) in opt.params().iter().enumerate() {
+            for mat in [&mut bm[j], &mut bv[j]] {
+                if copied(id) {
+                    mat.fill(T::ZERO);
+                } else if id == last.weight {
+                    for c in 0..mat.ncols() {
+                        (mat[(k, c)], mat[(b, c)]) = (T::ZERO, T::ZERO);
+                    }
+                } else if id == last.bias {
+                    (mat[(0, k)], mat[(0, b)]) = (T::ZERO, T::ZERO);
+                }
+            }
         }
         opt.set_state(step, bm, bv);
+    }
+}
+
+/// The gate's output unit `b` of layer `last` becomes a copy of `k`'s and both biases drop by
+/// `ln 2`: the copies share `k`'s gate weight.
+pub(crate) fn split_gate_unit<T: Float>(
+    store: &mut ParamStore<T>,
+    last: &Linear,
+    k: usize,
+    b: usize,
+) {
+    let ln2 = T::of(std::f64::consts::LN_2);
+    let w = store.value_mut(last.weight);
+    for j in 0..w.ncols() {
+        w[(b, j)] = w[(k, j)];
+    }
+    let bias = store.value_mut(last.bias);
+    bias[(0, k)] -= ln2;
+    bias[(0, b)] = bias[(0, k)];
+}
+
+/// One gradient step on the parameters `params` with the gradients in `store`, sized so that a
+/// member predicting a constant offset moves the fraction `push` of the way to its cluster's
+/// centre (`drop` is that cluster's, from [`Reseed::push_weights`]); nothing when either is
+/// zero.
+pub(crate) fn gradient_push<T: Float>(
+    store: &mut ParamStore<T>,
+    params: &[ParamId],
+    drop: f64,
+    push: f64,
+) {
+    let g2: f64 = params
+        .iter()
+        .map(|&id| {
+            let g = store.grad(id);
+            let mut s = 0.0;
+            for c in 0..g.ncols() {
+                s += g
+                    .col_as_slice(c)
+                    .iter()
+                    .map(|x| x.to_f64().powi(2))
+                    .sum::<f64>();
+            }
+            s
+        })
+        .sum();
+    if !(g2 > 0.0 && drop > 0.0) {
+        return;
+    }
+    // For a constant offset Δ with L(Δ) = Σ w ‖r − Δ‖², this step gives Δ = push · c.
+    let eta = T::of(2.0 * push * drop / g2);
+    for &id in params {
+        let (value, grad) = store.value_and_grad_mut(id);
+        for c in 0..value.ncols() {
+            for (x, g) in value
+                .col_as_slice_mut(c)
+                .iter_mut()
+                .zip(grad.col_as_slice(c))
+            {
+                *x -= eta * *g;
+            }
+        }
     }
 }
 
