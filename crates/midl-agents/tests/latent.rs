@@ -34,7 +34,7 @@ const TINY: &[&str] = &[
     "told.latent_dim=8",
     "told.enc_dim=16",
     "told.mlp_dim=16",
-    "told.gate.hidden=[8]",
+    "ensemble.gate.hidden=[8]",
     "train.batch_size=16",
     "train.seed_steps=200",
     "train.replay_capacity=2000",
@@ -90,7 +90,7 @@ fn bad_configs_are_refused_by_key_and_nothing_is_written() {
     }
     // Refusals that only the run sees: MIDL with one member, the Oracle asked to pretrain.
     let out = scratch("refused");
-    for sets in [&["told.num_members=1"][..], &["method=oracle"][..]] {
+    for sets in [&["ensemble.num_members=1"][..], &["method=oracle"][..]] {
         let err = run_latent_pretrain(&config(sets), &out, RunControl::default()).unwrap_err();
         assert!(matches!(err, Error::InvalidConfig { .. }), "{err}");
         assert!(
@@ -152,11 +152,12 @@ fn finetuning_keeps_the_pretrained_parts_and_starts_fresh_task_heads() {
     assert_eq!(r.eval_returns.len(), 1);
     assert!(r.eval_return.unwrap().is_finite());
 
-    let cfg = pre.told_for(pre.method);
-    let mut a = Told::new(&cfg, 5, 1, &Seeds::new(0)).unwrap();
+    let mut cfg = pre.clone();
+    cfg.resolve_method(pre.method);
+    let mut a = cfg.build_told(5, 1, &Seeds::new(0)).unwrap();
     let (pre_online, pre_target) = load_store(&mut a, &root.join("pre"));
     let (ft_online, ft_target) = load_store(&mut a, &root.join("ft"));
-    let fresh = Told::new(&cfg, 5, 1, &Seeds::new(9).child("told")).unwrap();
+    let fresh = cfg.build_told(5, 1, &Seeds::new(9).child("told")).unwrap();
     for (pre, ft, fresh) in [
         (&pre_online, &ft_online, fresh.store()),
         (&pre_target, &ft_target, fresh.target_store()),

@@ -254,7 +254,7 @@ fn a_killed_latent_finetuning_run_resumes_to_the_same_bytes() {
         "told.latent_dim=8",
         "told.enc_dim=16",
         "told.mlp_dim=16",
-        "told.gate.hidden=[8]",
+        "ensemble.gate.hidden=[8]",
         "train.batch_size=16",
         "train.seed_steps=200",
         "train.replay_capacity=4000",

@@ -27,7 +27,9 @@ use std::time::Duration;
 use criterion::{criterion_group, criterion_main, Criterion};
 use midl_core::alloc_count::{self, Counting};
 use midl_core::rng::{fill_normal, uniform, Seeds};
-use midl_models::{SequenceBatch, Told, ToldConfig};
+use midl_models::{
+    EnsembleConfig, MatchingConfig, MatchingSettings, SequenceBatch, Told, ToldConfig,
+};
 use midl_plan::{Mode, Mppi, MppiConfig, Planner};
 
 const OBS_DIM: usize = 24;
@@ -84,6 +86,25 @@ fn batch() -> SequenceBatch {
     b
 }
 
+/// The paper's TOLD ([`ToldConfig::paper`], [`EnsembleConfig::told`]) with `members` latent
+/// members and `skill` matching.
+fn paper_told(members: usize) -> Told {
+    let ensemble = EnsembleConfig {
+        num_members: members,
+        ..EnsembleConfig::told()
+    };
+    Told::new(
+        &ToldConfig::paper(),
+        &ensemble,
+        MatchingConfig::Skill,
+        &MatchingSettings::default(),
+        OBS_DIM,
+        ACTION_DIM,
+        &Seeds::new(0),
+    )
+    .expect("paper config")
+}
+
 fn bench_told(c: &mut Criterion) {
     midl_core::set_threads(threads());
     let mut group = c.benchmark_group("told");
@@ -96,11 +117,7 @@ fn bench_told(c: &mut Criterion) {
         if members == 1 {
             data.skills.fill(0);
         }
-        let cfg = ToldConfig {
-            num_members: members,
-            ..ToldConfig::paper()
-        };
-        let mut told = Told::new(&cfg, OBS_DIM, ACTION_DIM, &Seeds::new(0)).expect("paper config");
+        let mut told = paper_told(members);
         let mut rng = Seeds::new(0).fork("noise", 0);
         let mut update = || told.update(&data, &mut rng).expect("finite losses");
         assert_steady(case, &mut update);
@@ -121,14 +138,11 @@ fn bench_told(c: &mut Criterion) {
         obs[(0, j)] = midl_core::rng::standard_normal(&mut rng);
     }
     for (case, members) in [("mppi_plan", N_EXPERTS), ("mppi_plan_single", 1)] {
-        let cfg = ToldConfig {
-            num_members: members,
-            ..ToldConfig::paper()
-        };
-        let mut told = Told::new(&cfg, OBS_DIM, ACTION_DIM, &Seeds::new(0)).expect("paper config");
-        let mut mppi = Mppi::new(mppi_cfg.clone(), cfg.latent_dim, ACTION_DIM).expect("config");
-        let mut z = midl_core::Mat::zeros(1, cfg.latent_dim);
-        let mut state = vec![0.0f32; cfg.latent_dim];
+        let mut told = paper_told(members);
+        let latent = told.latent_dim();
+        let mut mppi = Mppi::new(mppi_cfg.clone(), latent, ACTION_DIM).expect("config");
+        let mut z = midl_core::Mat::zeros(1, latent);
+        let mut state = vec![0.0f32; latent];
         let mut action = vec![0.0f32; ACTION_DIM];
         let mut rng = Seeds::new(0).fork("plan", 0);
         let mut plan = || {

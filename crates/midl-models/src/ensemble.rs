@@ -43,19 +43,21 @@ impl Default for GateConfig {
 #[serde(default, deny_unknown_fields)]
 pub struct EnsembleConfig {
     /// `|Z|`, the number of members (one per skill); at least 1. Default 4, the paper's
-    /// ensemble size (H.1: "The number of models in the ensemble is 4 by default") and the toy's
-    /// four winds.
+    /// ensemble size (H.1: "The number of models in the ensemble is 4 by default"; Table 9 for
+    /// TOLD) and the toy's four winds. On TOLD, 1 is plain TD-MPC: one dynamics `d`, no gate.
     pub num_members: usize,
     /// The fixed standard deviation `σ` of every member's Gaussian `N(s'; f_θz(s,a), σ² I)`;
     /// positive and finite. Default `1/√2`, for which `log q_θ(s'|s,a,z) = −‖f_θz(s,a) − s'‖²`
     /// up to a constant, exactly the replacement paper F.2 makes (Eq. 26, 28). It sets how
     /// sharply the posteriors of EM (Eq. 30), the gated mixture (Eq. 25) and the reward of
-    /// Eq. 8 tell members apart.
+    /// Eq. 8 tell members apart. On TOLD it is the latent members' `σ` over the next latent.
     pub sigma: f64,
-    /// The members. Default a residual MLP ([`crate::MlpMemberConfig::default`]); the toy uses
-    /// `{ kind = "wind" }`.
+    /// The members of the state backbone. Default a residual MLP
+    /// ([`crate::MlpMemberConfig::default`]); the toy uses `{ kind = "wind" }`. TOLD's latent
+    /// members are TD-MPC's dynamics MLPs sized by `told.mlp_dim` and `told.activation`, so it
+    /// refuses any value here but the default.
     pub member: MemberConfig,
-    /// The gating network.
+    /// The gating network `q_ψ(z|s,a)` (on TOLD `q_ψ(z|z_t, a)` over `[z, a]`).
     pub gate: GateConfig,
 }
 
@@ -74,6 +76,21 @@ impl EnsembleConfig {
     /// Checks every value against its documented range, for an environment with these
     /// dimensions. Keys in errors start with `ensemble.`.
     pub fn validate(&self, state_dim: usize, action_dim: usize) -> Result<()> {
+        self.validate_gated()?;
+        if state_dim == 0 {
+            return Err(invalid(
+                "ensemble (state_dim)",
+                0,
+                "the state needs at least one dimension",
+            ));
+        }
+        self.member
+            .validate("ensemble.member", state_dim, action_dim)
+    }
+
+    /// Checks what every gated ensemble reads, TOLD's latent one included: the number of
+    /// members, `σ` and the gate. Keys in errors start with `ensemble.`.
+    pub(crate) fn validate_gated(&self) -> Result<()> {
         if self.num_members == 0 {
             return Err(invalid(
                 "ensemble.num_members",
@@ -96,15 +113,7 @@ impl EnsembleConfig {
                 "hidden widths must be positive",
             ));
         }
-        if state_dim == 0 {
-            return Err(invalid(
-                "ensemble (state_dim)",
-                0,
-                "the state needs at least one dimension",
-            ));
-        }
-        self.member
-            .validate("ensemble.member", state_dim, action_dim)
+        Ok(())
     }
 }
 

@@ -1,6 +1,6 @@
 //! TOLD with a gated latent ensemble: losses against a hand computation, learning on data it
-//! can fit, skill matching on two known latent dynamics, checkpoints, and `num_members = 1`
-//! as plain TD-MPC.
+//! can fit, every matching variant on two hidden modes of the latent dynamics, EM's re-seeding
+//! of the latent members, checkpoints and snapshots, and `num_members = 1` as plain TD-MPC.
 
 // The hand computations index rows and members as the equations do.
 #![allow(clippy::needless_range_loop)]
@@ -8,7 +8,10 @@
 use midl_core::checkpoint;
 use midl_core::rng::{fill_normal, uniform, Seeds};
 use midl_core::{Mat, ParamStore};
-use midl_models::{MatchingConfig, SequenceBatch, Told, ToldConfig};
+use midl_models::{
+    Backbone, EmConfig, EnsembleConfig, GateConfig, MatchingConfig, MatchingSettings, OptimConfig,
+    SequenceBatch, SharedConfig, SharedLoss, Told, ToldConfig,
+};
 use midl_plan::Rollout;
 
 // ------------------------------------------------------------------ a hand evaluator in f64
@@ -143,20 +146,69 @@ fn random_batch(h: usize, b: usize, obs: usize, act: usize, seed: u64) -> Sequen
     batch
 }
 
-fn tiny(num_members: usize) -> ToldConfig {
-    ToldConfig {
-        latent_dim: 3,
-        enc_dim: 5,
-        mlp_dim: 6,
-        num_members,
-        gate: midl_models::GateConfig {
-            hidden: vec![4],
-            ..Default::default()
+/// A TOLD's configs: TD-MPC's own, the latent ensemble's and its matching.
+#[derive(Clone, Debug)]
+struct Setup {
+    told: ToldConfig,
+    ensemble: EnsembleConfig,
+    matching: MatchingConfig,
+    settings: MatchingSettings,
+}
+
+impl Setup {
+    fn build(&self, obs_dim: usize, action_dim: usize, seeds: &Seeds) -> Told {
+        self.try_build(obs_dim, action_dim, seeds).unwrap()
+    }
+
+    fn try_build(
+        &self,
+        obs_dim: usize,
+        action_dim: usize,
+        seeds: &Seeds,
+    ) -> midl_models::Result<Told> {
+        Told::new(
+            &self.told,
+            &self.ensemble,
+            self.matching,
+            &self.settings,
+            obs_dim,
+            action_dim,
+            seeds,
+        )
+    }
+
+    fn with(mut self, matching: MatchingConfig) -> Self {
+        self.matching = matching;
+        self
+    }
+}
+
+fn tiny(num_members: usize) -> Setup {
+    Setup {
+        told: ToldConfig {
+            latent_dim: 3,
+            enc_dim: 5,
+            mlp_dim: 6,
+            horizon: 2,
+            min_std: 0.0,
+            ..ToldConfig::paper()
         },
-        horizon: 2,
-        min_std: 0.0,
-        gate_logit_penalty: 0.01,
-        ..ToldConfig::paper()
+        ensemble: EnsembleConfig {
+            num_members,
+            gate: GateConfig {
+                hidden: vec![4],
+                ..Default::default()
+            },
+            ..EnsembleConfig::told()
+        },
+        matching: MatchingConfig::Skill,
+        settings: MatchingSettings {
+            optim: OptimConfig {
+                gate_logit_penalty: 0.01,
+                ..OptimConfig::default()
+            },
+            ..MatchingSettings::default()
+        },
     }
 }
 
@@ -172,19 +224,28 @@ struct Hand {
 
 /// The losses of reference §1.2 computed by hand in f64 from the parameters, for a model of
 /// one or more members with `skill` matching (sequences of the exploration skill `z' = K`
-/// rolled out by the gate's probabilities) or `em` (every sequence by the posterior).
+/// rolled out by the gate's probabilities), `em` (every sequence by the posterior, the gate by
+/// Eq. 29's reverse KL) or `shared` (`mixture`: the posterior and the cross-entropy gate;
+/// `independent`: every member with weight 1/K, the gate by Eq. 28).
 fn hand_losses(
     online: &ParamStore<f32>,
     target: &ParamStore<f32>,
-    cfg: &ToldConfig,
+    setup: &Setup,
     batch: &SequenceBatch,
 ) -> Hand {
+    let cfg = &setup.told;
+    let (sigma, penalty_coef) = (
+        setup.ensemble.sigma,
+        setup.settings.optim.gate_logit_penalty,
+    );
     let (h, b, k, l) = (
         cfg.horizon,
         batch.batch_size(),
-        cfg.num_members,
+        setup.ensemble.num_members,
         cfg.latent_dim,
     );
+    let matching = setup.matching;
+    let mixture = setup.settings.shared.loss == SharedLoss::Mixture;
     let obs = |t: usize| rows(&batch.obs, t * b, b);
     let act = |t: usize| rows(&batch.actions, t * b, b);
     let member = |m: usize, x: &[Vec<f64>]| {
@@ -217,7 +278,7 @@ fn hand_losses(
             let zt = mlp(target, "encoder", 2, &obs(t));
             let x = cat(&zt, &act(t));
             let logits = mlp(online, "gate", 2, &x);
-            let c = -0.5 / (cfg.sigma * cfg.sigma);
+            let c = -0.5 / (sigma * sigma);
             for i in 0..b {
                 let mx = logits[i].iter().cloned().fold(f64::NEG_INFINITY, f64::max);
                 let s: f64 = logits[i].iter().map(|l| (l - mx).exp()).sum();
@@ -226,7 +287,7 @@ fn hand_losses(
                     probs[i][m] = (logits[i][m] - mx).exp() / s;
                     let f = member(m, &x[i..i + 1]).remove(0);
                     e[m] = (0..l).map(|d| (f[d] - z_tgt[i][d]).powi(2)).sum();
-                    penalty += cfg.gate_logit_penalty * logits[i][m].powi(2) / (h * b) as f64;
+                    penalty += penalty_coef * logits[i][m].powi(2) / (h * b) as f64;
                 }
                 // Eq. 30: p(k) ∝ q_θ(z'|z, a, k) q_ψ(k|z, a), with log q_θ = −e / 2σ² + const.
                 let joint: Vec<f64> = (0..k).map(|m| c * e[m] + probs[i][m].ln()).collect();
@@ -234,9 +295,11 @@ fn hand_losses(
                 let js: f64 = joint.iter().map(|j| (j - jm).exp()).sum();
                 for m in 0..k {
                     post[i][m] = (joint[m] - jm).exp() / js;
-                    gate += match cfg.matching {
+                    gate += match matching {
                         // Eq. 29 as written: KL(q_ψ ‖ p).
                         MatchingConfig::Em => probs[i][m] * (probs[i][m].ln() - post[i][m].ln()),
+                        // The cross-entropy toward the posterior.
+                        MatchingConfig::Shared if mixture => -post[i][m] * probs[i][m].ln(),
                         // Eq. 28.
                         _ => probs[i][m] * e[m],
                     } / (h * b) as f64;
@@ -245,8 +308,12 @@ fn hand_losses(
         }
         let mut next = vec![vec![0.0; l]; b];
         for i in 0..b {
-            let weights: Vec<f64> = if cfg.matching == MatchingConfig::Em {
+            let weights: Vec<f64> = if matching == MatchingConfig::Em
+                || (matching == MatchingConfig::Shared && mixture)
+            {
                 post[i].clone()
+            } else if matching == MatchingConfig::Shared {
+                vec![1.0 / k as f64; k]
             } else if batch.skills[i] < k {
                 (0..k)
                     .map(|m| f64::from(u8::from(m == batch.skills[i])))
@@ -301,17 +368,25 @@ fn close(a: f64, b: f64, what: &str) {
 
 #[test]
 fn each_loss_matches_a_hand_computation() {
-    for (k, matching) in [
-        (1, MatchingConfig::Skill),
-        (2, MatchingConfig::Skill),
-        (3, MatchingConfig::Skill),
-        (3, MatchingConfig::Em),
+    let independent = MatchingSettings {
+        shared: SharedConfig {
+            loss: SharedLoss::Independent,
+        },
+        ..tiny(1).settings
+    };
+    for (k, matching, settings) in [
+        (1, MatchingConfig::Skill, tiny(1).settings),
+        (2, MatchingConfig::Skill, tiny(1).settings),
+        (3, MatchingConfig::Skill, tiny(1).settings),
+        (3, MatchingConfig::Em, tiny(1).settings),
+        (3, MatchingConfig::Shared, tiny(1).settings),
+        (2, MatchingConfig::Shared, independent.clone()),
     ] {
-        let cfg = ToldConfig {
-            matching,
-            ..tiny(k)
+        let cfg = Setup {
+            settings,
+            ..tiny(k).with(matching)
         };
-        let mut told = Told::new(&cfg, 4, 2, &Seeds::new(1)).unwrap();
+        let mut told = cfg.build(4, 2, &Seeds::new(1));
         // Random online and (different) target parameters, so that no head is zero.
         randomize(told.store_mut(), 10 + k as u64, 0.6);
         randomize(told.target_store_mut(), 20 + k as u64, 0.6);
@@ -349,7 +424,7 @@ fn each_loss_matches_a_hand_computation() {
             let x = cat(z, &a);
             let (q1, q2) = (q(after, "q1", &x), q(after, "q2", &x));
             let m = (0..z.len()).map(|i| q1[i].min(q2[i])).sum::<f64>() / z.len() as f64;
-            pi_loss -= cfg.rho.powi(t as i32) * m;
+            pi_loss -= cfg.told.rho.powi(t as i32) * m;
         }
         close(losses.pi, pi_loss, "pi");
     }
@@ -358,7 +433,7 @@ fn each_loss_matches_a_hand_computation() {
 #[test]
 fn the_planning_rollout_matches_the_hand_computation() {
     let cfg = tiny(2);
-    let mut told = Told::new(&cfg, 4, 2, &Seeds::new(2)).unwrap();
+    let mut told = cfg.build(4, 2, &Seeds::new(2));
     randomize(told.store_mut(), 5, 0.6);
     let z = Mat::from_fn(3, 3, |i, j| 0.3 * i as f32 - 0.2 * j as f32);
     let a = Mat::from_fn(3, 2, |i, j| 0.1 * (i + j) as f32 - 0.2);
@@ -435,21 +510,28 @@ fn linear_system_batch(h: usize, b: usize, seed: u64) -> SequenceBatch {
     batch
 }
 
-fn small(num_members: usize) -> ToldConfig {
-    ToldConfig {
-        latent_dim: 8,
-        enc_dim: 32,
-        mlp_dim: 32,
-        num_members,
-        horizon: 3,
-        ..ToldConfig::small()
+fn small(num_members: usize) -> Setup {
+    Setup {
+        told: ToldConfig {
+            latent_dim: 8,
+            enc_dim: 32,
+            mlp_dim: 32,
+            horizon: 3,
+            ..ToldConfig::small()
+        },
+        ensemble: EnsembleConfig {
+            num_members,
+            ..EnsembleConfig::default()
+        },
+        matching: MatchingConfig::Skill,
+        settings: MatchingSettings::default(),
     }
 }
 
 #[test]
 fn every_loss_decreases_on_a_fixed_dataset() {
     for k in [1, 2] {
-        let mut told = Told::new(&small(k), 2, 2, &Seeds::new(4)).unwrap();
+        let mut told = small(k).build(2, 2, &Seeds::new(4));
         let mut batch = linear_system_batch(3, 64, 5);
         batch.skills = (0..64).map(|i| i % k).collect();
         let mut rng = Seeds::new(4).fork("noise", 0);
@@ -493,14 +575,19 @@ fn q_learns_the_value_of_a_chain() {
     // every policy has Q(s, a) = V(s) = γ^((N − s) mod N) / (1 − γ^N).
     const N: usize = 4;
     let gamma = 0.8f64;
+    let base = small(1);
     let cfg = ToldConfig {
         discount: gamma,
         tau: 0.1,
         target_update_every: 1,
-        ..small(1)
+        ..base.told.clone()
     };
     let (h, b) = (3, 32);
-    let mut told = Told::new(&cfg, N, 1, &Seeds::new(6)).unwrap();
+    let mut told = Setup {
+        told: cfg.clone(),
+        ..base
+    }
+    .build(N, 1, &Seeds::new(6));
     let mut batch = SequenceBatch::zeros(h, b, N, 1);
     let mut rng = Seeds::new(6).fork("chain", 0);
     for i in 0..b {
@@ -536,8 +623,146 @@ fn q_learns_the_value_of_a_chain() {
     }
 }
 
+/// How far a mode moves the state in one step, and the half-width of the start box.
+const MODE_STEP: f32 = 0.05;
+
+/// Sequences of two hidden modes of the dynamics: mode 0 moves right, mode 1 left, `s' = s ±
+/// (d, 0) + 0.2 d a` with `d` = [`MODE_STEP`], from a start uniform in `[−d, d]²`, with the
+/// reward `r = s_0` (so that the latent keeps the direction in which the modes differ).
+/// Sequence i follows mode i % 2 and, when `labelled`, carries it as its skill; otherwise every
+/// skill is 0. The states stay within a small box, where a member is close to a constant
+/// offset (as the toy's winds): no function of `(s, a)` tells the modes apart at the start,
+/// and a member that fits both predicts their mean.
+fn two_mode_batch(h: usize, b: usize, labelled: bool, seed: u64) -> SequenceBatch {
+    let d = MODE_STEP;
+    let mut rng = Seeds::new(seed).fork("modes", 0);
+    let mut batch = SequenceBatch::zeros(h, b, 2, 1);
+    for i in 0..b {
+        let mode = i % 2;
+        batch.skills[i] = if labelled { mode } else { 0 };
+        let mut s = [uniform(&mut rng, -d, d), uniform(&mut rng, -d, d)];
+        for t in 0..=h {
+            batch.obs[(t * b + i, 0)] = s[0];
+            batch.obs[(t * b + i, 1)] = s[1];
+            if t < h {
+                let a = uniform(&mut rng, -1.0f32, 1.0);
+                batch.actions[(t * b + i, 0)] = a;
+                batch.rewards[t * b + i] = s[0];
+                let dir = if mode == 0 { d } else { -d };
+                s = [s[0] + dir + 0.2 * d * a, s[1]];
+            }
+        }
+    }
+    batch
+}
+
+/// Each latent member's mean squared error on fresh transitions of each mode (every step of
+/// sequences of horizon 3), through the model's encoder: `err[member][mode]`.
+fn mode_errors(told: &mut Told) -> Vec<[f64; 2]> {
+    let (h, b, l, k) = (3, 64, told.latent_dim(), told.num_members());
+    let test = two_mode_batch(h, b, true, 999);
+    let n = h * b;
+    let (mut z, mut z1) = (Mat::zeros(n, l), Mat::zeros(n, l));
+    told.encode(test.obs.as_ref().subrows(0, n), z.as_mut());
+    told.encode(test.obs.as_ref().subrows(b, n), z1.as_mut());
+    let store = told.store().clone();
+    let mut err = vec![[0.0f64; 2]; k];
+    for (m, e_m) in err.iter_mut().enumerate() {
+        for r in 0..n {
+            let x: Vec<f64> = (0..l)
+                .map(|d| z[(r, d)] as f64)
+                .chain([test.actions[(r, 0)] as f64])
+                .collect();
+            let f = mlp(&store, &format!("dynamics.{m}"), 3, &[x]).remove(0);
+            let e: f64 = (0..l).map(|d| (f[d] - z1[(r, d)] as f64).powi(2)).sum();
+            e_m[test.skills[r % b]] += e / (n / 2) as f64;
+        }
+    }
+    err
+}
+
+fn mean(xs: &[f64]) -> f64 {
+    xs.iter().sum::<f64>() / xs.len() as f64
+}
+
+/// `steps` updates of `setup` on two-mode batches drawn from `seed`; the mean latent
+/// log-likelihood of the first and the last 20 updates, and the members' errors by mode.
+fn train_on_two_modes(
+    setup: &Setup,
+    labelled: bool,
+    steps: usize,
+    seed: u64,
+) -> (f64, f64, Vec<[f64; 2]>) {
+    let mut told = setup.build(2, 1, &Seeds::new(seed));
+    let mut noise = Seeds::new(seed).fork("noise", 0);
+    let mut lls = Vec::new();
+    for step in 0..steps {
+        let batch = two_mode_batch(3, 64, labelled, 100 + step as u64 % 8);
+        let l = told.update(&batch, &mut noise).unwrap();
+        for (v, what) in [
+            (l.consistency, "consistency"),
+            (l.reward, "reward"),
+            (l.value, "value"),
+            (l.gate, "gate"),
+            (l.total, "total"),
+            (l.pi, "pi"),
+            (l.log_likelihood, "log-likelihood"),
+        ] {
+            assert!(v.is_finite(), "{:?}: {what} = {v}", setup.matching);
+        }
+        lls.push(l.log_likelihood);
+    }
+    let err = mode_errors(&mut told);
+    (mean(&lls[..20]), mean(&lls[lls.len() - 20..]), err)
+}
+
+/// Two latent members with `σ = 0.01`, at the scale of the modes' squared errors in latent
+/// space (about `1e-2` apart), and OT's `ε` scaled alike (its documented advice).
+fn two_mode_setup(matching: MatchingConfig, settings: MatchingSettings) -> Setup {
+    let mut setup = small(2).with(matching);
+    setup.settings = settings;
+    setup.settings.ot.epsilon = 1e-3;
+    setup.ensemble.sigma = 0.01;
+    setup
+}
+
 #[test]
-fn skill_matching_assigns_members_to_two_latent_dynamics() {
+fn every_variant_raises_the_latent_likelihood_and_separates_the_members_by_mode() {
+    // Per-skill reads the modes from the skills; EM, OT and the shared mixture find them
+    // without labels, from two seeds each. Either way each member must end on one mode: its
+    // error there far below its error on the other.
+    for (matching, labelled, seeds) in [
+        (MatchingConfig::Skill, true, &[7][..]),
+        (MatchingConfig::Em, false, &[7, 8][..]),
+        (MatchingConfig::Ot, false, &[7, 8][..]),
+        (MatchingConfig::Shared, false, &[7, 8][..]),
+    ] {
+        for &seed in seeds {
+            let setup = two_mode_setup(matching, MatchingSettings::default());
+            let (first, last, err) = train_on_two_modes(&setup, labelled, 600, seed);
+            assert!(
+                last > first + 10.0,
+                "{matching:?}, seed {seed}: latent log-likelihood {first} -> {last}"
+            );
+            // The member that fits mode 0 best.
+            let p = usize::from(err[1][0] < err[0][0]);
+            if labelled {
+                assert_eq!(
+                    p, 0,
+                    "{matching:?}: member z must take skill z's mode, {err:?}"
+                );
+            }
+            assert!(
+                err[p][0] < 0.25 * err[p][1] && err[1 - p][1] < 0.25 * err[1 - p][0],
+                "{matching:?}, seed {seed}: the members did not separate, \
+                 err[member][mode] = {err:?}"
+            );
+        }
+    }
+}
+
+#[test]
+fn skill_matching_separates_the_members_by_region_and_the_gate_learns_the_regions() {
     // Skill 0 moves right, skill 1 moves up, each in its own half plane: the members must
     // learn different dynamics, and the gate must tell the halves apart.
     let (h, b) = (3, 64);
@@ -571,18 +796,15 @@ fn skill_matching_assigns_members_to_two_latent_dynamics() {
         }
         batch
     };
-    let cfg = ToldConfig {
-        matching: MatchingConfig::Skill,
-        ..small(2)
-    };
-    let mut told = Told::new(&cfg, 2, 1, &Seeds::new(7)).unwrap();
+    let cfg = small(2).with(MatchingConfig::Skill);
+    let mut told = cfg.build(2, 1, &Seeds::new(7));
     let mut noise = Seeds::new(7).fork("noise", 0);
     for step in 0..600 {
         told.update(&make(100 + step % 8), &mut noise).unwrap();
     }
     // Fresh transitions of each skill, through each member and the gate.
     let test = make(999);
-    let l = cfg.latent_dim;
+    let l = cfg.told.latent_dim;
     let mut z = Mat::zeros(b, l);
     let mut z1 = Mat::zeros(b, l);
     told.encode(test.obs.as_ref().subrows(0, b), z.as_mut());
@@ -626,24 +848,116 @@ fn skill_matching_assigns_members_to_two_latent_dynamics() {
 }
 
 #[test]
-fn em_matching_trains_without_labels_and_lowers_its_losses() {
-    let cfg = ToldConfig {
-        matching: MatchingConfig::Em,
-        ..small(2)
+fn shared_independent_matching_fits_every_member_to_all_the_data() {
+    // The members of `independent` learn from every row alike: neither takes a mode, and the
+    // likelihood still rises as each fits the modes' mean.
+    let settings = MatchingSettings {
+        shared: SharedConfig {
+            loss: SharedLoss::Independent,
+        },
+        ..MatchingSettings::default()
     };
-    let mut told = Told::new(&cfg, 2, 2, &Seeds::new(8)).unwrap();
-    let batch = linear_system_batch(3, 64, 9);
-    let mut rng = Seeds::new(8).fork("noise", 0);
-    let first = told.update(&batch, &mut rng).unwrap();
-    let mut last = first;
-    for _ in 0..300 {
-        last = told.update(&batch, &mut rng).unwrap();
-    }
+    let setup = two_mode_setup(MatchingConfig::Shared, settings);
+    let (first, last, err) = train_on_two_modes(&setup, false, 400, 7);
     assert!(
-        last.consistency < 0.5 * first.consistency,
-        "{first:?} -> {last:?}"
+        last > first + 10.0,
+        "latent log-likelihood {first} -> {last}"
     );
-    assert!(last.reward < 0.1 * first.reward, "{first:?} -> {last:?}");
+    for (m, e) in err.iter().enumerate() {
+        assert!(
+            e[0] < 2.0 * e[1] && e[1] < 2.0 * e[0],
+            "member {m} specialised: errors by mode {e:?}"
+        );
+    }
+}
+
+#[test]
+fn every_matching_variant_runs_on_told_with_finite_losses() {
+    // Three members, every skill and z' in the batch, each variant and table.
+    let table = |f: fn(&mut MatchingSettings)| {
+        let mut s = MatchingSettings::default();
+        f(&mut s);
+        s
+    };
+    for (matching, settings) in [
+        (MatchingConfig::Skill, MatchingSettings::default()),
+        (
+            MatchingConfig::Skill,
+            table(|s| s.skill.gate_on_exploration_rows = false),
+        ),
+        (MatchingConfig::Em, MatchingSettings::default()),
+        (MatchingConfig::Em, table(|s| s.em.reverse_kl = false)),
+        (
+            MatchingConfig::Em,
+            table(|s| {
+                s.em.reseed_every = 7;
+                s.em.reseed_min_gain = -1e9;
+            }),
+        ),
+        (MatchingConfig::Ot, MatchingSettings::default()),
+        (MatchingConfig::Shared, MatchingSettings::default()),
+        (
+            MatchingConfig::Shared,
+            table(|s| s.shared.loss = SharedLoss::Independent),
+        ),
+    ] {
+        let mut setup = small(3).with(matching);
+        setup.settings = settings.clone();
+        let mut told = setup.build(2, 2, &Seeds::new(5));
+        let mut batch = linear_system_batch(3, 48, 5);
+        batch.skills = (0..48).map(|i| i % 4).collect();
+        let mut noise = Seeds::new(5).fork("noise", 0);
+        let mut reseeds = 0;
+        for _ in 0..30 {
+            let l = told.update(&batch, &mut noise).unwrap();
+            assert!(
+                [
+                    l.consistency,
+                    l.reward,
+                    l.value,
+                    l.gate,
+                    l.total,
+                    l.pi,
+                    l.log_likelihood
+                ]
+                .iter()
+                .all(|v| v.is_finite()),
+                "{matching:?} {settings:?}: {l:?}"
+            );
+            reseeds += l.reseeds;
+        }
+        assert_eq!(
+            reseeds > 0,
+            settings.em.reseed_every > 0 && matching == MatchingConfig::Em,
+            "{matching:?}: {reseeds} re-seedings"
+        );
+        // The rollout weights: each row a share of one, and for OT the plan's member marginal.
+        let w = told.rollout_weights();
+        let (n, k) = (w.nrows(), w.ncols());
+        assert_eq!((n, k), (3 * 48, 3));
+        let tol = settings.ot.tolerance;
+        for r in 0..n {
+            let sum: f64 = (0..k).map(|m| w[(r, m)] as f64).sum();
+            let slack = if matching == MatchingConfig::Ot {
+                tol * n as f64
+            } else {
+                1e-5
+            };
+            assert!(
+                (sum - 1.0).abs() <= slack,
+                "{matching:?}: row {r} sums to {sum}"
+            );
+        }
+        if matching == MatchingConfig::Ot {
+            let off: f64 = (0..k)
+                .map(|m| {
+                    ((0..n).map(|r| w[(r, m)] as f64).sum::<f64>() / n as f64 - 1.0 / k as f64)
+                        .abs()
+                })
+                .sum();
+            assert!(off <= tol + 1e-5, "OT's member marginal is off by {off}");
+        }
+    }
 }
 
 // ------------------------------------------------------------------ structure
@@ -651,7 +965,7 @@ fn em_matching_trains_without_labels_and_lowers_its_losses() {
 #[test]
 fn parameters_round_trip_through_a_checkpoint() {
     let cfg = tiny(2);
-    let mut told = Told::new(&cfg, 4, 2, &Seeds::new(1)).unwrap();
+    let mut told = cfg.build(4, 2, &Seeds::new(1));
     told.update(
         &random_batch(2, 4, 4, 2, 1),
         &mut Seeds::new(1).fork("n", 0),
@@ -679,7 +993,7 @@ fn parameters_round_trip_through_a_checkpoint() {
     let meta = Default::default();
     checkpoint::save(told.store(), dir.join("online.safetensors"), &meta).unwrap();
     checkpoint::save(told.target_store(), dir.join("target.safetensors"), &meta).unwrap();
-    let mut other = Told::new(&cfg, 4, 2, &Seeds::new(99)).unwrap();
+    let mut other = cfg.build(4, 2, &Seeds::new(99));
     let z = Mat::from_fn(5, 3, |i, j| (i as f32 - 2.0) * 0.4 + j as f32 * 0.1);
     let a = Mat::from_fn(5, 2, |i, j| 0.2 * i as f32 - 0.3 * j as f32);
     let outputs = |m: &mut Told| {
@@ -704,7 +1018,7 @@ fn parameters_round_trip_through_a_checkpoint() {
 
 #[test]
 fn one_member_is_plain_tdmpc_without_a_gate() {
-    let one = Told::new(&small(1), 2, 2, &Seeds::new(3)).unwrap();
+    let one = small(1).build(2, 2, &Seeds::new(3));
     let names: Vec<String> = one
         .store()
         .ids()
@@ -725,12 +1039,10 @@ fn one_member_is_plain_tdmpc_without_a_gate() {
 
     // A 2-member ensemble whose sequences all carry skill 0, with the gate's loss switched off,
     // trains member 0 exactly as the single model trains its dynamics (same initial streams).
-    let mut one = Told::new(&small(1), 2, 2, &Seeds::new(3)).unwrap();
-    let cfg2 = ToldConfig {
-        gate_coef: 0.0,
-        ..small(2)
-    };
-    let mut two = Told::new(&cfg2, 2, 2, &Seeds::new(3)).unwrap();
+    let mut one = small(1).build(2, 2, &Seeds::new(3));
+    let mut cfg2 = small(2);
+    cfg2.told.gate_coef = 0.0;
+    let mut two = cfg2.build(2, 2, &Seeds::new(3));
     let batch = linear_system_batch(3, 32, 2);
     let (mut r1, mut r2) = (Seeds::new(0).fork("n", 0), Seeds::new(0).fork("n", 0));
     for _ in 0..5 {
@@ -751,11 +1063,144 @@ fn one_member_is_plain_tdmpc_without_a_gate() {
 }
 
 #[test]
+fn a_snapshot_restores_the_exact_learned_state() {
+    // EM with re-seeding, so that the snapshot covers a model whose members were copied.
+    let mut setup = small(3).with(MatchingConfig::Em);
+    setup.settings.em = EmConfig {
+        reseed_every: 3,
+        reseed_min_gain: -1e9,
+        ..EmConfig::default()
+    };
+    let mut a = setup.build(2, 2, &Seeds::new(1));
+    let batch = linear_system_batch(3, 16, 4);
+    let mut rng = Seeds::new(0).fork("noise", 0);
+    for _ in 0..5 {
+        a.update(&batch, &mut rng).unwrap();
+    }
+    let mut snap = Backbone::snapshot(&a);
+    let mut b = setup.build(2, 2, &Seeds::new(42));
+    Backbone::restore(&mut b, &mut snap).unwrap();
+    snap.finish().unwrap();
+    // Two updates each, the second re-seeding (the count continues from the snapshot's).
+    for _ in 0..2 {
+        let (mut ra, mut rb) = (rng.clone(), rng.clone());
+        let la = a.update(&batch, &mut ra).unwrap();
+        let lb = b.update(&batch, &mut rb).unwrap();
+        assert_eq!(format!("{la:?}"), format!("{lb:?}"));
+        rng = ra;
+    }
+    for (sa, sb) in [(a.store(), b.store()), (a.target_store(), b.target_store())] {
+        for id in sa.ids() {
+            assert_eq!(sa.value(id), sb.value(id), "{}", sa.name(id));
+        }
+    }
+}
+
+#[test]
+fn em_reseeding_copies_a_latent_member_and_splits_its_gate_unit() {
+    // A learning rate so small that the updates' Adam steps leave every value as it was, to
+    // the comparison's tolerance: what changes is the re-seeding's doing.
+    let mut setup = tiny(3).with(MatchingConfig::Em);
+    setup.told.lr = 1e-20;
+    setup.settings.em = EmConfig {
+        reseed_every: 1,
+        reseed_min_gain: -1e9,
+        reseed_push: 0.5,
+        ..EmConfig::default()
+    };
+    let mut told = setup.build(4, 2, &Seeds::new(1));
+    randomize(told.store_mut(), 3, 0.6);
+    let batch = random_batch(2, 8, 4, 2, 3);
+    let mut rng = Seeds::new(0).fork("noise", 0);
+    // The first update makes no check (no update done yet), the second re-seeds.
+    assert_eq!(told.update(&batch, &mut rng).unwrap().reseeds, 0);
+    let before = told.store().clone();
+    assert_eq!(told.update(&batch, &mut rng).unwrap().reseeds, 1);
+    let after = told.store().clone();
+    let value = |s: &ParamStore<f32>, name: &str| s.value(s.id(name).unwrap()).clone();
+    let same = |x: &Mat<f32>, y: &Mat<f32>| {
+        (0..x.ncols()).all(|j| (0..x.nrows()).all(|i| (x[(i, j)] - y[(i, j)]).abs() < 1e-9))
+    };
+    let layers = ["0.weight", "0.bias", "2.weight", "2.bias", "4.weight"];
+    // The merged member b is now a copy of the split member k, but for its output bias; k
+    // itself kept its values there.
+    let copies: Vec<(usize, usize)> = (0..3)
+        .flat_map(|k| (0..3).map(move |b| (k, b)))
+        .filter(|&(k, b)| {
+            k != b
+                && layers.iter().all(|p| {
+                    let (kb, ka) = (format!("dynamics.{k}.{p}"), format!("dynamics.{b}.{p}"));
+                    same(&value(&after, &ka), &value(&before, &kb))
+                        && same(&value(&after, &kb), &value(&before, &kb))
+                })
+        })
+        .collect();
+    assert_eq!(
+        copies.len(),
+        1,
+        "expected one copy of one member, found {copies:?}"
+    );
+    let (k, b) = copies[0];
+    let third = 3 - k - b;
+    for p in layers.iter().chain(&["4.bias"]) {
+        let name = format!("dynamics.{third}.{p}");
+        assert!(
+            same(&value(&after, &name), &value(&before, &name)),
+            "{name} moved"
+        );
+    }
+    // Each copy's output bias moved toward its own cluster: apart, by push times the centres'
+    // distance, which is not zero.
+    let (bk, bb) = (
+        value(&after, &format!("dynamics.{k}.4.bias")),
+        value(&after, &format!("dynamics.{b}.4.bias")),
+    );
+    assert!(!same(&bk, &bb), "the copies' output biases must differ");
+    // The gate: unit b is unit k's copy, both biases ln 2 below k's.
+    let (gw, gb) = (value(&after, "gate.2.weight"), value(&after, "gate.2.bias"));
+    let (gw0, gb0) = (
+        value(&before, "gate.2.weight"),
+        value(&before, "gate.2.bias"),
+    );
+    for j in 0..gw.ncols() {
+        assert!((gw[(b, j)] - gw0[(k, j)]).abs() < 1e-6 && (gw[(k, j)] - gw0[(k, j)]).abs() < 1e-6);
+    }
+    let ln2 = std::f32::consts::LN_2;
+    assert!((gb[(0, k)] - (gb0[(0, k)] - ln2)).abs() < 1e-6);
+    assert!((gb[(0, b)] - gb[(0, k)]).abs() < 1e-6);
+    assert!((gb[(0, third)] - gb0[(0, third)]).abs() < 1e-6);
+    // The model Adam's moments of both copies were reset before this update's step, which
+    // left m = (1 − β1) g and v = (1 − β2) g², so m²/v = 0.01/0.001 = 10 in every entry.
+    let (opt, _) = told.optimizers();
+    let (_, m, v) = opt.state();
+    for (j, &id) in opt.params().iter().enumerate() {
+        let name = told.store().name(id);
+        let copy = name.starts_with(&format!("dynamics.{k}."))
+            || name.starts_with(&format!("dynamics.{b}."));
+        if !copy {
+            continue;
+        }
+        for c in 0..m[j].ncols() {
+            for r in 0..m[j].nrows() {
+                let (mm, vv) = (m[j][(r, c)] as f64, v[j][(r, c)] as f64);
+                if vv > 1e-30 {
+                    assert!(
+                        (mm * mm / vv - 10.0).abs() < 1e-2,
+                        "{name}: m²/v = {}",
+                        mm * mm / vv
+                    );
+                }
+            }
+        }
+    }
+}
+
+#[test]
 fn configs_validate_and_read_from_toml() {
     let p = ToldConfig::paper();
     assert_eq!(
-        (p.latent_dim, p.enc_dim, p.mlp_dim, p.num_members, p.horizon),
-        (50, 256, 1024, 4, 5)
+        (p.latent_dim, p.enc_dim, p.mlp_dim, p.horizon),
+        (50, 256, 1024, 5)
     );
     assert_eq!(
         (
@@ -769,60 +1214,87 @@ fn configs_validate_and_read_from_toml() {
         (0.5, 2.0, 0.1, 0.5, 0.01, 10.0)
     );
     assert_eq!((p.target_update_every, p.lr), (2, 1e-3));
-    ToldConfig::small().validate().unwrap();
-    let cfg: ToldConfig = toml::from_str("latent_dim = 16\nmatching = \"em\"\n").unwrap();
+    let e = EnsembleConfig::told();
     assert_eq!(
-        (cfg.latent_dim, cfg.matching, cfg.mlp_dim),
-        (16, MatchingConfig::Em, 1024)
+        (e.num_members, e.gate.hidden.as_slice(), e.sigma),
+        (4, &[256][..], std::f64::consts::FRAC_1_SQRT_2)
     );
-    let err = toml::from_str::<ToldConfig>("latent = 16\n")
-        .unwrap_err()
-        .to_string();
-    assert!(err.contains("unknown field `latent`"), "{err}");
-    for (cfg, key) in [
-        (
-            ToldConfig {
-                horizon: 0,
-                ..ToldConfig::small()
-            },
-            "told.horizon",
-        ),
-        (
-            ToldConfig {
-                rho: 0.0,
-                ..ToldConfig::small()
-            },
-            "told.rho",
-        ),
-        (
-            ToldConfig {
-                tau: 1.5,
-                ..ToldConfig::small()
-            },
-            "told.tau",
-        ),
-        (
-            ToldConfig {
-                matching: MatchingConfig::Ot,
-                ..ToldConfig::small()
-            },
-            "told.matching",
-        ),
-        (
-            ToldConfig {
-                lr: -1.0,
-                ..ToldConfig::small()
-            },
-            "told.lr",
-        ),
-    ] {
-        let err = Told::new(&cfg, 2, 2, &Seeds::new(0))
+    ToldConfig::small().validate().unwrap();
+    let cfg: ToldConfig = toml::from_str("latent_dim = 16\n").unwrap();
+    assert_eq!((cfg.latent_dim, cfg.mlp_dim), (16, 1024));
+    for key in ["latent", "matching", "num_members", "sigma"] {
+        let err = toml::from_str::<ToldConfig>(&format!("{key} = 1\n"))
             .unwrap_err()
             .to_string();
-        assert!(err.contains(&format!("`{key}`")), "{err}");
+        assert!(err.contains(&format!("unknown field `{key}`")), "{err}");
     }
-    let mut told = Told::new(&ToldConfig::small(), 2, 2, &Seeds::new(0)).unwrap();
-    let mut batch = SequenceBatch::zeros(5, 4, 2, 2);
+    let told = |f: fn(&mut ToldConfig)| {
+        let mut s = tiny(2);
+        f(&mut s.told);
+        s
+    };
+    let ens = |f: fn(&mut EnsembleConfig)| {
+        let mut s = tiny(2);
+        f(&mut s.ensemble);
+        s
+    };
+    let settings = |f: fn(&mut MatchingSettings)| {
+        let mut s = tiny(2);
+        f(&mut s.settings);
+        s
+    };
+    for (setup, key) in [
+        (told(|c| c.horizon = 0), "told.horizon"),
+        (told(|c| c.rho = 0.0), "told.rho"),
+        (told(|c| c.tau = 1.5), "told.tau"),
+        (told(|c| c.lr = -1.0), "told.lr"),
+        (ens(|c| c.num_members = 0), "ensemble.num_members"),
+        (ens(|c| c.sigma = 0.0), "ensemble.sigma"),
+        (ens(|c| c.gate.hidden = vec![0]), "ensemble.gate.hidden"),
+        (
+            ens(|c| c.member = midl_models::MemberConfig::Wind(Default::default())),
+            "ensemble.member",
+        ),
+        (
+            settings(|s| s.optim.member_lr = 1e-2),
+            "matching_settings.optim.member_lr",
+        ),
+        (
+            settings(|s| s.optim.gate_lr = 1e-2),
+            "matching_settings.optim.gate_lr",
+        ),
+        (
+            settings(|s| s.optim.gate_logit_penalty = -1.0),
+            "matching_settings.optim.gate_logit_penalty",
+        ),
+        (
+            settings(|s| s.ot.epsilon = 0.0),
+            "matching_settings.ot.epsilon",
+        ),
+        (
+            settings(|s| s.em.reseed_push = 2.0),
+            "matching_settings.em.reseed_push",
+        ),
+    ] {
+        let err = setup
+            .try_build(2, 2, &Seeds::new(0))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains(&format!("`{key}`")), "{key}: {err}");
+    }
+    // Every variant and EM's re-seeding are accepted.
+    for matching in [
+        MatchingConfig::Skill,
+        MatchingConfig::Em,
+        MatchingConfig::Ot,
+        MatchingConfig::Shared,
+    ] {
+        let mut s = tiny(2).with(matching);
+        s.settings.em.reseed_every = 10;
+        s.try_build(2, 2, &Seeds::new(0)).unwrap();
+    }
+    let mut told = small(4).build(2, 2, &Seeds::new(0));
+    let mut batch = SequenceBatch::zeros(3, 4, 2, 2);
     batch.skills[2] = 5;
     let err = told
         .update(&batch, &mut Seeds::new(0).fork("n", 0))
@@ -836,12 +1308,11 @@ fn transition_scores_match_a_hand_computation() {
     // Eq. 25's member log-densities, the gate's log-probabilities and Eq. 13's disagreement on
     // the target encoder's latents, against f64 by hand, for a gated ensemble and for one member.
     for k in [3usize, 1] {
-        let cfg = ToldConfig {
-            sigma: 0.7,
-            ..tiny(k)
-        };
+        let mut setup = tiny(k);
+        setup.ensemble.sigma = 0.7;
+        let (cfg, sigma) = (setup.told.clone(), setup.ensemble.sigma);
         let (obs_dim, act_dim, n) = (4, 2, 5);
-        let mut told = Told::new(&cfg, obs_dim, act_dim, &Seeds::new(3)).unwrap();
+        let mut told = setup.build(obs_dim, act_dim, &Seeds::new(3));
         randomize(told.store_mut(), 11, 0.5);
         // The target's encoder differs from the online one, so the test sees which is read.
         randomize(told.target_store_mut(), 12, 0.5);
@@ -873,7 +1344,7 @@ fn transition_scores_match_a_hand_computation() {
             .collect();
         let logits = (k > 1).then(|| mlp(store, "gate", 2, &za));
         let l = cfg.latent_dim as f64;
-        let var = cfg.sigma * cfg.sigma;
+        let var = sigma * sigma;
         for i in 0..n {
             for m in 0..k {
                 let sq: f64 = (0..cfg.latent_dim)

@@ -7,7 +7,10 @@
 use midl_core::alloc_count::{self, Counting};
 use midl_core::rng::{uniform, Seeds};
 use midl_core::Mat;
-use midl_models::{MatchingConfig, SequenceBatch, Told, ToldConfig};
+use midl_models::{
+    EmConfig, EnsembleConfig, MatchingConfig, MatchingSettings, SequenceBatch, SharedConfig,
+    SharedLoss, Told, ToldConfig,
+};
 use midl_plan::Rollout;
 
 #[global_allocator]
@@ -37,21 +40,51 @@ fn fill(batch: &mut SequenceBatch, rng: &mut midl_core::rng::Rng) {
 fn updates_and_planning_calls_allocate_nothing_after_warm_up() {
     let (obs, act, h, b) = (5, 2, 3, 24);
     let mut rng = Seeds::new(0).fork("data", 0);
-    for (k, matching) in [
-        (1, MatchingConfig::Skill),
-        (3, MatchingConfig::Skill),
-        (2, MatchingConfig::Em),
+    let reseeding = MatchingSettings {
+        // A re-seeding check at every update that any pair passes: every update re-seeds.
+        em: EmConfig {
+            reseed_every: 1,
+            reseed_min_gain: -1e9,
+            ..EmConfig::default()
+        },
+        ..MatchingSettings::default()
+    };
+    let independent = MatchingSettings {
+        shared: SharedConfig {
+            loss: SharedLoss::Independent,
+        },
+        ..MatchingSettings::default()
+    };
+    for (k, matching, settings) in [
+        (1, MatchingConfig::Skill, MatchingSettings::default()),
+        (3, MatchingConfig::Skill, MatchingSettings::default()),
+        (2, MatchingConfig::Em, MatchingSettings::default()),
+        (3, MatchingConfig::Em, reseeding),
+        (3, MatchingConfig::Ot, MatchingSettings::default()),
+        (3, MatchingConfig::Shared, MatchingSettings::default()),
+        (2, MatchingConfig::Shared, independent),
     ] {
         let cfg = ToldConfig {
             latent_dim: 6,
             enc_dim: 16,
             mlp_dim: 16,
-            num_members: k,
-            matching,
             horizon: h,
             ..ToldConfig::small()
         };
-        let mut told = Told::new(&cfg, obs, act, &Seeds::new(1)).unwrap();
+        let ensemble = EnsembleConfig {
+            num_members: k,
+            ..EnsembleConfig::default()
+        };
+        let mut told = Told::new(
+            &cfg,
+            &ensemble,
+            matching,
+            &settings,
+            obs,
+            act,
+            &Seeds::new(1),
+        )
+        .unwrap();
         let mut batch = SequenceBatch::zeros(h, b, obs, act);
         // Every skill and the exploration skill z' = k, in a fixed composition.
         batch.skills = (0..b).map(|i| i % (k + 1)).collect();
@@ -62,12 +95,17 @@ fn updates_and_planning_calls_allocate_nothing_after_warm_up() {
             told.update(&batch, &mut noise).unwrap();
         }
         fill(&mut batch, &mut rng);
-        let n = allocations(|| {
+        let (reseeds, n) = alloc_count::on_every_thread(|| {
+            let mut reseeds = 0;
             for _ in 0..3 {
-                told.update(&batch, &mut noise).unwrap();
+                reseeds += told.update(&batch, &mut noise).unwrap().reseeds;
             }
+            reseeds
         });
         assert_eq!(n, 0, "K = {k}, {matching:?}: {n} allocations in 3 updates");
+        if settings.em.reseed_every > 0 {
+            assert_eq!(reseeds, 3, "every update re-seeds");
+        }
 
         // The planner's calls on 40 rows.
         let z = Mat::from_fn(40, 6, |i, j| {

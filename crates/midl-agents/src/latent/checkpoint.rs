@@ -90,6 +90,9 @@ fn losses_from_bits(b: &[u64; 8]) -> ToldLosses {
         pi: f[5],
         grad_norm: f[6],
         pi_grad_norm: f[7],
+        // Not in the checkpoint's rows: no metric reads them.
+        log_likelihood: f64::NAN,
+        reseeds: 0,
     }
 }
 

@@ -1,8 +1,9 @@
 //! [`LatentConfig`]: one TOML file for a run on the TD-MPC backbone, pretraining (Algorithm 1),
 //! finetuning (Algorithm 2) or the Oracle, on a native control domain of midl-envs.
 
+use midl_core::rng::Seeds;
 use midl_envs::{CartpoleConfig, Env, PendulumConfig, PointMassConfig, ReacherConfig};
-use midl_models::{MatchingConfig, ToldConfig};
+use midl_models::{EnsembleConfig, MatchingConfig, MatchingSettings, Told, ToldConfig};
 use midl_plan::{LinearSchedule, MppiConfig, PlannerSchedules};
 use serde::{Deserialize, Serialize};
 
@@ -205,9 +206,16 @@ pub struct LatentConfig {
     pub threads: usize,
     /// The environment. Default cartpole, reward-free, action repeat 4.
     pub env: LatentEnvConfig,
-    /// TOLD. Default [`ToldConfig::small`] with per-skill matching (MIDL's F.2; UMP and the
-    /// Oracle: see [`LatentConfig::told_for`]).
+    /// TOLD's own settings. Default [`ToldConfig::small`].
     pub told: ToldConfig,
+    /// TOLD's latent ensemble: members, `σ`, gate (the state backbone's keys). Default
+    /// [`EnsembleConfig::default`], the small preset's (4 members, gate `[32]`).
+    pub ensemble: EnsembleConfig,
+    /// The matching of the latent members. Default `skill` (MIDL's F.2; UMP and the Oracle:
+    /// see [`LatentConfig::resolve_method`]).
+    pub matching: MatchingConfig,
+    /// The matching variants' settings (see [`MatchingSettings`]).
+    pub matching_settings: MatchingSettings,
     /// MPPI for finetuning. Default TD-MPC's with 256 samples, 4 iterations, 32 elites, to
     /// keep a plan call to a few milliseconds at the small sizes.
     pub plan: MppiConfig,
@@ -230,10 +238,10 @@ impl Default for LatentConfig {
             checkpoint_every: 0,
             threads: 1,
             env: LatentEnvConfig::default(),
-            told: ToldConfig {
-                matching: MatchingConfig::Skill,
-                ..ToldConfig::small()
-            },
+            told: ToldConfig::small(),
+            ensemble: EnsembleConfig::default(),
+            matching: MatchingConfig::Skill,
+            matching_settings: MatchingSettings::default(),
             plan: MppiConfig {
                 iterations: 4,
                 num_samples: 256,
@@ -355,20 +363,31 @@ impl LatentConfig {
         Ok(())
     }
 
-    /// The TOLD of a method: MIDL's as configured; UMP's with `em` matching (it has no skills
-    /// to assign data by, so each member follows the data it explains, Eq. 29–31); the
-    /// Oracle's with one member (plain TD-MPC).
-    pub fn told_for(&self, method: LatentMethod) -> ToldConfig {
+    /// Sets the latent ensemble of a method: MIDL's as configured; UMP's with `em` matching
+    /// (it has no skills to assign data by, so each member follows the data it explains,
+    /// Eq. 29–31); the Oracle's with one member (plain TD-MPC).
+    pub fn resolve_method(&mut self, method: LatentMethod) {
         match method {
-            LatentMethod::Midl => self.told.clone(),
-            LatentMethod::Ump => ToldConfig {
-                matching: MatchingConfig::Em,
-                ..self.told.clone()
-            },
-            LatentMethod::Oracle => ToldConfig {
-                num_members: 1,
-                ..self.told.clone()
-            },
+            LatentMethod::Midl => {}
+            LatentMethod::Ump => self.matching = MatchingConfig::Em,
+            LatentMethod::Oracle => self.ensemble.num_members = 1,
         }
+    }
+
+    /// The TOLD of this config (after [`resolve_method`](Self::resolve_method)) for
+    /// observations of `obs_dim` and actions of `action_dim` features, drawn from `seeds`.
+    ///
+    /// # Errors
+    /// A setting out of range, naming its key.
+    pub fn build_told(&self, obs_dim: usize, action_dim: usize, seeds: &Seeds) -> Result<Told> {
+        Ok(Told::new(
+            &self.told,
+            &self.ensemble,
+            self.matching,
+            &self.matching_settings,
+            obs_dim,
+            action_dim,
+            seeds,
+        )?)
     }
 }

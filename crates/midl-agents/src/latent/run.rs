@@ -8,7 +8,7 @@ use std::path::Path;
 use crate::checkpoint::DIR as CHECKPOINT_DIR;
 use midl_core::checkpoint;
 use midl_core::rng::Seeds;
-use midl_models::{Told, ToldConfig};
+use midl_models::Told;
 use serde::{Deserialize, Serialize};
 
 use super::config::{LatentConfig, LatentMethod};
@@ -144,14 +144,9 @@ pub fn run_latent_pretrain(
 ) -> Result<Option<LatentResult>> {
     config.validate()?;
     let mut config = config.clone();
-    config.told = config.told_for(config.method);
+    config.resolve_method(config.method);
     let (obs_dim, action_dim) = obs_action_dims(&config)?;
-    let told = Told::new(
-        &config.told,
-        obs_dim,
-        action_dim,
-        &Seeds::new(config.seed).child("told"),
-    )?;
+    let told = config.build_told(obs_dim, action_dim, &Seeds::new(config.seed).child("told"))?;
     let trainer = LatentTrainer::new(&config, Phase::Pretrain, config.method, told)?;
     let launch = Launch {
         phase: "pretrain".into(),
@@ -230,7 +225,7 @@ fn load_pretrained(
     obs_dim: usize,
     action_dim: usize,
     seeds: &Seeds,
-) -> Result<(ToldConfig, LatentMethod, Told)> {
+) -> Result<(LatentConfig, Told)> {
     let read = |name: &str| {
         let path = from.join(name);
         std::fs::read_to_string(&path).map_err(|source| Error::Io { path, source })
@@ -250,13 +245,13 @@ fn load_pretrained(
             reason: "it is not a pretraining run".into(),
         });
     }
-    let mut told = Told::new(&pre.told, obs_dim, action_dim, seeds)?;
+    let mut told = pre.build_told(obs_dim, action_dim, seeds)?;
     checkpoint::load(told.store_mut(), from.join("model.safetensors"))?;
     checkpoint::load(told.target_store_mut(), from.join("target.safetensors"))?;
-    let fresh = Told::new(&pre.told, obs_dim, action_dim, seeds)?;
+    let fresh = pre.build_told(obs_dim, action_dim, seeds)?;
     copy_task_heads(fresh.store(), told.store_mut());
     copy_task_heads(fresh.target_store(), told.target_store_mut());
-    Ok((pre.told, pre.method, told))
+    Ok((pre, told))
 }
 
 /// Finetunes (Algorithm 2) on `config.env`'s task, from the pretraining run in `from` or, with
@@ -279,15 +274,18 @@ pub fn run_latent_finetune(
     let seeds = Seeds::new(config.seed).child("told");
     let told = match from {
         Some(from) => {
-            let (told_cfg, method, told) = load_pretrained(from, obs_dim, action_dim, &seeds)?;
-            config.told = told_cfg;
-            config.method = method;
+            let (pre, told) = load_pretrained(from, obs_dim, action_dim, &seeds)?;
+            config.told = pre.told;
+            config.ensemble = pre.ensemble;
+            config.matching = pre.matching;
+            config.matching_settings = pre.matching_settings;
+            config.method = pre.method;
             told
         }
         None => {
             config.method = LatentMethod::Oracle;
-            config.told = config.told_for(LatentMethod::Oracle);
-            Told::new(&config.told, obs_dim, action_dim, &seeds)?
+            config.resolve_method(LatentMethod::Oracle);
+            config.build_told(obs_dim, action_dim, &seeds)?
         }
     };
     let trainer = LatentTrainer::new(&config, Phase::Finetune, config.method, told)?;
@@ -352,12 +350,7 @@ pub fn resume_latent(out: &Path, control: RunControl) -> Result<Option<LatentRes
         };
     };
     let (obs_dim, action_dim) = obs_action_dims(&config)?;
-    let told = Told::new(
-        &config.told,
-        obs_dim,
-        action_dim,
-        &Seeds::new(config.seed).child("told"),
-    )?;
+    let told = config.build_told(obs_dim, action_dim, &Seeds::new(config.seed).child("told"))?;
     let mut trainer = LatentTrainer::new(&config, phase, config.method, told)?;
     let bytes = trainer.restore_checkpoint(&ckpt)?;
     let dir = RunDir::create(out)?;

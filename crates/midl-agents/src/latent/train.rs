@@ -87,6 +87,8 @@ const NAN_LOSSES: ToldLosses = ToldLosses {
     pi: f64::NAN,
     grad_norm: f64::NAN,
     pi_grad_norm: f64::NAN,
+    log_likelihood: f64::NAN,
+    reseeds: 0,
 };
 
 /// The named random streams of a latent run, each forked from the run's seed.
@@ -227,7 +229,7 @@ impl LatentTrainer {
         };
         if phase == Phase::Pretrain && method == LatentMethod::Midl && k < 2 {
             return Err(Error::config(
-                "told.num_members",
+                "ensemble.num_members",
                 "MIDL needs at least two members, one per skill",
             ));
         }

@@ -54,12 +54,12 @@ impl Backbone for Told {
         Ok(UpdateStats {
             member_loss: l.consistency,
             gate_loss: l.gate,
-            log_likelihood: f64::NAN,
+            log_likelihood: l.log_likelihood,
             reward_loss: l.reward,
             value_loss: l.value,
             pi_loss: l.pi,
             total: l.total,
-            reseeds: 0,
+            reseeds: l.reseeds as usize,
         })
     }
 
@@ -92,7 +92,15 @@ impl Backbone for Told {
     /// [`Told::new`] of the same config draws them; the encoder, the members, the gate and the
     /// policy `π(·|z')` stay as pretraining left them.
     fn reset_task_heads(&mut self, seeds: &Seeds) -> Result<()> {
-        let fresh = Told::new(&self.cfg, self.obs_dim, self.action_dim, seeds)?;
+        let fresh = Told::new(
+            &self.cfg,
+            &self.ensemble_cfg,
+            self.matching_cfg,
+            &self.settings,
+            self.obs_dim,
+            self.action_dim,
+            seeds,
+        )?;
         copy_task_heads(fresh.store(), &mut self.store);
         copy_task_heads(fresh.target_store(), &mut self.target);
         Ok(())

@@ -1,18 +1,23 @@
-//! [`ToldConfig`]: every size and coefficient of TD-MPC's TOLD model with MIDL's gated latent
-//! ensemble, with the paper's values (`paper()`, MIDL Table 9) and a preset that trains in
-//! minutes on a small CPU (`small()`).
+//! [`ToldConfig`]: every size and coefficient of TD-MPC's TOLD model, with the paper's values
+//! (`paper()`, MIDL Table 9) and a preset that trains in minutes on a small CPU (`small()`).
+//! The gated latent ensemble's settings (members, `σ`, gate, matching) are the ones the
+//! state-space ensemble reads: [`EnsembleConfig`], [`crate::MatchingConfig`] and
+//! [`crate::MatchingSettings`].
 
 use midl_core::nn::Activation;
 use serde::{Deserialize, Serialize};
 
 use crate::error::invalid;
-use crate::{EmConfig, GateConfig, MatchingConfig, Result};
+use crate::{EnsembleConfig, GateConfig, Result};
 
-/// The settings of a [`crate::Told`] model and of its update (reference: TD-MPC's
+/// TD-MPC's own settings of a [`crate::Told`] model and of its update (reference: TD-MPC's
 /// `cfgs/default.yaml` and `src/algorithm/tdmpc.py`; MIDL Table 9 where it overrides them).
 ///
 /// In a config file it is a table with these keys; a missing key takes the value of
-/// [`ToldConfig::paper`], an unknown key is an error.
+/// [`ToldConfig::paper`], an unknown key is an error. The latent ensemble's number of members,
+/// `σ` and gate are [`EnsembleConfig`]'s keys (preset [`EnsembleConfig::told`]), its matching
+/// the state backbone's `matching` and `matching_settings`, so that a key means one thing on
+/// both backbones.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ToldConfig {
@@ -28,31 +33,12 @@ pub struct ToldConfig {
     /// Non-linearity of the encoder, dynamics, reward and policy MLPs (the Q trunk is fixed:
     /// LayerNorm + Tanh, then ELU, reference §1.1). Paper: ELU (Table 9).
     pub activation: Activation,
-    /// `|Z|`, the latent dynamics members (one per skill); at least 1. With 1 the dynamics is
-    /// TD-MPC's single `d` and there is no gate. Paper: 4 (Table 9, "ensemble |Z| = 4").
-    pub num_members: usize,
-    /// The gating network `q_ψ(z|z_t, a)` over `[z, a]` (used when `num_members > 1`). Paper
-    /// preset: one hidden layer of 256 with ELU, the gate of the shared PyTorch anchor
-    /// (`GATE_DIM`); the paper gives no gate architecture.
-    pub gate: GateConfig,
-    /// How the members and the gate share the latent transitions: `skill` (member z on the
-    /// sequences of skill z, gate by Eq. 28) or `em` (responsibility-weighted, gate toward the
-    /// posterior, Eq. 29–31). Default `skill`, what the paper's experiments use (F.2).
-    pub matching: MatchingConfig,
-    /// Settings of the `em` matching (which divergence the gate minimises).
-    pub em: EmConfig,
-    /// The fixed standard deviation `σ` of each member's Gaussian over the next latent; only
-    /// the posteriors of `em` (Eq. 30) read it; positive and finite. Default `1/√2`, for which
-    /// `log q_θ = −‖f − z'‖²` up to a constant (F.2), as [`crate::EnsembleConfig::sigma`].
-    pub sigma: f64,
-    /// Weight of the gate's loss added to the model loss; non-negative. Default 1, the shared
-    /// PyTorch anchor's `GATE_COEF` (the paper gives none).
+    /// Weight of the gate's loss (its objective, [`crate::GateObjective`], plus the logit
+    /// penalty) added to the model loss; non-negative. Default 1, the shared PyTorch anchor's
+    /// `GATE_COEF` (the paper gives none).
     pub gate_coef: f64,
-    /// `λ` of the penalty `λ · mean Σ_z logit²` on the gate's logits; non-negative. Default
-    /// `1e-4`, as [`crate::OptimConfig::gate_logit_penalty`] (not in the paper; it keeps the
-    /// gate's probabilities out of `f32` subnormals).
-    pub gate_logit_penalty: f64,
-    /// Adam's learning rate, for the model and (a second Adam) for the policy; positive.
+    /// Adam's learning rate, for the model (encoder, latent members and gate, reward head, Q
+    /// functions: one Adam, one clipped step) and (a second Adam) for the policy; positive.
     /// Paper: 1e-3 for finetuning (Table 9; 1e-4 for pretraining), TD-MPC's `lr` on states.
     pub lr: f64,
     /// `H`, the length of the latent rollout of an update (a batch holds `H + 1` observations
@@ -93,25 +79,15 @@ impl Default for ToldConfig {
 
 impl ToldConfig {
     /// MIDL's TD-MPC settings (paper Table 9, reference §1.5): latent 50, encoder 256, MLPs
-    /// 1024 with ELU, 4 members, lr 1e-3, `c_rew` 0.5, `c_cons` 2, `c_val` 0.1, `ρ` 0.5, `τ`
-    /// 0.01 every 2 updates, clip 10, horizon 5; the gate of the PyTorch anchor (256).
+    /// 1024 with ELU, lr 1e-3, `c_rew` 0.5, `c_cons` 2, `c_val` 0.1, `ρ` 0.5, `τ` 0.01 every 2
+    /// updates, clip 10, horizon 5. Its latent ensemble: [`EnsembleConfig::told`].
     pub fn paper() -> Self {
         Self {
             latent_dim: 50,
             enc_dim: 256,
             mlp_dim: 1024,
             activation: Activation::Elu,
-            num_members: 4,
-            gate: GateConfig {
-                hidden: vec![256],
-                activation: Activation::Elu,
-                layer_norm: false,
-            },
-            matching: MatchingConfig::Skill,
-            em: EmConfig::default(),
-            sigma: std::f64::consts::FRAC_1_SQRT_2,
             gate_coef: 1.0,
-            gate_logit_penalty: 1e-4,
             lr: 1e-3,
             horizon: 5,
             discount: 0.99,
@@ -128,16 +104,13 @@ impl ToldConfig {
     }
 
     /// The paper's settings at sizes that train in minutes on two CPU cores: latent 32,
-    /// encoder 64, MLPs 128, gate `[32]`; every coefficient as [`paper`](Self::paper).
+    /// encoder 64, MLPs 128; every coefficient as [`paper`](Self::paper). Its latent ensemble:
+    /// [`EnsembleConfig::default`] (4 members, gate `[32]`, `σ = 1/√2`).
     pub fn small() -> Self {
         Self {
             latent_dim: 32,
             enc_dim: 64,
             mlp_dim: 128,
-            gate: GateConfig {
-                hidden: vec![32],
-                ..GateConfig::default()
-            },
             ..Self::paper()
         }
     }
@@ -151,27 +124,12 @@ impl ToldConfig {
             ("latent_dim", self.latent_dim),
             ("enc_dim", self.enc_dim),
             ("mlp_dim", self.mlp_dim),
-            ("num_members", self.num_members),
             ("horizon", self.horizon),
             ("target_update_every", self.target_update_every),
         ] {
             if v == 0 {
                 return Err(invalid(&format!("told.{key}"), v, "must be positive"));
             }
-        }
-        if self.gate.hidden.contains(&0) {
-            return Err(invalid(
-                "told.gate.hidden",
-                format!("{:?}", self.gate.hidden),
-                "hidden widths must be positive",
-            ));
-        }
-        if !matches!(self.matching, MatchingConfig::Skill | MatchingConfig::Em) {
-            return Err(invalid(
-                "told.matching",
-                format!("{:?}", self.matching).to_lowercase(),
-                "the latent ensemble supports `skill` and `em`",
-            ));
         }
         let positive = |key: &str, v: f64| {
             if v.is_finite() && v > 0.0 {
@@ -184,12 +142,10 @@ impl ToldConfig {
                 ))
             }
         };
-        positive("sigma", self.sigma)?;
         positive("lr", self.lr)?;
         positive("grad_clip", self.grad_clip)?;
         for (key, v) in [
             ("gate_coef", self.gate_coef),
-            ("gate_logit_penalty", self.gate_logit_penalty),
             ("consistency_coef", self.consistency_coef),
             ("reward_coef", self.reward_coef),
             ("value_coef", self.value_coef),
@@ -213,5 +169,26 @@ impl ToldConfig {
             return Err(invalid("told.rho", self.rho, "must lie in (0, 1]"));
         }
         Ok(())
+    }
+}
+
+impl EnsembleConfig {
+    /// TOLD's latent ensemble in the paper's setting: 4 members (MIDL Table 9, "ensemble |Z| =
+    /// 4"), `σ = 1/√2` (F.2's replacement of `−log q_θ` by the squared error, as
+    /// [`EnsembleConfig::sigma`]'s default), and the gate of the shared PyTorch anchor
+    /// (`GATE_DIM`: one hidden layer of 256, ELU; the paper gives no gate architecture). The
+    /// members themselves are TD-MPC's dynamics MLPs, sized by [`ToldConfig::mlp_dim`], so
+    /// [`member`](EnsembleConfig::member) keeps its default (TOLD refuses any other).
+    pub fn told() -> Self {
+        Self {
+            num_members: 4,
+            sigma: std::f64::consts::FRAC_1_SQRT_2,
+            gate: GateConfig {
+                hidden: vec![256],
+                activation: Activation::Elu,
+                layer_norm: false,
+            },
+            ..EnsembleConfig::default()
+        }
     }
 }

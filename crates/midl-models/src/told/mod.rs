@@ -1,5 +1,6 @@
 //! TD-MPC's Task-Oriented Latent Dynamics model (TOLD, reference §1) whose latent dynamics is
-//! MIDL's gated ensemble: `num_members` dynamics members and the gate `q_ψ(z|z_t, a)`.
+//! MIDL's gated ensemble: `ensemble.num_members` dynamics members and the gate `q_ψ(z|z_t, a)`,
+//! trained by any matching variant.
 //!
 //! [`Told`] holds the encoder `h`, the members `d_k`, the gate, the reward head `R`, twin Q
 //! functions and the policy `π`, one [`ParamStore`] for all of them, the EMA target and the two
@@ -27,27 +28,43 @@
 //!
 //! # The update (reference §1.2), and how the gated ensemble enters it
 //!
-//! See [`Told::update`]. With `K > 1` every latent step of the rollout mixes the members with
-//! per-row weights `w_{t,i,k}` that are constants of the step (no gradient flows into them):
+//! See [`Told::update`]. The latent ensemble is configured as the state-space one: the number
+//! of members, `σ` and the gate by [`EnsembleConfig`] ([`EnsembleConfig::told`] is the paper's),
+//! the variant by [`MatchingConfig`] with [`MatchingSettings`]. Every variant is the one
+//! [`crate::Matching`] of [`crate::matching`], written once for both backbones: it reads the
+//! `H·B` real latent transitions `(h⁻(s_t), a_t) → h⁻(s_{t+1})` of the batch, scored by the
+//! members before the step (their squared errors `e_{t,i,k}`, the gate's `log q_ψ(k|h⁻(s_t),
+//! a_t)`, the sequences' skills, `σ`), and its responsibilities become the rollout weights
+//! `w_{t,i,k}`, constants of the step (no gradient flows into them):
 //!
-//! - `skill`: `w = onehot(z_i)` for a sequence of skill `z_i < K` (member `z_i` alone rolls it
-//!   out and learns from it, Eq. 26); a sequence of the exploration skill `z'` has no member
-//!   of its own and is rolled out by the gate's probabilities `q_ψ(k|h⁻(s_t), a_t)`.
-//! - `em`: `w` = the posterior `p(k|z_t, a_t, z_{t+1})` of Eq. 30 on the real latent
-//!   transition `(h⁻(s_t), a_t, h⁻(s_{t+1}))`, under the members and gate before the step.
+//! - `skill` (F.2, Eq. 26): `w = onehot(z_i)` for a sequence of skill `z_i < K`, so member
+//!   `z_i` alone rolls it out and learns from it; a sequence of the exploration skill `z'`
+//!   has no member of its own and is rolled out by the gate's probabilities.
+//! - `em` (G.1, Eq. 30–31): the posterior `p(k|z_t, a_t, z_{t+1})` of each real latent
+//!   transition, under the members and gate before the step; with
+//!   [`EmConfig::reseed_every`](crate::EmConfig::reseed_every) the split-and-merge re-seeding
+//!   copies a member's parameters and model-Adam moments into another, splits the gate unit
+//!   and pushes each copy toward its cluster of latent residuals through its output bias.
+//! - `ot` (G.2, Eq. 34–38): `n·γ` of the entropic transport plan over the `n = H·B` latent
+//!   rows, uniform over rows and members.
+//! - `shared` (UMP): `mixture`, the posterior (as `em`, with the cross-entropy gate whose
+//!   gradient is the exact mixture likelihood's); `independent`, `1/K` for every member.
 //!
 //! The rollout continues from `z_{t+1} = Σ_k w_k d_k(z_t, a_t)` and the consistency term is the
 //! weighted error `Σ_k w_k · mean_dims (d_k(z_t, a_t) − h⁻(s_{t+1}))²` (Eq. 31's responsibility
-//! weighting; for one-hot weights both are TD-MPC's own). So the consistency, reward and value
-//! gradients flow back through the whole rollout into the encoder and, through each step, into
-//! every member in proportion to its weight, as in TD-MPC with one `d`. The gate gets no
-//! gradient from the rollout: it learns from its own loss on the real latent transitions of all
-//! `H·B` rows, `(h⁻(s_t), a_t) -> h⁻(s_{t+1})`, with the members' predictions held fixed
-//! (the shared PyTorch anchor's `ensemble_update`): `skill` by Eq. 28,
-//! `mean Σ_k q_ψ(k|s,a) ‖d_k(s,a) − s'‖²`; `em` by Eq. 29 toward the posterior
-//! ([`EmConfig::reverse_kl`](crate::EmConfig::reverse_kl) picks the divergence). The gate's loss,
-//! times `gate_coef`, plus the logit penalty, is added to the model loss before the one backward
-//! pass and the one clipped Adam step.
+//! weighting; for one-hot weights both are TD-MPC's own), each sequence weighted as TD-MPC
+//! weights it (replay weight, `ρ^t`, `c_cons`; the matching's per-row member weights are the
+//! state backbone's). So the consistency, reward and value gradients flow back through the
+//! whole rollout into the encoder and, through each step, into every member in proportion to
+//! its weight, as in TD-MPC with one `d`. The gate gets no gradient from the rollout: it learns
+//! from the matching's gate objective on the real latent transitions of all `H·B` rows with the
+//! members' predictions held fixed (the shared PyTorch anchor's `ensemble_update`): `skill`,
+//! `ot` and `shared` `independent` by Eq. 28, `mean Σ_k q_ψ(k|s,a) ‖d_k(s,a) − s'‖²`; `em` by
+//! Eq. 29 toward the posterior ([`EmConfig::reverse_kl`](crate::EmConfig::reverse_kl) picks
+//! the divergence); `shared` `mixture` by the cross-entropy toward it. The gate's loss plus the
+//! logit penalty ([`crate::OptimConfig::gate_logit_penalty`]), times `gate_coef`, is added to
+//! the model loss before the one backward pass and the one clipped Adam step at `told.lr` (the
+//! state backbone's `member_lr` and `gate_lr` are not TOLD's).
 //!
 //! # Planning
 //!
@@ -61,10 +78,14 @@
 //!
 //! ```
 //! use midl_core::rng::Seeds;
-//! use midl_models::{SequenceBatch, Told, ToldConfig};
+//! use midl_models::{
+//!     EnsembleConfig, MatchingConfig, MatchingSettings, SequenceBatch, Told, ToldConfig,
+//! };
 //!
 //! let cfg = ToldConfig { latent_dim: 8, enc_dim: 16, mlp_dim: 16, horizon: 3, ..ToldConfig::small() };
-//! let mut told = Told::new(&cfg, 4, 2, &Seeds::new(0))?;
+//! let ensemble = EnsembleConfig::default(); // 4 members, gate [32], σ = 1/√2
+//! let settings = MatchingSettings::default();
+//! let mut told = Told::new(&cfg, &ensemble, MatchingConfig::Ot, &settings, 4, 2, &Seeds::new(0))?;
 //! let mut batch = SequenceBatch::zeros(3, 8, 4, 2);
 //! batch.skills = vec![0, 1, 2, 3, 0, 1, 2, 3];
 //! let losses = told.update(&batch, &mut Seeds::new(0).fork("noise", 0))?;
@@ -90,8 +111,41 @@ use midl_core::{Mat, ParamId, ParamStore};
 pub use batch::SequenceBatch;
 pub use config::ToldConfig;
 
-use crate::Result;
+use crate::error::invalid;
+use crate::{
+    EnsembleConfig, Matching, MatchingConfig, MatchingSettings, MemberConfig, OptimConfig, Result,
+};
 use q::QNet;
+
+/// Checks the latent ensemble's settings, refusing the state backbone's keys TOLD does not read
+/// (see [`Told::new`]).
+fn validate_ensemble(ensemble: &EnsembleConfig, settings: &MatchingSettings) -> Result<()> {
+    ensemble.validate_gated()?;
+    if ensemble.member != MemberConfig::default() {
+        return Err(invalid(
+            "ensemble.member",
+            format!("{:?}", ensemble.member),
+            "TOLD's latent members are TD-MPC's dynamics MLPs, sized by `told.mlp_dim` and \
+             `told.activation`; leave `ensemble.member` at its default",
+        ));
+    }
+    settings.validate("matching_settings")?;
+    let default = OptimConfig::default();
+    for (key, lr, d) in [
+        ("member_lr", settings.optim.member_lr, default.member_lr),
+        ("gate_lr", settings.optim.gate_lr, default.gate_lr),
+    ] {
+        if lr != d {
+            return Err(invalid(
+                &format!("matching_settings.optim.{key}"),
+                lr,
+                "TOLD trains its latent members and gate with its model Adam at `told.lr`; \
+                 this learning rate is the state backbone's",
+            ));
+        }
+    }
+    Ok(())
+}
 
 /// What one [`Told::update`] reports: batch means of the per-sequence sums over the horizon
 /// (reference §1.2), before clamping and weighting.
@@ -103,9 +157,16 @@ pub struct ToldLosses {
     pub reward: f64,
     /// `mean_i Σ_t ρ^t [(Q1 − y_t)² + (Q2 − y_t)²]`.
     pub value: f64,
-    /// The gate's loss (Eq. 28 for `skill`, Eq. 29 for `em`) without the logit penalty; 0 with
-    /// one member.
+    /// The gate's loss (its objective by the matching, [`crate::GateObjective`]) without the
+    /// logit penalty; 0 with one member.
     pub gate: f64,
+    /// The mean `log q_{θ,ψ}(z'|z,a)` (Eq. 25) of the batch's `H·B` real latent transitions
+    /// `(h⁻(s_t), a_t) → h⁻(s_{t+1})` under the members and gate before the update; NaN with
+    /// one member.
+    pub log_likelihood: f64,
+    /// Split-and-merge re-seedings of the latent members in this update (0 or 1; `em` with
+    /// [`crate::EmConfig::reseed_every`]).
+    pub reseeds: u32,
     /// The loss the model step minimised: `mean_i(L_i · w_i) / H + gate_coef · (gate +
     /// penalty)`.
     pub total: f64,
@@ -121,6 +182,10 @@ pub struct ToldLosses {
 #[derive(Debug)]
 pub struct Told {
     cfg: ToldConfig,
+    ensemble_cfg: EnsembleConfig,
+    matching_cfg: MatchingConfig,
+    settings: MatchingSettings,
+    matching: Box<dyn Matching<f32>>,
     obs_dim: usize,
     action_dim: usize,
     encoder: Mlp,
@@ -143,18 +208,33 @@ pub struct Told {
 }
 
 impl Told {
-    /// Builds the model for observations of `obs_dim` and actions of `action_dim` features.
-    /// Each network draws its initial weights from its own stream of `seeds`
-    /// (`encoder`, `dynamics` k, `gate`, `reward`, `q` 1 and 2, `pi`).
+    /// Builds the model of `cfg` for observations of `obs_dim` and actions of `action_dim`
+    /// features, with the latent ensemble of `ensemble` (its number of members, `σ` and gate)
+    /// trained by the variant `matching` with `settings`: the configs the state backbone reads
+    /// ([`crate::StateBackbone::new`]). Each network draws its initial weights from its own
+    /// stream of `seeds` (`encoder`, `dynamics` k, `gate`, `reward`, `q` 1 and 2, `pi`).
     ///
     /// # Errors
-    /// [`crate::Error::InvalidConfig`] if `cfg` fails [`ToldConfig::validate`] or a dimension is
-    /// zero.
-    pub fn new(cfg: &ToldConfig, obs_dim: usize, action_dim: usize, seeds: &Seeds) -> Result<Self> {
+    /// [`crate::Error::InvalidConfig`] if `cfg` fails [`ToldConfig::validate`], `ensemble` or
+    /// `settings` a value's range, or a dimension is zero; also for the state backbone's keys
+    /// TOLD does not read, rather than ignore them: an `ensemble.member` other than the default
+    /// (TOLD's members are TD-MPC's dynamics MLPs) and `matching_settings.optim.member_lr` or
+    /// `gate_lr` other than the default (TOLD trains its members and gate at `told.lr`).
+    pub fn new(
+        cfg: &ToldConfig,
+        ensemble: &EnsembleConfig,
+        matching: MatchingConfig,
+        settings: &MatchingSettings,
+        obs_dim: usize,
+        action_dim: usize,
+        seeds: &Seeds,
+    ) -> Result<Self> {
         cfg.validate()?;
+        validate_ensemble(ensemble, settings)?;
+        let rule = matching.build(settings)?;
         for (key, v) in [("obs_dim", obs_dim), ("action_dim", action_dim)] {
             if v == 0 {
-                return Err(crate::error::invalid(
+                return Err(invalid(
                     &format!("told ({key})"),
                     0,
                     "the model needs at least one feature",
@@ -178,7 +258,7 @@ impl Told {
         let q1 = QNet::new(&mut store, "q1", za, m, &mut seeds.fork("q", 1));
         let q2 = QNet::new(&mut store, "q2", za, m, &mut seeds.fork("q", 2));
         let num_target = store.len();
-        let k = cfg.num_members;
+        let k = ensemble.num_members;
         let members = (0..k)
             .map(|i| {
                 let name = if k == 1 {
@@ -196,11 +276,11 @@ impl Told {
             .collect::<Vec<_>>();
         let gate = (k > 1).then(|| {
             let mut dims = vec![za];
-            dims.extend(&cfg.gate.hidden);
+            dims.extend(&ensemble.gate.hidden);
             dims.push(k);
             let gate_cfg = MlpConfig {
-                activation: cfg.gate.activation,
-                layer_norm: cfg.gate.layer_norm,
+                activation: ensemble.gate.activation,
+                layer_norm: ensemble.gate.layer_norm,
                 zero_last_layer: true,
                 ..MlpConfig::new(&dims)
             };
@@ -239,6 +319,10 @@ impl Told {
         let pi_opt = Adam::for_params(&store, pi_params.iter().copied(), adam);
         Ok(Self {
             cfg: cfg.clone(),
+            ensemble_cfg: ensemble.clone(),
+            matching_cfg: matching,
+            settings: settings.clone(),
+            matching: rule,
             obs_dim,
             action_dim,
             encoder,
@@ -261,9 +345,32 @@ impl Told {
         })
     }
 
-    /// The settings it was built with.
+    /// TD-MPC's settings it was built with.
     pub fn config(&self) -> &ToldConfig {
         &self.cfg
+    }
+
+    /// The latent ensemble's settings it was built with.
+    pub fn ensemble_config(&self) -> &EnsembleConfig {
+        &self.ensemble_cfg
+    }
+
+    /// The matching variant's name in the config and its settings.
+    pub fn matching_config(&self) -> (MatchingConfig, &MatchingSettings) {
+        (self.matching_cfg, &self.settings)
+    }
+
+    /// The matching variant.
+    pub fn matching(&self) -> &dyn Matching<f32> {
+        self.matching.as_ref()
+    }
+
+    /// The last update's rollout weights `w_{t,i,k}` of the latent members, row `t·B + i`:
+    /// `(H·B, K)`, each row summing to one (empty with one member or before an update). The
+    /// matching's responsibilities, with the gate's probabilities on rows it assigns to no
+    /// member.
+    pub fn rollout_weights(&self) -> midl_core::MatRef<'_, f32> {
+        self.work.rollout_weights()
     }
 
     /// Observation features.

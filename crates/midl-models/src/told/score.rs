@@ -73,7 +73,7 @@ impl Told {
             store,
             target,
             score: w,
-            cfg,
+            ensemble_cfg,
             ..
         } = self;
         // h⁻ reads the target store: the encoder's ids are the same there.
@@ -102,6 +102,6 @@ impl Told {
                 end_wide_vector_state();
             }
         }
-        out.fill(&w.preds, w.z_next.as_ref(), cfg.sigma as f32);
+        out.fill(&w.preds, w.z_next.as_ref(), ensemble_cfg.sigma as f32);
     }
 }

@@ -1,16 +1,16 @@
 //! One TD-MPC update (reference §1.2) of a [`Told`], with the gated latent ensemble's matching.
 
 use midl_core::dist::clipped_normal_noise;
-use midl_core::nn::MlpWorkspace;
-use midl_core::optim::clip_grad_norm_of;
-use midl_core::{Mat, Tape, Var};
+use midl_core::nn::{Mlp, MlpWorkspace};
+use midl_core::optim::{clip_grad_norm_of, Adam};
+use midl_core::{Mat, ParamId, ParamStore, Tape, Var};
 use rand::RngCore;
 
 use super::q::QWorkspace;
 use super::{concat_into, SequenceBatch, Told, ToldLosses};
-use crate::matching::flush_tiny;
+use crate::matching::{self, flush_tiny, Assignment, MatchInput, Matching, Reseed};
 use crate::simd::end_wide_vector_state;
-use crate::{Error, MatchingConfig, Result};
+use crate::{EnsembleConfig, Error, MatchingSettings, Result};
 
 /// Each per-sequence sum of loss terms is clamped at this before weighting (TD-MPC's
 /// `clamp(max=1e4)`).
@@ -49,10 +49,17 @@ pub(crate) struct Work {
     preds: Vec<Mat<f32>>,
     /// `‖d_k(h⁻(s_t), a_t) − h⁻(s_{t+1})‖²`: `(H·B, K)`.
     err: Mat<f32>,
+    /// The skill of each row `t·B + i`: `H·B`.
+    skills: Vec<usize>,
+    /// The matching's decision on the `H·B` rows.
+    assignment: Assignment<f32>,
     /// The rollout weights `w_{t,i,k}`: `(H·B, K)`.
     mix: Mat<f32>,
-    /// `log p(k|…)` of Eq. 30: `(H·B, K)`.
-    log_post: Mat<f32>,
+    /// The gate loss's row weights, when they differ: `(H·B, 1)`.
+    gate_buf: Mat<f32>,
+    /// `log q_θ` up to a constant, for the re-seeding: `(H·B, K)`.
+    log_q: Mat<f32>,
+    reseed: Reseed<f32>,
     /// The rows member `k` rolls out (when not all of them).
     groups: Vec<Vec<usize>>,
     /// Whether member `k` rolls out every row.
@@ -92,8 +99,12 @@ impl Default for Work {
             weights: Mat::new(),
             preds: Default::default(),
             err: Mat::new(),
+            skills: Vec::new(),
+            assignment: Assignment::new(),
             mix: Mat::new(),
-            log_post: Mat::new(),
+            gate_buf: Mat::new(),
+            log_q: Mat::new(),
+            reseed: Reseed::new(),
             groups: Default::default(),
             full: Default::default(),
             sel: Mat::new(),
@@ -112,28 +123,28 @@ impl Default for Work {
 struct Scalars {
     discount: f32,
     rho: f32,
-    sigma: f32,
+    sigma: f64,
     consistency_coef: f32,
     reward_coef: f32,
     value_coef: f32,
     gate_coef: f32,
-    gate_logit_penalty: f32,
+    gate_logit_penalty: f64,
     grad_clip: f64,
     min_std: f32,
     noise_clip: f32,
 }
 
 impl Scalars {
-    fn of(c: &super::ToldConfig) -> Self {
+    fn of(c: &super::ToldConfig, e: &EnsembleConfig, m: &MatchingSettings) -> Self {
         Self {
             discount: c.discount as f32,
             rho: c.rho as f32,
-            sigma: c.sigma as f32,
+            sigma: e.sigma,
             consistency_coef: c.consistency_coef as f32,
             reward_coef: c.reward_coef as f32,
             value_coef: c.value_coef as f32,
             gate_coef: c.gate_coef as f32,
-            gate_logit_penalty: c.gate_logit_penalty as f32,
+            gate_logit_penalty: m.optim.gate_logit_penalty,
             grad_clip: c.grad_clip,
             min_std: c.min_std as f32,
             noise_clip: c.noise_clip as f32,
@@ -156,6 +167,142 @@ fn total(m: &Mat<f32>) -> f64 {
         .sum()
 }
 
+impl Work {
+    /// See [`Told::rollout_weights`].
+    pub fn rollout_weights(&self) -> midl_core::MatRef<'_, f32> {
+        self.mix.as_ref()
+    }
+}
+
+/// Each member's prediction on the gate's input `w.za` (`(h⁻(s_t), a_t)`, `H·B` rows) into
+/// `w.preds`, and its squared error against `h⁻(s_{t+1})` into `w.err: (H·B, K)`.
+fn member_errors(members: &[Mlp], store: &ParamStore<f32>, w: &mut Work, b: usize, hb: usize) {
+    let k = members.len();
+    w.preds.resize_with(k, Mat::new);
+    w.err.resize_with(hb, k, |_, _| 0.0);
+    for (m, member) in members.iter().enumerate() {
+        let p = member.forward_inference(store, w.za.as_ref(), &mut w.mlp_ws);
+        w.preds[m].resize_with(hb, p.ncols(), |_, _| 0.0);
+        w.preds[m].copy_from(p);
+    }
+    end_wide_vector_state();
+    for m in 0..k {
+        for r in 0..hb {
+            w.err[(r, m)] = 0.0;
+        }
+        for d in 0..w.preds[m].ncols() {
+            let (p, y) = (
+                w.preds[m].col_as_slice(d),
+                &w.z_tgt.col_as_slice(d)[b..b + hb],
+            );
+            let e = w.err.col_as_slice_mut(m);
+            for r in 0..hb {
+                let diff = p[r] - y[r];
+                e[r] += diff * diff;
+            }
+        }
+    }
+}
+
+/// The gate on `za` on the tape: its logits and `log q_ψ(k|z, a)`.
+fn record_gate(
+    tape: &mut Tape<f32>,
+    gate: &Mlp,
+    store: &ParamStore<f32>,
+    za: &Mat<f32>,
+) -> (Var, Var) {
+    let x = tape.constant(za.as_ref());
+    let logits = gate.forward(tape, store, x);
+    let log_gate = tape.log_softmax(logits);
+    end_wide_vector_state();
+    (logits, log_gate)
+}
+
+/// The matching's assignment of the `H·B` latent rows into `w.assignment`.
+fn assign(matching: &mut dyn Matching<f32>, w: &mut Work, log_gate: Var, sigma: f64) -> Result<()> {
+    let input = MatchInput {
+        sq_err: w.err.as_ref(),
+        log_gate: w.tape.value(log_gate).as_ref(),
+        skills: &w.skills,
+        sigma,
+    };
+    matching.assign(&input, &mut w.assignment)
+}
+
+/// The mean of `log q_{θ,ψ}(z'|z,a) = logsumexp_k(log N(z'; d_k(z,a), σ² I) + log q_ψ(k|z,a))`
+/// (Eq. 25) over the rows of `w.err`, for latents of `l` features.
+fn mixture_log_likelihood(w: &Work, log_gate: Var, sigma: f64, l: usize) -> f64 {
+    let (e, lg) = (&w.err, w.tape.value(log_gate));
+    let (n, k) = (e.nrows(), e.ncols());
+    let c = -0.5 / (sigma * sigma);
+    let log_norm = -(l as f64) * (sigma.ln() + 0.5 * (2.0 * std::f64::consts::PI).ln());
+    let mut total = 0.0;
+    for r in 0..n {
+        let joint = |m: usize| c * f64::from(e[(r, m)]) + f64::from(lg[(r, m)]);
+        let max = (0..k).map(joint).fold(f64::NEG_INFINITY, f64::max);
+        let sum: f64 = (0..k).map(|m| (joint(m) - max).exp()).sum();
+        total += max + sum.ln() + log_norm;
+    }
+    total / n.max(1) as f64
+}
+
+/// The parameters of `mlp`, linear layers then layer norms, into `out` (cleared first).
+fn mlp_param_ids(mlp: &Mlp, out: &mut Vec<ParamId>) {
+    out.clear();
+    for lin in mlp.linears() {
+        out.extend(lin.params());
+    }
+    for ln in mlp.layer_norms() {
+        out.extend(ln.params());
+    }
+}
+
+/// EM's split-and-merge re-seeding of the latent members as `plan` says (see
+/// `crate::matching::reseed`): `plan.merge` becomes a copy of `plan.split`, the gate's unit is
+/// split, each copy's output bias moves by `push` times its cluster's centre of the latent
+/// residuals, and the copies' moments in the model Adam are reset.
+#[allow(clippy::too_many_arguments)]
+fn reseed(
+    plan: crate::matching::reseed::Plan,
+    members: &[Mlp],
+    gate: &Mlp,
+    store: &mut ParamStore<f32>,
+    opt: &mut Adam<f32>,
+    w: &mut Work,
+    b: usize,
+    hb: usize,
+    sigma: f64,
+    push: f64,
+) {
+    let (k, m) = (plan.split, plan.merge);
+    w.reseed.cluster(
+        k,
+        w.preds[k].as_ref(),
+        w.z_tgt.as_ref().subrows(b, hb),
+        &w.assignment.log_posterior,
+        sigma,
+    );
+    for (ids, z) in w.reseed.ids.iter_mut().zip([k, m]) {
+        mlp_param_ids(&members[z], ids);
+    }
+    w.reseed.copy_member(store);
+    let last = *gate.linears().last().expect("the gate has an output layer");
+    crate::matching::reseed::split_gate_unit(store, &last, k, m);
+    for (side, z) in [(0, m), (1, k)] {
+        let bias = members[z]
+            .linears()
+            .last()
+            .expect("a member has an output layer")
+            .bias;
+        let c = w.reseed.centre(side);
+        let v = store.value_mut(bias);
+        for (j, cj) in c.iter().enumerate() {
+            v[(0, j)] += (push * cj) as f32;
+        }
+    }
+    w.reseed.reset_moments(0, opt, &last, k, m);
+}
+
 impl Told {
     /// One TD-MPC update on `batch`, in the order of reference §1.2, drawing the policy noise
     /// from `rng`:
@@ -163,7 +310,9 @@ impl Told {
     /// 1. Targets, without gradient: `z⁺_{t+1} = h⁻(s_{t+1})` (target encoder) and
     ///    `y_t = r_t + γ · min(Q1⁻, Q2⁻)(h(s_{t+1}), π(h(s_{t+1}), min_std))` (online encoder
     ///    and policy, target Qs).
-    /// 2. The model step: `z_0 = h(s_0)`, then for `t < H`: `Q1, Q2, R` at `(z_t, a_t)` and
+    /// 2. With `K > 1`, the matching on the `H·B` real latent transitions (and, at its
+    ///    interval, EM's re-seeding), before anything is recorded for the step.
+    ///    The model step: `z_0 = h(s_0)`, then for `t < H`: `Q1, Q2, R` at `(z_t, a_t)` and
     ///    `z_{t+1}` from the dynamics (gated as the [module docs](super) say), kept
     ///    differentiable. Per sequence, `L = c_cons·clamp(Σ_t ρ^t cons_t) + c_rew·clamp(Σ_t ρ^t
     ///    (R − r_t)²) + c_val·clamp(Σ_t ρ^t [(Q1 − y_t)² + (Q2 − y_t)²])`, clamps at `1e4`;
@@ -176,17 +325,18 @@ impl Told {
     /// 5. The EMA `θ⁻ ← (1 − τ)θ⁻ + τθ` when [`Told::updates`] is a multiple of
     ///    `target_update_every`.
     ///
-    /// Allocates nothing once it has run on a batch of this size (and, with `skill`
-    /// matching, of the same number of sequences per skill).
+    /// Allocates nothing once it has run on a batch of this size (and, where a member rolls out
+    /// only some sequences, as with `skill` matching, as many of them as before).
     ///
     /// # Errors
     /// [`Error::SkillOutOfRange`] for a skill above `num_members`; [`Error::NonFinite`] when
-    /// a loss or a gradient norm is not finite (nothing is changed then).
+    /// a loss or a gradient norm is not finite; [`Error::Core`] when `ot`'s transport does not
+    /// converge (nothing is changed then, except by a re-seeding made before the failure).
     ///
     /// # Panics
     /// If the batch's shapes do not fit the model and `horizon` (see [`SequenceBatch`]).
     pub fn update(&mut self, batch: &SequenceBatch, rng: &mut dyn RngCore) -> Result<ToldLosses> {
-        let cfg = Scalars::of(&self.cfg);
+        let cfg = Scalars::of(&self.cfg, &self.ensemble_cfg, &self.settings);
         let (h, k) = (self.cfg.horizon, self.members.len());
         batch.check(h, self.obs_dim, self.action_dim, k)?;
         let b = batch.batch_size();
@@ -207,6 +357,8 @@ impl Told {
             model_opt,
             pi_opt,
             work: w,
+            matching,
+            updates,
             ..
         } = self;
 
@@ -240,129 +392,104 @@ impl Told {
         }
 
         // The members on the real latent transitions (h⁻(s_t), a_t) -> h⁻(s_{t+1}), for the
-        // gate and the rollout weights; `za` keeps the gate's input.
+        // matching and the gate; `za` keeps the gate's input.
         if k > 1 {
             concat_into(
                 w.z_tgt.as_ref().subrows(0, hb),
                 batch.actions.as_ref(),
                 &mut w.za,
             );
-            w.preds.resize_with(k, Mat::new);
-            w.err.resize_with(hb, k, |_, _| 0.0);
-            for (m, member) in members.iter().enumerate() {
-                let p = member.forward_inference(store, w.za.as_ref(), &mut w.mlp_ws);
-                w.preds[m].resize_with(hb, l, |_, _| 0.0);
-                w.preds[m].copy_from(p);
-            }
-            end_wide_vector_state();
-            for m in 0..k {
-                for r in 0..hb {
-                    w.err[(r, m)] = 0.0;
-                }
-                for d in 0..l {
-                    let (p, y) = (
-                        w.preds[m].col_as_slice(d),
-                        &w.z_tgt.col_as_slice(d)[b..b + hb],
-                    );
-                    let e = w.err.col_as_slice_mut(m);
-                    for r in 0..hb {
-                        let diff = p[r] - y[r];
-                        e[r] += diff * diff;
-                    }
-                }
+            member_errors(members, store, w, b, hb);
+            w.skills.clear();
+            for _ in 0..h {
+                w.skills.extend_from_slice(&batch.skills);
             }
         }
 
         // ---------------------------------------------------------------- 2. model step
+        let mut losses = ToldLosses {
+            log_likelihood: f64::NAN,
+            ..ToldLosses::default()
+        };
         let tape = &mut w.tape;
         tape.clear();
         let mut gate_loss = None;
         if let Some(gate) = gate.as_ref() {
-            let x = tape.constant(w.za.as_ref());
-            let logits = gate.forward(tape, store, x);
-            let log_gate = tape.log_softmax(logits);
-            end_wide_vector_state();
+            let (mut logits, mut log_gate) = record_gate(tape, gate, store, &w.za);
+            assign(matching.as_mut(), w, log_gate, cfg.sigma)?;
+            // EM's split-and-merge re-seeding, checked every `reseed_every` updates.
+            if let Some(em) = matching.reseeding() {
+                let (every, done) = (em.reseed_every as u64, *updates);
+                if every > 0 && done > 0 && done.is_multiple_of(every) {
+                    let (min_gain, push) = (em.reseed_min_gain, em.reseed_push);
+                    let c = (-0.5 / (cfg.sigma * cfg.sigma)) as f32;
+                    w.log_q.resize_with(hb, k, |_, _| 0.0);
+                    for m in 0..k {
+                        for (q, &e) in w
+                            .log_q
+                            .col_as_slice_mut(m)
+                            .iter_mut()
+                            .zip(w.err.col_as_slice(m))
+                        {
+                            *q = c * e;
+                        }
+                    }
+                    let plan = w.reseed.plan(
+                        &w.preds,
+                        w.z_tgt.as_ref().subrows(b, hb),
+                        &w.assignment.log_posterior,
+                        &w.log_q,
+                        w.tape.value(log_gate),
+                        cfg.sigma,
+                        min_gain,
+                    );
+                    if let Some(plan) = plan {
+                        reseed(
+                            plan, members, gate, store, model_opt, w, b, hb, cfg.sigma, push,
+                        );
+                        member_errors(members, store, w, b, hb);
+                        w.tape.clear();
+                        (logits, log_gate) = record_gate(&mut w.tape, gate, store, &w.za);
+                        assign(matching.as_mut(), w, log_gate, cfg.sigma)?;
+                        losses.reseeds = 1;
+                    }
+                }
+            }
+            losses.log_likelihood = mixture_log_likelihood(w, log_gate, cfg.sigma, l);
+            // The rollout weights: the responsibilities, the gate's mixture where no member has
+            // the row.
+            let tape = &mut w.tape;
             let lg = tape.value(log_gate);
             w.mix.resize_with(hb, k, |_, _| 0.0);
-            w.log_post.resize_with(hb, k, |_, _| 0.0);
-            let inv_hb = 1.0 / hb as f32;
-            let loss = match self.cfg.matching {
-                MatchingConfig::Em => {
-                    // Eq. 30 in the log domain: log p = log q_θ + log q_ψ − logsumexp(·), with
-                    // log q_θ = −‖d_k − z'‖² / 2σ² (its constant cancels).
-                    let c = -0.5 / (cfg.sigma * cfg.sigma);
-                    for r in 0..hb {
-                        let mut max = f32::NEG_INFINITY;
-                        for m in 0..k {
-                            max = max.max(c * w.err[(r, m)] + lg[(r, m)]);
-                        }
-                        let sum: f32 = (0..k)
-                            .map(|m| (c * w.err[(r, m)] + lg[(r, m)] - max).exp())
-                            .sum();
-                        let lse = max + sum.ln();
-                        for m in 0..k {
-                            let lp = c * w.err[(r, m)] + lg[(r, m)] - lse;
-                            w.log_post[(r, m)] = lp;
-                            w.mix[(r, m)] = lp.exp();
-                        }
-                    }
-                    flush_tiny(&mut w.mix);
-                    if self.cfg.em.reverse_kl {
-                        // Eq. 29: KL(q_ψ ‖ p).
-                        let lp = tape.constant(w.log_post.as_ref());
-                        let q = tape.exp(log_gate);
-                        let ratio = tape.sub(log_gate, lp);
-                        let kl = tape.mul(q, ratio);
-                        let s = tape.sum(kl);
-                        tape.scale(s, inv_hb)
+            for r in 0..hb {
+                let none = w.assignment.unassigned(r);
+                for m in 0..k {
+                    w.mix[(r, m)] = if none {
+                        lg[(r, m)].exp()
                     } else {
-                        let p = tape.constant(w.mix.as_ref());
-                        let ce = tape.mul(p, log_gate);
-                        let s = tape.sum(ce);
-                        tape.scale(s, -inv_hb)
-                    }
+                        w.assignment.responsibilities[(r, m)]
+                    };
                 }
-                _ => {
-                    // Skill: one-hot rows, the gate's probabilities for z'.
-                    for t in 0..h {
-                        for (i, &z) in batch.skills.iter().enumerate() {
-                            let r = t * b + i;
-                            for m in 0..k {
-                                w.mix[(r, m)] = if z < k {
-                                    f32::from(u8::from(m == z))
-                                } else {
-                                    lg[(r, m)].exp()
-                                };
-                            }
-                        }
-                    }
-                    flush_tiny(&mut w.mix);
-                    // Eq. 28: mean Σ_k q_ψ(k|s,a) ‖d_k(s,a) − s'‖², members fixed.
-                    let e = tape.constant(w.err.as_ref());
-                    let q = tape.exp(log_gate);
-                    let qe = tape.mul(q, e);
-                    let s = tape.sum(qe);
-                    tape.scale(s, inv_hb)
-                }
-            };
-            let sq = tape.square(logits);
-            let s = tape.sum(sq);
-            let penalty = tape.scale(s, cfg.gate_logit_penalty * inv_hb);
+            }
+            flush_tiny(&mut w.mix);
+            let e = tape.constant(w.err.as_ref());
+            let loss = matching::gate_loss(tape, log_gate, e, &w.assignment, &mut w.gate_buf);
+            let penalty = matching::logit_penalty(tape, logits, cfg.gate_logit_penalty);
             gate_loss = Some((loss, penalty));
         }
-        // Which rows each member rolls out.
+        let tape = &mut w.tape;
+        // Which sequences each member rolls out: those with a weight at some step.
         w.groups.resize_with(k, Vec::new);
         w.full.resize(k, true);
         if k > 1 {
             for m in 0..k {
                 w.groups[m].clear();
-                if self.cfg.matching != MatchingConfig::Em {
-                    w.groups[m].extend((0..b).filter(|&i| {
-                        let z = batch.skills[i];
-                        z == m || z >= k
-                    }));
+                for i in 0..b {
+                    if (0..h).any(|t| w.mix[(t * b + i, m)] != 0.0) {
+                        w.groups[m].push(i);
+                    }
                 }
-                w.full[m] = self.cfg.matching == MatchingConfig::Em || w.groups[m].len() == b;
+                w.full[m] = w.groups[m].len() == b;
             }
             w.sel.resize_with(b, b, |_, _| 0.0);
         }
@@ -454,12 +581,9 @@ impl Told {
             z = z_next;
         }
         let (cons, rew, val) = (cons.unwrap(), rew.unwrap(), val.unwrap());
-        let mut losses = ToldLosses {
-            consistency: total(tape.value(cons)) / b as f64,
-            reward: total(tape.value(rew)) / b as f64,
-            value: total(tape.value(val)) / b as f64,
-            ..ToldLosses::default()
-        };
+        losses.consistency = total(tape.value(cons)) / b as f64;
+        losses.reward = total(tape.value(rew)) / b as f64;
+        losses.value = total(tape.value(val)) / b as f64;
         let cc = tape.clamp(cons, f32::NEG_INFINITY, LOSS_CLAMP);
         let rc = tape.clamp(rew, f32::NEG_INFINITY, LOSS_CLAMP);
         let vc = tape.clamp(val, f32::NEG_INFINITY, LOSS_CLAMP);
@@ -564,13 +688,10 @@ impl Told {
         }
 
         // ---------------------------------------------------------------- 5. EMA
-        if self
-            .updates
-            .is_multiple_of(self.cfg.target_update_every as u64)
-        {
+        if updates.is_multiple_of(self.cfg.target_update_every as u64) {
             ema(target, store, self.cfg.tau);
         }
-        self.updates += 1;
+        *updates += 1;
         Ok(losses)
     }
 }
