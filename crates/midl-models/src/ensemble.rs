@@ -38,7 +38,8 @@ impl Default for GateConfig {
     }
 }
 
-/// Settings of an [`Ensemble`].
+/// Settings of an [`Ensemble`], and of TOLD's latent one (its paper preset:
+/// [`EnsembleConfig::told`]).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EnsembleConfig {

@@ -5,7 +5,8 @@
 //! [`WindMember`] of fixed norm, paper H.2, and the residual [`MlpMember`]); the [`Ensemble`] of
 //! `|Z|` members with its gating network `q_ψ(z|s,a)` and the gated mixture log-likelihood
 //! (Eq. 21, 25); the dynamic-matching variants behind [`Matching`] ([`PerSkill`], F.2;
-//! [`Em`], G.1; [`Ot`], G.2; [`Shared`] for UMP); and the intrinsic rewards behind
+//! [`Em`], G.1; [`Ot`], G.2; [`Shared`] for UMP), each written once and read by both world
+//! models ([`EnsembleTrainer`] trains the state ensemble by one); and the intrinsic rewards behind
 //! [`IntrinsicReward`] ([`MidlReward`], Eq. 8; [`Disagreement`], Eq. 13; [`EuclidReward`],
 //! Eq. 16); and TD-MPC's TOLD world model whose latent dynamics is the gated ensemble
 //! ([`Told`]); both world models, the state-space [`StateBackbone`] and [`Told`], behind the
@@ -84,8 +85,8 @@
 //!   `σ` enters only the posteriors (Eq. 30), the mixture likelihood (Eq. 25) and the rewards.
 //! - **Gate.** It reads `[s, a]` and starts uniform (last layer zero). Per-skill and OT train it
 //!   by Eq. 28 on every row, those of `z'` included (Eq. 10 is over all of `D`); EM by Eq. 29
-//!   as written (the reverse KL; [`EmConfig::reverse_kl`]); [`Shared`] with the members through
-//!   the exact mixture likelihood. Every gate loss carries a small penalty on the squared
+//!   as written (the reverse KL; [`EmConfig::reverse_kl`]); [`Shared`] by the cross-entropy
+//!   toward the posterior, whose gradient with the members' is the exact mixture likelihood's. Every gate loss carries a small penalty on the squared
 //!   logits ([`OptimConfig::gate_logit_penalty`], not in the paper): without it the logits grow
 //!   without bound, and the gate's probabilities sink into `f32` subnormals, which made a toy
 //!   update four times slower.

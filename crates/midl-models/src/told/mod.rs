@@ -12,9 +12,10 @@
 //! - `encoder`: `obs -> enc_dim -> latent_dim`, activation between, nothing on the latent.
 //! - `dynamics`: with one member, TD-MPC's `d: [z, a] -> mlp_dim -> mlp_dim -> latent_dim`
 //!   (named `dynamics.0.weight`, ..., and no gate: plain TD-MPC); with `K > 1`, `K` such MLPs
-//!   (`dynamics.{k}.0.weight`, ...) and the gate `[z, a] -> gate.hidden -> K` (`gate.*`), its
-//!   last layer zero so that it starts uniform (Eq. 20's prior). The members predict the next
-//!   latent directly, as TD-MPC's `d` (no residual, unlike [`crate::MlpMember`]).
+//!   (`dynamics.{k}.0.weight`, ...) and the gate `[z, a] -> ensemble.gate.hidden -> K`
+//!   (`gate.*`), its last layer zero so that it starts uniform (Eq. 20's prior). The members
+//!   predict the next latent directly, as TD-MPC's `d` (no residual, unlike
+//!   [`crate::MlpMember`]).
 //! - `reward`: `[z, a] -> mlp_dim -> mlp_dim -> 1`, last layer zero.
 //! - `q1`, `q2`: `[z, a] -> Linear -> LayerNorm -> Tanh -> Linear -> ELU -> Linear(1)`, last
 //!   layer zero (`q1.0`, `q1.1`, `q1.3`, `q1.5`).
