@@ -274,8 +274,9 @@ pub struct RunConfig {
     pub matching: Option<MatchingConfig>,
     /// The environment.
     pub env: EnvConfig,
-    /// The gated ensemble: members, σ, gate. Default four members, σ `1/√2`, and the gate of
-    /// [`ToldConfig::small`] (`[32]` with ELU; the paper preset's is `[256]`).
+    /// The gated ensemble: members, σ, gate. Default four members, σ `1/√2`, a gate `[32]`
+    /// with ELU ([`EnsembleConfig::default`], the sizes of [`ToldConfig::small`]; the paper
+    /// preset's gate is `[256]`, [`EnsembleConfig::told`]).
     pub ensemble: EnsembleConfig,
     /// TD-MPC's TOLD (read with `backbone = "told"`). Default [`ToldConfig::small`].
     pub told: ToldConfig,
@@ -299,10 +300,7 @@ pub struct RunConfig {
 
 impl Default for RunConfig {
     fn default() -> Self {
-        let ensemble = EnsembleConfig {
-            gate: ToldConfig::small().gate,
-            ..EnsembleConfig::default()
-        };
+        let ensemble = EnsembleConfig::default();
         Self {
             seed: 0,
             threads: 1,

@@ -359,20 +359,18 @@ pub fn build_backbone(
             )
             .map_err(crate::error::models_key)?,
         ),
-        BackboneKind::Told => {
-            let told = midl_models::ToldConfig {
-                num_members: ensemble.num_members,
-                gate: ensemble.gate.clone(),
+        BackboneKind::Told => Box::new(
+            Told::new(
+                &config.told,
+                &ensemble,
                 matching,
-                em: config.matching_settings.em.clone(),
-                sigma: ensemble.sigma,
-                gate_logit_penalty: config.matching_settings.optim.gate_logit_penalty,
-                ..config.told.clone()
-            };
-            Box::new(
-                Told::new(&told, obs_dim, action_dim, seeds).map_err(crate::error::models_key)?,
+                &config.matching_settings,
+                obs_dim,
+                action_dim,
+                seeds,
             )
-        }
+            .map_err(crate::error::models_key)?,
+        ),
     })
 }
 

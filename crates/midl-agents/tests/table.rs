@@ -12,7 +12,7 @@ use midl_envs::registry;
 
 /// A few dozen steps at tiny sizes: enough for updates, on any domain.
 fn tiny(domain: &str, method: &str, backbone: BackboneKind) -> Vec<String> {
-    [
+    let mut sets: Vec<String> = [
         format!("env.domain={domain}"),
         format!("method={method}"),
         format!("backbone={}", backbone.name()),
@@ -23,7 +23,6 @@ fn tiny(domain: &str, method: &str, backbone: BackboneKind) -> Vec<String> {
         "told.mlp_dim=16".into(),
         "told.horizon=2".into(),
         "ensemble.gate.hidden=[8]".into(),
-        "ensemble.member={ kind = \"mlp\", hidden = [16] }".into(),
         "agent.hidden_dim=16".into(),
         "pretrain.steps=120".into(),
         "pretrain.seed_steps=40".into(),
@@ -40,7 +39,12 @@ fn tiny(domain: &str, method: &str, backbone: BackboneKind) -> Vec<String> {
         "planner.iterations=1".into(),
         "planner.horizon=2".into(),
     ]
-    .into()
+    .into();
+    if backbone == BackboneKind::State {
+        // TOLD's members are its own MLPs (told.mlp_dim); the state ensemble's are set here.
+        sets.push("ensemble.member={ kind = \"mlp\", hidden = [16] }".into());
+    }
+    sets
 }
 
 /// Whether the last metrics row of `dir` has a backbone loss (an update happened).

@@ -8,8 +8,8 @@ use std::hint::black_box;
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use midl_core::rng::{below, uniform, Seeds};
 use midl_models::{
-    Batch, Ensemble, EnsembleConfig, MatchingConfig, MatchingSettings, MemberConfig, OptimConfig,
-    RewardConfig, RewardSettings, TransitionScores, WindMemberConfig,
+    Batch, Ensemble, EnsembleConfig, EnsembleTrainer, MatchingConfig, MatchingSettings,
+    MemberConfig, OptimConfig, RewardConfig, RewardSettings, TransitionScores, WindMemberConfig,
 };
 
 const BATCH: usize = 256;
@@ -59,7 +59,7 @@ fn bench(c: &mut Criterion) {
         ("update_shared", MatchingConfig::Shared),
     ] {
         let mut ens = ensemble();
-        let mut matching = kind.build(&settings, &ens).expect("valid settings");
+        let mut matching = EnsembleTrainer::new(kind, &settings, &ens).expect("valid settings");
         group.bench_function(name, |b| {
             b.iter(|| black_box(matching.update(&mut ens, &batch).expect("update")))
         });
