@@ -110,13 +110,27 @@ fn experiments(paper_only: bool) -> Vec<Experiment> {
     let mut list = vec![
         Experiment {
             name: "ump".into(),
-            label: "UMP (Disagreement, shared matching)".into(),
-            sets: sets(&["method=ump", "matching=shared"]),
+            label: "UMP (one dense model, Disagreement of its own four winds, D.3)".into(),
+            sets: sets(&["method=ump"]),
         },
         Experiment {
             name: "euclid".into(),
-            label: "EUCLID (per-skill matching)".into(),
+            label: "EUCLID (per-skill heads, Eq. 16 read as diversity, a head per quarter)".into(),
             sets: sets(&["method=euclid", "matching=skill"]),
+        },
+        Experiment {
+            name: "euclid-printed".into(),
+            label: "EUCLID, Eq. 16's ratio as printed".into(),
+            sets: sets(&[
+                "method=euclid",
+                "matching=skill",
+                "reward_settings.euclid.sign=printed",
+            ]),
+        },
+        Experiment {
+            name: "ump-moe".into(),
+            label: "UMP-MoE (the backbone's four gated members as the ensemble)".into(),
+            sets: sets(&["method=ump-moe", "matching=shared"]),
         },
         Experiment {
             name: "midl".into(),
@@ -136,8 +150,21 @@ fn experiments(paper_only: bool) -> Vec<Experiment> {
     ];
     if !paper_only {
         // The members' start: independent random directions instead of the spread default.
+        list.push(Experiment {
+            name: "ump-random".into(),
+            label: "UMP, random member start".into(),
+            sets: sets(&[
+                "method=ump",
+                "reward_settings.disagreement.member.init=random",
+            ]),
+        });
         for (name, label, method, matching) in [
-            ("ump-random", "UMP, random member start", "ump", "shared"),
+            (
+                "ump-moe-random",
+                "UMP-MoE, random member start",
+                "ump-moe",
+                "shared",
+            ),
             (
                 "midl-em-random",
                 "MIDL + EM, random member start",

@@ -8,10 +8,12 @@
 //!
 //! - `tensors.safetensors` (midl-core's layout, all `f32`): the backbone's learned state
 //!   (`backbone.*`: its stores and optimisers, as its [`Backbone::snapshot`] names them), the
-//!   skill policies' (`agent.*`) and the reward's own learner's (`reward.*`), every replay ring
-//!   (`replay.{skill}.*`) and the skill policies' latest batch (`transitions.*`);
+//!   agent's (`agent.*`) and the reward's own learners' (`reward.*`, as its
+//!   `IntrinsicReward::snapshot` names them), every replay ring (`replay.{skill}.*`) and the
+//!   agent's latest batch (`transitions.*`);
 //! - `state.json`: [`State`], every field named: the resolved config it belongs to, the phase,
 //!   the counters, every random stream's position, the environment's state and observation,
+//!   the current skill vector and the finetuning skill trials,
 //!   the replay rings' labels and counters, the snapshot's counters, the latest updates'
 //!   statistics, the metrics rows so far and the byte length of `metrics.csv` that holds them,
 //!   and the machine that wrote it. Every float is stored as its IEEE-754 bits, so nothing is
@@ -50,7 +52,7 @@ const TENSORS: &str = "tensors.safetensors";
 /// The rest of a checkpoint.
 const STATE: &str = "state.json";
 /// The version of the layout; a checkpoint of another version is refused.
-const FORMAT: u32 = 3;
+const FORMAT: u32 = 4;
 
 /// Floats as their IEEE-754 bits in JSON.
 mod bits {
@@ -248,6 +250,10 @@ pub(crate) struct State {
     env_state: Vec<f64>,
     #[serde(with = "bits::list")]
     obs: Vec<f64>,
+    /// The skill vector's `f32` bits.
+    skill_vector: Vec<u32>,
+    /// The finetuning trials' returns, as bits.
+    skill_returns: Vec<Option<u64>>,
     replay: Vec<RingState>,
     /// The snapshot's counters (optimiser steps, update counts), by name.
     counters: BTreeMap<String, u64>,
@@ -310,20 +316,20 @@ impl Trainer {
         if let Some(agent) = &self.agent {
             snap.absorb("agent", agent.snapshot());
         }
-        if let Some(reward) = self.reward.as_mut() {
-            if let Some((store, adam)) = reward.learned_state_mut() {
-                snap.put_store("reward", store);
-                snap.put_adam("reward_opt", adam, store);
-            }
+        if let Some(reward) = self.reward.as_ref() {
+            snap.absorb("reward", reward.snapshot());
         }
         let replay = self.replay.save(&mut snap);
         let t = &self.transitions;
         snap.put("transitions.s", t.s.clone());
         snap.put("transitions.a", t.a.clone());
         snap.put("transitions.s_next", t.s_next.clone());
+        if t.skill_dim() > 0 {
+            snap.put("transitions.skill", t.skill.clone());
+        }
         snap.put(
-            "transitions.not_done",
-            midl_core::Mat::from_fn(1, self.not_done.len(), |_, j| self.not_done[j]),
+            "transitions.discount",
+            midl_core::Mat::from_fn(1, self.discounts.len(), |_, j| self.discounts[j]),
         );
         let mut env_state = vec![0.0; self.env.state_dim()];
         self.env.state(&mut env_state);
@@ -346,6 +352,12 @@ impl Trainer {
             rng,
             env_state,
             obs: self.obs.clone(),
+            skill_vector: self.skill_vec.iter().map(|x| x.to_bits()).collect(),
+            skill_returns: self
+                .skill_returns
+                .iter()
+                .map(|r| r.map(f64::to_bits))
+                .collect(),
             replay,
             counters: std::mem::take(&mut snap.counters),
             transitions_skills: self.transitions.z.clone(),
@@ -412,6 +424,8 @@ impl Trainer {
             && st.obs.len() == self.obs.len()
             && st.rows.len() == st.episodes
             && st.transitions_skills.len() == self.transitions.len()
+            && st.skill_vector.len() == self.skill_vec.len()
+            && st.skill_returns.len() == self.skill_returns.len()
             && self.skills.contains(&st.skill)
             && self.skills.contains(&st.episode_skill);
         if !fits {
@@ -437,32 +451,42 @@ impl Trainer {
             part.finish().map_err(named)?;
         }
         if let Some(reward) = self.reward.as_mut() {
-            if let Some((store, adam)) = reward.learned_state_mut() {
-                snap.take_store("reward", store).map_err(named)?;
-                let params = store.clone();
-                snap.take_adam("reward_opt", adam, &params).map_err(named)?;
-            }
+            let mut part = snap.split_off("reward");
+            reward.restore(&mut part).map_err(named)?;
+            part.finish().map_err(named)?;
         }
         self.replay
             .restore(&mut snap, st.replay)
             .map_err(|reason| bad(&tensor_path, reason))?;
-        let (n, ds, da) = (
+        let (n, ds, da, dk) = (
             self.transitions.len(),
             self.transitions.state_dim(),
             self.transitions.action_dim(),
+            self.transitions.skill_dim(),
         );
         self.transitions.s = snap.take("transitions.s", (n, ds)).map_err(named)?;
         self.transitions.a = snap.take("transitions.a", (n, da)).map_err(named)?;
         self.transitions.s_next = snap.take("transitions.s_next", (n, ds)).map_err(named)?;
-        let nd = snap.take("transitions.not_done", (1, n)).map_err(named)?;
-        for (j, v) in self.not_done.iter_mut().enumerate() {
-            *v = nd[(0, j)];
+        if dk > 0 {
+            self.transitions.skill = snap.take("transitions.skill", (n, dk)).map_err(named)?;
+        }
+        let d = snap.take("transitions.discount", (1, n)).map_err(named)?;
+        for (j, v) in self.discounts.iter_mut().enumerate() {
+            *v = d[(0, j)];
         }
         self.transitions.z = st.transitions_skills;
         snap.finish().map_err(named)?;
 
         self.env.set_state(&st.env_state)?;
         self.obs.copy_from_slice(&st.obs);
+        for (v, b) in self.skill_vec.iter_mut().zip(&st.skill_vector) {
+            *v = f32::from_bits(*b);
+        }
+        self.skill_returns = st
+            .skill_returns
+            .iter()
+            .map(|r| r.map(f64::from_bits))
+            .collect();
         for (name, rng) in Streams::NAMES.iter().zip(self.rng.all_mut()) {
             let s = st
                 .rng
@@ -480,6 +504,7 @@ impl Trainer {
         self.episode_skill = st.episode_skill;
         self.episode_agent_steps = st.episode_agent_steps;
         self.checkpointed_at = st.checkpointed_at;
+        self.restore_cond();
         self.last = Last {
             update: st.last_update.into(),
             agent: st.last_agent.map(|a| crate::DdpgStats {

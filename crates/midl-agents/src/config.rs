@@ -30,9 +30,10 @@ use crate::ddpg::DdpgConfig;
 use crate::layered::{self, Schema};
 use crate::{methods, Error, Result};
 
-/// Which world model a run trains: the state-space ensemble (members on raw states; the toy's)
-/// or TD-MPC's TOLD (members on latents, with a policy and task heads to plan with). The one
-/// place this name becomes an implementation is [`crate::trainer::build_backbone`].
+/// Which world model a run trains: the state-space ensemble (members on raw states; the toy's),
+/// TD-MPC's TOLD (members on latents, with a policy and task heads to plan with), or none (the
+/// model-free methods, URLB's agents). The one place this name becomes an implementation is
+/// [`crate::trainer::build_backbone`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum BackboneKind {
@@ -41,6 +42,9 @@ pub enum BackboneKind {
     /// [`midl_models::Told`]. The default.
     #[default]
     Told,
+    /// [`midl_models::NoModel`]: no world model; the DDPG agent learns alone (the model-free
+    /// methods).
+    None,
 }
 
 impl BackboneKind {
@@ -49,6 +53,7 @@ impl BackboneKind {
         match self {
             BackboneKind::State => "state",
             BackboneKind::Told => "told",
+            BackboneKind::None => "none",
         }
     }
 }
@@ -174,7 +179,8 @@ pub struct PretrainConfig {
     /// Agent steps between two updates of the skill policies (URLB's DDPG); at least 1.
     /// Default 2 (URLB's `update_every_steps`).
     pub agent_update_every: usize,
-    /// Transitions per update of the skill policies; at least 1. Default 256.
+    /// Transitions per update of the skill policies; at least 1. Default 256 (URLB:
+    /// `batch_size` 1024).
     pub agent_batch_size: usize,
     /// Share of each skill-policy batch whose rows get a skill drawn uniformly from the
     /// skills that act by the skill policy, in place of the one that collected them, in
@@ -232,6 +238,12 @@ pub struct FinetuneConfig {
     pub eval_episodes: usize,
     /// Environment steps between checkpoints; 0 for none. Default 0.
     pub checkpoint_every: usize,
+    /// Agent steps between two DDPG updates of a model-free method; at least 1. Default 2
+    /// (URLB's `update_every_steps`).
+    pub agent_update_every: usize,
+    /// Transitions per DDPG update of a model-free method; at least 1. Default 256 (URLB:
+    /// `batch_size` 1024).
+    pub agent_batch_size: usize,
     /// The backbone's learning rate while finetuning; positive. Default the one it was built
     /// with (`told.lr`); paper Table 9 finetunes at 1e-3 after pretraining at 1e-4.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -249,6 +261,8 @@ impl Default for FinetuneConfig {
             updates: 1,
             eval_episodes: 3,
             checkpoint_every: 0,
+            agent_update_every: 2,
+            agent_batch_size: 256,
             lr: None,
         }
     }
@@ -266,7 +280,8 @@ pub struct RunConfig {
     pub threads: usize,
     /// A method of the method table ([`crate::methods`]). Default `midl`.
     pub method: String,
-    /// The world model. Default `told`.
+    /// The world model: `state`, `told`, or `none` for the model-free methods. Default
+    /// `told`.
     pub backbone: BackboneKind,
     /// How members and gate learn from the data: `skill` (F.2), `em` (G.1), `ot` (G.2) or
     /// `shared`. Default the method's for the backbone (the method table says which).
@@ -283,8 +298,9 @@ pub struct RunConfig {
     pub matching_settings: MatchingSettings,
     /// Settings of the intrinsic rewards (only the method's reward's table is read).
     pub reward_settings: RewardSettings,
-    /// The skill-conditioned policies `π(a|s, z)`: URLB's DDPG on raw observations, the skill
-    /// one-hot appended. Default hidden 256, lr 1e-4 (URLB), γ 0.99.
+    /// The skill-conditioned policies `π(a|s, z)`, and a model-free method's agent: URLB's
+    /// DDPG on raw observations, the skill's one-hot or vector appended. Default hidden 256,
+    /// lr 1e-4 (URLB), γ 0.99, one-step returns.
     pub agent: DdpgConfig,
     /// The finetuning planner.
     pub planner: PlannerConfig,
@@ -397,6 +413,12 @@ impl RunConfig {
         positive("threads", self.threads)?;
         let method = self.method_row()?;
         method.accepts(self.backbone, self.matching_for(method))?;
+        if self.backbone == BackboneKind::None && self.matching.is_some() {
+            return Err(Error::config(
+                "matching",
+                "backbone `none` has no members to match; remove the key",
+            ));
+        }
         for (key, v) in [
             ("env.action_repeat", self.env.action_repeat),
             ("env.episode_length", self.env.episode_length),
@@ -427,6 +449,8 @@ impl RunConfig {
         positive("finetune.update_every", f.update_every)?;
         positive("finetune.updates", f.updates)?;
         positive("finetune.eval_episodes", f.eval_episodes)?;
+        positive("finetune.agent_update_every", f.agent_update_every)?;
+        positive("finetune.agent_batch_size", f.agent_batch_size)?;
         if let Some(lr) = f.lr {
             if !(lr.is_finite() && lr > 0.0) {
                 return Err(Error::config(
@@ -518,6 +542,14 @@ mod tests {
             ("", &["agent.lr=0"], "agent.lr"),
             ("", &["method=dqn"], "method"),
             ("", &["method=ump", "matching=skill"], "matching"),
+            (
+                "",
+                &["method=diayn", "backbone=none", "matching=em"],
+                "matching",
+            ),
+            ("", &["method=diayn"], "backbone"),
+            ("", &["method=midl", "backbone=none"], "backbone"),
+            ("", &["agent.nstep=0"], "agent.nstep"),
             ("", &["ensemble.sigma=-1"], "ensemble.sigma"),
             ("", &["pretrain.steps=0"], "pretrain.steps"),
             ("", &["finetune.eval_episodes=0"], "finetune.eval_episodes"),

@@ -1,23 +1,27 @@
 //! Skill-conditioned DDPG, as URLB's `agent/ddpg.py` runs it on states.
 //!
-//! - Actor `π(a|s, z)`: the input is the state with the skill's one-hot appended; a trunk
+//! - Actor `π(a|s, z)`: the input is the state with the skill's vector appended (a one-hot for
+//!   skills that are indices, the method's own vector otherwise: URLB's `meta`); a trunk
 //!   `Linear → LayerNorm → tanh`, then `Linear → ReLU → Linear → tanh` gives the mean `μ` in
 //!   `[-1, 1]^A`. Acting adds Gaussian noise of a fixed std and clamps to `[-1, 1]` (URLB's
 //!   `TruncatedNormal.sample(clip=None)`).
 //! - Critic: the same trunk over `[s, z, a]`, then two heads `Linear → ReLU → Linear` giving
-//!   `Q1, Q2` (URLB's double-Q critic).
-//! - Critic update: `y = r + γ·(1 − terminal)·min(Q1⁻, Q2⁻)(s', a')` with `a' = μ(s', z)` plus
-//!   noise clipped at `stddev_clip`, `Q⁻` the target critic; loss `mean (Q1 − y)² + mean (Q2 − y)²`.
+//!   `Q1, Q2` (URLB's double-Q critic). With successor features (APS's `CriticSF`) each head
+//!   gives a vector `ψ` of the skill's width and `Q = ⟨z, ψ⟩`.
+//! - Critic update: `y = r + d·min(Q1⁻, Q2⁻)(s', a')` with `a' = μ(s', z)` plus noise clipped
+//!   at `stddev_clip`, `Q⁻` the target critic, and each row's discount `d` from the replay:
+//!   `γ^n` over `n = nstep` steps, 0 after a terminal state (URLB's `replay_buffer.py`, whose
+//!   `s'` is then `s_{t+n}` and `r` the discounted sum of the `n` rewards); loss
+//!   `mean (Q1 − y)² + mean (Q2 − y)²`.
 //! - Actor update: `−mean min(Q1, Q2)(s, a)` with `a = μ(s, z)` plus clipped noise; the clamp to
 //!   `[-1, 1]` passes the gradient straight through, as URLB's `_clamp` does.
 //! - Then the target critic moves toward the critic by Polyak averaging with `critic_target_tau`.
 //!
 //! Actions are in `[-1, 1]` on the network side; [`Ddpg::act`] scales them by the environment's
 //! action bound, and [`Ddpg::update`] divides the stored (environment) actions by it. The reward
-//! of a batch is computed by the caller (the intrinsic reward), as URLB does at update time.
-//! One-step TD targets: URLB uses 3-step returns, which with per-skill sub-buffers and an
-//! intrinsic reward computed on the sampled batch would need every intermediate transition's
-//! reward; the toy's episodes are long enough that one step loses little.
+//! of a batch is computed by the caller (the intrinsic reward, or the task's `n`-step return),
+//! as URLB does at update time: an intrinsic reward of `(s_t, a_t, s_{t+n})` then replaces the
+//! whole `n`-step return, as URLB's agents replace `extr_reward`.
 
 use midl_core::nn::{Activation, Init, LayerNorm, Linear, Mlp, MlpConfig, MlpWorkspace};
 use midl_core::optim::{polyak_update, Adam, AdamConfig};
@@ -52,6 +56,9 @@ pub struct DdpgConfig {
     /// Clip of the noise in the critic target and actor loss; non-negative. Default 0.3 (URLB
     /// `stddev_clip`).
     pub stddev_clip: f64,
+    /// `n` of the `n`-step TD target; at least 1. Default 1, for the toy's short episodes
+    /// (URLB `nstep`: 3, the `paper` presets').
+    pub nstep: usize,
 }
 
 impl Default for DdpgConfig {
@@ -63,6 +70,7 @@ impl Default for DdpgConfig {
             discount: 0.9,
             stddev: 0.2,
             stddev_clip: 0.3,
+            nstep: 1,
         }
     }
 }
@@ -73,6 +81,9 @@ impl DdpgConfig {
         let key = |k: &str| format!("{prefix}.{k}");
         if self.hidden_dim == 0 {
             return Err(Error::config(key("hidden_dim"), "must be at least 1"));
+        }
+        if self.nstep == 0 {
+            return Err(Error::config(key("nstep"), "must be at least 1"));
         }
         if !(self.lr.is_finite() && self.lr > 0.0) {
             return Err(Error::config(
@@ -186,11 +197,23 @@ struct Critic {
 }
 
 impl Critic {
+    /// `Q` of each head from its output `h: (n, q_dim)`: the value itself, or `⟨z, ψ⟩` with the
+    /// rows' skill vectors for successor features.
+    fn q_of(h: MatRef<'_, f32>, skill: MatRef<'_, f32>, sf: bool, i: usize) -> f32 {
+        if sf {
+            (0..h.ncols()).map(|j| h[(i, j)] * skill[(i, j)]).sum()
+        } else {
+            h[(i, 0)]
+        }
+    }
+
     /// `min(Q1, Q2)` without a tape into `out` (n), for the TD target.
     fn min_q_inference(
         &self,
         store: &ParamStore<f32>,
         x: MatRef<'_, f32>,
+        skill: MatRef<'_, f32>,
+        sf: bool,
         ws: &mut Workspace,
         out: &mut [f32],
     ) {
@@ -199,22 +222,36 @@ impl Critic {
             .q1
             .forward_inference(store, ws.trunk.as_ref(), &mut ws.mlp);
         for (i, o) in out.iter_mut().enumerate() {
-            *o = q1[(i, 0)];
+            *o = Self::q_of(q1, skill, sf, i);
         }
         let q2 = self
             .q2
             .forward_inference(store, ws.trunk.as_ref(), &mut ws.mlp);
         for (i, o) in out.iter_mut().enumerate() {
-            *o = o.min(q2[(i, 0)]);
+            *o = o.min(Self::q_of(q2, skill, sf, i));
         }
     }
 
-    fn forward(&self, tape: &mut Tape<f32>, store: &ParamStore<f32>, x: Var) -> (Var, Var) {
+    /// `(Q1, Q2)` on the tape, each `(n, 1)`; `skill` is the rows' skill vectors for successor
+    /// features.
+    fn forward(
+        &self,
+        tape: &mut Tape<f32>,
+        store: &ParamStore<f32>,
+        x: Var,
+        skill: Option<Var>,
+    ) -> (Var, Var) {
         let h = self.trunk.forward(tape, store, x);
-        (
-            self.q1.forward(tape, store, h),
-            self.q2.forward(tape, store, h),
-        )
+        let q1 = self.q1.forward(tape, store, h);
+        let q2 = self.q2.forward(tape, store, h);
+        match skill {
+            None => (q1, q2),
+            Some(w) => {
+                let p1 = tape.mul(q1, w);
+                let p2 = tape.mul(q2, w);
+                (tape.row_sum(p1), tape.row_sum(p2))
+            }
+        }
     }
 }
 
@@ -224,7 +261,8 @@ pub struct Ddpg {
     config: DdpgConfig,
     state_dim: usize,
     action_dim: usize,
-    num_skills: usize,
+    skill_dim: usize,
+    successor_features: bool,
     action_scale: f32,
     /// The action bound in `f64`, for acting: `a · bound` stays within the environment's
     /// bounds exactly, which `f32` rounding of a bound like 0.1 would not.
@@ -239,9 +277,9 @@ pub struct Ddpg {
     tape: Tape<f32>,
     actor_tape: Tape<f32>,
     ws: Workspace,
-    /// `[s, onehot(z)]` of the batch, then of `s'`: (n, state_dim + num_skills).
+    /// `[s, z]` of the batch, then of `s'`: (n, state_dim + skill_dim).
     x_actor: Mat<f32>,
-    /// `[s, onehot(z), a]`: (n, state_dim + num_skills + action_dim).
+    /// `[s, z, a]`: (n, state_dim + skill_dim + action_dim).
     x_critic: Mat<f32>,
     /// Noisy, clamped actions of the batch: (n, action_dim).
     actions: Mat<f32>,
@@ -252,21 +290,26 @@ pub struct Ddpg {
     x_act: Mat<f32>,
     /// Standard normal noise of one action.
     act_noise: Vec<f64>,
+    /// A one-hot skill matrix for [`policy_log_probs`](Self::policy_log_probs).
+    one_hot: Mat<f32>,
 }
 
 impl Ddpg {
     /// A fresh agent for states of `state_dim`, actions of `action_dim` in
-    /// `[-action_scale, action_scale]`, and skills `0..num_skills` (one-hot appended to the
-    /// state). Weights are drawn with `rng`.
+    /// `[-action_scale, action_scale]`, and skill vectors of `skill_dim` features (appended to
+    /// the state; 0 for an agent without skills); with `successor_features` the critic's heads
+    /// give `skill_dim` values and `Q = ⟨z, ψ⟩` (APS). Weights are drawn with `rng`.
     pub fn new(
         config: DdpgConfig,
         state_dim: usize,
         action_dim: usize,
-        num_skills: usize,
+        skill_dim: usize,
+        successor_features: bool,
         action_scale: f64,
         rng: &mut Rng,
     ) -> Self {
         let h = config.hidden_dim;
+        let q_dim = if successor_features { skill_dim } else { 1 };
         let head = |dims: &[usize], out: Activation| MlpConfig {
             activation: Activation::Relu,
             output_activation: out,
@@ -275,7 +318,7 @@ impl Ddpg {
         };
         let mut actor_store = ParamStore::new();
         let actor = Actor {
-            trunk: Trunk::new(&mut actor_store, "trunk", state_dim + num_skills, h, rng),
+            trunk: Trunk::new(&mut actor_store, "trunk", state_dim + skill_dim, h, rng),
             policy: Mlp::new(
                 &mut actor_store,
                 "policy",
@@ -288,20 +331,20 @@ impl Ddpg {
             trunk: Trunk::new(
                 &mut critic_store,
                 "trunk",
-                state_dim + num_skills + action_dim,
+                state_dim + skill_dim + action_dim,
                 h,
                 rng,
             ),
             q1: Mlp::new(
                 &mut critic_store,
                 "Q1",
-                &head(&[h, h, 1], Activation::Identity),
+                &head(&[h, h, q_dim], Activation::Identity),
                 rng,
             ),
             q2: Mlp::new(
                 &mut critic_store,
                 "Q2",
-                &head(&[h, h, 1], Activation::Identity),
+                &head(&[h, h, q_dim], Activation::Identity),
                 rng,
             ),
         };
@@ -316,7 +359,8 @@ impl Ddpg {
             config,
             state_dim,
             action_dim,
-            num_skills,
+            skill_dim,
+            successor_features: successor_features && skill_dim > 0,
             action_scale: action_scale as f32,
             action_bound: action_scale,
             actor,
@@ -332,8 +376,9 @@ impl Ddpg {
             noise: Vec::new(),
             target: Mat::new(),
             min_q: Vec::new(),
-            x_act: Mat::zeros(1, state_dim + num_skills),
+            x_act: Mat::zeros(1, state_dim + skill_dim),
             act_noise: vec![0.0; action_dim],
+            one_hot: Mat::new(),
         }
     }
 
@@ -342,8 +387,13 @@ impl Ddpg {
         &self.config
     }
 
+    /// Width of the skill vectors it is conditioned on.
+    pub fn skill_dim(&self) -> usize {
+        self.skill_dim
+    }
+
     /// The agent's learned state by name (`actor.*`, `critic.*`, `critic_target.*` and the
-    /// two Adams), for checkpoints.
+    /// two Adams), for checkpoints and for the model file a finetuning run loads.
     pub fn snapshot(&self) -> midl_core::snapshot::Snapshot {
         let mut snap = midl_core::snapshot::Snapshot::new();
         snap.put_store("actor", &self.actor_store);
@@ -369,28 +419,49 @@ impl Ddpg {
         snap.take_adam("critic_opt", &mut self.critic_opt, &self.critic_store)
     }
 
-    /// The action for state `s` and skill `z`, in environment units: the actor's mean plus
-    /// Gaussian noise of std `stddev` when `explore`, clamped to `[-1, 1]`, times the action
-    /// bound.
+    /// URLB's `DDPGAgent.init_from` with `init_critic`: the actor's weights and the critic's
+    /// trunk (`critic.trunk.*`) from a pretrained agent's [`snapshot`](Self::snapshot); the
+    /// critic's heads, the target critic and both optimisers stay as this agent drew them.
     ///
-    /// s: (state_dim), out: (action_dim).
+    /// # Errors
+    /// Naming the first tensor that is missing or misshapen (an agent of other sizes).
+    pub fn init_from(
+        &mut self,
+        pretrained: &midl_core::snapshot::Snapshot,
+    ) -> std::result::Result<(), midl_core::snapshot::SnapshotError> {
+        let mut snap = pretrained.clone();
+        snap.take_store("actor", &mut self.actor_store)?;
+        let trunk: Vec<_> = self
+            .critic_store
+            .ids()
+            .filter(|&id| self.critic_store.name(id).starts_with("trunk."))
+            .collect();
+        for id in trunk {
+            let v = self.critic_store.value(id);
+            let name = format!("critic.{}", self.critic_store.name(id));
+            let m = snap.take(&name, (v.nrows(), v.ncols()))?;
+            *self.critic_store.value_mut(id) = m;
+        }
+        Ok(())
+    }
+
+    /// The action for state `s` and skill vector `skill`, in environment units: the actor's
+    /// mean plus Gaussian noise of std `stddev` when `explore`, clamped to `[-1, 1]`, times the
+    /// action bound.
+    ///
+    /// s: (state_dim), skill: (skill_dim), out: (action_dim).
     #[track_caller]
-    pub fn act(&mut self, s: &[f64], z: usize, explore: bool, rng: &mut Rng, out: &mut [f64]) {
+    pub fn act(&mut self, s: &[f64], skill: &[f32], explore: bool, rng: &mut Rng, out: &mut [f64]) {
         assert_eq!(
-            (s.len(), out.len()),
-            (self.state_dim, self.action_dim),
+            (s.len(), skill.len(), out.len()),
+            (self.state_dim, self.skill_dim, self.action_dim),
             "Ddpg::act: lengths"
-        );
-        assert!(
-            z < self.num_skills,
-            "Ddpg::act: skill {z} of {}",
-            self.num_skills
         );
         for (j, &v) in s.iter().enumerate() {
             self.x_act[(0, j)] = v as f32;
         }
-        for k in 0..self.num_skills {
-            self.x_act[(0, self.state_dim + k)] = if k == z { 1.0 } else { 0.0 };
+        for (k, &v) in skill.iter().enumerate() {
+            self.x_act[(0, self.state_dim + k)] = v;
         }
         self.actor
             .trunk
@@ -412,37 +483,95 @@ impl Ddpg {
         }
     }
 
-    /// One critic step, one actor step and the target update on `batch` with the intrinsic
-    /// `reward` and the `not_done` mask of each row; `rng` draws the target and actor noise.
+    /// `log π(a_i|s_i, z)` of each row of `batch` (its `s` and stored action `a`) under each
+    /// index skill `z` in `skills` (one-hot of `skill_dim`), into `out: (n, skills.len())`:
+    /// the Gaussian of std `stddev` about the actor's mean, `−Σ_j (a_j/bound − μ_j)²/(2σ²) −
+    /// A·log(σ√(2π))` (the exploration noise before its clamp, as URLB's
+    /// `TruncatedNormal.log_prob` ignores it too). EUCLID's Eq. 16 reads these.
     ///
-    /// reward, not_done: (n).
+    /// # Panics
+    /// For a skill outside `0..skill_dim` or `stddev = 0`.
+    #[track_caller]
+    pub fn policy_log_probs(&mut self, batch: &Batch, skills: &[usize], out: &mut Mat<f32>) {
+        let (n, da) = (batch.len(), self.action_dim);
+        assert!(
+            skills.iter().all(|&z| z < self.skill_dim),
+            "Ddpg::policy_log_probs: skills {skills:?} of {}",
+            self.skill_dim
+        );
+        let sigma = self.config.stddev;
+        assert!(
+            sigma > 0.0,
+            "Ddpg::policy_log_probs: stddev 0 has no density"
+        );
+        out.resize_with(n, skills.len(), |_, _| 0.0);
+        let c = da as f64 * (sigma * (2.0 * std::f64::consts::PI).sqrt()).ln();
+        let inv = 1.0 / f64::from(self.action_scale);
+        for (col, &z) in skills.iter().enumerate() {
+            self.one_hot.resize_with(n, self.skill_dim, |_, _| 0.0);
+            for k in 0..self.skill_dim {
+                self.one_hot
+                    .col_as_slice_mut(k)
+                    .fill(if k == z { 1.0 } else { 0.0 });
+            }
+            fill_inputs(
+                &mut self.x_actor,
+                batch.s.as_ref(),
+                self.one_hot.as_ref(),
+                None,
+                1.0,
+            );
+            self.actor.trunk.forward_inference(
+                &self.actor_store,
+                self.x_actor.as_ref(),
+                &mut self.ws,
+            );
+            let mu = self.actor.policy.forward_inference(
+                &self.actor_store,
+                self.ws.trunk.as_ref(),
+                &mut self.ws.mlp,
+            );
+            for i in 0..n {
+                let sq: f64 = (0..da)
+                    .map(|j| (f64::from(batch.a[(i, j)]) * inv - f64::from(mu[(i, j)])).powi(2))
+                    .sum();
+                out[(i, col)] = (-sq / (2.0 * sigma * sigma) - c) as f32;
+            }
+        }
+    }
+
+    /// One critic step, one actor step and the target update on `batch` (its skill vectors
+    /// `batch.skill` condition both) with the `reward` and the discount `d` of each row (`γ^n`,
+    /// or 0 past a terminal state); `rng` draws the target and actor noise.
+    ///
+    /// reward, discount: (n).
     #[track_caller]
     pub fn update(
         &mut self,
         batch: &Batch,
         reward: &[f32],
-        not_done: &[f32],
+        discount: &[f32],
         rng: &mut Rng,
     ) -> Result<DdpgStats> {
         let n = batch.len();
         assert_eq!(
-            (reward.len(), not_done.len()),
+            (reward.len(), discount.len()),
             (n, n),
-            "Ddpg::update: one reward and mask per row"
+            "Ddpg::update: one reward and discount per row"
         );
-        let (da, nz) = (self.action_dim, self.num_skills);
+        assert_eq!(
+            batch.skill_dim(),
+            self.skill_dim,
+            "Ddpg::update: the batch's skill vectors have the wrong width"
+        );
+        let da = self.action_dim;
         let clip = self.config.stddev_clip as f32;
         let std = self.config.stddev as f32;
+        let sf = self.successor_features;
+        let skill = batch.skill.as_ref();
 
         // TD target from s': a' = μ(s', z) + clipped noise, then the target critic's min.
-        fill_inputs(
-            &mut self.x_actor,
-            batch.s_next.as_ref(),
-            &batch.z,
-            nz,
-            None,
-            1.0,
-        );
+        fill_inputs(&mut self.x_actor, batch.s_next.as_ref(), skill, None, 1.0);
         self.actor
             .trunk
             .forward_inference(&self.actor_store, self.x_actor.as_ref(), &mut self.ws);
@@ -463,8 +592,7 @@ impl Ddpg {
         fill_inputs(
             &mut self.x_critic,
             batch.s_next.as_ref(),
-            &batch.z,
-            nz,
+            skill,
             Some(self.actions.as_ref()),
             1.0,
         );
@@ -472,14 +600,15 @@ impl Ddpg {
         self.critic.min_q_inference(
             &self.critic_target,
             self.x_critic.as_ref(),
+            skill,
+            sf,
             &mut self.ws,
             &mut self.min_q,
         );
         self.target.resize_with(n, 1, |_, _| 0.0);
-        let gamma = self.config.discount as f32;
         let mut target_sum = 0.0f64;
         for i in 0..n {
-            let y = reward[i] + gamma * not_done[i] * self.min_q[i];
+            let y = reward[i] + discount[i] * self.min_q[i];
             self.target[(i, 0)] = y;
             target_sum += f64::from(y);
         }
@@ -488,15 +617,17 @@ impl Ddpg {
         fill_inputs(
             &mut self.x_critic,
             batch.s.as_ref(),
-            &batch.z,
-            nz,
+            skill,
             Some(batch.a.as_ref()),
             1.0 / self.action_scale,
         );
         self.tape.clear();
         let x = self.tape.constant(self.x_critic.as_ref());
         let y = self.tape.constant(self.target.as_ref());
-        let (q1, q2) = self.critic.forward(&mut self.tape, &self.critic_store, x);
+        let w = sf.then(|| self.tape.constant(skill));
+        let (q1, q2) = self
+            .critic
+            .forward(&mut self.tape, &self.critic_store, x, w);
         let e1 = self.tape.sub(q1, y);
         let e1 = self.tape.square(e1);
         let l1 = self.tape.mean(e1);
@@ -517,7 +648,7 @@ impl Ddpg {
 
         // Actor step: μ(s, z) on its own tape; the critic's gradient with respect to the action
         // (from a second tape, through the just-updated critic as URLB does) seeds it.
-        fill_inputs(&mut self.x_actor, batch.s.as_ref(), &batch.z, nz, None, 1.0);
+        fill_inputs(&mut self.x_actor, batch.s.as_ref(), skill, None, 1.0);
         self.actor_tape.clear();
         let xa = self.actor_tape.constant(self.x_actor.as_ref());
         let h = self
@@ -542,7 +673,10 @@ impl Ddpg {
         let sz = self.tape.constant(self.x_actor.as_ref());
         let a = self.tape.input(self.actions.as_ref());
         let x = self.tape.concat_cols(&[sz, a]);
-        let (q1, q2) = self.critic.forward(&mut self.tape, &self.critic_store, x);
+        let w = sf.then(|| self.tape.constant(skill));
+        let (q1, q2) = self
+            .critic
+            .forward(&mut self.tape, &self.critic_store, x, w);
         let q = self.tape.min(q1, q2);
         let q = self.tape.mean(q);
         let actor_loss = self.tape.neg(q);
@@ -573,16 +707,15 @@ impl Ddpg {
     }
 }
 
-/// Writes `[s, onehot(z), a·scale]` (or `[s, onehot(z)]` without `a`) into `x`, resizing it.
+/// Writes `[s, z, a·scale]` (or `[s, z]` without `a`) into `x`, resizing it.
 fn fill_inputs(
     x: &mut Mat<f32>,
     s: MatRef<'_, f32>,
-    z: &[usize],
-    nz: usize,
+    z: MatRef<'_, f32>,
     a: Option<MatRef<'_, f32>>,
     scale: f32,
 ) {
-    let (n, ds) = (s.nrows(), s.ncols());
+    let (n, ds, nz) = (s.nrows(), s.ncols(), z.ncols());
     let da = a.map_or(0, |a| a.ncols());
     x.resize_with(n, ds + nz + da, |_, _| 0.0);
     for j in 0..ds {
@@ -591,8 +724,8 @@ fn fill_inputs(
         }
     }
     for k in 0..nz {
-        for (i, &zi) in z.iter().enumerate() {
-            x[(i, ds + k)] = if zi == k { 1.0 } else { 0.0 };
+        for i in 0..n {
+            x[(i, ds + k)] = z[(i, k)];
         }
     }
     if let Some(a) = a {

@@ -1,6 +1,7 @@
 //! Evaluations that a domain adds to a run's metrics and result: one row of [`EVALUATIONS`]
 //! per domain that has one. The quadrant-wind toy's is wind recovery (paper Section 4.1,
-//! Table 1): the members' learned winds matched one-to-one with the true ones
+//! Table 1): the members' learned winds (the backbone's, or for UMP its Disagreement
+//! ensemble's) matched one-to-one with the true ones
 //! ([`crate::match_winds`]), the gate's accuracy against the true quadrant, and the quadrant
 //! each skill's data ends in (Figure 2).
 
@@ -25,6 +26,9 @@ pub struct EvalContext<'a> {
     pub skills: &'a [usize],
     /// The skill policies' latest batch, if they have updated.
     pub batch: Option<&'a Batch>,
+    /// The winds of the reward's own ensemble, when it has wind members (UMP's Disagreement
+    /// ensemble on the toy, the four models of Table 1); `None` to read the backbone's.
+    pub winds: Option<Vec<[f64; 2]>>,
 }
 
 /// A domain's evaluation; see the [module docs](self).
@@ -110,24 +114,29 @@ impl Evaluation for Winds {
     }
 
     fn row(&mut self, ctx: &mut EvalContext<'_>) -> Vec<f64> {
-        let Some(learned) = ctx.backbone.learned_winds() else {
+        let from_reward = ctx.winds.is_some();
+        let Some(learned) = ctx.winds.clone().or_else(|| ctx.backbone.learned_winds()) else {
             return vec![f64::NAN, f64::NAN, 0.0];
         };
         let m = match_winds(&self.true_winds, &learned, RECOVERY_TOLERANCE);
+        // The gate routes among the backbone's members; a reward's ensemble has none.
         let accuracy = match ctx.batch {
-            Some(batch) => self.gate_accuracy(ctx.backbone, batch, &m.member_of_wind),
-            None => f64::NAN,
+            Some(batch) if !from_reward => {
+                self.gate_accuracy(ctx.backbone, batch, &m.member_of_wind)
+            }
+            _ => f64::NAN,
         };
         vec![accuracy, m.max_distance, m.recovered_count as f64]
     }
 
     fn result(&mut self, ctx: &mut EvalContext<'_>) -> Map<String, Value> {
-        let learned = ctx.backbone.learned_winds();
+        let from_reward = ctx.winds.is_some();
+        let learned = ctx.winds.clone().or_else(|| ctx.backbone.learned_winds());
         let m = learned
             .as_ref()
             .map(|l| match_winds(&self.true_winds, l, RECOVERY_TOLERANCE));
         let accuracy = match (ctx.batch, &m) {
-            (Some(batch), Some(m)) => {
+            (Some(batch), Some(m)) if !from_reward => {
                 Some(self.gate_accuracy(ctx.backbone, batch, &m.member_of_wind))
             }
             _ => None,

@@ -13,7 +13,10 @@
 //!   `z'`), and by the DDPG policy with `z'`'s one-hot where it has none (the state-space
 //!   ensemble);
 //! - finetuning plans with the pretrained backbone (Algorithm 2); the Oracle, which does not
-//!   pretrain, finetunes a fresh one-member TOLD (plain TD-MPC).
+//!   pretrain, finetunes a fresh one-member TOLD (plain TD-MPC);
+//! - a model-free method (URLB's, on `backbone = "none"`) has no world model: the DDPG agent,
+//!   conditioned on the reward's skill vectors where it has any, learns in both phases, from
+//!   the intrinsic reward and then the task reward (see [`crate::trainer`]).
 
 use midl_models::{MatchingConfig, RewardConfig};
 
@@ -29,13 +32,16 @@ pub enum Skills {
     Z,
     /// `Z ∪ {z'}` (MIDL, Algorithm 1).
     ZAndExplore,
+    /// The DDPG agent alone, with the reward's skill vectors if it has any (URLB's agents,
+    /// model-free).
+    Agent,
 }
 
 impl Skills {
     /// The acting skills for `num_members` members, `z' = num_members`.
     pub fn list(self, num_members: usize) -> Vec<usize> {
         match self {
-            Skills::ExploreOnly => vec![num_members],
+            Skills::ExploreOnly | Skills::Agent => vec![num_members],
             Skills::Z => (0..num_members).collect(),
             Skills::ZAndExplore => (0..=num_members).collect(),
         }
@@ -47,6 +53,7 @@ impl Skills {
             Skills::ExploreOnly => "z' only".to_owned(),
             Skills::Z => format!("{num_members} skills, no z'"),
             Skills::ZAndExplore => format!("{num_members} skills and z'"),
+            Skills::Agent => "the agent's own skills".to_owned(),
         }
     }
 }
@@ -71,15 +78,25 @@ pub struct Method {
     /// Members of the fresh backbone a finetuning run without `--from` trains; `None` when the
     /// method needs a pretrained folder to finetune.
     pub from_scratch_members: Option<usize>,
+    /// Whether the backbone learns one dense dynamics model whatever `ensemble.num_members`
+    /// says (UMP, D.3: "UMP learns a dense dynamic model, while EUCLID and our MIDL learn an
+    /// ensemble").
+    pub dense: bool,
 }
 
 impl Method {
-    /// The default matching on `backbone`.
+    /// The default matching on `backbone` (`shared`, unread, without a world model).
     pub fn default_matching(&self, backbone: BackboneKind) -> MatchingConfig {
         match backbone {
             BackboneKind::State => self.matching[0],
             BackboneKind::Told => self.matching[1],
+            BackboneKind::None => MatchingConfig::Shared,
         }
+    }
+
+    /// Whether the method runs without a world model (URLB's agents).
+    pub fn model_free(&self) -> bool {
+        self.backbones == [BackboneKind::None]
     }
 
     /// Whether the method pretrains.
@@ -104,6 +121,9 @@ impl Method {
                 ),
             ));
         }
+        if backbone == BackboneKind::None {
+            return Ok(());
+        }
         if matching == MatchingConfig::Skill && !self.has_skills {
             return Err(Error::config(
                 "matching",
@@ -114,6 +134,21 @@ impl Method {
             ));
         }
         Ok(())
+    }
+}
+
+/// A model-free method of URLB: its reward, the DDPG agent alone, no world model.
+const fn urlb(name: &'static str, summary: &'static str, reward: RewardConfig) -> Method {
+    Method {
+        name,
+        summary,
+        reward: Some(reward),
+        skills: Skills::Agent,
+        backbones: &[BackboneKind::None],
+        matching: [MatchingConfig::Shared, MatchingConfig::Shared],
+        has_skills: false,
+        from_scratch_members: None,
+        dense: false,
     }
 }
 
@@ -130,27 +165,42 @@ pub const METHODS: &[Method] = &[
         matching: [MatchingConfig::Em, MatchingConfig::Skill],
         has_skills: true,
         from_scratch_members: None,
+        dense: false,
     },
     Method {
         name: "ump",
-        summary: "UMP (Section 4.2, D.3): TD-MPC pretrained with Disagreement, z' alone",
+        summary: "UMP (Section 4.2, D.3): TD-MPC pretrained with Disagreement, one dense model, z' alone",
         reward: Some(RewardConfig::Disagreement),
+        skills: Skills::ExploreOnly,
+        backbones: &[BackboneKind::State, BackboneKind::Told],
+        // One member: the matching has nothing to share out.
+        matching: [MatchingConfig::Shared, MatchingConfig::Em],
+        has_skills: false,
+        from_scratch_members: None,
+        dense: true,
+    },
+    Method {
+        name: "ump-moe",
+        summary: "UMP with its ensemble as the backbone: gated members trained as a mixture, their disagreement the reward",
+        reward: Some(RewardConfig::MemberDisagreement),
         skills: Skills::ExploreOnly,
         backbones: &[BackboneKind::State, BackboneKind::Told],
         // No skills to assign data by: the gated mixture on the toy, EM on TOLD.
         matching: [MatchingConfig::Shared, MatchingConfig::Em],
         has_skills: false,
         from_scratch_members: None,
+        dense: false,
     },
     Method {
         name: "euclid",
-        summary: "EUCLID (Eq. 16): skills Z with Disagreement plus a skill-diversity term",
+        summary: "EUCLID (Eq. 16, H.5): per-skill heads, their variance plus the policies' diversity, a new head every quarter",
         reward: Some(RewardConfig::Euclid),
         skills: Skills::Z,
         backbones: &[BackboneKind::State, BackboneKind::Told],
         matching: [MatchingConfig::Skill, MatchingConfig::Skill],
         has_skills: true,
         from_scratch_members: None,
+        dense: false,
     },
     Method {
         name: "oracle",
@@ -161,7 +211,48 @@ pub const METHODS: &[Method] = &[
         matching: [MatchingConfig::Em, MatchingConfig::Em],
         has_skills: false,
         from_scratch_members: Some(1),
+        dense: false,
     },
+    urlb(
+        "diayn",
+        "DIAYN (URLB agent/diayn.py): a skill discriminator's log-likelihood, 16 one-hot skills",
+        RewardConfig::Diayn,
+    ),
+    urlb(
+        "aps",
+        "APS (URLB agent/aps.py): particle entropy plus successor features, the task vector regressed for finetuning",
+        RewardConfig::Aps,
+    ),
+    urlb(
+        "disagreement",
+        "Disagreement (URLB agent/disagreement.py): the variance of five forward models",
+        RewardConfig::Disagreement,
+    ),
+    urlb(
+        "cic",
+        "CIC (cic agent/cic.py): particle entropy of a contrastive transition embedding",
+        RewardConfig::Cic,
+    ),
+    urlb(
+        "icm",
+        "ICM (URLB agent/icm.py): a forward model's error",
+        RewardConfig::Icm,
+    ),
+    urlb(
+        "rnd",
+        "RND (URLB agent/rnd.py): a predictor's error against a random network",
+        RewardConfig::Rnd,
+    ),
+    urlb(
+        "apt",
+        "APT (URLB agent/icm_apt.py): particle entropy of an ICM representation",
+        RewardConfig::Apt,
+    ),
+    urlb(
+        "smm",
+        "SMM (URLB agent/smm.py): a VAE's and a discriminator's error, 4 one-hot skills",
+        RewardConfig::Smm,
+    ),
 ];
 
 /// The row named `name`.
@@ -192,12 +283,21 @@ mod tests {
             for &b in m.backbones {
                 m.accepts(b, m.default_matching(b)).unwrap();
             }
+            // A model-free method's reward reads no members; every other's needs a model.
+            if let Some(r) = m.reward {
+                assert_eq!(
+                    m.model_free(),
+                    !r.reads_members() && m.skills == Skills::Agent,
+                    "{}",
+                    m.name
+                );
+            }
             assert_eq!(find(m.name).unwrap().name, m.name);
         }
         let err = find("dqn").unwrap_err().to_string();
         assert_eq!(
             err,
-            "config key `method`: `dqn` is not a method; the methods are midl, ump, euclid, oracle"
+            "config key `method`: `dqn` is not a method; the methods are midl, ump, ump-moe, euclid, oracle, diayn, aps, disagreement, cic, icm, rnd, apt, smm"
         );
     }
 }

@@ -9,6 +9,12 @@
 //!
 //! One ring per skill keeps each skill's latest data: a skill that acts rarely is not pushed out
 //! by the others, and on the toy member `z` fits what skill `z` does now.
+//!
+//! A step also keeps the skill vector it acted with (URLB's `meta`: DIAYN's one-hot, APS's task
+//! vector, CIC's skill), for methods whose skills are vectors. Transitions for DDPG can be
+//! `n`-step ones, as URLB's `replay_buffer.py` samples them: `(s_t, a_t, Σ_{j<n} γ^j r_{t+j},
+//! γ^n, s_{t+n})` from a window of `n` steps within one episode (a terminal state only at its
+//! end, which zeroes the discount).
 
 use midl_core::rng::{below, Rng};
 use midl_models::{Batch, SequenceBatch};
@@ -26,7 +32,8 @@ pub struct Replay {
 
 impl Replay {
     /// An empty replay for `skills` (the acting ones, each in `0..num_skills`), `capacity`
-    /// agent steps in all, shared evenly.
+    /// agent steps in all, shared evenly, each step with a skill vector of `meta_dim` features
+    /// (0 for methods whose skills are indices).
     ///
     /// # Panics
     /// With no skills, or a capacity below one step per skill.
@@ -36,6 +43,7 @@ impl Replay {
         capacity: usize,
         obs_dim: usize,
         action_dim: usize,
+        meta_dim: usize,
     ) -> Self {
         assert!(!skills.is_empty(), "Replay: no skill acts");
         let per = capacity / skills.len();
@@ -50,7 +58,7 @@ impl Replay {
         Self {
             rings: skills
                 .iter()
-                .map(|_| Ring::new(per, obs_dim, action_dim))
+                .map(|_| Ring::new(per, obs_dim, action_dim, meta_dim))
                 .collect(),
             ring_of,
             skill_of: skills.to_vec(),
@@ -81,16 +89,18 @@ impl Replay {
             .map_or(0, |r| self.rings[r].len)
     }
 
-    /// Stores one agent step of skill `skill` in episode `episode` (a counter the caller
-    /// increments per episode), overwriting the skill's oldest when its ring is full.
+    /// Stores one agent step of skill `skill` (acting with the skill vector `meta`) in episode
+    /// `episode` (a counter the caller increments per episode), overwriting the skill's oldest
+    /// when its ring is full.
     ///
     /// # Panics
-    /// For a skill that does not act.
+    /// For a skill that does not act, or `meta` of another width than the replay's.
     #[allow(clippy::too_many_arguments)]
     pub fn push(
         &mut self,
         episode: u64,
         skill: usize,
+        meta: &[f32],
         obs: &[f64],
         action: &[f64],
         reward: f64,
@@ -98,7 +108,9 @@ impl Replay {
         terminated: bool,
     ) {
         let r = self.ring_of[skill].expect("Replay::push: a skill that does not act");
-        self.rings[r].push(episode, skill, obs, action, reward, next_obs, terminated);
+        self.rings[r].push(
+            episode, skill, meta, obs, action, reward, next_obs, terminated,
+        );
     }
 
     /// Whether `n` windows of `horizon` steps can be drawn: some ring has an episode with that
@@ -124,18 +136,52 @@ impl Replay {
         }
     }
 
-    /// Fills `batch` with `batch.len()` single transitions drawn uniformly from all rings,
-    /// their skills, and `not_done` (0 after a terminal state).
-    pub fn sample_transitions(&self, rng: &mut Rng, batch: &mut Batch, not_done: &mut [f32]) {
+    /// Fills `batch` with `batch.len()` transitions of `nstep` steps drawn uniformly from all
+    /// rings (with one step, every held step; with more, every window of `nstep` steps within
+    /// one episode), with their skills and skill vectors; `reward` gets each row's
+    /// `Σ_{j<n} γ^j r_{t+j}` of the stored rewards and `discount` its `γ^n`, 0 when the window
+    /// ends in a terminal state.
+    ///
+    /// # Panics
+    /// If no window of `nstep` steps lies within one episode (callers keep episodes longer).
+    #[track_caller]
+    pub fn sample_transitions(
+        &self,
+        rng: &mut Rng,
+        nstep: usize,
+        gamma: f32,
+        batch: &mut Batch,
+        reward: &mut [f32],
+        discount: &mut [f32],
+    ) {
         let total = self.len();
-        for (i, nd) in not_done.iter_mut().enumerate().take(batch.len()) {
-            let mut k = below(rng, total);
-            let mut r = 0;
-            while k >= self.rings[r].len {
-                k -= self.rings[r].len;
-                r += 1;
-            }
-            *nd = self.rings[r].copy_transition(k, batch, i);
+        let n = batch.len();
+        assert_eq!(
+            (reward.len(), discount.len()),
+            (n, n),
+            "Replay::sample_transitions: a reward and a discount per row"
+        );
+        for i in 0..n {
+            let mut tries = 0;
+            let (r, k) = loop {
+                let mut k = below(rng, total);
+                let mut r = 0;
+                while k >= self.rings[r].len {
+                    k -= self.rings[r].len;
+                    r += 1;
+                }
+                if nstep == 1 || self.rings[r].window_ok(k, nstep) {
+                    break (r, k);
+                }
+                tries += 1;
+                assert!(
+                    tries < 100_000,
+                    "replay: no window of {nstep} steps within one episode"
+                );
+            };
+            let (rw, last_nd) = self.rings[r].copy_transition(k, nstep, gamma, batch, i);
+            reward[i] = rw;
+            discount[i] = gamma.powi(nstep as i32) * last_nd;
         }
     }
 
@@ -197,12 +243,15 @@ impl Replay {
             .zip(&self.skill_of)
             .map(|(ring, &z)| {
                 let raw = ring.raw();
-                let (c, o, a) = ring.dims();
+                let (c, o, a, md) = ring.dims();
                 let m = |d: &[f32], cols| midl_core::Mat::from_fn(c, cols, |i, j| d[i * cols + j]);
                 snap.put(format!("replay.{z}.obs"), m(&raw.obs, o));
                 snap.put(format!("replay.{z}.next_obs"), m(&raw.next_obs, o));
                 snap.put(format!("replay.{z}.actions"), m(&raw.actions, a));
                 snap.put(format!("replay.{z}.rewards"), m(&raw.rewards, 1));
+                if md > 0 {
+                    snap.put(format!("replay.{z}.meta"), m(&raw.meta, md));
+                }
                 let [len, next, run, longest_run] = raw.counters;
                 RingState {
                     skill: z,
@@ -236,7 +285,7 @@ impl Replay {
             return Err("its replay has other skills than this run's".into());
         }
         for (ring, st) in self.rings.iter_mut().zip(states) {
-            let (c, o, a) = ring.dims();
+            let (c, o, a, md) = ring.dims();
             let z = st.skill;
             let mut v = |name: &str, cols: usize| -> std::result::Result<Vec<f32>, String> {
                 let m = snap
@@ -252,6 +301,7 @@ impl Replay {
                 next_obs: v("next_obs", o)?,
                 actions: v("actions", a)?,
                 rewards: v("rewards", 1)?,
+                meta: if md > 0 { v("meta", md)? } else { Vec::new() },
                 skills: st.skills,
                 episodes: st.episodes,
                 terminated: st.terminated,
@@ -268,6 +318,7 @@ impl Replay {
 struct Ring {
     obs_dim: usize,
     action_dim: usize,
+    meta_dim: usize,
     capacity: usize,
     /// `s_t` of each slot: capacity × obs_dim.
     obs: Vec<f32>,
@@ -277,6 +328,8 @@ struct Ring {
     actions: Vec<f32>,
     /// The task reward of the step (0 when reward-free).
     rewards: Vec<f32>,
+    /// The skill vector the step acted with: capacity × meta_dim.
+    meta: Vec<f32>,
     /// The skill that acted.
     skills: Vec<usize>,
     /// The episode each slot belongs to (a counter).
@@ -294,15 +347,17 @@ struct Ring {
 
 impl Ring {
     /// An empty replay of `capacity` agent steps.
-    fn new(capacity: usize, obs_dim: usize, action_dim: usize) -> Self {
+    fn new(capacity: usize, obs_dim: usize, action_dim: usize, meta_dim: usize) -> Self {
         Ring {
             obs_dim,
             action_dim,
+            meta_dim,
             capacity,
             obs: vec![0.0; capacity * obs_dim],
             next_obs: vec![0.0; capacity * obs_dim],
             actions: vec![0.0; capacity * action_dim],
             rewards: vec![0.0; capacity],
+            meta: vec![0.0; capacity * meta_dim],
             skills: vec![0; capacity],
             episodes: vec![0; capacity],
             terminated: vec![false; capacity],
@@ -320,6 +375,7 @@ impl Ring {
         &mut self,
         episode: u64,
         skill: usize,
+        meta: &[f32],
         obs: &[f64],
         action: &[f64],
         reward: f64,
@@ -342,6 +398,9 @@ impl Ring {
             *dst = src as f32;
         }
         self.rewards[i] = reward as f32;
+        let m = self.meta_dim;
+        assert_eq!(meta.len(), m, "Replay::push: the skill vector's width");
+        self.meta[i * m..(i + 1) * m].copy_from_slice(meta);
         self.skills[i] = skill;
         self.episodes[i] = episode;
         self.terminated[i] = terminated;
@@ -419,24 +478,48 @@ impl Ring {
         }
     }
 
-    /// Copies the `k`-th oldest step into row `i` of `batch`; returns its `not_done` (0 after
-    /// a terminal state).
-    fn copy_transition(&self, k: usize, batch: &mut Batch, i: usize) -> f32 {
-        let (o, a) = (self.obs_dim, self.action_dim);
+    /// Copies the `n`-step transition from the `k`-th oldest step into row `i` of `batch`:
+    /// its `s`, `a`, skill and skill vector (when the replay keeps them; the batch's are left
+    /// to the caller otherwise), and `s'` of the window's last step; returns the
+    /// discounted sum of the window's rewards and the last step's `not_done` (0 after a
+    /// terminal state).
+    fn copy_transition(
+        &self,
+        k: usize,
+        n: usize,
+        gamma: f32,
+        batch: &mut Batch,
+        i: usize,
+    ) -> (f32, f32) {
+        let (o, a, m) = (self.obs_dim, self.action_dim, self.meta_dim);
         let s = self.slot(k);
+        let last = self.slot(k + n - 1);
         for j in 0..o {
             batch.s[(i, j)] = self.obs[s * o + j];
-            batch.s_next[(i, j)] = self.next_obs[s * o + j];
+            batch.s_next[(i, j)] = self.next_obs[last * o + j];
         }
         for j in 0..a {
             batch.a[(i, j)] = self.actions[s * a + j];
         }
-        batch.z[i] = self.skills[s];
-        if self.terminated[s] {
-            0.0
-        } else {
-            1.0
+        if m > 0 {
+            assert_eq!(
+                batch.skill_dim(),
+                m,
+                "replay: the batch's skill vectors' width"
+            );
+            for j in 0..m {
+                batch.skill[(i, j)] = self.meta[s * m + j];
+            }
         }
+        batch.z[i] = self.skills[s];
+        let mut reward = self.rewards[s];
+        let mut g = 1.0f32;
+        for t in 1..n {
+            g *= gamma;
+            reward += g * self.rewards[self.slot(k + t)];
+        }
+        let nd = if self.terminated[last] { 0.0 } else { 1.0 };
+        (reward, nd)
     }
 }
 
@@ -447,6 +530,7 @@ struct RawReplay {
     pub next_obs: Vec<f32>,
     pub actions: Vec<f32>,
     pub rewards: Vec<f32>,
+    pub meta: Vec<f32>,
     pub skills: Vec<usize>,
     pub episodes: Vec<u64>,
     pub terminated: Vec<bool>,
@@ -455,9 +539,9 @@ struct RawReplay {
 }
 
 impl Ring {
-    /// `(capacity, obs_dim, action_dim)`.
-    fn dims(&self) -> (usize, usize, usize) {
-        (self.capacity, self.obs_dim, self.action_dim)
+    /// `(capacity, obs_dim, action_dim, meta_dim)`.
+    fn dims(&self) -> (usize, usize, usize, usize) {
+        (self.capacity, self.obs_dim, self.action_dim, self.meta_dim)
     }
 
     /// A copy of the whole ring and its counters, for a checkpoint.
@@ -467,6 +551,7 @@ impl Ring {
             next_obs: self.next_obs.clone(),
             actions: self.actions.clone(),
             rewards: self.rewards.clone(),
+            meta: self.meta.clone(),
             skills: self.skills.clone(),
             episodes: self.episodes.clone(),
             terminated: self.terminated.clone(),
@@ -481,6 +566,7 @@ impl Ring {
         let fits = raw.obs.len() == self.obs.len()
             && raw.next_obs.len() == self.next_obs.len()
             && raw.actions.len() == self.actions.len()
+            && raw.meta.len() == self.meta.len()
             && [
                 raw.rewards.len(),
                 raw.skills.len(),
@@ -499,6 +585,7 @@ impl Ring {
         self.next_obs = raw.next_obs;
         self.actions = raw.actions;
         self.rewards = raw.rewards;
+        self.meta = raw.meta;
         self.skills = raw.skills;
         self.episodes = raw.episodes;
         self.terminated = raw.terminated;
@@ -516,13 +603,14 @@ mod tests {
     /// `capacity` each; step `t` observes `t`.
     fn filled(skills: usize, capacity: usize, episode_len: usize, steps: usize) -> Replay {
         let all: Vec<usize> = (0..skills).collect();
-        let mut r = Replay::new(&all, skills, skills * capacity, 1, 1);
+        let mut r = Replay::new(&all, skills, skills * capacity, 1, 1, 1);
         for t in 0..steps {
             let ep = (t / episode_len) as u64;
             let x = t as f64;
             r.push(
                 ep,
                 ep as usize % skills,
+                &[x as f32 * 2.0],
                 &[x],
                 &[x / 1000.0],
                 x,
@@ -570,18 +658,54 @@ mod tests {
     #[test]
     fn transitions_are_drawn_from_every_ring_with_their_skills() {
         let r = filled(3, 20, 7, 53);
-        let mut batch = Batch::zeros(256, 1, 1);
-        let mut nd = vec![0.0; 256];
-        r.sample_transitions(&mut Seeds::new(1).fork("replay", 0), &mut batch, &mut nd);
+        let mut batch = Batch::with_skill_dim(256, 1, 1, 1);
+        let (mut rw, mut d) = (vec![0.0; 256], vec![0.0; 256]);
+        r.sample_transitions(
+            &mut Seeds::new(1).fork("replay", 0),
+            1,
+            0.9,
+            &mut batch,
+            &mut rw,
+            &mut d,
+        );
         let mut seen = [0; 3];
         for i in 0..256 {
             let t = batch.s[(i, 0)] as usize;
             assert_eq!(batch.z[i], (t / 7) % 3);
             assert_eq!(batch.s_next[(i, 0)], batch.s[(i, 0)] + 1.0);
+            assert_eq!(batch.skill[(i, 0)], 2.0 * batch.s[(i, 0)]);
+            assert_eq!(rw[i], batch.s[(i, 0)]);
             seen[batch.z[i]] += 1;
         }
         assert!(seen.iter().all(|&n| n > 40), "{seen:?}");
-        assert!(nd.iter().all(|&x| x == 1.0));
+        assert!(d.iter().all(|&x| x == 0.9));
+    }
+
+    #[test]
+    fn n_step_transitions_sum_discounted_rewards_within_one_episode() {
+        // Step t observes t, earns t and leads to t + 1; episodes of 7 steps.
+        let r = filled(1, 40, 7, 40);
+        let mut batch = Batch::with_skill_dim(200, 1, 1, 1);
+        let (mut rw, mut d) = (vec![0.0; 200], vec![0.0; 200]);
+        r.sample_transitions(
+            &mut Seeds::new(2).fork("replay", 0),
+            3,
+            0.5,
+            &mut batch,
+            &mut rw,
+            &mut d,
+        );
+        for i in 0..200 {
+            let t = batch.s[(i, 0)];
+            assert_eq!(
+                (t as usize) / 7,
+                (t as usize + 2) / 7,
+                "the window left its episode at {t}"
+            );
+            assert_eq!(batch.s_next[(i, 0)], t + 3.0);
+            assert_eq!(rw[i], t + 0.5 * (t + 1.0) + 0.25 * (t + 2.0));
+            assert_eq!(d[i], 0.125);
+        }
     }
 
     #[test]
@@ -597,10 +721,10 @@ mod tests {
         let r = filled(3, 20, 7, 53);
         let mut snap = midl_core::snapshot::Snapshot::new();
         let states = r.save(&mut snap);
-        let mut back = Replay::new(&[0, 1, 2], 3, 60, 1, 1);
+        let mut back = Replay::new(&[0, 1, 2], 3, 60, 1, 1, 1);
         back.restore(&mut snap.clone(), states.clone()).unwrap();
         assert_eq!(format!("{back:?}"), format!("{r:?}"));
-        let mut other = Replay::new(&[0, 1], 3, 40, 1, 1);
+        let mut other = Replay::new(&[0, 1], 3, 40, 1, 1, 1);
         assert!(other.restore(&mut snap, states).is_err());
     }
 }

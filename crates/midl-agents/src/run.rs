@@ -13,7 +13,10 @@
 //! - `checkpoint/`: with `checkpoint_every = N`, everything a resume needs, replaced as a whole
 //!   ([`crate::checkpoint`]; [`resume`] continues from it);
 //! - at the end, the backbone's stores as `model.safetensors` (and TOLD's
-//!   `target.safetensors`), PyTorch's names and layout; `visits.csv` (`skill,x,y`) when
+//!   `target.safetensors`), PyTorch's names and layout; the DDPG agent's learned state as
+//!   `agent.safetensors` and the reward's (its own networks, optimisers and running
+//!   statistics) as `reward.safetensors`, where the run has them (a model-free method's
+//!   finetuning run starts from both); `visits.csv` (`skill,x,y`) when
 //!   `pretrain.visits_per_skill` asks for it;
 //! - `result.json`: the [`RunResult`], the last file written, so its presence marks a finished
 //!   run.
@@ -31,6 +34,46 @@ use crate::config::RunConfig;
 use crate::output::RunDir;
 use crate::trainer::{build_backbone, Phase, Trainer};
 use crate::{Error, Result};
+
+/// The agent's model file in a run folder.
+pub const AGENT_FILE: &str = "agent.safetensors";
+/// The reward's model file in a run folder.
+pub const REWARD_FILE: &str = "reward.safetensors";
+
+/// Writes `snap` to `path`: its tensors, and its counters as metadata `counter.{name}`.
+fn write_snapshot(path: &Path, snap: &midl_core::snapshot::Snapshot) -> Result<()> {
+    let refs: Vec<(&str, _)> = snap
+        .tensors
+        .iter()
+        .map(|(n, m)| (n.as_str(), m.as_ref()))
+        .collect();
+    let meta: checkpoint::Metadata = snap
+        .counters
+        .iter()
+        .map(|(n, c)| (format!("counter.{n}"), c.to_string()))
+        .collect();
+    checkpoint::save_tensors(path, &refs, &meta)?;
+    Ok(())
+}
+
+/// Reads what [`write_snapshot`] wrote.
+///
+/// # Errors
+/// An unreadable file, or a counter that is not a number.
+pub(crate) fn read_snapshot(path: &Path) -> Result<midl_core::snapshot::Snapshot> {
+    let (tensors, meta) = checkpoint::load_tensors::<f32>(path)?;
+    let mut counters = std::collections::BTreeMap::new();
+    for (k, v) in meta {
+        if let Some(name) = k.strip_prefix("counter.") {
+            let c = v.parse().map_err(|_| Error::Checkpoint {
+                path: path.to_owned(),
+                reason: format!("counter `{name}` = `{v}` is not a number"),
+            })?;
+            counters.insert(name.to_owned(), c);
+        }
+    }
+    Ok(midl_core::snapshot::Snapshot { tensors, counters })
+}
 
 /// The summary of a finished run, written as `result.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -394,6 +437,15 @@ fn complete(
             &checkpoint::Metadata::new(),
         )?;
     }
+    if let Some(agent) = trainer.agent() {
+        write_snapshot(&dir.path().join(AGENT_FILE), &agent.snapshot())?;
+    }
+    if let Some(reward) = trainer.reward() {
+        let snap = reward.snapshot();
+        if !snap.tensors.is_empty() {
+            write_snapshot(&dir.path().join(REWARD_FILE), &snap)?;
+        }
+    }
     let config = trainer.config().clone();
     let per = config.pretrain.visits_per_skill;
     if phase == Phase::Pretrain && per > 0 {
@@ -479,8 +531,9 @@ pub fn pretrain(config: &RunConfig, out: &Path, control: &RunControl) -> Result<
 
 /// The finetuning config of a run from the pretraining folder `from`: `config` with the
 /// pretrained run's method and backbone settings (`method`, `backbone`, `matching`,
-/// `ensemble`, `told`, `matching_settings`), which decide the model it loads; the written
-/// `config.toml` and `result.json` show them.
+/// `ensemble`, `told`, `matching_settings`, and the agent's and rewards' sizes, `agent` and
+/// `reward_settings`), which decide the model it loads; the written `config.toml` and
+/// `result.json` show them.
 fn from_pretrained(config: &RunConfig, from: &Path) -> Result<RunConfig> {
     let read = |name: &str| {
         let path = from.join(name);
@@ -519,6 +572,8 @@ fn from_pretrained(config: &RunConfig, from: &Path) -> Result<RunConfig> {
         ensemble: pre.ensemble,
         told: pre.told,
         matching_settings: pre.matching_settings,
+        agent: pre.agent,
+        reward_settings: pre.reward_settings,
         ..config.clone()
     })
 }
@@ -587,7 +642,10 @@ pub fn finetune(
     };
     crate::env::task(&config.env, Phase::Finetune)?;
     let backbone = finetune_backbone(&config, from)?;
-    let trainer = Trainer::new(&config, Phase::Finetune, backbone)?;
+    let mut trainer = Trainer::new(&config, Phase::Finetune, backbone)?;
+    if let Some(from) = from {
+        trainer.load_pretrained(from)?;
+    }
     let launch = Launch {
         phase: Phase::Finetune.name().into(),
         pretrained_from: from.map(|p| p.display().to_string()),
@@ -637,7 +695,10 @@ pub fn resume(out: &Path, control: &RunControl) -> Result<Outcome> {
             Phase::Finetune => {
                 // config.toml already holds the pretrained run's backbone settings.
                 let backbone = finetune_backbone(&config, from.as_deref())?;
-                let trainer = Trainer::new(&config, phase, backbone)?;
+                let mut trainer = Trainer::new(&config, phase, backbone)?;
+                if let Some(from) = from.as_deref() {
+                    trainer.load_pretrained(from)?;
+                }
                 let (dir, metrics) = prepare(&config, &launch, &trainer.header(), out)?;
                 complete(trainer, &launch, dir, metrics, control, None)
             }

@@ -31,6 +31,21 @@
 //! `finetune.updates` updates of model and policy on the task reward (lines 4–6). A run ends
 //! with `finetune.eval_episodes` episodes planned without exploration noise.
 //!
+//! # Model-free methods (URLB's agents on `backbone = "none"`)
+//!
+//! With no world model ([`midl_models::NoModel`]) the DDPG agent is the learner in both phases,
+//! as URLB's `pretrain.py` and `finetune.py` run it. The agent acts with the method's skill
+//! vector (the reward's [`SkillSpace`]: drawn from its prior at each episode start and every
+//! `every` agent steps; none for ICM, RND, APT and Disagreement), which the replay keeps with
+//! each step. Every `pretrain.agent_update_every` agent steps one DDPG step on `agent.nstep`-step
+//! transitions whose return is replaced by the intrinsic reward of `(s_t, a_t, s_{t+n})`, after
+//! the reward's own representation took its step on the same batch. Finetuning copies the
+//! pretrained actor and critic trunk into a fresh agent (URLB's `init_from`), acts uniformly at
+//! random for `finetune.seed_steps`, then takes DDPG steps on the task's `n`-step return; the
+//! skill is the method's finetuning skill ([`FinetuneSkill`]: DIAYN keeps drawing, CIC holds
+//! `0.5·1`, APS regresses its task vector from the task reward, SMM tries each skill for an
+//! episode and keeps the best). Evaluation acts with the actor's mean.
+//!
 //! All randomness comes from the run's seed through named streams ([`Streams::NAMES`]), so a
 //! run is a function of its config; with one thread it is reproducible bit for bit.
 
@@ -40,8 +55,8 @@ use midl_core::rng::{below, uniform, unit_f64, Rng, Seeds};
 use midl_core::Mat;
 use midl_envs::Env;
 use midl_models::{
-    Backbone, Batch, IntrinsicReward, SequenceBatch, StateBackbone, Told, TransitionScores,
-    UpdateStats,
+    Backbone, Batch, FinetuneSkill, IntrinsicReward, NoModel, SequenceBatch, SkillPrior,
+    SkillSpace, StateBackbone, Told, TransitionScores, UpdateStats,
 };
 use midl_plan::{Mode, Planner};
 
@@ -90,6 +105,8 @@ pub(crate) struct PhaseSettings {
     pub update_every: usize,
     pub updates: usize,
     pub checkpoint_every: usize,
+    pub agent_batch_size: usize,
+    pub agent_update_every: usize,
 }
 
 impl PhaseSettings {
@@ -105,6 +122,8 @@ impl PhaseSettings {
                     update_every: p.update_every,
                     updates: p.updates,
                     checkpoint_every: p.checkpoint_every,
+                    agent_batch_size: p.agent_batch_size,
+                    agent_update_every: p.agent_update_every,
                 }
             }
             Phase::Finetune => {
@@ -117,6 +136,8 @@ impl PhaseSettings {
                     update_every: f.update_every,
                     updates: f.updates,
                     checkpoint_every: f.checkpoint_every,
+                    agent_batch_size: f.agent_batch_size,
+                    agent_update_every: f.agent_update_every,
                 }
             }
         }
@@ -221,16 +242,17 @@ pub(crate) struct Streams {
     pub relabel: Rng,
     pub agent: Rng,
     pub eval: Rng,
+    pub reward: Rng,
 }
 
 impl Streams {
     /// The streams' names, in [`all_mut`](Self::all_mut)'s order.
-    pub const NAMES: [&'static str; 9] = [
-        "env", "act", "skill", "replay", "update", "plan", "relabel", "agent", "eval",
+    pub const NAMES: [&'static str; 10] = [
+        "env", "act", "skill", "replay", "update", "plan", "relabel", "agent", "eval", "reward",
     ];
 
     /// Every stream, in [`NAMES`](Self::NAMES)' order.
-    pub fn all_mut(&mut self) -> [&mut Rng; 9] {
+    pub fn all_mut(&mut self) -> [&mut Rng; 10] {
         [
             &mut self.env,
             &mut self.act,
@@ -241,6 +263,7 @@ impl Streams {
             &mut self.relabel,
             &mut self.agent,
             &mut self.eval,
+            &mut self.reward,
         ]
     }
 
@@ -256,6 +279,7 @@ impl Streams {
             relabel: f("relabel"),
             agent: f("agent"),
             eval: f("eval"),
+            reward: f("reward"),
         }
     }
 }
@@ -286,17 +310,27 @@ pub(crate) struct EpisodeLog {
 }
 
 impl EpisodeLog {
-    fn new(obs_dim: usize, action_dim: usize) -> Self {
+    fn new(obs_dim: usize, action_dim: usize, skill_dim: usize) -> Self {
         Self {
-            batch: Batch::zeros(0, obs_dim, action_dim),
+            batch: Batch::with_skill_dim(0, obs_dim, action_dim, skill_dim),
             len: 0,
         }
     }
 
-    fn push(&mut self, z: usize, s: &[f64], a: &[f64], s_next: &[f64]) {
+    fn push(&mut self, z: usize, meta: &[f32], s: &[f64], a: &[f64], s_next: &[f64]) {
         if self.len == self.batch.len() {
-            let (n, ds, da) = (self.len, self.batch.state_dim(), self.batch.action_dim());
-            let mut bigger = Batch::zeros((2 * n).max(64), ds, da);
+            let (n, ds, da, dk) = (
+                self.len,
+                self.batch.state_dim(),
+                self.batch.action_dim(),
+                self.batch.skill_dim(),
+            );
+            let mut bigger = Batch::with_skill_dim((2 * n).max(64), ds, da, dk);
+            bigger
+                .skill
+                .as_mut()
+                .subrows_mut(0, n)
+                .copy_from(self.batch.skill.as_ref());
             bigger
                 .s
                 .as_mut()
@@ -323,14 +357,18 @@ impl EpisodeLog {
         for (j, &aj) in a.iter().enumerate() {
             self.batch.a[(i, j)] = aj as f32;
         }
+        for (j, &m) in meta.iter().enumerate() {
+            self.batch.skill[(i, j)] = m;
+        }
         self.batch.z[i] = z;
         self.len += 1;
     }
 }
 
-/// Builds the backbone `config` asks for, with `members` members, for observations of
-/// `obs_dim` and actions of `action_dim` features, drawn from `seeds`: the one place the
-/// config's `backbone` becomes an implementation.
+/// Builds the backbone `config` asks for, with `members` members (one for a method that learns
+/// one dense model, [`Method::dense`]), for observations of `obs_dim` and actions of
+/// `action_dim` features, drawn from `seeds`: the one place the config's `backbone` becomes an
+/// implementation.
 ///
 /// # Errors
 /// A setting the backbone refuses, naming its key.
@@ -343,11 +381,13 @@ pub fn build_backbone(
     seeds: &Seeds,
 ) -> Result<Box<dyn Backbone>> {
     let matching = config.matching_for(method);
+    let members = if method.dense { 1 } else { members };
     let ensemble = midl_models::EnsembleConfig {
         num_members: members,
         ..config.ensemble.clone()
     };
     Ok(match config.backbone {
+        BackboneKind::None => Box::new(NoModel::new(obs_dim, action_dim)),
         BackboneKind::State => Box::new(
             StateBackbone::new(
                 &ensemble,
@@ -386,10 +426,14 @@ pub struct Trainer {
     pub(crate) settings: PhaseSettings,
     pub(crate) env: Box<dyn Env>,
     pub(crate) backbone: Box<dyn Backbone>,
-    /// The skill policies `π(a|s, z)` for the skills that act by them (pretraining only).
+    /// The DDPG agent: the skill policies `π(a|s, z)` of pretraining, and a model-free
+    /// method's learner in both phases.
     pub(crate) agent: Option<Ddpg>,
-    /// The method's intrinsic reward (pretraining only).
+    /// The method's intrinsic reward (pretraining; and finetuning a model-free method, for its
+    /// skills).
     pub(crate) reward: Option<Box<dyn IntrinsicReward>>,
+    /// The reward's skill vectors, for a method whose skills are vectors.
+    pub(crate) space: Option<SkillSpace>,
     pub(crate) planner: Option<Box<dyn Planner + Send>>,
     pub(crate) replay: Replay,
     pub(crate) rng: Streams,
@@ -398,6 +442,9 @@ pub struct Trainer {
     pub(crate) skills: Vec<usize>,
     /// The skills that act by the skill policies (what relabelling draws from).
     pub(crate) policy_skills: Vec<usize>,
+    /// Environment steps between two new skills of `Z` (EUCLID's new policy heads, H.5);
+    /// `None` when every skill acts from the start.
+    introduce_every: Option<usize>,
     action_low: Vec<f64>,
     action_high: Vec<f64>,
     // The agent's state.
@@ -411,6 +458,15 @@ pub struct Trainer {
     action_row: Mat<f32>,
     pub(crate) skill: usize,
     pub(crate) episode_skill: usize,
+    /// The skill vector of the current step, for a method whose skills are vectors (what the
+    /// replay keeps with the step); empty otherwise.
+    pub(crate) skill_vec: Vec<f32>,
+    /// What the agent's input appends to the state: the skill vector, or the one-hot of the
+    /// skill index (`skill_dim` of the agent), or nothing.
+    cond: Vec<f32>,
+    /// Finetuning by [`FinetuneSkill::BestEpisode`]: each one-hot skill's return of the episode
+    /// it was tried in.
+    pub(crate) skill_returns: Vec<Option<f64>>,
     pub(crate) episode_agent_steps: usize,
     pub(crate) env_steps: usize,
     pub(crate) agent_steps: u64,
@@ -423,9 +479,16 @@ pub struct Trainer {
     seq_batch: Batch,
     seq_rewards: Vec<f32>,
     pub(crate) transitions: Batch,
-    pub(crate) not_done: Vec<f32>,
+    /// Each row's discount `γ^n` (0 past a terminal state) of the agent's latest batch.
+    pub(crate) discounts: Vec<f32>,
+    /// Each row's `n`-step task return of the agent's latest batch.
+    task_rewards: Vec<f32>,
     scores: TransitionScores,
     rewards: Vec<f32>,
+    /// APS's regression batch.
+    regression: Batch,
+    regression_rewards: Vec<f32>,
+    regression_discounts: Vec<f32>,
     pub(crate) episode_log: EpisodeLog,
     episode_rewards: Vec<f32>,
     pub(crate) rows: Vec<Row>,
@@ -438,7 +501,9 @@ pub struct Trainer {
 
 impl Trainer {
     /// Builds the loop of `phase` on `backbone` (already holding any pretrained weights, with
-    /// fresh task heads for finetuning) and resets the environment.
+    /// fresh task heads for finetuning) and resets the environment. A model-free method's
+    /// finetuning run then loads its pretrained agent and reward with
+    /// [`load_pretrained`](Self::load_pretrained).
     ///
     /// # Errors
     /// A config error naming the key (a method that does not run in this phase or on this
@@ -451,7 +516,10 @@ impl Trainer {
         }
         let method = config.method_row()?;
         let settings = PhaseSettings::of(config, phase);
-        let env = crate::env::make(&config.env, phase, backbone.has_policy())?;
+        let k = backbone.num_members();
+        let has_policy = backbone.has_policy();
+        let model_free = k == 0;
+        let env = crate::env::make(&config.env, phase, has_policy || model_free)?;
         let spec = env.spec().clone();
         let (obs_dim, action_dim) = (spec.observation.dim(), spec.action.dim());
         assert_eq!(
@@ -462,8 +530,6 @@ impl Trainer {
             (obs_dim, action_dim),
             "Trainer: the backbone was built for another environment"
         );
-        let k = backbone.num_members();
-        let has_policy = backbone.has_policy();
         let symmetric = spec
             .action
             .low
@@ -478,6 +544,27 @@ impl Trainer {
         }
         let unit = spec.action.high.iter().all(|&h| h == 1.0);
         let seeds = Seeds::new(config.seed);
+        let build_reward = |kind: midl_models::RewardConfig| {
+            kind.build(
+                &config.reward_settings,
+                obs_dim,
+                action_dim,
+                k,
+                &seeds.child("reward"),
+            )
+            .map_err(crate::error::models_key)
+        };
+        let build_agent = |skill_dim: usize, sf: bool| {
+            Ddpg::new(
+                config.agent.clone(),
+                obs_dim,
+                action_dim,
+                skill_dim,
+                sf,
+                spec.action.high[0],
+                &mut seeds.fork("agent_init", 0),
+            )
+        };
         let (skills, agent, reward, planner) = match phase {
             Phase::Pretrain => {
                 let Some(reward_kind) = method.reward else {
@@ -500,26 +587,33 @@ impl Trainer {
                     ));
                 }
                 let skills = method.skills.list(k);
-                let by_policy: Vec<usize> = skills
-                    .iter()
-                    .copied()
-                    .filter(|&z| z < k || !has_policy)
-                    .collect();
-                let agent = (!by_policy.is_empty()).then(|| {
-                    let num_skills = if has_policy { k } else { k + 1 };
-                    Ddpg::new(
-                        config.agent.clone(),
-                        obs_dim,
-                        action_dim,
-                        num_skills,
-                        spec.action.high[0],
-                        &mut seeds.fork("agent_init", 0),
-                    )
+                let reward = build_reward(reward_kind)?;
+                let by_policy = skills.iter().any(|&z| z < k || !has_policy);
+                let agent = by_policy.then(|| {
+                    let (dim, sf) = match reward.skills() {
+                        Some(space) => (space.dim(), space.successor_features),
+                        None if model_free => (0, false),
+                        None => (if has_policy { k } else { k + 1 }, false),
+                    };
+                    build_agent(dim, sf)
                 });
-                let reward = reward_kind
-                    .build(&config.reward_settings, obs_dim, k, &seeds.child("reward"))
-                    .map_err(crate::error::models_key)?;
                 (skills, agent, Some(reward), None)
+            }
+            Phase::Finetune if model_free => {
+                let Some(reward_kind) = method.reward else {
+                    return Err(Error::config(
+                        "method",
+                        format!(
+                            "`{}` has no reward to pretrain a model-free agent",
+                            method.name
+                        ),
+                    ));
+                };
+                let reward = build_reward(reward_kind)?;
+                let (dim, sf) = reward
+                    .skills()
+                    .map_or((0, false), |s| (s.dim(), s.successor_features));
+                (vec![k], Some(build_agent(dim, sf)), Some(reward), None)
             }
             Phase::Finetune => {
                 if !has_policy {
@@ -546,11 +640,20 @@ impl Trainer {
                 (vec![k], None, None, Some(planner))
             }
         };
+        let space = reward.as_ref().and_then(|r| r.skills());
+        let meta_dim = space.map_or(0, |s| s.dim());
+        let skill_dim = agent.as_ref().map_or(0, Ddpg::skill_dim);
         let policy_skills: Vec<usize> = skills
             .iter()
             .copied()
             .filter(|&z| agent.is_some() && (z < k || !has_policy))
             .collect();
+        let introduce_every = match (phase, reward.as_ref().and_then(|r| r.new_skill_every())) {
+            (Phase::Pretrain, Some(share)) => {
+                Some(((share * settings.steps as f64) as usize).max(1))
+            }
+            _ => None,
+        };
         let per_skill = settings.replay_capacity / skills.len();
         let episode_steps = crate::env::episode_agent_steps(&config.env, phase)?;
         let table = match phase {
@@ -577,9 +680,26 @@ impl Trainer {
                 ),
             ));
         }
-        let nb = config.pretrain.agent_batch_size;
+        if agent.is_some() && config.agent.nstep >= episode_steps {
+            return Err(Error::config(
+                "agent.nstep",
+                format!(
+                    "{}-step returns need episodes longer than {episode_steps} agent steps",
+                    config.agent.nstep
+                ),
+            ));
+        }
+        let nb = settings.agent_batch_size;
         let evaluation = evaluate::for_domain(config)?;
         let latent_dim = midl_plan::Rollout::state_dim(backbone.as_ref());
+        let regression_rows = match space.map(|s| s.finetune) {
+            Some(FinetuneSkill::Regress { samples, .. }) if phase == Phase::Finetune => samples,
+            _ => 0,
+        };
+        let num_one_hot = match space.map(|s| s.prior) {
+            Some(SkillPrior::OneHot(n)) if phase == Phase::Finetune => n,
+            _ => 0,
+        };
         let mut trainer = Trainer {
             phase,
             config: config.clone(),
@@ -589,6 +709,7 @@ impl Trainer {
             backbone,
             agent,
             reward,
+            space,
             planner,
             replay: Replay::new(
                 &skills,
@@ -596,11 +717,13 @@ impl Trainer {
                 settings.replay_capacity,
                 obs_dim,
                 action_dim,
+                meta_dim,
             ),
             rng: Streams::new(&seeds),
             evaluation,
             skills,
             policy_skills,
+            introduce_every,
             action_low: spec.action.low.clone(),
             action_high: spec.action.high.clone(),
             obs: vec![0.0; obs_dim],
@@ -613,6 +736,9 @@ impl Trainer {
             action_row: Mat::zeros(1, action_dim),
             skill: k,
             episode_skill: k,
+            skill_vec: vec![0.0; meta_dim],
+            cond: vec![0.0; skill_dim],
+            skill_returns: vec![None; num_one_hot],
             episode_agent_steps: 0,
             env_steps: 0,
             agent_steps: 0,
@@ -621,13 +747,17 @@ impl Trainer {
             last: Last::default(),
             seq: SequenceBatch::zeros(h, settings.batch_size, obs_dim, action_dim),
             seq_scores: TransitionScores::new(),
-            seq_batch: Batch::zeros(h * settings.batch_size, obs_dim, action_dim),
+            seq_batch: Batch::with_skill_dim(h * settings.batch_size, obs_dim, action_dim, 0),
             seq_rewards: vec![0.0; h * settings.batch_size],
-            transitions: Batch::zeros(nb, obs_dim, action_dim),
-            not_done: vec![1.0; nb],
+            transitions: Batch::with_skill_dim(nb, obs_dim, action_dim, skill_dim),
+            discounts: vec![0.0; nb],
+            task_rewards: vec![0.0; nb],
             scores: TransitionScores::new(),
             rewards: vec![0.0; nb],
-            episode_log: EpisodeLog::new(obs_dim, action_dim),
+            regression: Batch::with_skill_dim(regression_rows, obs_dim, action_dim, meta_dim),
+            regression_rewards: vec![0.0; regression_rows],
+            regression_discounts: vec![0.0; regression_rows],
+            episode_log: EpisodeLog::new(obs_dim, action_dim, meta_dim),
             episode_rewards: Vec::new(),
             rows: Vec::new(),
             started: Instant::now(),
@@ -636,6 +766,40 @@ impl Trainer {
         };
         trainer.begin_episode()?;
         Ok(trainer)
+    }
+
+    /// Loads a model-free method's pretrained agent and reward from the pretraining folder
+    /// `from` (`agent.safetensors`, `reward.safetensors`): the actor and the critic's trunk
+    /// into this run's fresh agent (URLB's `init_from`), and the reward's whole learned state
+    /// (its representation, for APS's regression). Nothing for a run with a world model.
+    ///
+    /// # Errors
+    /// An unreadable file, or one of an agent of other sizes.
+    pub fn load_pretrained(&mut self, from: &std::path::Path) -> Result<()> {
+        if self.backbone.num_members() > 0 {
+            return Ok(());
+        }
+        if let Some(agent) = &mut self.agent {
+            let path = from.join(crate::run::AGENT_FILE);
+            let snap = crate::run::read_snapshot(&path)?;
+            agent.init_from(&snap).map_err(|e| Error::Checkpoint {
+                path: path.clone(),
+                reason: e.0,
+            })?;
+        }
+        if let Some(reward) = &mut self.reward {
+            let path = from.join(crate::run::REWARD_FILE);
+            if path.exists() {
+                let mut snap = crate::run::read_snapshot(&path)?;
+                reward.restore(&mut snap).map_err(|e| Error::Checkpoint {
+                    path: path.clone(),
+                    reason: e.0,
+                })?;
+            }
+        }
+        // The skill of the first episode was drawn before the reward was loaded; a model-free
+        // finetuning skill depends on nothing the reward learned before its first regression.
+        Ok(())
     }
 
     /// Whether the run has done its environment steps (it stops at the end of the episode
@@ -706,13 +870,110 @@ impl Trainer {
         every > 0 && !self.is_done() && self.env_steps - self.checkpointed_at >= every
     }
 
+    /// How many skills of `Z` act now: every skill, or, for a method that introduces them one
+    /// at a time (EUCLID, H.5), one more every `introduce_every` environment steps.
+    pub(crate) fn introduced(&self) -> usize {
+        let k = self.backbone.num_members();
+        match self.introduce_every {
+            Some(every) => (1 + self.env_steps / every).min(k),
+            None => k,
+        }
+    }
+
+    /// Whether skill `z` acts now.
+    fn acts_now(&self, z: usize) -> bool {
+        z >= self.backbone.num_members() || z < self.introduced()
+    }
+
     fn draw_skill(&mut self) {
-        self.skill = self.skills[below(&mut self.rng.skill, self.skills.len())];
+        let n = self.skills.iter().filter(|&&z| self.acts_now(z)).count();
+        let pick = below(&mut self.rng.skill, n);
+        self.skill = self
+            .skills
+            .iter()
+            .copied()
+            .filter(|&z| self.acts_now(z))
+            .nth(pick)
+            .expect("some skill acts");
+        self.set_cond();
+    }
+
+    /// Sets the agent's input from the restored skill and skill vector (checkpoints).
+    pub(crate) fn restore_cond(&mut self) {
+        self.set_cond();
+    }
+
+    /// The agent's input for the current skill: its vector, or the one-hot of its index.
+    fn set_cond(&mut self) {
+        if self.space.is_some() {
+            self.cond.copy_from_slice(&self.skill_vec);
+        } else if !self.cond.is_empty() {
+            let z = self.skill;
+            for (i, c) in self.cond.iter_mut().enumerate() {
+                *c = if i == z { 1.0 } else { 0.0 };
+            }
+        }
+    }
+
+    /// Draws the skill vector as the phase wants it (URLB's `init_meta`): from the prior when
+    /// pretraining; when finetuning by the method's [`FinetuneSkill`]. `episode_start` says
+    /// whether an episode begins (SMM's trials change skill only then).
+    fn draw_skill_vector(&mut self, episode_start: bool) {
+        let Some(space) = self.space else { return };
+        match (self.phase, space.finetune) {
+            (Phase::Pretrain, _) | (Phase::Finetune, FinetuneSkill::Prior) => {
+                space.prior.draw(&mut self.rng.skill, &mut self.skill_vec);
+            }
+            (Phase::Finetune, FinetuneSkill::Constant(c)) => self.skill_vec.fill(c as f32),
+            (Phase::Finetune, FinetuneSkill::Regress { after, .. }) => {
+                // Drawn until the first regression; the regressed vector is kept after it.
+                if self.agent_steps <= after as u64 {
+                    space.prior.draw(&mut self.rng.skill, &mut self.skill_vec);
+                }
+            }
+            (Phase::Finetune, FinetuneSkill::BestEpisode) => {
+                if episode_start {
+                    let untried: Vec<usize> = (0..self.skill_returns.len())
+                        .filter(|&z| self.skill_returns[z].is_none())
+                        .collect();
+                    let z = if untried.is_empty() {
+                        self.best_skill()
+                    } else {
+                        untried[below(&mut self.rng.skill, untried.len())]
+                    };
+                    self.skill_vec.fill(0.0);
+                    self.skill_vec[z] = 1.0;
+                }
+            }
+        }
+        self.set_cond();
+    }
+
+    /// The one-hot skill with the best trial return (the first on a tie).
+    fn best_skill(&self) -> usize {
+        (0..self.skill_returns.len())
+            .max_by(|&a, &b| {
+                let (x, y) = (
+                    self.skill_returns[a].unwrap_or(f64::NEG_INFINITY),
+                    self.skill_returns[b].unwrap_or(f64::NEG_INFINITY),
+                );
+                x.total_cmp(&y).then(b.cmp(&a))
+            })
+            .unwrap_or(0)
+    }
+
+    /// The hot skill of a one-hot skill vector, for the metrics rows.
+    fn hot_skill(&self) -> Option<usize> {
+        match self.space.map(|s| s.prior) {
+            Some(SkillPrior::OneHot(_)) => self.skill_vec.iter().position(|&x| x == 1.0),
+            _ => None,
+        }
     }
 
     pub(crate) fn begin_episode(&mut self) -> Result<()> {
         self.env.reset(&mut self.rng.env, &mut self.obs)?;
         self.draw_skill();
+        self.draw_skill_vector(true);
         self.episode_skill = self.skill;
         self.episode_agent_steps = 0;
         if let Some(p) = &mut self.planner {
@@ -752,7 +1013,7 @@ impl Trainer {
                     .agent
                     .as_mut()
                     .expect("skills of Z act by the skill policies");
-                agent.act(&obs, self.skill, true, &mut self.rng.act, &mut self.action);
+                agent.act(&obs, &self.cond, true, &mut self.rng.act, &mut self.action);
                 Ok(())
             }
             Phase::Pretrain => {
@@ -768,6 +1029,11 @@ impl Trainer {
                 for (j, dst) in self.action.iter_mut().enumerate() {
                     *dst = f64::from(self.action_row[(0, j)]);
                 }
+                Ok(())
+            }
+            Phase::Finetune if self.planner.is_none() => {
+                let agent = self.agent.as_mut().expect("a model-free run has its agent");
+                agent.act(&obs, &self.cond, true, &mut self.rng.act, &mut self.action);
                 Ok(())
             }
             Phase::Finetune => self.plan(&obs, Mode::Train),
@@ -813,7 +1079,9 @@ impl Trainer {
     }
 
     /// The method's reward for `z'` of every transition of the windows in `self.seq`, into
-    /// its rewards: what a backbone with a policy learns `π(·|z')` from in pretraining.
+    /// its rewards: what a backbone with a policy learns `π(·|z')` from in pretraining. A
+    /// reward that learns (UMP's Disagreement ensemble) takes its step on these transitions
+    /// first when no skill policy gives it batches of its own.
     fn relabel_windows(&mut self) -> Result<()> {
         let (b, h) = (self.seq.batch_size(), self.backbone.horizon());
         let k = self.backbone.num_members();
@@ -824,8 +1092,17 @@ impl Trainer {
             obs.subrows(b, h * b),
             &mut self.seq_scores,
         );
+        self.seq_scores
+            .policy_log_probs
+            .resize_with(0, 0, |_, _| 0.0);
+        self.seq_batch.s.copy_from(obs.subrows(0, h * b));
+        self.seq_batch.a.copy_from(self.seq.actions.as_ref());
+        self.seq_batch.s_next.copy_from(obs.subrows(b, h * b));
         self.seq_batch.z.fill(k);
         let reward = self.reward.as_mut().expect("pretraining has a reward");
+        if self.agent.is_none() {
+            reward.update(&self.seq_batch, &mut self.rng.reward)?;
+        }
         reward.reward(&self.seq_scores, &self.seq_batch, &mut self.seq_rewards)?;
         self.seq.rewards.copy_from_slice(&self.seq_rewards);
         Ok(())
@@ -850,59 +1127,134 @@ impl Trainer {
         Ok(())
     }
 
-    /// Gives rows of `transitions` a skill drawn uniformly from the policy skills: always for
-    /// a row whose skill does not act by the skill policies, else with probability
-    /// `pretrain.relabel_skills`.
+    /// Gives rows of `transitions` a skill drawn uniformly from the policy skills that act
+    /// now: always for a row whose skill does not act by the skill policies, else with
+    /// probability `pretrain.relabel_skills`.
     fn relabel_skills(&mut self) {
         let fraction = self.config.pretrain.relabel_skills;
-        let skills = &self.policy_skills;
+        let k = self.backbone.num_members();
+        let intro = self.introduced();
+        let acting = |z: usize| z >= k || z < intro;
+        let n = self.policy_skills.iter().filter(|&&z| acting(z)).count();
         for z in &mut self.transitions.z {
-            let foreign = !skills.contains(z);
+            let foreign = !self.policy_skills.contains(z) || !acting(*z);
             if foreign
                 || fraction >= 1.0
                 || (fraction > 0.0 && unit_f64(&mut self.rng.relabel) < fraction)
             {
-                *z = skills[below(&mut self.rng.relabel, skills.len())];
+                let pick = below(&mut self.rng.relabel, n);
+                *z = self
+                    .policy_skills
+                    .iter()
+                    .copied()
+                    .filter(|&z| acting(z))
+                    .nth(pick)
+                    .expect("some policy skill acts");
             }
         }
     }
 
-    /// One DDPG step of the skill policies on the method's intrinsic reward.
-    fn update_skills(&mut self) -> Result<()> {
+    /// One DDPG step on a batch of `agent.nstep`-step transitions: in pretraining on the
+    /// method's intrinsic reward (Eq. 8 for MIDL) under the backbone's scores, after the
+    /// reward's own step on the batch; when finetuning a model-free method on the task's
+    /// return.
+    fn update_agent(&mut self) -> Result<()> {
+        let gamma = self.config.agent.discount as f32;
         self.replay.sample_transitions(
             &mut self.rng.replay,
+            self.config.agent.nstep,
+            gamma,
             &mut self.transitions,
-            &mut self.not_done,
+            &mut self.task_rewards,
+            &mut self.discounts,
         );
+        if self.phase == Phase::Finetune {
+            let agent = self.agent.as_mut().expect("a model-free run has its agent");
+            self.last.skill_reward = self.task_rewards.iter().map(|&r| f64::from(r)).sum::<f64>()
+                / self.task_rewards.len() as f64;
+            self.last.agent = Some(agent.update(
+                &self.transitions,
+                &self.task_rewards,
+                &self.discounts,
+                &mut self.rng.agent,
+            )?);
+            return Ok(());
+        }
         let reward = self.reward.as_mut().expect("pretraining has a reward");
-        reward.update(&self.transitions)?;
-        self.relabel_skills();
+        reward.update(&self.transitions, &mut self.rng.reward)?;
+        if self.space.is_none() && self.backbone.num_members() > 0 {
+            self.relabel_skills();
+            // The skill policies read each row's skill as its one-hot.
+            let t = &mut self.transitions;
+            for c in 0..t.skill_dim() {
+                for (i, &z) in t.z.iter().enumerate() {
+                    t.skill[(i, c)] = if z == c { 1.0 } else { 0.0 };
+                }
+            }
+        }
         self.backbone.score(
             self.transitions.s.as_ref(),
             self.transitions.a.as_ref(),
             self.transitions.s_next.as_ref(),
             &mut self.scores,
         );
-        let reward = self.reward.as_mut().expect("pretraining has a reward");
-        reward.reward(&self.scores, &self.transitions, &mut self.rewards)?;
-        self.last.skill_reward =
-            self.rewards.iter().map(|&r| f64::from(r)).sum::<f64>() / self.rewards.len() as f64;
+        let intro = self.introduced();
         let agent = self
             .agent
             .as_mut()
             .expect("skills act by the skill policies");
+        let reward = self.reward.as_mut().expect("pretraining has a reward");
+        if reward.needs_policy_log_probs() {
+            let heads: Vec<usize> = (0..intro).collect();
+            agent.policy_log_probs(&self.transitions, &heads, &mut self.scores.policy_log_probs);
+        } else {
+            self.scores.policy_log_probs.resize_with(0, 0, |_, _| 0.0);
+        }
+        reward.reward(&self.scores, &self.transitions, &mut self.rewards)?;
+        self.last.skill_reward =
+            self.rewards.iter().map(|&r| f64::from(r)).sum::<f64>() / self.rewards.len() as f64;
         self.last.agent = Some(agent.update(
             &self.transitions,
             &self.rewards,
-            &self.not_done,
+            &self.discounts,
             &mut self.rng.agent,
         )?);
         Ok(())
     }
 
-    /// Σ of the method's intrinsic reward over the episode's transitions.
+    /// APS's regression of its task vector (URLB's `regress_meta`): `samples` transitions of
+    /// the replay, their `n`-step task returns, the reward's least squares into the skill
+    /// vector.
+    fn regress_skill(&mut self) -> Result<()> {
+        self.replay.sample_transitions(
+            &mut self.rng.replay,
+            self.config.agent.nstep,
+            self.config.agent.discount as f32,
+            &mut self.regression,
+            &mut self.regression_rewards,
+            &mut self.regression_discounts,
+        );
+        let reward = self
+            .reward
+            .as_mut()
+            .expect("a model-free run has its reward");
+        reward.task_skill(
+            &self.regression,
+            &self.regression_rewards,
+            &mut self.skill_vec,
+        )?;
+        self.set_cond();
+        Ok(())
+    }
+
+    /// Σ of the method's intrinsic reward over the episode's transitions (pretraining; NaN
+    /// otherwise).
     fn intrinsic_return(&mut self) -> Result<f64> {
         let n = self.episode_log.len;
+        if self.phase != Phase::Pretrain {
+            return Ok(f64::NAN);
+        }
+        let heads: Vec<usize> = (0..self.introduced()).collect();
         let Some(reward) = self.reward.as_mut() else {
             return Ok(f64::NAN);
         };
@@ -915,6 +1267,7 @@ impl Trainer {
             a: b.a.as_ref().subrows(0, n).to_owned(),
             s_next: b.s_next.as_ref().subrows(0, n).to_owned(),
             z: b.z[..n].to_vec(),
+            skill: b.skill.as_ref().subrows(0, n).to_owned(),
         };
         self.backbone.score(
             view.s.as_ref(),
@@ -922,8 +1275,17 @@ impl Trainer {
             view.s_next.as_ref(),
             &mut self.seq_scores,
         );
+        match self.agent.as_mut() {
+            Some(agent) if reward.needs_policy_log_probs() => {
+                agent.policy_log_probs(&view, &heads, &mut self.seq_scores.policy_log_probs);
+            }
+            _ => self
+                .seq_scores
+                .policy_log_probs
+                .resize_with(0, 0, |_, _| 0.0),
+        }
         self.episode_rewards.resize(n, 0.0);
-        reward.reward(&self.seq_scores, &view, &mut self.episode_rewards)?;
+        reward.reward_eval(&self.seq_scores, &view, &mut self.episode_rewards)?;
         Ok(self.episode_rewards.iter().map(|&r| f64::from(r)).sum())
     }
 
@@ -946,6 +1308,24 @@ impl Trainer {
         {
             self.draw_skill();
         }
+        if let Some(space) = self.space {
+            if space.every > 0
+                && self.episode_agent_steps > 0
+                && self.agent_steps.is_multiple_of(space.every as u64)
+            {
+                self.draw_skill_vector(false);
+            }
+            if let (Phase::Finetune, FinetuneSkill::Regress { after, every, .. }) =
+                (self.phase, space.finetune)
+            {
+                if self.agent_steps > after as u64
+                    && self.agent_steps.is_multiple_of(every as u64)
+                    && !self.replay.is_empty()
+                {
+                    self.regress_skill().map_err(at)?;
+                }
+            }
+        }
         self.act().map_err(at)?;
         let outcome = self
             .env
@@ -958,6 +1338,7 @@ impl Trainer {
         self.replay.push(
             self.episodes as u64,
             self.skill,
+            &self.skill_vec,
             &self.obs,
             &self.action,
             outcome.reward,
@@ -965,35 +1346,57 @@ impl Trainer {
             outcome.terminated,
         );
         if self.phase == Phase::Pretrain {
-            self.episode_log
-                .push(self.skill, &self.obs, &self.action, &self.next_obs);
+            self.episode_log.push(
+                self.skill,
+                &self.skill_vec,
+                &self.obs,
+                &self.action,
+                &self.next_obs,
+            );
         }
         let h = self.backbone.horizon();
         let due = self
             .agent_steps
             .is_multiple_of(self.settings.update_every as u64);
         if due
+            && self.backbone.num_members() > 0
             && self.env_steps > self.settings.seed_steps
             && self.replay.can_sample(h, self.settings.batch_size)
         {
             self.update_backbone().map_err(at)?;
         }
-        if self.phase == Phase::Pretrain
-            && self.agent.is_some()
+        let agent_learns = match self.phase {
+            Phase::Pretrain => self.agent.is_some(),
+            Phase::Finetune => self.agent.is_some() && self.planner.is_none(),
+        };
+        if agent_learns
             && self.env_steps > self.settings.seed_steps
-            && self.replay.len() >= self.config.pretrain.agent_batch_size
+            && self.replay.len() >= self.settings.agent_batch_size
+            && self.replay.can_sample(self.config.agent.nstep, 1)
             && self
                 .agent_steps
-                .is_multiple_of(self.config.pretrain.agent_update_every as u64)
+                .is_multiple_of(self.settings.agent_update_every as u64)
         {
-            self.update_skills().map_err(at)?;
+            self.update_agent().map_err(at)?;
         }
         if !outcome.done() {
             std::mem::swap(&mut self.obs, &mut self.next_obs);
             return Ok(None);
         }
         self.episodes += 1;
+        if let Some(z) = self.hot_skill() {
+            if self.phase == Phase::Finetune
+                && matches!(
+                    self.space.map(|s| s.finetune),
+                    Some(FinetuneSkill::BestEpisode)
+                )
+                && self.skill_returns[z].is_none()
+            {
+                self.skill_returns[z] = Some(self.episode_return);
+            }
+        }
         let intrinsic_return = self.intrinsic_return().map_err(at)?;
+        let winds = self.reward.as_ref().and_then(|r| r.learned_winds());
         let extra = match &mut self.evaluation {
             Some(e) => {
                 let mut ctx = EvalContext {
@@ -1001,16 +1404,21 @@ impl Trainer {
                     replay: &self.replay,
                     skills: &self.skills,
                     batch: self.last.agent.is_some().then_some(&self.transitions),
+                    winds,
                 };
                 e.row(&mut ctx)
             }
             None => Vec::new(),
         };
         let agent = self.last.agent;
+        let skill = match (self.phase, self.space) {
+            (Phase::Pretrain, None) if self.backbone.num_members() > 0 => Some(self.episode_skill),
+            _ => self.hot_skill(),
+        };
         let row = Row {
             step: self.env_steps,
             episode: self.episodes,
-            skill: (self.phase == Phase::Pretrain).then_some(self.episode_skill),
+            skill,
             episode_return: self.episode_return,
             intrinsic_return,
             update: self.last.update,
@@ -1031,23 +1439,55 @@ impl Trainer {
         crate::env::action_repeat(&self.config.env).unwrap_or(1)
     }
 
-    /// Runs `episodes` evaluation episodes with the planner in [`Mode::Eval`] (no exploration
-    /// noise, TD-MPC's `eval_mode`) on a fresh copy of the environment, and returns their
-    /// returns. Nothing is stored or updated.
+    /// Runs `episodes` evaluation episodes without exploration noise on a fresh copy of the
+    /// environment, and returns their returns: the planner in [`Mode::Eval`] (TD-MPC's
+    /// `eval_mode`), or a model-free agent's actor mean with its finetuning skill (a fresh
+    /// draw from the prior per episode where the skill is drawn, as URLB's `eval`). Nothing is
+    /// stored or updated.
     ///
     /// # Errors
     /// An environment or planner failure.
     pub fn evaluate(&mut self, episodes: usize) -> Result<Vec<f64>> {
+        let model_free = self.planner.is_none();
         let mut env = crate::env::make(&self.config.env, Phase::Finetune, true)?;
         let mut returns = Vec::with_capacity(episodes);
         let mut obs = vec![0.0; self.obs.len()];
         let mut next = vec![0.0; self.obs.len()];
+        if model_free {
+            if let Some(FinetuneSkill::BestEpisode) = self.space.map(|s| s.finetune) {
+                let z = self.best_skill();
+                self.skill_vec.fill(0.0);
+                self.skill_vec[z] = 1.0;
+                self.set_cond();
+            }
+        }
         for _ in 0..episodes {
             env.reset(&mut self.rng.eval, &mut obs)?;
-            self.planner.as_mut().expect("finetuning plans").reset();
+            if let Some(p) = self.planner.as_mut() {
+                p.reset();
+            }
+            if model_free {
+                if let Some(space) = self.space {
+                    if space.finetune == FinetuneSkill::Prior {
+                        space.prior.draw(&mut self.rng.eval, &mut self.skill_vec);
+                        self.set_cond();
+                    }
+                }
+            }
             let mut ret = 0.0;
             loop {
-                self.plan(&obs, Mode::Eval)?;
+                if model_free {
+                    let agent = self.agent.as_mut().expect("a model-free run has its agent");
+                    agent.act(
+                        &obs,
+                        &self.cond,
+                        false,
+                        &mut self.rng.eval,
+                        &mut self.action,
+                    );
+                } else {
+                    self.plan(&obs, Mode::Eval)?;
+                }
                 let outcome = env.step(&self.action, &mut next)?;
                 ret += outcome.reward;
                 std::mem::swap(&mut obs, &mut next);
@@ -1062,6 +1502,7 @@ impl Trainer {
 
     /// The domain evaluation's fields for `result.json`, if the domain has one.
     pub fn evaluation_result(&mut self) -> serde_json::Map<String, serde_json::Value> {
+        let winds = self.reward.as_ref().and_then(|r| r.learned_winds());
         match &mut self.evaluation {
             Some(e) => {
                 let mut ctx = EvalContext {
@@ -1069,10 +1510,21 @@ impl Trainer {
                     replay: &self.replay,
                     skills: &self.skills,
                     batch: self.last.agent.is_some().then_some(&self.transitions),
+                    winds,
                 };
                 e.result(&mut ctx)
             }
             None => serde_json::Map::new(),
         }
+    }
+
+    /// The agent, if the run has one (for the model file of a pretraining run).
+    pub fn agent(&self) -> Option<&Ddpg> {
+        self.agent.as_ref()
+    }
+
+    /// The intrinsic reward, if the run has one (for its model file).
+    pub fn reward(&self) -> Option<&dyn IntrinsicReward> {
+        self.reward.as_deref()
     }
 }

@@ -1,7 +1,7 @@
 //! The registry and the method table, walked whole: on every domain this build has, every
 //! method pretrains on every backbone it runs on (at least one update of the backbone and of the
-//! skill policies), finetunes where the backbone can plan, and is refused on the others with an
-//! error naming the pair.
+//! skill policies, or of the agent without a model), finetunes where the backbone can plan or
+//! the agent learns alone, and is refused on the others with an error naming the pair.
 
 mod common;
 
@@ -30,6 +30,7 @@ fn tiny(domain: &str, method: &str, backbone: BackboneKind) -> Vec<String> {
         "pretrain.batch_size=4".into(),
         "pretrain.agent_batch_size=8".into(),
         "pretrain.replay_capacity=500".into(),
+        "finetune.agent_batch_size=8".into(),
         "finetune.steps=80".into(),
         "finetune.seed_steps=40".into(),
         "finetune.batch_size=4".into(),
@@ -43,12 +44,17 @@ fn tiny(domain: &str, method: &str, backbone: BackboneKind) -> Vec<String> {
     .into()
 }
 
-/// Whether the last metrics row of `dir` has a backbone loss (an update happened).
-fn updated(dir: &std::path::Path) -> bool {
+/// Whether the last metrics row of `dir` has a backbone loss (an update happened), or without
+/// a world model an agent's critic loss.
+fn updated(dir: &std::path::Path, backbone: BackboneKind) -> bool {
     let text = String::from_utf8(read(dir, "metrics.csv")).unwrap();
     let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
     let last: Vec<&str> = text.lines().last().unwrap().split(',').collect();
-    let col = header.iter().position(|&c| c == "member_loss").unwrap();
+    let name = match backbone {
+        BackboneKind::None => "critic_loss",
+        _ => "member_loss",
+    };
+    let col = header.iter().position(|&c| c == name).unwrap();
     !last[col].is_empty()
 }
 
@@ -66,7 +72,7 @@ fn every_method_and_backbone_runs_or_is_refused_on_every_domain() {
             continue;
         }
         for method in METHODS {
-            for backbone in [BackboneKind::State, BackboneKind::Told] {
+            for backbone in [BackboneKind::State, BackboneKind::Told, BackboneKind::None] {
                 let sets = tiny(domain.name, method.name, backbone);
                 let refs: Vec<&str> = sets.iter().map(String::as_str).collect();
                 let tag = format!("{} {} {}", domain.name, method.name, backbone.name());
@@ -92,7 +98,7 @@ fn every_method_and_backbone_runs_or_is_refused_on_every_domain() {
                     );
                     assert_eq!(r.phase, "pretrain");
                     assert!(
-                        updated(&pre_dir),
+                        updated(&pre_dir, backbone),
                         "{tag}: no backbone update in pretraining"
                     );
                 } else {
@@ -113,13 +119,13 @@ fn every_method_and_backbone_runs_or_is_refused_on_every_domain() {
                     backbone,
                     finetune(&ft, from, &ft_dir, &RunControl::default()),
                 ) {
-                    (BackboneKind::Told, Ok(outcome)) => {
+                    (BackboneKind::Told | BackboneKind::None, Ok(outcome)) => {
                         let r = finished(outcome);
                         assert!(r.eval_return.unwrap().is_finite(), "{tag}");
-                        assert!(updated(&ft_dir), "{tag}: no update in finetuning");
+                        assert!(updated(&ft_dir, backbone), "{tag}: no update in finetuning");
                         ran += 1;
                     }
-                    (BackboneKind::Told, Err(e)) => {
+                    (BackboneKind::Told | BackboneKind::None, Err(e)) => {
                         panic!("{tag}: finetuning failed: {}", chain(&e))
                     }
                     (BackboneKind::State, Ok(_)) => panic!("{tag}: the state backbone finetuned"),
@@ -134,6 +140,6 @@ fn every_method_and_backbone_runs_or_is_refused_on_every_domain() {
             }
         }
     }
-    assert!(ran >= 5 * 3, "only {ran} finetuning runs");
+    assert!(ran >= 5 * 11, "only {ran} finetuning runs");
     let _ = std::fs::remove_dir_all(root);
 }

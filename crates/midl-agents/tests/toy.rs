@@ -106,23 +106,48 @@ fn midl_with_reseeding_em_resumes_exactly() {
 }
 
 #[test]
-fn ump_with_shared_matching_and_midl_with_ot_resume_exactly() {
+fn ump_its_mixture_variant_and_midl_with_ot_resume_exactly() {
+    // UMP's reward learns its own ensemble: the checkpoint must carry it and its Adam.
+    check("ump", &short(&["method=ump"]), &[350]);
     check(
-        "ump-shared",
-        &short(&["method=ump", "matching=shared"]),
+        "ump-moe",
+        &short(&["method=ump-moe", "matching=shared"]),
         &[350],
     );
     check("midl-ot", &short(&["method=midl", "matching=ot"]), &[650]);
 }
 
 #[test]
-fn euclid_with_its_discriminator_resumes_exactly() {
-    // EUCLID's reward learns a skill discriminator: the checkpoint must carry it and its Adam.
+fn euclid_resumes_exactly_across_its_new_policy_heads() {
+    // Heads join at 0, 250, 500 and 750 of the 1000 steps; stops before and after them.
     check(
         "euclid",
         &short(&["method=euclid", "matching=skill"]),
-        &[450],
+        &[200, 450],
     );
+    check(
+        "euclid-printed",
+        &short(&[
+            "method=euclid",
+            "matching=skill",
+            "reward_settings.euclid.sign=\"printed\"",
+        ]),
+        &[600],
+    );
+}
+
+#[test]
+fn umps_winds_are_its_ensembles_and_its_backbone_is_one_dense_model() {
+    let config = toy(&["method=ump", "pretrain.steps=300"]);
+    let root = scratch("ump-winds");
+    let r = finished(pretrain(&config, &root.join("pre"), &RunControl::default()).unwrap());
+    // Four winds, from the Disagreement ensemble; the backbone holds one member.
+    assert_eq!(r.evaluation["learned_winds"].as_array().unwrap().len(), 4);
+    assert!(r.evaluation["gate_accuracy"].is_null());
+    let model = read(&root.join("pre"), "model.safetensors");
+    let text = String::from_utf8_lossy(&model);
+    assert!(text.contains("members.0.") && !text.contains("members.1."));
+    std::fs::remove_dir_all(root).unwrap();
 }
 
 #[test]

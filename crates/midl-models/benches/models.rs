@@ -67,13 +67,14 @@ fn bench(c: &mut Criterion) {
     let ens = ensemble();
     for (name, kind) in [
         ("reward_midl", RewardConfig::Midl),
-        ("reward_disagreement", RewardConfig::Disagreement),
+        ("reward_disagreement", RewardConfig::MemberDisagreement),
         ("reward_euclid", RewardConfig::Euclid),
     ] {
         let mut reward = kind
             .build(
                 &RewardSettings::default(),
                 ens.state_dim(),
+                ens.action_dim(),
                 ens.num_members(),
                 &Seeds::new(0),
             )

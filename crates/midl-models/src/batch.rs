@@ -1,4 +1,5 @@
-//! A minibatch of transitions `(s, a, s', z)`, owned and reused across steps.
+//! A minibatch of transitions `(s, a, s', z)` and their skill vectors, owned and reused across
+//! steps.
 
 use midl_core::{Float, Mat};
 
@@ -9,6 +10,10 @@ use crate::{Error, Result};
 /// The buffers are plain owned matrices so that a replay buffer can sample into the same
 /// `Batch` every step without allocating. `z[i] == num_members` marks a row of the exploration
 /// skill `z'` (Algorithm 1), which has no member of its own.
+///
+/// Methods whose skills are vectors rather than member indices (URLB's DIAYN, APS, CIC, SMM:
+/// its `meta`) carry each row's vector in [`skill`](Self::skill); it has no columns for the
+/// others.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Batch<T: Float = f32> {
     /// States `s`: (n, state_dim).
@@ -19,17 +24,32 @@ pub struct Batch<T: Float = f32> {
     pub s_next: Mat<T>,
     /// The skill that collected each row, in `0..=num_members`: n entries.
     pub z: Vec<usize>,
+    /// The skill vector each row was collected with (a one-hot, APS's task `w`, CIC's `z`):
+    /// `(n, skill_dim)`, `(n, 0)` for methods whose skills are member indices.
+    pub skill: Mat<T>,
 }
 
 impl<T: Float> Batch<T> {
-    /// A batch of `n` zero transitions, all of skill 0, to be filled in place.
+    /// A batch of `n` zero transitions, all of skill 0, without skill vectors, to be filled in
+    /// place.
     pub fn zeros(n: usize, state_dim: usize, action_dim: usize) -> Self {
+        Self::with_skill_dim(n, state_dim, action_dim, 0)
+    }
+
+    /// A batch of `n` zero transitions with skill vectors of `skill_dim` features.
+    pub fn with_skill_dim(n: usize, state_dim: usize, action_dim: usize, skill_dim: usize) -> Self {
         Self {
             s: Mat::zeros(n, state_dim),
             a: Mat::zeros(n, action_dim),
             s_next: Mat::zeros(n, state_dim),
             z: vec![0; n],
+            skill: Mat::zeros(n, skill_dim),
         }
+    }
+
+    /// Width of the skill vectors (0 without).
+    pub fn skill_dim(&self) -> usize {
+        self.skill.ncols()
     }
 
     /// Number of transitions.
@@ -75,6 +95,7 @@ impl<T: Float> Batch<T> {
             (n, state_dim),
             "Batch: s_next must be (n, state_dim)"
         );
+        assert_eq!(self.skill.nrows(), n, "Batch: skill must have n rows");
         match self.z.iter().position(|&z| z > num_members) {
             Some(row) => Err(Error::SkillOutOfRange {
                 row,

@@ -98,9 +98,15 @@
 //!   1); rows of `z'` get pure Disagreement (Algorithm 1, line 7).
 //! - **Eq. 19** is the unbiased variance over members with the square restored, summed over
 //!   state dimensions.
-//! - **Eq. 16**: the diversity term's ratio is read as `log π(s|z)/π̃(s)` (the printed ratio
-//!   would reward sameness), i.e. `log q_φ(z|s') − log p(z)` with a learned discriminator, as
-//!   DIAYN ([`EuclidReward`]).
+//! - **Eq. 16**: the diversity term compares the skill policies' densities of the row's action,
+//!   read as `log π(a|s,z) − log π̃(a|s)` (whose expectation is a KL divergence that grows
+//!   with diversity; the printed ratio would reward sameness, and is kept as
+//!   [`DiversitySign::Printed`]); the variance is the heads' (the members', per-skill
+//!   matching), and a new policy head joins every quarter of the run (H.5's 500k of 2M).
+//! - **UMP** (Section 4.2, D.3): "TD-MPC pretrained with Disagreement" is one dense dynamics
+//!   model (a backbone of one member) with the exploration signal of [`Disagreement`], an
+//!   ensemble of forward models of its own trained on every transition; on the toy its
+//!   members are the four wind vectors that Table 1 reports.
 //! - **Wind members** start as a random direction with `‖v‖` equal to the fixed norm. They
 //!   learn well with `member_lr = 1e-2` (the default `1e-3` is TD-MPC's rate for MLPs): on
 //!   unlabelled toy data EM and the shared mixture then recover all four winds in 10 of 10
@@ -114,6 +120,7 @@ mod ensemble;
 mod error;
 pub mod matching;
 pub mod member;
+mod no_model;
 pub mod reward;
 pub mod scores;
 mod simd;
@@ -133,9 +140,14 @@ pub use matching::{
 pub use member::{
     Member, MemberConfig, MemberWorkspace, MlpMember, MlpMemberConfig, WindMember, WindMemberConfig,
 };
+pub use no_model::NoModel;
 pub use reward::{
-    Disagreement, DisagreementConfig, EuclidConfig, EuclidReward, IntrinsicReward, MidlReward,
-    MidlRewardConfig, RewardConfig, RewardSettings,
+    Aps, ApsConfig, Apt, AptConfig, Cic, CicConfig, Diayn, DiaynConfig, Disagreement,
+    DisagreementConfig, DisagreementLoss, DiversitySign, EuclidConfig, EuclidReward, FinetuneSkill,
+    Icm, IcmConfig, IntrinsicReward, KnnNormalisation, MemberDisagreement,
+    MemberDisagreementConfig, MidlReward, MidlRewardConfig, ParticleEntropy, ParticleEntropyConfig,
+    RewardConfig, RewardSettings, Rnd, RndConfig, RunningMeanVar, SkillPrior, SkillSpace, Smm,
+    SmmConfig, TaskRegression,
 };
 pub use scores::TransitionScores;
 pub use state::StateBackbone;

@@ -21,6 +21,11 @@ pub struct TransitionScores<T = f32> {
     pub mixture_log_probs: Vec<T>,
     /// The members' disagreement `Dis(s,a)` (Eq. 13, 19): `n`; zero with one member.
     pub disagreement: Vec<T>,
+    /// `log π(a|s,z)` of the skill policies for every skill `z ∈ Z`: `(n, K)`. No backbone
+    /// fills it: the training loop does, from its skill policies, for a reward that asks
+    /// ([`crate::IntrinsicReward::needs_policy_log_probs`], EUCLID's Eq. 16); `(0, 0)`
+    /// otherwise.
+    pub policy_log_probs: Mat<T>,
 }
 
 impl<T: Float> TransitionScores<T> {
@@ -31,6 +36,7 @@ impl<T: Float> TransitionScores<T> {
             gate_log_probs: Mat::new(),
             mixture_log_probs: Vec::new(),
             disagreement: Vec::new(),
+            policy_log_probs: Mat::new(),
         }
     }
 

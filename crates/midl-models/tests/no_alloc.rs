@@ -67,6 +67,7 @@ fn updates_and_rewards_allocate_nothing_after_warm_up() {
         ] {
             for reward in [
                 RewardConfig::Midl,
+                RewardConfig::MemberDisagreement,
                 RewardConfig::Disagreement,
                 RewardConfig::Euclid,
             ] {
@@ -74,12 +75,13 @@ fn updates_and_rewards_allocate_nothing_after_warm_up() {
                     .build(&MatchingSettings::default(), &ensemble)
                     .unwrap();
                 let mut r = reward
-                    .build(&RewardSettings::default(), 2, cfg.num_members, &seeds)
+                    .build(&RewardSettings::default(), 2, 2, cfg.num_members, &seeds)
                     .unwrap();
+                let mut noise = seeds.fork("reward", 0);
                 let mut step = |t: usize, ensemble: &mut Ensemble<f32>| {
                     fill(&mut batch, t);
                     m.update(ensemble, &batch).unwrap();
-                    r.update(&batch).unwrap();
+                    r.update(&batch, &mut noise).unwrap();
                     ensemble.evaluate(
                         batch.s.as_ref(),
                         batch.a.as_ref(),
@@ -103,6 +105,43 @@ fn updates_and_rewards_allocate_nothing_after_warm_up() {
                 );
             }
         }
+    }
+}
+
+/// The model-free rewards (URLB's) and UMP's Disagreement, each with its own networks: an
+/// update of the representation and the reward of a batch allocate nothing after warm-up.
+#[test]
+fn model_free_updates_and_rewards_allocate_nothing_after_warm_up() {
+    let seeds = Seeds::new(1);
+    for reward in RewardConfig::ALL.into_iter().filter(|r| !r.reads_members()) {
+        let mut r = reward
+            .build::<f32>(&RewardSettings::default(), 2, 2, 0, &seeds)
+            .unwrap();
+        let dim = r.skills().map_or(0, |s| s.dim());
+        let mut batch = Batch::with_skill_dim(64, 2, 2, dim);
+        let mut out = vec![0.0f32; 64];
+        let scores = TransitionScores::new();
+        let mut noise = seeds.fork("reward", 0);
+        let mut step = |t: usize| {
+            fill(&mut batch, t);
+            batch.z.fill(0);
+            for i in 0..64 {
+                for k in 0..dim {
+                    batch.skill[(i, k)] = if (i + t) % dim == k { 1.0 } else { 0.0 };
+                }
+            }
+            r.update(&batch, &mut noise).unwrap();
+            r.reward(&scores, &batch, &mut out).unwrap();
+        };
+        for t in 0..2 {
+            step(t);
+        }
+        let ((), n) = alloc_count::on_this_thread(|| {
+            for t in 2..7 {
+                step(t);
+            }
+        });
+        assert_eq!(n, 0, "{reward:?}: {n} allocations in 5 steps");
     }
 }
 

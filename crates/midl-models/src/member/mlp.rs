@@ -1,4 +1,5 @@
-//! A residual MLP member, `f(s, a) = s + MLP([s, a])`, for real environments.
+//! An MLP member, residual `f(s, a) = s + MLP([s, a])` (the default, for real environments)
+//! or direct `f(s, a) = MLP([s, a])` (URLB's Disagreement ensemble).
 
 use midl_core::nn::{Activation, Mlp, MlpConfig};
 use midl_core::rng::Rng;
@@ -20,6 +21,11 @@ pub struct MlpMemberConfig {
     pub activation: Activation,
     /// A layer norm after each hidden linear layer. Default off (TD-MPC's dynamics has none).
     pub layer_norm: bool,
+    /// Whether the network predicts the change of state, `f = s + MLP([s, a])` (default
+    /// `true`, usual for dynamics models: an untrained member starts near the identity), or
+    /// `s'` itself, `f = MLP([s, a])`, as URLB's Disagreement and ICM forward models do
+    /// (`agent/disagreement.py`).
+    pub residual: bool,
 }
 
 impl Default for MlpMemberConfig {
@@ -28,6 +34,7 @@ impl Default for MlpMemberConfig {
             hidden: vec![512, 512],
             activation: Activation::Elu,
             layer_norm: false,
+            residual: true,
         }
     }
 }
@@ -47,7 +54,8 @@ impl MlpMemberConfig {
 }
 
 /// `f(s, a) = s + MLP([s, a])`: the network predicts the change of state, as is usual for
-/// dynamics models, so an untrained member starts near the identity. Parameters are
+/// dynamics models, so an untrained member starts near the identity; or, with
+/// [`MlpMemberConfig::residual`] off, `f(s, a) = MLP([s, a])`. Parameters are
 /// `{prefix}.0.weight`, `{prefix}.0.bias`, ... in `torch.nn.Sequential` numbering (see
 /// [`Mlp::new`]).
 #[derive(Clone, Debug, PartialEq)]
@@ -56,6 +64,7 @@ pub struct MlpMember {
     params: Vec<ParamId>,
     state_dim: usize,
     action_dim: usize,
+    residual: bool,
 }
 
 impl MlpMember {
@@ -88,10 +97,11 @@ impl MlpMember {
             params,
             state_dim,
             action_dim,
+            residual: cfg.residual,
         }
     }
 
-    /// The network that predicts `s' − s`.
+    /// The network (it predicts `s' − s` when residual, else `s'`).
     pub fn mlp(&self) -> &Mlp {
         &self.mlp
     }
@@ -116,7 +126,11 @@ impl<T: Float> Member<T> for MlpMember {
         );
         let sa = tape.concat_cols(&[s, a]);
         let delta = self.mlp.forward(tape, store, sa);
-        tape.add(s, delta)
+        if self.residual {
+            tape.add(s, delta)
+        } else {
+            delta
+        }
     }
 
     #[track_caller]
@@ -145,7 +159,11 @@ impl<T: Float> Member<T> for MlpMember {
         for j in 0..ds {
             let o = out.col_as_slice_mut(j);
             for (i, o) in o.iter_mut().enumerate() {
-                *o = s[(i, j)] + delta[(i, j)];
+                *o = if self.residual {
+                    s[(i, j)] + delta[(i, j)]
+                } else {
+                    delta[(i, j)]
+                };
             }
         }
     }

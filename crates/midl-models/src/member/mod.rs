@@ -84,7 +84,7 @@ impl<T: Float> Default for MemberWorkspace<T> {
 pub enum MemberConfig {
     /// A learnable wind vector of fixed norm, `s' = s + a + w` (the toy, paper H.2).
     Wind(WindMemberConfig),
-    /// A residual MLP, `s' = s + MLP([s, a])`.
+    /// An MLP, residual `s' = s + MLP([s, a])` by default.
     Mlp(MlpMemberConfig),
 }
 

@@ -1,37 +1,43 @@
-//! EUCLID's intrinsic reward (Yuan et al., 2023; paper Eq. 16): disagreement plus a skill
-//! diversity term, the latter from a learned skill discriminator.
+//! EUCLID's intrinsic reward (Yuan et al., 2023; paper Eq. 16, D.3, H.5): the variance of its
+//! multi-head dynamics model plus a diversity term between the skills' policies.
 
-use midl_core::dist::log_softmax_values;
-use midl_core::nn::{Activation, Mlp, MlpConfig, MlpWorkspace};
-use midl_core::optim::{Adam, AdamConfig};
-use midl_core::rng::Seeds;
-use midl_core::{Float, Mat, ParamStore, Tape};
+use midl_core::Float;
 use serde::{Deserialize, Serialize};
 
 use super::{check_finite, check_out, check_rows, IntrinsicReward};
 use crate::error::invalid;
-use crate::{Batch, Error, Result, TransitionScores};
+use crate::{Batch, Result, TransitionScores};
+
+/// Which way the ratio of Eq. 16's diversity term is read.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum DiversitySign {
+    /// `log π(a|s,z) − log π̃(a|s)`: its expectation under skill z's own actions is
+    /// `KL(π(·|s,z) ‖ π̃(·|s)) ≥ 0`, largest when z acts unlike the average of the skills, the
+    /// purpose D.3 states ("encourage the diversity of skill by regulating with the
+    /// KL-divergence between conditional policies"). The default.
+    #[default]
+    Diverse,
+    /// `log π̃(a|s) − log π(a|s,z)`, the ratio as Eq. 16 prints it: its expectation is
+    /// `−KL(π(·|s,z) ‖ π̃(·|s)) ≤ 0`, so maximising it draws every skill to the average.
+    Printed,
+}
 
 /// Settings of [`EuclidReward`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct EuclidConfig {
-    /// Weight of the disagreement term; finite. Default `1.0` (Eq. 16 is a proportionality with
+    /// Weight of the heads' variance; finite. Default 1 (Eq. 16 is a proportionality with
     /// both terms unweighted).
     pub disagreement_scale: f64,
-    /// Weight of the skill-diversity term; finite. Default `1.0`, as URLB's `diayn_scale`.
+    /// Weight of the diversity term; finite. Default 1.
     pub diversity_scale: f64,
-    /// Hidden widths of the discriminator `q_φ(z|s)`; each positive. Default `[64]`, small
-    /// enough for the toy (URLB's DIAYN uses `[1024, 1024]` on DeepMind Control).
-    pub hidden: Vec<usize>,
-    /// Non-linearity of the discriminator. Default ReLU, as URLB's DIAYN.
-    pub activation: Activation,
-    /// Adam's learning rate for the discriminator; positive. Default `1e-4`, URLB's rate for
-    /// auxiliary networks.
-    pub lr: f64,
-    /// Whether the discriminator reads the next state `s'` (default `true`, as URLB's DIAYN
-    /// rewards the state reached) or the state `s` that Eq. 16 writes.
-    pub next_state: bool,
+    /// How the ratio is read. Default [`DiversitySign::Diverse`].
+    pub sign: DiversitySign,
+    /// The share of pretraining between two new policy heads: skill `i` acts from `i ·
+    /// new_head_every · steps` on; in `[0, 1]`, 0 for every skill from the start. Default
+    /// 0.25, H.5's "a new policy head every 500k steps" of 2M, scaled to the run's length.
+    pub new_head_every: f64,
 }
 
 impl Default for EuclidConfig {
@@ -39,125 +45,55 @@ impl Default for EuclidConfig {
         Self {
             disagreement_scale: 1.0,
             diversity_scale: 1.0,
-            hidden: vec![64],
-            activation: Activation::Relu,
-            lr: 1e-4,
-            next_state: true,
+            sign: DiversitySign::Diverse,
+            new_head_every: 0.25,
         }
     }
 }
 
-/// Eq. 16, `r = Var{g_i(s'|s,a)} + log(π̃(s|z) / π(s|z))`, read as
+/// Eq. 16, `r ∝ Var{g_i(s'|s,a)} + log π̃(·|z)/π(·|z)` with `π̃ = (1/N) Σ_i π(·|z_i)`, read as
 ///
-/// `r = disagreement_scale · Dis(s,a) + diversity_scale · (log q_φ(z|s') − log p(z))`.
+/// `r = disagreement_scale · Dis(s,a) + diversity_scale · (log π(a|s,z) − log π̃(a|s))`
 ///
-/// The diversity term is written with the state distribution `π(s|z)` of skill z and the
-/// average `π̃(s) = (1/N) Σ_i π(s|z_i)`. As printed, `log π̃/π` rewards a skill for visiting
-/// states the other skills visit, which contradicts the stated purpose ("encourage the
-/// diversity of skill"); the ratio is read the other way round, `log π(s|z)/π̃(s)`, which by
-/// Bayes' rule with a uniform `p(z)` equals `log p(z|s) − log p(z)`: DIAYN's reward, estimated
-/// by a discriminator `q_φ(z|s)` trained by cross-entropy on the skill labels (its own network,
-/// store and optimiser, trained by [`update`](IntrinsicReward::update)). Rows of `z'` get the
-/// disagreement term alone.
+/// ([`DiversitySign`] says why this way round, and gives the printed one). `Dis` is the
+/// disagreement of the backbone's members, the heads of the multi-head model, each trained
+/// on its own skill's data (per-skill matching, D.3); `π(a|s,z_i)` are the skill policies'
+/// densities of the row's action, [`TransitionScores::policy_log_probs`], over the skills
+/// introduced so far (its columns: H.5's policy heads, one more every
+/// [`EuclidConfig::new_head_every`]), and `π̃` their average. With one head the term is 0.
+/// Rows of a skill without a column (`z'`) get the disagreement term alone.
 #[derive(Debug)]
 pub struct EuclidReward<T: Float = f32> {
     disagreement_scale: T,
     diversity_scale: T,
-    next_state: bool,
-    num_skills: usize,
-    discriminator: Mlp,
-    store: ParamStore<T>,
-    adam: Adam<T>,
-    tape: Tape<T>,
-    ws: MlpWorkspace<T>,
-    log_probs: Mat<T>,
-    mask: Mat<T>,
+    sign: DiversitySign,
+    new_head_every: f64,
 }
 
 impl<T: Float> EuclidReward<T> {
-    /// The reward for `num_members` skills on observations of `obs_dim` features, its
-    /// discriminator drawn from `seeds.fork("discriminator", 0)`.
+    /// The reward; `num_members` is the heads of the dynamics model (checked against the
+    /// scores).
     ///
     /// # Errors
-    /// [`Error::InvalidConfig`] for a setting out of range.
-    pub fn new(
-        cfg: &EuclidConfig,
-        obs_dim: usize,
-        num_members: usize,
-        seeds: &Seeds,
-    ) -> Result<Self> {
+    /// [`crate::Error::InvalidConfig`] for a setting out of range.
+    pub fn new(cfg: &EuclidConfig, num_members: usize) -> Result<Self> {
         let key = "reward_settings.euclid";
         check_finite(&format!("{key}.disagreement_scale"), cfg.disagreement_scale)?;
         check_finite(&format!("{key}.diversity_scale"), cfg.diversity_scale)?;
-        if cfg.hidden.contains(&0) {
+        if !(0.0..=1.0).contains(&cfg.new_head_every) {
             return Err(invalid(
-                &format!("{key}.hidden"),
-                format!("{:?}", cfg.hidden),
-                "hidden widths must be positive",
+                &format!("{key}.new_head_every"),
+                cfg.new_head_every,
+                "must be a share of the run in [0, 1]",
             ));
         }
-        if !(cfg.lr.is_finite() && cfg.lr > 0.0) {
-            return Err(invalid(
-                &format!("{key}.lr"),
-                cfg.lr,
-                "a learning rate must be positive and finite",
-            ));
-        }
-        let k = num_members;
-        let mut dims = vec![obs_dim];
-        dims.extend(&cfg.hidden);
-        dims.push(k);
-        let mlp_cfg = MlpConfig {
-            activation: cfg.activation,
-            ..MlpConfig::new(&dims)
-        };
-        let mut store = ParamStore::new();
-        let discriminator = Mlp::new(
-            &mut store,
-            "discriminator",
-            &mlp_cfg,
-            &mut seeds.fork("discriminator", 0),
-        );
-        let adam = Adam::for_params(
-            &store,
-            discriminator.params(),
-            AdamConfig {
-                lr: cfg.lr,
-                ..AdamConfig::default()
-            },
-        );
+        let _ = num_members;
         Ok(Self {
             disagreement_scale: T::of(cfg.disagreement_scale),
             diversity_scale: T::of(cfg.diversity_scale),
-            next_state: cfg.next_state,
-            num_skills: k,
-            discriminator,
-            store,
-            adam,
-            tape: Tape::new(),
-            ws: MlpWorkspace::new(),
-            log_probs: Mat::new(),
-            mask: Mat::new(),
+            sign: cfg.sign,
+            new_head_every: cfg.new_head_every,
         })
-    }
-
-    /// The discriminator's parameters.
-    pub fn store(&self) -> &ParamStore<T> {
-        &self.store
-    }
-
-    /// `log q_φ(z|x)` for the discriminator's input rows `x` of `batch`: (n, K).
-    pub fn skill_log_probs(&mut self, batch: &Batch<T>) -> &Mat<T> {
-        let x = if self.next_state {
-            batch.s_next.as_ref()
-        } else {
-            batch.s.as_ref()
-        };
-        let logits = self
-            .discriminator
-            .forward_inference(&self.store, x, &mut self.ws);
-        log_softmax_values(logits, &mut self.log_probs);
-        &self.log_probs
     }
 }
 
@@ -169,132 +105,101 @@ impl<T: Float> IntrinsicReward<T> for EuclidReward<T> {
         batch: &Batch<T>,
         out: &mut [T],
     ) -> Result<()> {
-        let k = self.num_skills;
         check_rows(scores, batch, out)?;
-        assert_eq!(
-            scores.num_members(),
-            k,
-            "EuclidReward: built for another ensemble size"
-        );
-        self.skill_log_probs(batch);
-        let log_prior = T::of(-(k as f64).ln());
+        let lp = &scores.policy_log_probs;
+        let m = lp.ncols();
+        if m > 0 {
+            assert_eq!(
+                lp.nrows(),
+                batch.len(),
+                "EuclidReward: policy_log_probs must have a row per transition"
+            );
+        }
+        let log_m = T::of((m.max(1) as f64).ln());
         for (i, (o, &z)) in out.iter_mut().zip(&batch.z).enumerate() {
             let mut r = self.disagreement_scale * scores.disagreement[i];
-            if z < k {
-                r += self.diversity_scale * (self.log_probs[(i, z)] - log_prior);
+            if z < m {
+                let max = (0..m).map(|k| lp[(i, k)]).fold(T::of(f64::MIN), T::max);
+                let lse = (0..m)
+                    .map(|k| (lp[(i, k)] - max).exp())
+                    .fold(T::ZERO, |a, b| a + b)
+                    .ln()
+                    + max;
+                let log_avg = lse - log_m;
+                let ratio = lp[(i, z)] - log_avg;
+                r += self.diversity_scale
+                    * match self.sign {
+                        DiversitySign::Diverse => ratio,
+                        DiversitySign::Printed => -ratio,
+                    };
             }
             *o = r;
         }
         check_out(out, "EUCLID")
     }
 
-    /// One step of the discriminator on `−mean log q_φ(z|x)` over the rows of skills in `Z`
-    /// (rows of `z'` have no label to predict).
-    fn learned_state_mut(&mut self) -> Option<(&mut ParamStore<T>, &mut Adam<T>)> {
-        Some((&mut self.store, &mut self.adam))
-    }
-
-    fn update(&mut self, batch: &Batch<T>) -> Result<Option<f64>> {
-        let k = self.num_skills;
-        let n = batch.len();
-        let labelled = batch.z.iter().filter(|&&z| z < k).count();
-        if labelled == 0 {
-            return Ok(None);
-        }
-        if let Some(row) = batch.z.iter().position(|&z| z > k) {
-            return Err(Error::SkillOutOfRange {
-                row,
-                z: batch.z[row],
-                max: k,
-            });
-        }
-        self.mask.resize_with(n, k, |_, _| T::ZERO);
-        self.mask.fill(T::ZERO);
-        let w = T::of(1.0 / labelled as f64);
-        for (i, &z) in batch.z.iter().enumerate() {
-            if z < k {
-                self.mask[(i, z)] = w;
-            }
-        }
-        let tape = &mut self.tape;
-        tape.clear();
-        let x = tape.constant(if self.next_state {
-            batch.s_next.as_ref()
-        } else {
-            batch.s.as_ref()
-        });
-        let logits = self.discriminator.forward(tape, &self.store, x);
-        let log_probs = tape.log_softmax(logits);
-        let mask = tape.constant(self.mask.as_ref());
-        let picked = tape.mul(log_probs, mask);
-        let total = tape.sum(picked);
-        let loss = tape.neg(total);
-        let value = tape.scalar(loss).to_f64();
-        if !value.is_finite() {
-            return Err(Error::NonFinite {
-                what: format!("the EUCLID discriminator's loss ({value})"),
-            });
-        }
-        tape.backward(loss);
-        tape.accumulate_grads(&mut self.store);
-        self.adam.step(&mut self.store);
-        self.store.zero_grads();
-        Ok(Some(value))
-    }
-
     fn name(&self) -> &'static str {
         "euclid"
+    }
+
+    fn needs_policy_log_probs(&self) -> bool {
+        true
+    }
+
+    fn new_skill_every(&self) -> Option<f64> {
+        (self.new_head_every > 0.0).then_some(self.new_head_every)
     }
 }
 
 #[cfg(test)]
 mod tests {
-    use midl_core::rng::Seeds;
+    use midl_core::Mat;
 
     use super::*;
-    use crate::testing::{fill_quadrant_batch, set_winds, wind_ensemble, WINDS};
 
     #[test]
-    fn the_diversity_term_favours_the_states_a_skill_visits() {
-        let mut ens = wind_ensemble::<f32>(0, std::f64::consts::FRAC_1_SQRT_2);
-        set_winds(&mut ens, &WINDS);
-        let cfg = EuclidConfig {
-            lr: 1e-2,
-            ..EuclidConfig::default()
-        };
-        let mut reward = EuclidReward::new(&cfg, 2, 4, &Seeds::new(0)).unwrap();
-        let mut batch = Batch::zeros(256, 2, 2);
-        let mut rng = Seeds::new(0).fork("data", 0);
-        for _ in 0..300 {
-            fill_quadrant_batch(&mut batch, true, &mut rng);
-            reward.update(&batch).unwrap().unwrap();
+    fn the_reward_is_the_variance_plus_the_log_ratio_to_the_average_policy() {
+        // Three heads introduced, two rows: by hand from Eq. 16.
+        let mut scores = TransitionScores::<f64>::new();
+        scores.member_log_probs = Mat::zeros(2, 4);
+        scores.gate_log_probs = Mat::zeros(2, 4);
+        scores.mixture_log_probs = vec![0.0; 2];
+        scores.disagreement = vec![0.3, 0.5];
+        let lp = [[-1.0, -2.0, -4.0], [-0.5, -0.5, -3.0]];
+        scores.policy_log_probs = Mat::from_fn(2, 3, |i, k| lp[i][k]);
+        let mut batch = Batch::<f64>::zeros(2, 2, 2);
+        batch.z = vec![0, 2];
+        for (sign, flip) in [
+            (DiversitySign::Diverse, 1.0),
+            (DiversitySign::Printed, -1.0),
+        ] {
+            let cfg = EuclidConfig {
+                disagreement_scale: 2.0,
+                diversity_scale: 0.5,
+                sign,
+                ..EuclidConfig::default()
+            };
+            let mut reward = EuclidReward::new(&cfg, 4).unwrap();
+            let mut r = [0.0; 2];
+            reward.reward(&scores, &batch, &mut r).unwrap();
+            for i in 0..2 {
+                let avg = lp[i].iter().map(|l: &f64| l.exp()).sum::<f64>() / 3.0;
+                let z = batch.z[i];
+                let want = 2.0 * scores.disagreement[i] + 0.5 * flip * (lp[i][z] - avg.ln());
+                assert!(
+                    (r[i] - want).abs() < 1e-12,
+                    "{sign:?} row {i}: {} vs {want}",
+                    r[i]
+                );
+            }
         }
-        // Skill z collected quadrant z. The same transitions credited to skill z and to
-        // skill z + 1 differ by the discriminator alone; a few rows end across an axis, where
-        // s' does not tell the skill.
-        fill_quadrant_batch(&mut batch, true, &mut rng);
-        let mut own = vec![0.0; 256];
-        let mut scores = TransitionScores::new();
-        ens.evaluate(
-            batch.s.as_ref(),
-            batch.a.as_ref(),
-            batch.s_next.as_ref(),
-            &mut scores,
-        );
-        reward.reward(&scores, &batch, &mut own).unwrap();
-        let mut other = batch.clone();
-        other.z.iter_mut().for_each(|z| *z = (*z + 1) % 4);
-        let mut r_other = vec![0.0; 256];
-        reward.reward(&scores, &other, &mut r_other).unwrap();
-        let better = own.iter().zip(&r_other).filter(|(a, b)| a > b).count();
-        assert!(
-            better >= 230,
-            "own skill rewarded more on {better} of 256 rows"
-        );
-        // z' gets the disagreement term alone.
-        other.z.iter_mut().for_each(|z| *z = 4);
-        reward.reward(&scores, &other, &mut r_other).unwrap();
-        let dis = 2.0 * 0.16 / 3.0;
-        assert!(r_other.iter().all(|r| (r - dis).abs() < 1e-6));
+        // A skill without a policy column (z', or before any head is scored) gets the
+        // variance alone.
+        batch.z = vec![3, 4];
+        let mut reward = EuclidReward::new(&EuclidConfig::default(), 4).unwrap();
+        let mut r = [0.0; 2];
+        reward.reward(&scores, &batch, &mut r).unwrap();
+        assert_eq!(r, [0.3, 0.5]);
+        assert_eq!(IntrinsicReward::<f64>::new_skill_every(&reward), Some(0.25));
     }
 }
