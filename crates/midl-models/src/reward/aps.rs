@@ -162,7 +162,7 @@ impl<T: Float> Aps<T> {
             let sf: f64 = (0..self.cfg.sf_dim)
                 .map(|j| (batch.skill[(i, j)] * self.unit[(i, j)]).to_f64())
                 .sum();
-            *o = *o + T::of(sf);
+            *o += T::of(sf);
         }
         check_out(out, "APS")
     }
@@ -350,8 +350,8 @@ mod tests {
             }
             let w = &v[i * 7 + 4..i * 7 + 7];
             let norm = w.iter().map(|x| x * x).sum::<f64>().sqrt();
-            for j in 0..3 {
-                b.skill[(i, j)] = w[j] / norm;
+            for (j, &wj) in w.iter().enumerate() {
+                b.skill[(i, j)] = wj / norm;
             }
         }
         b

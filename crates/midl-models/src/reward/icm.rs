@@ -195,7 +195,7 @@ mod tests {
         // By hand: the forward net's prediction through its layers.
         let store = &icm.learner.store;
         let lin = icm.nets.forward.linears();
-        for i in 0..8 {
+        for (i, &got) in r.iter().enumerate().take(8) {
             let x = [
                 batch.s[(i, 0)],
                 batch.s[(i, 1)],
@@ -214,7 +214,7 @@ mod tests {
                 })
                 .sum();
             let want = (1.0 + 2.0 * e.sqrt()).ln();
-            assert!((r[i] - want).abs() < 1e-12, "{} vs {want}", r[i]);
+            assert!((got - want).abs() < 1e-12, "{got} vs {want}");
         }
     }
 

@@ -189,7 +189,7 @@ pub(crate) fn normalize_rows_values<T: Float>(x: &mut Mat<T>) {
             .sqrt()
             .max(T::of(1e-12));
         for j in 0..x.ncols() {
-            x[(i, j)] = x[(i, j)] / norm;
+            x[(i, j)] /= norm;
         }
     }
 }
