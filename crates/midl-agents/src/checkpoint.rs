@@ -4,7 +4,7 @@
 //! environment steps after the previous checkpoint (or the start), after the next episode's
 //! reset: the planner then holds no warm start, the episode's log is empty, and every scratch
 //! buffer is overwritten before it is read again. A checkpoint is the folder `DIR/checkpoint/`
-//! with two files:
+//! with three files:
 //!
 //! - `tensors.safetensors` (midl-core's layout, all `f32`): the backbone's learned state
 //!   (`backbone.*`: its stores and optimisers, as its [`Backbone::snapshot`] names them), the
@@ -18,6 +18,10 @@
 //!   statistics, the metrics rows so far and the byte length of `metrics.csv` that holds them,
 //!   and the kinds of CPU the run has computed on ([`crate::cpu`]). Every float is stored as its
 //!   IEEE-754 bits, so nothing is rounded on the way and NaN survives.
+//! - `manifest.json`, written last: the run's id (a hash of its resolved config), the phase, the
+//!   step, and the size and SHA-256 of the other two ([`crate::manifest`]). A resume checks
+//!   them all first, so a flipped bit, an edited counter, or a file of another run or step is
+//!   refused naming the file instead of loading.
 //!
 //! Writing goes to `DIR/checkpoint.tmp/`, each file flushed to disk, the folder too; then the
 //! previous `checkpoint/` is renamed to `checkpoint.old/`, the new one renamed into place and the
@@ -38,6 +42,7 @@ use midl_models::UpdateStats;
 use serde::{Deserialize, Serialize};
 
 use crate::cpu::CpuKind;
+use crate::manifest::{run_id, Manifest};
 use crate::replay::RingState;
 use crate::trainer::{Last, Row, Streams, Trainer};
 use crate::{Error, Result};
@@ -53,7 +58,7 @@ const TENSORS: &str = "tensors.safetensors";
 /// The rest of a checkpoint.
 const STATE: &str = "state.json";
 /// The version of the layout; a checkpoint of another version is refused.
-const FORMAT: u32 = 4;
+const FORMAT: u32 = 5;
 
 /// Floats as their IEEE-754 bits in JSON.
 mod bits {
@@ -354,7 +359,15 @@ impl Trainer {
             .collect();
         save_tensors(tmp.join(TENSORS), &refs, &Metadata::new())?;
         let json = serde_json::to_vec(&state).expect("a checkpoint state serialises");
-        crate::RunDir::create(&tmp)?.write(STATE, &json)?;
+        let tmp_dir = crate::RunDir::create(&tmp)?;
+        tmp_dir.write(STATE, &json)?;
+        Manifest::write(
+            &tmp_dir,
+            &[TENSORS.to_owned(), STATE.to_owned()],
+            run_id(&state.config),
+            self.phase.name(),
+            self.env_steps,
+        )?;
         sync_dir(&tmp)?;
         let (dir, old) = (run.join(DIR), run.join(OLD_DIR));
         // Without `checkpoint/` (a kill between the renames of the previous write), the
@@ -378,6 +391,16 @@ impl Trainer {
     /// phase the checkpoint was written with. A resume on another kind of CPU than the
     /// checkpoint's says so on stderr (and the run's result in `cpu_note`).
     pub(crate) fn restore_checkpoint(&mut self, dir: &Path) -> Result<u64> {
+        let config = self.config.to_toml();
+        let manifest = Manifest::verify(dir, Some(&run_id(&config)), Some(self.phase.name()))?;
+        for name in [TENSORS, STATE] {
+            if !manifest.lists(name) {
+                return Err(bad(
+                    &dir.join(crate::manifest::FILE),
+                    format!("it does not list {name}"),
+                ));
+            }
+        }
         let state_path = dir.join(STATE);
         let text = fs::read(&state_path).map_err(io(&state_path))?;
         let st: State = serde_json::from_slice(&text)
@@ -388,7 +411,16 @@ impl Trainer {
                 format!("checkpoint format {} (this midl reads {FORMAT})", st.format),
             ));
         }
-        if st.config != self.config.to_toml() || st.phase != self.phase.name() {
+        if st.env_steps != manifest.step {
+            return Err(bad(
+                &state_path,
+                format!(
+                    "it is of step {}, its manifest of step {}",
+                    st.env_steps, manifest.step
+                ),
+            ));
+        }
+        if st.config != config || st.phase != self.phase.name() {
             return Err(bad(
                 &state_path,
                 "the checkpoint was written by a run of another config than config.toml",

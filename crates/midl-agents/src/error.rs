@@ -83,6 +83,15 @@ pub enum Error {
         /// The environment steps done.
         step: usize,
     },
+    /// An output folder that a run may not write into (it holds a run, or another process
+    /// writes there).
+    #[error("output folder {}: {reason}", path.display())]
+    OutFolder {
+        /// The folder.
+        path: PathBuf,
+        /// Why, and what to do instead, as a sentence fragment.
+        reason: String,
+    },
     /// An output file or folder could not be written.
     #[error("writing {path}: {source}")]
     Io {

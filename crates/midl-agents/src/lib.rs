@@ -55,6 +55,7 @@ mod error;
 pub mod eval;
 pub mod evaluate;
 pub mod layered;
+mod manifest;
 pub mod methods;
 mod output;
 pub mod replay;

@@ -30,6 +30,7 @@ use midl_core::rng::Seeds;
 use serde::{Deserialize, Serialize};
 
 use crate::config::RunConfig;
+use crate::manifest::{run_id, Manifest};
 use crate::output::RunDir;
 use crate::trainer::{build_backbone, Phase, Trainer};
 use crate::{Error, Result};
@@ -138,6 +139,10 @@ pub struct RunControl {
     /// `checkpoint_every` asks for one, and returns [`Error::Stopped`]; a resume then ends with
     /// the bytes of a run never stopped. A run whose last episode ends first finishes as usual.
     pub stop: Option<Arc<AtomicBool>>,
+    /// Let a new run replace the run files of a folder that holds a run (finished or not);
+    /// without it such an `out` is refused, naming `--resume` where that applies. Files of other
+    /// programs in the folder stay either way. The `midl` binary's `--overwrite`.
+    pub overwrite: bool,
 }
 
 /// How a run ended.
@@ -326,32 +331,18 @@ fn dims(config: &RunConfig, phase: Phase) -> Result<(usize, usize)> {
     Ok((env.spec().observation.dim(), env.spec().action.dim()))
 }
 
-/// Creates the folder once everything accepted its settings, and writes the launch record and
-/// the resolved config.
+/// Writes the launch record and the resolved config into the claimed folder `dir`, once
+/// everything accepted its settings, and starts `metrics.csv`.
 fn prepare(
     config: &RunConfig,
     launch: &Launch,
     header: &str,
-    out: &Path,
+    dir: RunDir,
 ) -> Result<(RunDir, MetricsFile)> {
-    let dir = RunDir::create(out)?;
-    for stale in [crate::checkpoint::DIR, "checkpoint.old", "checkpoint.tmp"] {
-        let path = out.join(stale);
-        if path.exists() {
-            std::fs::remove_dir_all(&path).map_err(|source| Error::Io { path, source })?;
-        }
-    }
-    let result = out.join("result.json");
-    if result.exists() {
-        std::fs::remove_file(&result).map_err(|source| Error::Io {
-            path: result.clone(),
-            source,
-        })?;
-    }
     let json = serde_json::to_string_pretty(launch).expect("a launch record serialises");
     dir.write("launch.json", json.as_bytes())?;
     dir.write("config.toml", config.to_toml().as_bytes())?;
-    let metrics = MetricsFile::create(&out.join("metrics.csv"), header)?;
+    let metrics = MetricsFile::create(&dir.path().join("metrics.csv"), header)?;
     Ok((dir, metrics))
 }
 
@@ -428,20 +419,23 @@ fn complete(
         Phase::Pretrain => Vec::new(),
     };
     let seconds = trainer.seconds();
+    let mut written: Vec<String> = ["launch.json", "config.toml", "metrics.csv"]
+        .map(String::from)
+        .into();
     for (name, store) in trainer.backbone().stores() {
-        checkpoint::save(
-            store,
-            dir.path().join(format!("{name}.safetensors")),
-            &checkpoint::Metadata::new(),
-        )?;
+        let file = format!("{name}.safetensors");
+        checkpoint::save(store, dir.path().join(&file), &checkpoint::Metadata::new())?;
+        written.push(file);
     }
     if let Some(agent) = trainer.agent() {
         write_snapshot(&dir.path().join(AGENT_FILE), &agent.snapshot())?;
+        written.push(AGENT_FILE.into());
     }
     if let Some(reward) = trainer.reward() {
         let snap = reward.snapshot();
         if !snap.tensors.is_empty() {
             write_snapshot(&dir.path().join(REWARD_FILE), &snap)?;
+            written.push(REWARD_FILE.into());
         }
     }
     let config = trainer.config().clone();
@@ -460,6 +454,7 @@ fn complete(
             }
         }
         dir.write("visits.csv", visits.as_bytes())?;
+        written.push("visits.csv".into());
     }
     let eval_return = (!eval_returns.is_empty())
         .then(|| eval_returns.iter().sum::<f64>() / eval_returns.len() as f64);
@@ -487,6 +482,14 @@ fn complete(
     };
     let text = serde_json::to_string_pretty(&result).expect("a result serialises") + "\n";
     dir.write("result.json", text.as_bytes())?;
+    written.push("result.json".into());
+    Manifest::write(
+        &dir,
+        &written,
+        run_id(&config.to_toml()),
+        phase.name(),
+        trainer.env_steps(),
+    )?;
     Ok(Outcome::Finished(Box::new(result)))
 }
 
@@ -506,6 +509,19 @@ fn plain<E: Serialize>(e: &E) -> String {
 /// be written.
 pub fn pretrain(config: &RunConfig, out: &Path, control: &RunControl) -> Result<Outcome> {
     config.validate()?;
+    crate::output::check_out(out, control.overwrite)?;
+    start_pretrain(config, control, || {
+        RunDir::claim(out, true, control.overwrite)
+    })
+}
+
+/// Builds a pretraining run of `config`, claims its folder with `claim` (once everything
+/// accepted its settings) and runs it.
+fn start_pretrain(
+    config: &RunConfig,
+    control: &RunControl,
+    claim: impl FnOnce() -> Result<RunDir>,
+) -> Result<Outcome> {
     let method = config.method_row()?;
     let (obs_dim, action_dim) = dims(config, Phase::Pretrain)?;
     let backbone = build_backbone(
@@ -521,7 +537,7 @@ pub fn pretrain(config: &RunConfig, out: &Path, control: &RunControl) -> Result<
         phase: Phase::Pretrain.name().into(),
         pretrained_from: None,
     };
-    let (dir, metrics) = prepare(config, &launch, &trainer.header(), out)?;
+    let (dir, metrics) = prepare(config, &launch, &trainer.header(), claim()?)?;
     complete(trainer, &launch, dir, metrics, control)
 }
 
@@ -531,6 +547,15 @@ pub fn pretrain(config: &RunConfig, out: &Path, control: &RunControl) -> Result<
 /// `reward_settings`), which decide the model it loads; the written `config.toml` and
 /// `result.json` show them.
 fn from_pretrained(config: &RunConfig, from: &Path) -> Result<RunConfig> {
+    let manifest = Manifest::verify(from, None, Some(Phase::Pretrain.name()))?;
+    for name in ["config.toml", "result.json"] {
+        if !manifest.lists(name) {
+            return Err(Error::Checkpoint {
+                path: from.join(crate::manifest::FILE),
+                reason: format!("it does not list {name}"),
+            });
+        }
+    }
     let read = |name: &str| {
         let path = from.join(name);
         std::fs::read_to_string(&path).map_err(|source| Error::Io { path, source })
@@ -621,6 +646,15 @@ pub fn finetune(
     control: &RunControl,
 ) -> Result<Outcome> {
     config.validate()?;
+    crate::output::check_out(out, control.overwrite)?;
+    if let Some(from) = from {
+        if same_folder(from, out) {
+            return Err(Error::OutFolder {
+                path: out.to_owned(),
+                reason: "it is the pretraining folder given with --from, which finetuning would destroy; choose another --out".into(),
+            });
+        }
+    }
     let config = match from {
         Some(from) => {
             if config.method_row()?.from_scratch_members.is_some() {
@@ -646,7 +680,8 @@ pub fn finetune(
         phase: Phase::Finetune.name().into(),
         pretrained_from: from.map(|p| p.display().to_string()),
     };
-    let (dir, metrics) = prepare(&config, &launch, &trainer.header(), out)?;
+    let dir = RunDir::claim(out, true, control.overwrite)?;
+    let (dir, metrics) = prepare(&config, &launch, &trainer.header(), dir)?;
     complete(trainer, &launch, dir, metrics, control)
 }
 
@@ -675,6 +710,8 @@ pub fn resume(out: &Path, control: &RunControl) -> Result<Outcome> {
     if out.join("result.json").exists() {
         return Err(resume("the run finished (result.json exists)"));
     }
+    // Held from here on: a second process on the folder is refused before it reads anything.
+    let dir = RunDir::claim(out, false, false)?;
     let launch: Launch =
         serde_json::from_str(&read("launch.json")?).map_err(|e| Error::Checkpoint {
             path: out.join("launch.json"),
@@ -686,16 +723,25 @@ pub fn resume(out: &Path, control: &RunControl) -> Result<Outcome> {
     })?;
     let from = launch.pretrained_from.as_deref().map(PathBuf::from);
     let Some(ckpt) = crate::checkpoint::latest(out) else {
+        // Killed before its first checkpoint: the run starts again in its own folder.
         return match phase {
-            Phase::Pretrain => pretrain(&config, out, control),
+            Phase::Pretrain => {
+                config.validate()?;
+                start_pretrain(&config, control, || {
+                    dir.clear()?;
+                    Ok(dir)
+                })
+            }
             Phase::Finetune => {
                 // config.toml already holds the pretrained run's backbone settings.
                 let backbone = finetune_backbone(&config, from.as_deref())?;
                 let mut trainer = Trainer::new(&config, phase, backbone)?;
                 if let Some(from) = from.as_deref() {
+                    Manifest::verify(from, None, Some(Phase::Pretrain.name()))?;
                     trainer.load_pretrained(from)?;
                 }
-                let (dir, metrics) = prepare(&config, &launch, &trainer.header(), out)?;
+                dir.clear()?;
+                let (dir, metrics) = prepare(&config, &launch, &trainer.header(), dir)?;
                 complete(trainer, &launch, dir, metrics, control)
             }
         };
@@ -716,9 +762,16 @@ pub fn resume(out: &Path, control: &RunControl) -> Result<Outcome> {
     )?;
     let mut trainer = Trainer::new(&config, phase, backbone)?;
     let bytes = trainer.restore_checkpoint(&ckpt)?;
-    let dir = RunDir::create(out)?;
     let metrics = MetricsFile::open_at(&out.join("metrics.csv"), bytes)?;
     complete(trainer, &launch, dir, metrics, control)
+}
+
+/// Whether `a` and `b` name the same folder (both resolved where they exist).
+fn same_folder(a: &Path, b: &Path) -> bool {
+    match (a.canonicalize(), b.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => a == b,
+    }
 }
 
 #[cfg(test)]

@@ -104,7 +104,7 @@ fn bad_configs_are_refused_by_key_and_nothing_is_written() {
         &RunControl::default(),
     )
     .unwrap_err();
-    assert!(err.to_string().contains("config.toml"), "{err}");
+    assert!(err.to_string().contains("manifest.json"), "{err}");
     let err = finetune(&config(&[]), None, &out.join("ft"), &RunControl::default()).unwrap_err();
     assert!(
         matches!(err, Error::InvalidConfig { .. }) && err.to_string().contains("--from"),

@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{check_resume, finished, read, scratch, stop_at, toy, untimed};
+use common::{check_resume, finished, read, reseal, scratch, stop_at, toy, untimed};
 use midl_agents::{pretrain, resume, Error, Outcome, RunConfig, RunControl};
 
 /// 1000 steps (20 episodes of 50), a checkpoint at the end of the first episode past every 300
@@ -208,7 +208,7 @@ fn a_truncated_or_foreign_checkpoint_is_one_error_naming_the_file() {
         .unwrap_err()
         .to_string();
     assert!(
-        text.contains("state.json") && text.contains("another config"),
+        text.contains("manifest.json") && text.contains("belongs to run"),
         "{text}"
     );
 
@@ -358,6 +358,7 @@ fn a_resume_on_another_kind_of_cpu_says_so_in_the_result() {
     assert_eq!(v["cpus"], serde_json::json!([here]));
     v["cpus"] = serde_json::json!([{ "model": "Other CPU 9000", "kernel": "generic" }]);
     std::fs::write(&state, serde_json::to_vec(&v).unwrap()).unwrap();
+    reseal(&dir.join("checkpoint"));
     let resumed = finished(resume(&dir, &RunControl::default()).unwrap());
     let note = resumed.cpu_note.expect("the move is noted");
     assert!(

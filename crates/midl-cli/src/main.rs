@@ -48,9 +48,13 @@ enum Command {
         #[arg(long = "set", value_name = "KEY=VALUE")]
         sets: Vec<String>,
         /// The folder to write into; created if missing. Nothing is written if the config is
-        /// invalid.
+        /// invalid. A folder that holds a run is refused (continue it with --resume, or give
+        /// --overwrite); other files in it stay untouched.
         #[arg(long, value_name = "DIR", required_unless_present = "resume")]
         out: Option<PathBuf>,
+        /// Replaces the run in --out, finished or not, instead of refusing it.
+        #[arg(long, conflicts_with = "resume")]
+        overwrite: bool,
         /// Continues the killed run in DIR from its config.toml and newest checkpoint (from the
         /// start if it was killed before its first), appending to its metrics.csv.
         #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "sets", "out"])]
@@ -73,9 +77,13 @@ enum Command {
         #[arg(long, value_name = "DIR")]
         from: Option<PathBuf>,
         /// The folder to write into; created if missing. Nothing is written if the config is
-        /// invalid.
+        /// invalid. It may not be the --from folder; a folder that holds a run is refused
+        /// (continue it with --resume, or give --overwrite); other files in it stay untouched.
         #[arg(long, value_name = "DIR", required_unless_present = "resume")]
         out: Option<PathBuf>,
+        /// Replaces the run in --out, finished or not, instead of refusing it.
+        #[arg(long, conflicts_with = "resume")]
+        overwrite: bool,
         /// Continues the killed finetuning run in DIR from its newest checkpoint (from the
         /// start if it was killed before its first), appending to its metrics.csv.
         #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "sets", "from", "out"])]
@@ -103,8 +111,13 @@ fn main() -> ExitCode {
         },
         Command::Envs { .. } => None,
     };
+    let overwrite = match &cli.command {
+        Command::Pretrain { overwrite, .. } | Command::Finetune { overwrite, .. } => *overwrite,
+        Command::Envs { .. } => false,
+    };
     let control = RunControl {
         progress: true,
+        overwrite,
         stop: stop.as_ref().map(signals::Stop::flag),
         ..RunControl::default()
     };
@@ -120,8 +133,19 @@ fn main() -> ExitCode {
     }
 }
 
-/// Reads and resolves a config file with its overrides.
-fn load(config: &Path, sets: &[String]) -> Result<RunConfig> {
+/// Reads and resolves a config file with its overrides; refuses one that the run into `out`
+/// would write over (its own `config.toml`).
+fn load(config: &Path, sets: &[String], out: &Path) -> Result<RunConfig> {
+    let own = out.join("config.toml");
+    if let (Ok(a), Ok(b)) = (config.canonicalize(), own.canonicalize()) {
+        anyhow::ensure!(
+            a != b,
+            "the config file {} is the config.toml of the output folder, which the run writes; \
+             continue that run with --resume {}, or copy the config elsewhere first",
+            config.display(),
+            out.display()
+        );
+    }
     let text =
         std::fs::read_to_string(config).with_context(|| format!("reading {}", config.display()))?;
     RunConfig::load(&text, sets).with_context(|| format!("config {}", config.display()))
@@ -164,6 +188,7 @@ fn run(cli: Cli, control: &RunControl) -> Result<()> {
             sets,
             out,
             resume,
+            ..
         } => match (resume, config, out) {
             (Some(dir), _, _) => {
                 let outcome = midl_agents::resume(&dir, control)
@@ -171,7 +196,7 @@ fn run(cli: Cli, control: &RunControl) -> Result<()> {
                 report(outcome, &dir)
             }
             (None, Some(config), Some(out)) => {
-                let cfg = load(&config, &sets)?;
+                let cfg = load(&config, &sets, &out)?;
                 let outcome = midl_agents::pretrain(&cfg, &out, control)
                     .with_context(|| format!("pretraining into {}", out.display()))?;
                 report(outcome, &out)
@@ -184,6 +209,7 @@ fn run(cli: Cli, control: &RunControl) -> Result<()> {
             from,
             out,
             resume,
+            ..
         } => match (resume, config, out) {
             (Some(dir), _, _) => {
                 let outcome = midl_agents::resume(&dir, control)
@@ -191,7 +217,7 @@ fn run(cli: Cli, control: &RunControl) -> Result<()> {
                 report(outcome, &dir)
             }
             (None, Some(config), Some(out)) => {
-                let cfg = load(&config, &sets)?;
+                let cfg = load(&config, &sets, &out)?;
                 let outcome = midl_agents::finetune(&cfg, from.as_deref(), &out, control)
                     .with_context(|| format!("finetuning into {}", out.display()))?;
                 report(outcome, &out)

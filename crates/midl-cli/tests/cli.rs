@@ -128,6 +128,91 @@ fn a_short_run_writes_every_output() {
     std::fs::remove_dir_all(out).unwrap();
 }
 
+#[test]
+fn a_run_folder_is_never_overwritten_by_accident() {
+    let out = scratch("protect");
+    let sets = ["pretrain.steps=100", "pretrain.batch_size=16", "seed=3"];
+    let (ok, stderr) = pretrain(&toy_config(), &sets, &out);
+    assert!(ok, "{stderr}");
+    let result = std::fs::read(out.join("result.json")).unwrap();
+    let (ok, stderr) = pretrain(&toy_config(), &sets, &out);
+    assert!(!ok && stderr.contains("holds a finished run"), "{stderr}");
+    assert_eq!(std::fs::read(out.join("result.json")).unwrap(), result);
+    // Its own config.toml as the input: refused even with --overwrite.
+    let own = out.join("config.toml");
+    let status = midl()
+        .args(["pretrain"])
+        .arg(&own)
+        .arg("--out")
+        .arg(&out)
+        .arg("--overwrite")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&status.stderr);
+    assert!(
+        !status.status.success() && stderr.contains("config.toml of the output folder"),
+        "{stderr}"
+    );
+    let status = midl()
+        .arg("pretrain")
+        .arg(toy_config())
+        .args([
+            "--set",
+            "pretrain.steps=100",
+            "--set",
+            "seed=4",
+            "--overwrite",
+            "--out",
+        ])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        status.status.success(),
+        "{}",
+        String::from_utf8_lossy(&status.stderr)
+    );
+    let resolved = std::fs::read_to_string(&own).unwrap();
+    assert!(resolved.contains("seed = 4"), "{resolved}");
+    std::fs::remove_dir_all(out).unwrap();
+}
+
+#[test]
+fn a_second_process_on_a_running_folder_is_refused() {
+    let out = scratch("lock");
+    let mut first = midl()
+        .arg("pretrain")
+        .arg(toy_config())
+        .args(["--set", "pretrain.steps=200000", "--out"])
+        .arg(&out)
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // Until the first has claimed the folder (its config.toml is written under the lock).
+    let start = std::time::Instant::now();
+    while !out.join("config.toml").exists() {
+        assert!(
+            start.elapsed().as_secs() < 60,
+            "the first run never started"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let second = midl()
+        .arg("pretrain")
+        .arg("--resume")
+        .arg(&out)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&second.stderr);
+    first.kill().unwrap();
+    first.wait().unwrap();
+    assert!(
+        !second.status.success() && stderr.contains("another process is writing into it"),
+        "{stderr}"
+    );
+    std::fs::remove_dir_all(out).unwrap();
+}
+
 /// A random number of milliseconds in `lo..hi`, from the standard library's random hasher keys.
 fn random_ms(lo: u64, hi: u64) -> u64 {
     use std::hash::{BuildHasher, Hasher};

@@ -98,3 +98,23 @@ pub fn chain(e: &dyn std::error::Error) -> String {
     }
     text
 }
+
+/// Rewrites the manifest of the checkpoint or run folder `dir` to match its files as they are
+/// now: what a deliberate edit of a file (a test's stand-in for another machine's checkpoint)
+/// must do to get past the checksums.
+pub fn reseal(dir: &Path) {
+    use sha2::{Digest, Sha256};
+    let path = dir.join("manifest.json");
+    let mut m: serde_json::Value = serde_json::from_slice(&read(dir, "manifest.json")).unwrap();
+    let files = m["files"].as_object_mut().unwrap();
+    for (name, sum) in files.iter_mut() {
+        let bytes = read(dir, name);
+        let hex: String = Sha256::digest(&bytes)
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect();
+        sum["bytes"] = serde_json::json!(bytes.len());
+        sum["sha256"] = serde_json::json!(hex);
+    }
+    std::fs::write(path, serde_json::to_vec_pretty(&m).unwrap()).unwrap();
+}
