@@ -150,6 +150,11 @@ fn apply_override(tree: &mut Table, text: &str) -> Result<()> {
             "`{key}` is not a dotted key like `env.action_bound`"
         )));
     }
+    if raw.contains(['\n', '\r']) {
+        return Err(bad(format!(
+            "the value of `{key}` spans more than one line; give each key its own --set"
+        )));
+    }
     let value = parse_value(raw.trim()).map_err(bad)?;
     let (last, parents) = path.split_last().expect("split yields at least one part");
     let mut table = tree;
@@ -471,7 +476,13 @@ mod tests {
 
     #[test]
     fn malformed_overrides_are_refused() {
-        for bad in ["steps", "inner..rate=1", "inner.rate=[1,", "name.x=1"] {
+        for bad in [
+            "steps",
+            "inner..rate=1",
+            "inner.rate=[1,",
+            "name.x=1",
+            "steps=1\nname=\"x\"",
+        ] {
             let err = resolve::<Outer>("", &sets(&[bad])).unwrap_err();
             assert!(
                 matches!(err, Error::BadOverride { .. } | Error::InvalidConfig { .. }),

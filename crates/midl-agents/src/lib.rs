@@ -60,6 +60,7 @@ pub mod methods;
 mod output;
 pub mod replay;
 pub mod run;
+mod sizes;
 pub mod trainer;
 
 pub use config::{

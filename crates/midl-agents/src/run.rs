@@ -524,6 +524,7 @@ fn start_pretrain(
 ) -> Result<Outcome> {
     let method = config.method_row()?;
     let (obs_dim, action_dim) = dims(config, Phase::Pretrain)?;
+    crate::sizes::check(config, Phase::Pretrain, obs_dim, action_dim)?;
     let backbone = build_backbone(
         config,
         method,
@@ -671,6 +672,8 @@ pub fn finetune(
         None => config.clone(),
     };
     crate::env::task(&config.env, Phase::Finetune)?;
+    let (obs_dim, action_dim) = dims(&config, Phase::Finetune)?;
+    crate::sizes::check(&config, Phase::Finetune, obs_dim, action_dim)?;
     let backbone = finetune_backbone(&config, from)?;
     let mut trainer = Trainer::new(&config, Phase::Finetune, backbone)?;
     if let Some(from) = from {

@@ -671,6 +671,28 @@ impl Trainer {
                 ),
             ));
         }
+        let agent_steps = settings.steps / crate::env::action_repeat(&config.env)?;
+        for (key, batch, used) in [
+            (
+                "batch_size",
+                settings.batch_size,
+                config.backbone != crate::config::BackboneKind::None,
+            ),
+            (
+                "agent_batch_size",
+                settings.agent_batch_size,
+                agent.is_some(),
+            ),
+        ] {
+            if used && batch > agent_steps {
+                return Err(Error::config(
+                    format!("{table}.{key}"),
+                    format!(
+                        "{batch} is more transitions than the run's {agent_steps} agent steps collect, so no update would ever run"
+                    ),
+                ));
+            }
+        }
         let h = backbone.horizon();
         if episode_steps <= h {
             return Err(Error::config(

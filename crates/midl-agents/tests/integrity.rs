@@ -196,11 +196,16 @@ fn no_damaged_checkpoint_loads_and_none_panics() {
         Outcome::Stopped
     );
     let work = root.join("work");
-    let mut runner = proptest::test_runner::TestRunner::new(ProptestConfig {
+    let cases = ProptestConfig {
         cases: 1000,
         failure_persistence: None,
         ..ProptestConfig::default()
-    });
+    };
+    // A fixed seed: the same 1000 damages on every run.
+    let rng = proptest::test_runner::TestRng::deterministic_rng(
+        proptest::test_runner::RngAlgorithm::ChaCha,
+    );
+    let mut runner = proptest::test_runner::TestRunner::new_with_rng(cases, rng);
     runner
         .run(&damage(), |(file, what)| {
             let _ = std::fs::remove_dir_all(&work);
@@ -220,6 +225,15 @@ fn no_damaged_checkpoint_loads_and_none_panics() {
                 }
             };
             prop_assume!(new != bytes);
+            // A cut that only drops a JSON file's trailing newline changes nothing in it.
+            let same_json = |a: &[u8], b: &[u8]| match (
+                serde_json::from_slice::<serde_json::Value>(a),
+                serde_json::from_slice::<serde_json::Value>(b),
+            ) {
+                (Ok(x), Ok(y)) => x == y,
+                _ => false,
+            };
+            prop_assume!(!(FILES[file].ends_with(".json") && same_json(&new, &bytes)));
             std::fs::write(&path, &new).unwrap();
             let outcome = std::panic::catch_unwind(|| resume(&work, &RunControl::default()));
             let result = outcome.map_err(|_| TestCaseError::fail("resume panicked"))?;

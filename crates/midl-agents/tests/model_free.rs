@@ -110,6 +110,7 @@ fn finetuning_starts_from_the_pretrained_actor_and_critic_trunk_with_fresh_heads
     let ft = config(&[
         "method=diayn",
         "finetune.steps=4",
+        "finetune.agent_batch_size=1",
         "finetune.seed_steps=400",
         "env.task=balance",
         "seed=6",

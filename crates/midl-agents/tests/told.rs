@@ -74,6 +74,21 @@ fn bad_configs_are_refused_by_key_and_nothing_is_written() {
         (&["pretrain.replay_capacity=60"], "pretrain.replay_capacity"),
         (&["env.domain=reacher", "env.winds=[1]"], "env.winds"),
         (&["env.domain=walkr"], "env.domain"),
+        // Sizes: beyond any ceiling, beyond any memory, or more than the run collects.
+        (&["pretrain.batch_size=100000000000"], "pretrain.batch_size"),
+        (
+            &["ensemble.gate.hidden=[2000000]"],
+            "ensemble.gate.hidden[0]",
+        ),
+        (&["told.mlp_dim=1000000"], "told.mlp_dim"),
+        (
+            &["pretrain.replay_capacity=10000000000"],
+            "pretrain.replay_capacity",
+        ),
+        (
+            &["pretrain.agent_batch_size=100000"],
+            "pretrain.agent_batch_size",
+        ),
     ];
     for (sets, key) in refused {
         let err = pretrain(&config(sets), &out, &RunControl::default()).unwrap_err();
