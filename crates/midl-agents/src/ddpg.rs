@@ -22,7 +22,7 @@
 use midl_core::nn::{Activation, Init, LayerNorm, Linear, Mlp, MlpConfig, MlpWorkspace};
 use midl_core::optim::{polyak_update, Adam, AdamConfig};
 use midl_core::rng::{fill_normal, Rng};
-use midl_core::{Mat, MatRef, ParamStore, Tape, Var};
+use midl_core::{Exec, Mat, MatRef, ParamStore, Tape, Var};
 use midl_models::Batch;
 use serde::{Deserialize, Serialize};
 
@@ -143,7 +143,8 @@ impl Trunk {
     }
 
     fn forward_inference(&self, store: &ParamStore<f32>, x: MatRef<'_, f32>, ws: &mut Workspace) {
-        self.linear.forward_inference(store, x, &mut ws.pre);
+        let exec = ws.mlp.exec();
+        self.linear.forward_inference(store, x, &mut ws.pre, exec);
         self.norm
             .forward_inference(store, ws.pre.as_ref(), &mut ws.trunk, &mut ws.stats);
         Activation::Tanh.apply_inplace(&mut ws.trunk);
@@ -345,6 +346,16 @@ impl Ddpg {
     /// The config the agent was built with.
     pub fn config(&self) -> &DdpgConfig {
         &self.config
+    }
+
+    /// How the updates and tape-free passes run from now on: handed to the tapes, the
+    /// workspace and both optimisers (one thread unless set; the values do not depend on it).
+    pub fn set_exec(&mut self, exec: Exec) {
+        self.tape.set_exec(exec);
+        self.actor_tape.set_exec(exec);
+        self.ws.mlp.set_exec(exec);
+        self.actor_opt.set_exec(exec);
+        self.critic_opt.set_exec(exec);
     }
 
     /// What a checkpoint holds of the agent, by name: the actor's, the critic's and the target

@@ -236,14 +236,15 @@ impl<'c> Pretrainer<'c> {
     /// Builds every component of `config`'s run and resets the environment (step 0).
     pub fn new(config: &'c ExperimentConfig) -> Result<Self> {
         let start = Instant::now();
-        midl_core::set_threads(config.threads);
         let seeds = Seeds::new(config.seed);
         let mut env = config.env.make()?;
         let true_winds = env.inner().winds();
         let (ds, da) = (env.obs_dim(), env.action_dim());
         let bound = config.env.action_bound;
 
-        let ensemble = Ensemble::new(&config.ensemble, ds, da, &seeds.child("ensemble"))?;
+        let exec = midl_core::Exec::new(config.threads);
+        let mut ensemble = Ensemble::new(&config.ensemble, ds, da, &seeds.child("ensemble"))?;
+        ensemble.set_exec(exec);
         let k = ensemble.num_members();
         let matching = config
             .matching
@@ -255,7 +256,7 @@ impl<'c> Pretrainer<'c> {
         )?;
         let skills = config.skills();
         let num_skills = k + 1;
-        let agent = Ddpg::new(
+        let mut agent = Ddpg::new(
             config.agent.clone(),
             ds,
             da,
@@ -263,6 +264,7 @@ impl<'c> Pretrainer<'c> {
             bound,
             &mut seeds.fork("agent", 0),
         );
+        agent.set_exec(exec);
         let p = &config.pretrain;
         let replay = SkillReplay::new(num_skills, p.replay_capacity, ds, da);
         let mut rng = Streams {

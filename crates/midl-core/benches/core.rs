@@ -5,10 +5,11 @@
 //! that the PyTorch reference (`torch_core.py` in the shared bench folder) prints. Throughput is
 //! the number of matmul FLOPs per call, so criterion's "elem/s" reads as FLOP/s.
 //!
-//! `MIDL_THREADS` (default 1) sets the threads midl's products may use. The `matmul_*` cases
-//! call midl's `gemm::matmul`, which hands these column-major products to faer on one thread
-//! (as fast there) and runs its own kernel on more; the `faer_matmul_*` cases call faer
-//! directly (on more threads, with faer's own parallelism), as a check of both routes.
+//! `MIDL_THREADS` (default 1) sets the threads of the [`Exec`] handed to the tapes, workspaces,
+//! optimisers and products. The `matmul_*` cases call midl's `gemm::matmul`, which hands these
+//! column-major products to faer on one thread (as fast there) and runs its own kernel on
+//! more; the `faer_matmul_*` cases call faer directly (on more threads, with faer's own
+//! parallelism), as a check of both routes.
 //!
 //! Before a case is timed, the bench checks that its second call allocates nothing on the
 //! calling thread (what the tape, `Mlp` and `Adam` promise) and stops with an error otherwise.
@@ -26,7 +27,7 @@ use midl_core::gemm::matmul;
 use midl_core::nn::{Init, Mlp, MlpConfig, MlpWorkspace};
 use midl_core::optim::{Adam, AdamConfig};
 use midl_core::rng::{fill_normal, Seeds};
-use midl_core::{Mat, ParamStore, Tape, Var};
+use midl_core::{Exec, Mat, ParamStore, Tape, Var};
 
 /// Input width: latent 50 plus action 6.
 const IN: usize = 56;
@@ -41,17 +42,17 @@ static GLOBAL: Counting = Counting;
 /// Calls `f` twice and panics if the second call allocates on this thread (with one thread;
 /// with more, prints the count).
 #[track_caller]
-fn assert_steady<R>(case: &str, mut f: impl FnMut() -> R) {
+fn assert_steady<R>(case: &str, exec: Exec, mut f: impl FnMut() -> R) {
     black_box(f());
     let ((), n) = alloc_count::on_this_thread(|| {
         black_box(f());
     });
-    if midl_core::threads() == 1 {
+    if exec.threads() == 1 {
         assert_eq!(n, 0, "{case}: the second call allocated {n} times");
     } else if n > 0 {
         eprintln!(
             "{case}: {n} allocations per call with {} threads",
-            midl_core::threads()
+            exec.threads()
         );
     }
 }
@@ -100,7 +101,7 @@ fn mse(tape: &mut Tape<f32>, y: Var, target: Var) -> Var {
 }
 
 fn bench_core(c: &mut Criterion) {
-    midl_core::set_threads(threads());
+    let exec = Exec::new(threads());
     let seeds = Seeds::new(0);
     let mut rng = seeds.fork("data", 0);
     let cfg = dynamics_config();
@@ -115,8 +116,9 @@ fn bench_core(c: &mut Criterion) {
         let mut store = ParamStore::new();
         let net = Mlp::new(&mut store, "mlp", &cfg, &mut seeds.fork("init", 0));
         let mut adam = Adam::new(&store, AdamConfig::default());
+        adam.set_exec(exec);
         let (x, y) = (randn(512, IN, &mut rng), randn(512, OUT, &mut rng));
-        let mut tape = Tape::new();
+        let mut tape = Tape::with_exec(exec);
         group.throughput(Throughput::Elements(step_flops(512)));
         let mut step = || {
             tape.clear();
@@ -130,7 +132,7 @@ fn bench_core(c: &mut Criterion) {
             store.zero_grads();
             tape.scalar(loss)
         };
-        assert_steady("mlp_step_b512", &mut step);
+        assert_steady("mlp_step_b512", exec, &mut step);
         group.bench_function("mlp_step_b512", |b| b.iter(&mut step));
     }
 
@@ -148,8 +150,9 @@ fn bench_core(c: &mut Criterion) {
             })
             .collect();
         let mut adam = Adam::new(&store, AdamConfig::default());
+        adam.set_exec(exec);
         let (x, y) = (randn(512, IN, &mut rng), randn(512, OUT, &mut rng));
-        let mut tape = Tape::new();
+        let mut tape = Tape::with_exec(exec);
         group.throughput(Throughput::Elements(step_flops(512)));
         let mut step = || {
             tape.clear();
@@ -171,7 +174,7 @@ fn bench_core(c: &mut Criterion) {
             store.zero_grads();
             tape.scalar(loss)
         };
-        assert_steady("ensemble4_step_b512", &mut step);
+        assert_steady("ensemble4_step_b512", exec, &mut step);
         group.bench_function("ensemble4_step_b512", |b| b.iter(&mut step));
     }
 
@@ -180,10 +183,10 @@ fn bench_core(c: &mut Criterion) {
         let mut store = ParamStore::new();
         let net = Mlp::new(&mut store, "mlp", &cfg, &mut seeds.fork("init", 5));
         let x = randn(537, IN, &mut rng);
-        let mut ws = MlpWorkspace::new();
+        let mut ws = MlpWorkspace::with_exec(exec);
         group.throughput(Throughput::Elements(forward_flops(537)));
         let mut forward = || net.forward_inference(&store, x.as_ref(), &mut ws)[(0, 0)];
-        assert_steady("mlp_forward_b537", &mut forward);
+        assert_steady("mlp_forward_b537", exec, &mut forward);
         group.bench_function("mlp_forward_b537", |b| b.iter(&mut forward));
     }
 
@@ -194,17 +197,17 @@ fn bench_core(c: &mut Criterion) {
         group.throughput(Throughput::Elements(2 * (m * k * n) as u64));
         for faer_only in [false, true] {
             let mut product = || {
-                let par = midl_core::par();
                 let (dst, lhs, rhs) = (out.as_mut(), a.as_ref(), bm.as_ref());
                 if faer_only {
+                    let par = exec.faer_par();
                     faer::linalg::matmul::matmul(dst, Accum::Replace, lhs, rhs, 1.0, par);
                 } else {
-                    matmul(dst, Accum::Replace, lhs, rhs, 1.0, par);
+                    matmul(dst, Accum::Replace, lhs, rhs, 1.0, exec);
                 }
                 out[(0, 0)]
             };
             let case = format!("{}matmul_{m}x{k}x{n}", if faer_only { "faer_" } else { "" });
-            assert_steady(&case, &mut product);
+            assert_steady(&case, exec, &mut product);
             group.bench_function(case, |b| b.iter(&mut product));
         }
     }

@@ -29,8 +29,8 @@
 //!
 //! # Threads and reproducibility
 //!
-//! With `Par::Rayon(n)`, the calling thread and `n − 1` persistent worker threads of this
-//! module (started on first use; between products they spin for 50 µs, then sleep on a
+//! On an [`Exec`] of `n` threads, the calling thread and `n − 1` persistent worker threads of
+//! this module (started on first use; between products they spin for 50 µs, then sleep on a
 //! condition variable) run the loop nest together: for each block, the threads pack the
 //! panels into the calling thread's buffers, and after a barrier compute the block's tiles
 //! (whole panels of the result's columns, or of its rows when it has few columns), so that each
@@ -66,7 +66,7 @@ use std::time::{Duration, Instant};
 
 use faer::{Accum, MatMut, MatRef, Par};
 
-use crate::Float;
+use crate::{Exec, Float};
 
 /// Rows of a microkernel tile: two zmm registers of 16 floats.
 pub const MR: usize = 32;
@@ -111,7 +111,7 @@ pub fn matmul<T: Float>(
     lhs: MatRef<'_, T>,
     rhs: MatRef<'_, T>,
     alpha: T,
-    par: Par,
+    exec: Exec,
 ) {
     let (m, k, n) = (lhs.nrows(), lhs.ncols(), rhs.ncols());
     assert!(
@@ -121,10 +121,7 @@ pub fn matmul<T: Float>(
         dst.ncols(),
         rhs.nrows()
     );
-    let threads = match par {
-        Par::Seq => 1,
-        Par::Rayon(n) => n.get(),
-    };
+    let threads = exec.threads();
     // On one thread, with every operand column-major, faer's kernel is as fast or faster
     // (measured side by side: equal at 512 × 1024 × 1024, up to 1.5× faster at
     // 128 × 1024 × 1024, where packing the right operand weighs most). On more threads this

@@ -12,11 +12,14 @@
 //! - [`alloc_count`]: counting allocations, for the tests that show a hot loop allocates nothing.
 //!
 //! Everything is generic over [`Float`] (`f32` for training, `f64` for gradient checks).
+//! Parallelism is an argument, not a setting: the objects that do the work carry an [`Exec`]
+//! (a [`Tape`], an [`nn::MlpWorkspace`], an [`optim::Adam`]), and [`gemm::matmul`] takes one.
 
 pub mod alloc_count;
 pub mod checkpoint;
 pub mod dist;
 mod error;
+mod exec;
 mod float;
 pub mod gemm;
 pub mod kernels;
@@ -26,11 +29,10 @@ pub mod ot;
 mod param;
 pub mod rng;
 mod tape;
-mod threads;
 
 pub use error::{Error, Result};
-pub use faer::{Mat, MatMut, MatRef, Par};
+pub use exec::Exec;
+pub use faer::{Mat, MatMut, MatRef};
 pub use float::Float;
 pub use param::{ParamId, ParamStore};
 pub use tape::{Tape, Var};
-pub use threads::{par, set_threads, threads};

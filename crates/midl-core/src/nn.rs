@@ -52,11 +52,11 @@ use faer::{Accum, Conj, Mat, MatRef, Par};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
+use crate::exec::{for_col_ranges, ColsMut};
 use crate::gemm::matmul;
 use crate::kernels::{unary_forward, Unary};
 use crate::rng::{fill_normal, uniform};
-use crate::threads::{for_col_ranges, ColsMut};
-use crate::{Float, ParamId, ParamStore, Tape, Var};
+use crate::{Exec, Float, ParamId, ParamStore, Tape, Var};
 
 /// Elements per stack chunk in the fused bias + activation passes: the kernel reads one slice
 /// and writes another, so each chunk of a column is staged on the stack (2 KiB in `f32`), where
@@ -347,15 +347,16 @@ impl Linear {
     }
 
     /// `x·Wᵀ + b` without a tape, into `out` (resized to `(batch, out_dim)`; no allocation once
-    /// it has held that many elements): one faer product, then the bias added column by
-    /// column. Gives the same values as [`forward`](Self::forward). A stack of layers is
-    /// faster through [`Mlp::forward_inference`], which avoids the transposed operand.
+    /// it has held that many elements): one product on `exec`'s threads, then the bias added
+    /// column by column. Gives the same values as [`forward`](Self::forward). A stack of layers
+    /// is faster through [`Mlp::forward_inference`], which avoids the transposed operand.
     #[track_caller]
     pub fn forward_inference<T: Float>(
         &self,
         store: &ParamStore<T>,
         x: MatRef<'_, T>,
         out: &mut Mat<T>,
+        exec: Exec,
     ) {
         assert_eq!(x.ncols(), self.in_dim, "Linear: input has the wrong width");
         let w = store.value(self.weight);
@@ -366,14 +367,7 @@ impl Linear {
             "Linear: the weight has the wrong shape"
         );
         out.resize_with(x.nrows(), self.out_dim, |_, _| T::ZERO);
-        matmul(
-            out.as_mut(),
-            Accum::Replace,
-            x,
-            w.transpose(),
-            T::ONE,
-            crate::par(),
-        );
+        matmul(out.as_mut(), Accum::Replace, x, w.transpose(), T::ONE, exec);
         for j in 0..self.out_dim {
             let bj = b[(0, j)];
             out.col_as_slice_mut(j).iter_mut().for_each(|y| *y += bj);
@@ -582,7 +576,8 @@ pub struct Mlp {
 /// `(features, batch)`, which the layers write in turn), the output `(batch, out_dim)` and
 /// contiguous copies of one layer's bias and norm parameters. Sized by the first call; later
 /// calls with the same or a smaller batch allocate nothing. One workspace serves any number
-/// of MLPs, one at a time.
+/// of MLPs, one at a time. The workspace also says how the passes run ([`Exec`]; one thread
+/// unless set).
 #[derive(Clone, Debug)]
 pub struct MlpWorkspace<T> {
     a: Mat<T>,
@@ -591,11 +586,17 @@ pub struct MlpWorkspace<T> {
     bias: Vec<T>,
     gain: Vec<T>,
     shift: Vec<T>,
+    exec: Exec,
 }
 
 impl<T: Float> MlpWorkspace<T> {
-    /// Empty buffers; the first forward pass sizes them.
+    /// Empty buffers; the first forward pass sizes them. Passes run on one thread.
     pub fn new() -> Self {
+        Self::with_exec(Exec::SEQ)
+    }
+
+    /// Empty buffers, for passes that run as `exec` says.
+    pub fn with_exec(exec: Exec) -> Self {
         Self {
             a: Mat::new(),
             b: Mat::new(),
@@ -603,7 +604,18 @@ impl<T: Float> MlpWorkspace<T> {
             bias: Vec::new(),
             gain: Vec::new(),
             shift: Vec::new(),
+            exec,
         }
+    }
+
+    /// How the passes run from now on (the values do not depend on it).
+    pub fn set_exec(&mut self, exec: Exec) {
+        self.exec = exec;
+    }
+
+    /// How the passes run.
+    pub fn exec(&self) -> Exec {
+        self.exec
     }
 }
 
@@ -875,7 +887,9 @@ impl Mlp {
             bias,
             gain,
             shift,
+            exec,
         } = ws;
+        let exec = *exec;
         let (mut cur, mut next) = (a, b);
         let hidden = self.activation.unary::<T>();
         let output = self.output_activation.unary::<T>();
@@ -890,14 +904,7 @@ impl Mlp {
             );
             next.resize_with(lin.out_dim, n, |_, _| T::ZERO);
             let src = if k == 0 { x.transpose() } else { cur.as_ref() };
-            matmul(
-                next.as_mut(),
-                Accum::Replace,
-                w.as_ref(),
-                src,
-                T::ONE,
-                crate::par(),
-            );
+            matmul(next.as_mut(), Accum::Replace, w.as_ref(), src, T::ONE, exec);
             row_into(store.value(lin.bias), bias);
             let norm = if k < last { self.norms.get(k) } else { None };
             if let Some(ln) = norm {
@@ -914,7 +921,7 @@ impl Mlp {
             } else {
                 let act = if k < last { hidden } else { output };
                 let (samples, bias) = (ColsMut::new(next), &*bias);
-                for_col_ranges(n, lin.out_dim, &|rs| {
+                for_col_ranges(exec, n, lin.out_dim, &|rs| {
                     let mut tmp = [T::ZERO; CHUNK];
                     for r in rs {
                         // SAFETY: each sample's column is written by one thread.

@@ -33,8 +33,8 @@
 use faer::Mat;
 use serde::{Deserialize, Serialize};
 
-use crate::threads::{for_col_ranges, ColsMut};
-use crate::{Error, Float, ParamId, ParamStore, Result};
+use crate::exec::{for_col_ranges, ColsMut};
+use crate::{Error, Exec, Float, ParamId, ParamStore, Result};
 
 // -------------------------------------------------------------------- Adam
 
@@ -131,6 +131,9 @@ impl AdamConfig {
 /// [`import_state`](Self::import_state) reads a store of that layout back (for loading, export
 /// a template, fill it from the file, import it). The step count travels separately, as an
 /// integer.
+///
+/// A step runs on one thread unless [`set_exec`](Self::set_exec) says otherwise; the result is
+/// the same to the bit.
 #[derive(Clone, Debug)]
 pub struct Adam<T> {
     cfg: AdamConfig,
@@ -138,6 +141,7 @@ pub struct Adam<T> {
     exp_avg: Vec<Mat<T>>,
     exp_avg_sq: Vec<Mat<T>>,
     step: u64,
+    exec: Exec,
 }
 
 /// The per-step constants of the update, in the working precision.
@@ -195,7 +199,18 @@ impl<T: Float> Adam<T> {
             exp_avg_sq: ids.iter().map(zeros).collect(),
             ids,
             step: 0,
+            exec: Exec::SEQ,
         }
+    }
+
+    /// How the steps run from now on.
+    pub fn set_exec(&mut self, exec: Exec) {
+        self.exec = exec;
+    }
+
+    /// How the steps run.
+    pub fn exec(&self) -> Exec {
+        self.exec
     }
 
     /// The hyper-parameters.
@@ -270,7 +285,7 @@ impl<T: Float> Adam<T> {
             );
             let (rows, ncols) = (p.nrows(), p.ncols());
             let (p, m, v) = (ColsMut::new(p), ColsMut::new(m), ColsMut::new(v));
-            for_col_ranges(ncols, rows, &|js| {
+            for_col_ranges(self.exec, ncols, rows, &|js| {
                 for j in js {
                     // SAFETY: each column is updated by one thread.
                     let cols = unsafe { (p.col(j), g.col_as_slice(j), m.col(j), v.col(j)) };

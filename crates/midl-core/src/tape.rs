@@ -25,10 +25,10 @@
 
 use faer::{Accum, Mat, MatMut, MatRef};
 
+use crate::exec::{for_col_ranges, ColsMut};
 use crate::gemm::{self, matmul};
 use crate::kernels::{self, unary_backward_into, unary_forward, vectorized, Unary};
-use crate::threads::{for_col_ranges, ColsMut};
-use crate::{Float, ParamId, ParamStore};
+use crate::{Exec, Float, ParamId, ParamStore};
 use std::ops::Range;
 
 /// A node of a [`Tape`]: cheap to copy, valid until the tape is cleared.
@@ -134,6 +134,8 @@ pub struct Tape<T> {
     backward_done: bool,
     /// The node the last backward pass started from; later nodes have no gradient.
     backward_target: usize,
+    /// How the ops run (threads).
+    exec: Exec,
 }
 
 impl<T: Float> Default for Tape<T> {
@@ -143,8 +145,13 @@ impl<T: Float> Default for Tape<T> {
 }
 
 impl<T: Float> Tape<T> {
-    /// An empty tape.
+    /// An empty tape that runs its ops on one thread.
     pub fn new() -> Self {
+        Self::with_exec(Exec::SEQ)
+    }
+
+    /// An empty tape that runs its ops as `exec` says.
+    pub fn with_exec(exec: Exec) -> Self {
         Self {
             ops: Vec::new(),
             needs_grad: Vec::new(),
@@ -159,7 +166,18 @@ impl<T: Float> Tape<T> {
             prod: ProductScratch::default(),
             backward_done: false,
             backward_target: 0,
+            exec,
         }
+    }
+
+    /// How the tape runs its ops from now on (the values do not depend on it).
+    pub fn set_exec(&mut self, exec: Exec) {
+        self.exec = exec;
+    }
+
+    /// How the tape runs its ops.
+    pub fn exec(&self) -> Exec {
+        self.exec
     }
 
     /// Forgets every node, keeping all buffers for the next step.
@@ -307,7 +325,14 @@ impl<T: Float> Tape<T> {
         let (before, rest) = self.values.split_at_mut(i);
         let av = transpose_if(before[a.idx()].as_ref(), ta);
         let bv = transpose_if(before[b.idx()].as_ref(), tb);
-        product(rest[0].as_mut(), Accum::Replace, av, bv, &mut self.prod);
+        product(
+            rest[0].as_mut(),
+            Accum::Replace,
+            av,
+            bv,
+            &mut self.prod,
+            self.exec,
+        );
         Var(i as u32)
     }
 
@@ -321,10 +346,11 @@ impl<T: Float> Tape<T> {
         let cols = broadcast_dim(ac, bc, "columns");
         let ng = self.ng(a) || self.ng(b);
         let i = self.push(Op::Binary(op, a, b), ng, rows, cols);
+        let exec = self.exec;
         let (vals, out) = self.split(i);
         let (av, bv) = (&vals[a.idx()], &vals[b.idx()]);
         let out = ColsMut::new(out);
-        for_col_ranges(cols, rows, &|js| {
+        for_col_ranges(exec, cols, rows, &|js| {
             let (o, js) = (&out, js.clone());
             vectorized(
                 #[inline(always)]
@@ -396,10 +422,11 @@ impl<T: Float> Tape<T> {
     fn unary(&mut self, op: Unary<T>, x: Var) -> Var {
         let (r, c) = self.shape(x);
         let i = self.push(Op::Unary(op, x), self.ng(x), r, c);
+        let exec = self.exec;
         let (vals, out) = self.split(i);
         let xv = &vals[x.idx()];
         let out = ColsMut::new(out);
-        for_col_ranges(c, r, &|cols| {
+        for_col_ranges(exec, c, r, &|cols| {
             for j in cols {
                 // SAFETY: each column is written by one thread.
                 unary_forward(op, xv.col_as_slice(j), unsafe { out.col(j) });
@@ -865,7 +892,7 @@ impl<T: Float> Tape<T> {
     /// Backward of node `i`: adds its gradient's contribution into its operands' gradients
     /// (writes it, for an operand that holds no gradient yet).
     fn backward_node(&mut self, i: usize) {
-        let op = self.ops[i];
+        let (op, exec) = (self.ops[i], self.exec);
         let (gl, gr) = self.grads.split_at_mut(i);
         let g = &gr[0];
         let vals = &self.values;
@@ -888,9 +915,9 @@ impl<T: Float> Tape<T> {
                     let da = gl[a.idx()].as_mut();
                     if ta {
                         // A is (k, m): dA = op(B) dCᵀ.
-                        product(da, accum, transpose_if(bv, tb), g.transpose(), prod);
+                        product(da, accum, transpose_if(bv, tb), g.transpose(), prod, exec);
                     } else {
-                        product(da, accum, g, transpose_if(bv, !tb), prod);
+                        product(da, accum, g, transpose_if(bv, !tb), prod, exec);
                     }
                 }
                 if ng[b.idx()] {
@@ -902,9 +929,9 @@ impl<T: Float> Tape<T> {
                     let db = gl[b.idx()].as_mut();
                     if tb {
                         // B is (n, k): dB = dCᵀ op(A).
-                        product(db, accum, g.transpose(), transpose_if(av, ta), prod);
+                        product(db, accum, g.transpose(), transpose_if(av, ta), prod, exec);
                     } else {
-                        product(db, accum, transpose_if(av, !ta), g, prod);
+                        product(db, accum, transpose_if(av, !ta), g, prod, exec);
                     }
                 }
             }
@@ -912,18 +939,18 @@ impl<T: Float> Tape<T> {
                 let (av, bv) = (&vals[a.idx()], &vals[b.idx()]);
                 if ng[a.idx()] {
                     let acc = claim(has, a);
-                    binary_backward(op, true, av, bv, g, &mut gl[a.idx()], acc);
+                    binary_backward(exec, op, true, av, bv, g, &mut gl[a.idx()], acc);
                 }
                 if ng[b.idx()] {
                     let acc = claim(has, b);
-                    binary_backward(op, false, av, bv, g, &mut gl[b.idx()], acc);
+                    binary_backward(exec, op, false, av, bv, g, &mut gl[b.idx()], acc);
                 }
             }
             Op::Unary(op, x) => {
                 let xv = &vals[x.idx()];
                 let acc = claim(has, x);
                 let dx = ColsMut::new(&mut gl[x.idx()]);
-                for_col_ranges(xv.ncols(), xv.nrows(), &|cols| {
+                for_col_ranges(exec, xv.ncols(), xv.nrows(), &|cols| {
                     for j in cols {
                         let (xc, yc, gc) =
                             (xv.col_as_slice(j), y.col_as_slice(j), g.col_as_slice(j));
@@ -1183,24 +1210,24 @@ fn product<T: Float>(
     lhs: MatRef<'_, T>,
     rhs: MatRef<'_, T>,
     s: &mut ProductScratch<T>,
+    exec: Exec,
 ) {
-    let par = crate::par();
     let (m, k, n) = (lhs.nrows(), lhs.ncols(), rhs.ncols());
     if gemm::uses_own_kernel::<T>(m, k, n) {
-        matmul(dst, accum, lhs, rhs, T::ONE, par);
+        matmul(dst, accum, lhs, rhs, T::ONE, exec);
         return;
     }
     let row_major = |x: MatRef<'_, T>| x.col_stride() == 1 && x.row_stride() != 1;
     let col_major = |x: MatRef<'_, T>| x.row_stride() == 1;
     if !row_major(rhs) || !col_major(dst.as_ref()) || m < 16 || k < 128 || n < 128 {
-        matmul(dst, accum, lhs, rhs, T::ONE, par);
+        matmul(dst, accum, lhs, rhs, T::ONE, exec);
         return;
     }
     let lhs_copy = if col_major(lhs) { m * k } else { 0 };
     if k * n <= lhs_copy + m * n {
         s.b.resize_with(k, n, |_, _| T::ZERO);
         transpose_into(rhs.transpose(), s.b.as_mut(), Accum::Replace);
-        matmul(dst, accum, lhs, s.b.as_ref(), T::ONE, par);
+        matmul(dst, accum, lhs, s.b.as_ref(), T::ONE, exec);
     } else {
         let lhs_t = if col_major(lhs) {
             s.a.resize_with(k, m, |_, _| T::ZERO);
@@ -1216,7 +1243,7 @@ fn product<T: Float>(
             rhs.transpose(),
             lhs_t,
             T::ONE,
-            par,
+            exec,
         );
         transpose_into(s.b.as_ref(), dst, accum);
     }
@@ -1329,7 +1356,9 @@ fn fill_or_add<T: Float>(acc: bool, d: &mut [T], v: T) {
 
 /// `d (+)= g · ∂f/∂operand` (added when `acc`, else written), summing over the dimensions the
 /// operand was broadcast in.
+#[allow(clippy::too_many_arguments)]
 fn binary_backward<T: Float>(
+    exec: Exec,
     op: Binary,
     wrt_a: bool,
     a: &Mat<T>,
@@ -1376,7 +1405,7 @@ fn binary_backward<T: Float>(
     if one_col {
         run(0..cols);
     } else {
-        for_col_ranges(cols, rows, &run);
+        for_col_ranges(exec, cols, rows, &run);
     }
 }
 
@@ -1562,6 +1591,7 @@ mod tests {
                         lhs,
                         rhs,
                         &mut ProductScratch::default(),
+                        Exec::SEQ,
                     );
                     assert_eq!(got, want, "{m}x{k}x{n}, lhs transposed {lhs_t}, {accum:?}");
                 }

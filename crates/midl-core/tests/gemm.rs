@@ -3,11 +3,9 @@
 //! both strides non-unit, rows reversed), `Accum::Add`, `alpha ≠ 1`, one and two threads; the
 //! elements around each view stay untouched; results are bitwise reproducible.
 
-use std::num::NonZeroUsize;
-
 use faer::Accum;
 use midl_core::gemm::{self, matmul};
-use midl_core::{MatMut, MatRef, Par};
+use midl_core::{Exec, MatMut, MatRef};
 use proptest::prelude::*;
 
 /// How an operand is laid out in its buffer.
@@ -129,11 +127,8 @@ fn values(seed: u64) -> impl FnMut() -> f32 {
     }
 }
 
-fn par(threads: usize) -> Par {
-    match threads {
-        1 => Par::Seq,
-        n => Par::Rayon(NonZeroUsize::new(n).expect("n > 1")),
-    }
+fn par(threads: usize) -> Exec {
+    Exec::new(threads)
 }
 
 /// One product checked against `f64`: the error of each element within `(k + 4)·ε` times the
@@ -435,7 +430,7 @@ fn f64_goes_to_faer_unchanged() {
         a.as_ref(),
         b.as_ref(),
         1.5,
-        Par::Seq,
+        Exec::SEQ,
     );
     faer::linalg::matmul::matmul(
         want.as_mut(),
@@ -443,7 +438,7 @@ fn f64_goes_to_faer_unchanged() {
         a.as_ref(),
         b.as_ref(),
         1.5,
-        Par::Seq,
+        faer::Par::Seq,
     );
     assert_eq!(got, want);
 }
@@ -460,6 +455,6 @@ fn mismatched_shapes_panic() {
         a.as_ref(),
         b.as_ref(),
         1.0,
-        Par::Seq,
+        Exec::SEQ,
     );
 }

@@ -5,11 +5,10 @@
 //! but this one and the product's workers runs while the global allocator counts: every
 //! allocation in the process is counted, the workers' included.
 
-use std::num::NonZeroUsize;
-
-use faer::{Accum, Mat, Par};
+use faer::{Accum, Mat};
 use midl_core::alloc_count::{self, Counting};
 use midl_core::gemm::{matmul, uses_own_kernel};
+use midl_core::Exec;
 
 #[global_allocator]
 static GLOBAL: Counting = Counting;
@@ -24,9 +23,9 @@ fn main() {
     let a = Mat::<f32>::from_fn(m, k, |i, j| ((i * 7 + j * 3) % 11) as f32 - 5.0);
     let b = Mat::<f32>::from_fn(n, k, |i, j| ((i * 5 + j) % 13) as f32 - 6.0);
     let mut c = Mat::<f32>::zeros(m, n);
-    let two = Par::Rayon(NonZeroUsize::new(2).expect("2 > 0"));
+    let two = Exec::new(2);
     let own = uses_own_kernel::<f32>(m, k, n);
-    for (par, what) in [(Par::Seq, "one thread"), (two, "two threads")] {
+    for (par, what) in [(Exec::SEQ, "one thread"), (two, "two threads")] {
         let mut product = |accum| {
             matmul(c.as_mut(), accum, a.as_ref(), b.transpose(), 0.5, par);
         };

@@ -382,7 +382,7 @@ fn linear_layer_norm_and_activation_inference_equal_the_tape() {
     let z = ln.forward(&mut tape, &store, y);
 
     let mut y_inf = Mat::new();
-    lin.forward_inference(&store, x.as_ref(), &mut y_inf);
+    lin.forward_inference(&store, x.as_ref(), &mut y_inf, midl_core::Exec::SEQ);
     assert_eq!(y_inf, *tape.value(y));
     let (mut z_inf, mut stats) = (Mat::new(), Mat::new());
     ln.forward_inference(&store, y_inf.as_ref(), &mut z_inf, &mut stats);

@@ -3,7 +3,7 @@
 //! The global allocator of this test binary counts the allocations that the test's own thread
 //! makes while counting is on. Other threads are left out on purpose: the test harness's main
 //! thread allocates now and then while a test runs. The tape computes on the calling thread
-//! (faer runs sequentially unless `set_threads` raised the count), so nothing it does is missed.
+//! (`Tape::new` runs on one thread), so nothing it does is missed.
 
 use midl_core::alloc_count::{self, Counting};
 use midl_core::{Float, Mat, ParamStore, Tape};
@@ -79,7 +79,6 @@ fn no_allocation_after_the_first_step<T: Float>() {
 #[test]
 fn rebuilding_the_same_graph_allocates_nothing() {
     // Sequential products keep every allocation on this thread, where it is counted.
-    assert_eq!(midl_core::threads(), 1);
     no_allocation_after_the_first_step::<f32>();
     no_allocation_after_the_first_step::<f64>();
 }

@@ -1,16 +1,23 @@
-//! Element-wise passes and Adam split over two threads give the same bits as on one.
-//!
-//! One test function: the thread count is process-wide, and tests in one binary run at once.
+//! Threads are an argument ([`Exec`]), not a process-wide setting: element-wise passes and Adam
+//! split over two threads give the same bits as on one, and two runs on two OS threads at the
+//! same time, each with its own thread count, give the bits each gives alone.
+
+use std::sync::Barrier;
 
 use midl_core::nn::{Mlp, MlpConfig, MlpWorkspace};
 use midl_core::optim::{Adam, AdamConfig};
-use midl_core::rng::Seeds;
-use midl_core::{set_threads, Mat, ParamStore, Tape};
+use midl_core::rng::{fill_normal, Seeds};
+use midl_core::{Exec, Mat, ParamStore, Tape};
+
+/// The bits of `m`, column by column.
+fn bits_of(m: &Mat<f32>) -> impl Iterator<Item = u32> + '_ {
+    (0..m.ncols()).flat_map(move |j| (0..m.nrows()).map(move |i| m[(i, j)].to_bits()))
+}
 
 /// Values and gradients of a graph of element-wise ops (broadcasts both ways included) on a
-/// 400 × 512 input (split in two: at least 2 × 2¹⁶ elements), and the parameters after three Adam steps, with `threads` threads.
-fn run(threads: usize) -> Vec<u32> {
-    set_threads(threads);
+/// 400 × 512 input (split in two: at least 2 × 2¹⁶ elements), and the parameters after three
+/// Adam steps, on `exec`.
+fn elementwise(exec: Exec) -> Vec<u32> {
     let (n, d) = (400, 512);
     let mut store = ParamStore::<f32>::new();
     let bias = store.add("bias", Mat::from_fn(1, d, |_, j| (j as f32 * 0.37).sin()));
@@ -21,9 +28,10 @@ fn run(threads: usize) -> Vec<u32> {
     let data = Mat::from_fn(n, d, |i, j| ((i * 31 + j * 11) % 97) as f32 / 24.0 - 2.0);
     let column = Mat::from_fn(n, 1, |i, _| 0.5 + (i % 5) as f32 * 0.25);
     let mut adam = Adam::new(&store, AdamConfig::default());
+    adam.set_exec(exec);
     let mut bits = Vec::new();
     for _ in 0..3 {
-        let mut tape = Tape::<f32>::new();
+        let mut tape = Tape::<f32>::with_exec(exec);
         let x = tape.input(data.as_ref());
         let c = tape.input(column.as_ref());
         let b = tape.param(&store, bias);
@@ -45,27 +53,20 @@ fn run(threads: usize) -> Vec<u32> {
             tape.grad(c).unwrap(),
             store.grad(bias),
         ] {
-            bits.extend(
-                (0..v.ncols()).flat_map(|j| (0..v.nrows()).map(move |i| v[(i, j)].to_bits())),
-            );
+            bits.extend(bits_of(v));
         }
         // A gradient for w as well, so that Adam updates a matrix big enough to split.
         let gw = Mat::from_fn(d, 256, |i, j| ((i + 3 * j) % 11) as f32 - 5.0);
         store.grad_mut(w).copy_from(gw.as_ref());
         adam.step(&mut store);
         store.zero_grads();
-        let wv = store.value(w);
-        bits.extend(
-            (0..wv.ncols()).flat_map(|j| (0..wv.nrows()).map(move |i| wv[(i, j)].to_bits())),
-        );
+        bits.extend(bits_of(store.value(w)));
     }
-    set_threads(1);
     bits
 }
 
 /// An MLP's no-tape forward pass (56 → 1024 → 1024 → 50, ELU) on a planning batch of 537.
-fn forward(threads: usize) -> Mat<f32> {
-    set_threads(threads);
+fn forward(exec: Exec) -> Mat<f32> {
     let mut store = ParamStore::<f32>::new();
     let mlp = Mlp::new(
         &mut store,
@@ -74,27 +75,77 @@ fn forward(threads: usize) -> Mat<f32> {
         &mut Seeds::new(3).fork("init", 0),
     );
     let x = Mat::from_fn(537, 56, |i, j| ((i * 13 + j * 7) % 29) as f32 / 14.0 - 1.0);
-    let mut ws = MlpWorkspace::new();
-    let y = mlp
-        .forward_inference(&store, x.as_ref(), &mut ws)
-        .to_owned();
-    set_threads(1);
-    y
+    let mut ws = MlpWorkspace::with_exec(exec);
+    mlp.forward_inference(&store, x.as_ref(), &mut ws)
+        .to_owned()
+}
+
+/// A short MLP regression (20 → 256 → 256 → 8, ELU, batch 512, five Adam steps) from `seed`:
+/// the bits of every parameter at the end, and of the forward pass without a tape.
+fn training(exec: Exec, seed: u64) -> Vec<u32> {
+    let seeds = Seeds::new(seed);
+    let mut store = ParamStore::<f32>::new();
+    let mlp = Mlp::new(
+        &mut store,
+        "mlp",
+        &MlpConfig::new(&[20, 256, 256, 8]),
+        &mut seeds.fork("init", 0),
+    );
+    let mut rng = seeds.fork("data", 0);
+    let mut randn = |rows: usize, cols: usize| {
+        let mut m = Mat::<f32>::zeros(rows, cols);
+        for j in 0..cols {
+            fill_normal(m.col_as_slice_mut(j), &mut rng);
+        }
+        m
+    };
+    let (x, y) = (randn(512, 20), randn(512, 8));
+    let mut adam = Adam::new(&store, AdamConfig::default());
+    adam.set_exec(exec);
+    let mut tape = Tape::with_exec(exec);
+    for _ in 0..5 {
+        tape.clear();
+        store.zero_grads();
+        let xv = tape.constant(x.as_ref());
+        let yv = tape.constant(y.as_ref());
+        let out = mlp.forward(&mut tape, &store, xv);
+        let d = tape.sub(out, yv);
+        let sq = tape.square(d);
+        let loss = tape.mean(sq);
+        tape.backward(loss);
+        tape.accumulate_grads(&mut store);
+        adam.step(&mut store);
+    }
+    let mut bits: Vec<u32> = store
+        .ids()
+        .flat_map(|id| bits_of(store.value(id)).collect::<Vec<_>>())
+        .collect();
+    let mut ws = MlpWorkspace::with_exec(exec);
+    bits.extend(bits_of(
+        &mlp.forward_inference(&store, x.as_ref(), &mut ws)
+            .to_owned(),
+    ));
+    bits
+}
+
+/// How many of `a` and `b` differ (their lengths must match).
+fn differ(a: &[u32], b: &[u32]) -> usize {
+    assert_eq!(a.len(), b.len());
+    a.iter().zip(b).filter(|(a, b)| a != b).count()
 }
 
 #[test]
 fn elementwise_ops_and_adam_give_the_same_bits_on_two_threads() {
-    let one = run(1);
-    let two = run(2);
-    assert_eq!(one.len(), two.len());
-    let differ = one.iter().zip(&two).filter(|(a, b)| a != b).count();
-    assert_eq!(differ, 0, "{differ} of {} values differ", one.len());
+    let one = elementwise(Exec::SEQ);
+    let two = elementwise(Exec::new(2));
+    let n = differ(&one, &two);
+    assert_eq!(n, 0, "{n} of {} values differ", one.len());
 
     // The no-tape forward pass splits its bias-and-activation passes too; its products of
     // column-major matrices (faer's, in column ranges) may round differently on two threads.
-    let (one, two) = (forward(1), forward(2));
+    let (one, two) = (forward(Exec::SEQ), forward(Exec::new(2)));
     assert_eq!(
-        forward(2),
+        forward(Exec::new(2)),
         two,
         "two threads: the same bits on a second run"
     );
@@ -106,4 +157,34 @@ fn elementwise_ops_and_adam_give_the_same_bits_on_two_threads() {
         worst < 1e-5,
         "forward_inference on 1 and 2 threads differs by {worst}"
     );
+}
+
+#[test]
+fn two_runs_at_once_with_different_thread_counts_give_their_own_bits() {
+    let (one, two) = (Exec::SEQ, Exec::new(2));
+    let alone = [training(one, 1), training(two, 2)];
+    // Both runs start together and each repeats its loop, so that they overlap throughout.
+    let start = Barrier::new(2);
+    let together: Vec<Vec<Vec<u32>>> = std::thread::scope(|s| {
+        let runs = [(one, 1), (two, 2)].map(|(exec, seed)| {
+            let start = &start;
+            s.spawn(move || {
+                start.wait();
+                (0..3).map(|_| training(exec, seed)).collect::<Vec<_>>()
+            })
+        });
+        runs.map(|r| r.join().expect("a run panicked")).into()
+    });
+    for (k, (alone, runs)) in alone.iter().zip(&together).enumerate() {
+        for (r, bits) in runs.iter().enumerate() {
+            let n = differ(alone, bits);
+            assert_eq!(
+                n,
+                0,
+                "run {k} ({} threads), repeat {r}: {n} of {} values differ from the run alone",
+                k + 1,
+                alone.len()
+            );
+        }
+    }
 }

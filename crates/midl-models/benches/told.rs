@@ -17,9 +17,9 @@
 //! target encoder and Qs every update, this model every second one (paper Table 9); the anchor
 //! has no logit penalty on the gate (a `(2560, 4)` square here).
 //!
-//! `MIDL_THREADS` (default 1) sets the threads faer may use. Before a case is timed, the bench
-//! checks that its second call allocates nothing on the calling thread (with one thread; with
-//! more it reports the count, faer's thread pool allocates job records).
+//! `MIDL_THREADS` (default 1) sets the threads of the [`Exec`] handed to the model
+//! ([`Told::set_exec`]). Before a case is timed, the bench checks that its second call
+//! allocates nothing on the calling thread (with one thread; with more it reports the count).
 
 use std::hint::black_box;
 use std::time::Duration;
@@ -27,6 +27,7 @@ use std::time::Duration;
 use criterion::{criterion_group, criterion_main, Criterion};
 use midl_core::alloc_count::{self, Counting};
 use midl_core::rng::{fill_normal, uniform, Seeds};
+use midl_core::Exec;
 use midl_models::{SequenceBatch, Told, ToldConfig, WorldModel};
 use midl_plan::{Mode, Mppi, MppiConfig, Planner};
 
@@ -42,17 +43,17 @@ static GLOBAL: Counting = Counting;
 /// Calls `f` twice and panics if the second call allocates on this thread (with one thread;
 /// with more, prints the count).
 #[track_caller]
-fn assert_steady<R>(case: &str, mut f: impl FnMut() -> R) {
+fn assert_steady<R>(case: &str, exec: Exec, mut f: impl FnMut() -> R) {
     black_box(f());
     let ((), n) = alloc_count::on_this_thread(|| {
         black_box(f());
     });
-    if midl_core::threads() == 1 {
+    if exec.threads() == 1 {
         assert_eq!(n, 0, "{case}: the second call allocated {n} times");
     } else if n > 0 {
         eprintln!(
             "{case}: {n} allocations per call with {} threads",
-            midl_core::threads()
+            exec.threads()
         );
     }
 }
@@ -85,7 +86,7 @@ fn batch() -> SequenceBatch {
 }
 
 fn bench_told(c: &mut Criterion) {
-    midl_core::set_threads(threads());
+    let exec = Exec::new(threads());
     let mut group = c.benchmark_group("told");
     group
         .sample_size(10)
@@ -101,9 +102,10 @@ fn bench_told(c: &mut Criterion) {
             ..ToldConfig::paper()
         };
         let mut told = Told::new(&cfg, OBS_DIM, ACTION_DIM, &Seeds::new(0)).expect("paper config");
+        told.set_exec(exec);
         let mut rng = Seeds::new(0).fork("noise", 0);
         let mut update = || told.update(&data, &mut rng).expect("finite losses");
-        assert_steady(case, &mut update);
+        assert_steady(case, exec, &mut update);
         group.bench_function(case, |b| b.iter(&mut update));
     }
 
@@ -126,6 +128,7 @@ fn bench_told(c: &mut Criterion) {
             ..ToldConfig::paper()
         };
         let mut told = Told::new(&cfg, OBS_DIM, ACTION_DIM, &Seeds::new(0)).expect("paper config");
+        told.set_exec(exec);
         let mut mppi = Mppi::new(mppi_cfg.clone(), cfg.latent_dim, ACTION_DIM).expect("config");
         let mut z = midl_core::Mat::zeros(1, cfg.latent_dim);
         let mut state = vec![0.0f32; cfg.latent_dim];
@@ -142,7 +145,7 @@ fn bench_told(c: &mut Criterion) {
                 .expect("a plan");
             action[0]
         };
-        assert_steady(case, &mut plan);
+        assert_steady(case, exec, &mut plan);
         group.bench_function(case, |b| b.iter(&mut plan));
     }
     group.finish();

@@ -8,7 +8,7 @@ use midl_core::dist::{
 };
 use midl_core::nn::{Activation, Mlp, MlpConfig, MlpWorkspace};
 use midl_core::rng::Seeds;
-use midl_core::{Float, Mat, MatRef, ParamId, ParamStore, Tape, Var};
+use midl_core::{Exec, Float, Mat, MatRef, ParamId, ParamStore, Tape, Var};
 use serde::{Deserialize, Serialize};
 
 use crate::error::invalid;
@@ -189,6 +189,8 @@ pub struct Ensemble<T: Float = f32> {
     member_params: Vec<ParamId>,
     gate_params: Vec<ParamId>,
     scratch: Mutex<Scratch<T>>,
+    /// How the passes and the matching's updates run.
+    exec: Exec,
 }
 
 impl<T: Float> Ensemble<T> {
@@ -251,7 +253,26 @@ impl<T: Float> Ensemble<T> {
             member_params,
             gate_params,
             scratch: Mutex::new(Scratch::new()),
+            exec: Exec::SEQ,
         })
+    }
+
+    /// How the tape-free passes, and the updates of any [`crate::Matching`] and reward built
+    /// on this ensemble, run from now on (one thread unless set; the values do not depend on
+    /// it).
+    pub fn set_exec(&mut self, exec: Exec) {
+        self.exec = exec;
+        let sc = self
+            .scratch
+            .get_mut()
+            .unwrap_or_else(PoisonError::into_inner);
+        sc.member_ws.set_exec(exec);
+        sc.gate_ws.set_exec(exec);
+    }
+
+    /// How the passes and updates run ([`set_exec`](Self::set_exec)).
+    pub fn exec(&self) -> Exec {
+        self.exec
     }
 
     /// `|Z|`.

@@ -196,10 +196,10 @@ impl LatentTrainer {
         config: &LatentConfig,
         phase: Phase,
         method: LatentMethod,
-        told: Told,
+        mut told: Told,
     ) -> Result<Self> {
         config.validate()?;
-        midl_core::set_threads(config.threads);
+        told.set_exec(midl_core::Exec::new(config.threads));
         let env = config.env.make()?;
         let spec = env.spec().clone();
         let (obs_dim, action_dim) = (spec.observation.dim(), spec.action.dim());
@@ -229,14 +229,16 @@ impl LatentTrainer {
             ));
         }
         let agent = (phase == Phase::Pretrain && method == LatentMethod::Midl).then(|| {
-            Ddpg::new(
+            let mut agent = Ddpg::new(
                 config.pretrain.agent.clone(),
                 obs_dim,
                 action_dim,
                 k,
                 1.0,
                 &mut seeds.fork("agent_init", 0),
-            )
+            );
+            agent.set_exec(told.exec());
+            agent
         });
         let planner = match phase {
             Phase::Finetune => Some(

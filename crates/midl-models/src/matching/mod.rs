@@ -265,7 +265,11 @@ impl<T: Float> Trainer<T> {
     /// and the gate, for `batch` (whose shapes and skills are checked).
     pub fn forward(&mut self, ens: &Ensemble<T>, batch: &Batch<T>) -> Result<Forward> {
         batch.check(ens.state_dim(), ens.action_dim(), ens.num_members())?;
+        let exec = ens.exec();
+        self.member_opt.set_exec(exec);
+        self.gate_opt.set_exec(exec);
         let tape = &mut self.tape;
+        tape.set_exec(exec);
         tape.clear();
         let s = tape.constant(batch.s.as_ref());
         let a = tape.constant(batch.a.as_ref());

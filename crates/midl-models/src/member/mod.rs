@@ -69,6 +69,11 @@ impl<T: Float> MemberWorkspace<T> {
             mlp: MlpWorkspace::new(),
         }
     }
+
+    /// How the passes run from now on.
+    pub fn set_exec(&mut self, exec: midl_core::Exec) {
+        self.mlp.set_exec(exec);
+    }
 }
 
 impl<T: Float> Default for MemberWorkspace<T> {

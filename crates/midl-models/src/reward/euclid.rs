@@ -114,7 +114,7 @@ impl<T: Float> EuclidReward<T> {
             &mlp_cfg,
             &mut seeds.fork("discriminator", 0),
         );
-        let adam = Adam::for_params(
+        let mut adam = Adam::for_params(
             &store,
             discriminator.params(),
             AdamConfig {
@@ -122,6 +122,8 @@ impl<T: Float> EuclidReward<T> {
                 ..AdamConfig::default()
             },
         );
+        let exec = ensemble.exec();
+        adam.set_exec(exec);
         Ok(Self {
             disagreement_scale: T::of(cfg.disagreement_scale),
             diversity_scale: T::of(cfg.diversity_scale),
@@ -130,8 +132,8 @@ impl<T: Float> EuclidReward<T> {
             discriminator,
             store,
             adam,
-            tape: Tape::new(),
-            ws: MlpWorkspace::new(),
+            tape: Tape::with_exec(exec),
+            ws: MlpWorkspace::with_exec(exec),
             dis: Vec::new(),
             log_probs: Mat::new(),
             mask: Mat::new(),

@@ -50,6 +50,22 @@ impl Default for Infer {
     }
 }
 
+impl Infer {
+    /// Hands `exec` to the workspaces.
+    pub(crate) fn set_exec(&mut self, exec: midl_core::Exec) {
+        for ws in [
+            &mut self.enc_ws,
+            &mut self.gate_ws,
+            &mut self.dyn_ws,
+            &mut self.rew_ws,
+            &mut self.pi_ws,
+        ] {
+            ws.set_exec(exec);
+        }
+        self.q_ws.exec = exec;
+    }
+}
+
 impl Told {
     #[track_caller]
     fn check_za(&self, z: MatRef<'_, f32>, a: MatRef<'_, f32>) {

@@ -85,7 +85,7 @@ mod world_model;
 use midl_core::nn::{Mlp, MlpConfig};
 use midl_core::optim::{Adam, AdamConfig};
 use midl_core::rng::Seeds;
-use midl_core::{Mat, ParamId, ParamStore};
+use midl_core::{Exec, Mat, ParamId, ParamStore};
 
 pub use batch::SequenceBatch;
 pub use config::ToldConfig;
@@ -142,6 +142,7 @@ pub struct Told {
     work: update::Work,
     infer: infer::Infer,
     score: score::ScoreWork,
+    exec: Exec,
 }
 
 impl Told {
@@ -260,7 +261,25 @@ impl Told {
             work: update::Work::default(),
             infer: infer::Infer::default(),
             score: score::ScoreWork::default(),
+            exec: Exec::SEQ,
         })
+    }
+
+    /// How the updates, planning passes and scores run from now on: handed to every tape,
+    /// workspace and optimiser of the model (one thread unless set; the values do not depend
+    /// on it).
+    pub fn set_exec(&mut self, exec: Exec) {
+        self.exec = exec;
+        self.model_opt.set_exec(exec);
+        self.pi_opt.set_exec(exec);
+        self.work.set_exec(exec);
+        self.infer.set_exec(exec);
+        self.score.set_exec(exec);
+    }
+
+    /// How the model runs ([`set_exec`](Self::set_exec)).
+    pub fn exec(&self) -> Exec {
+        self.exec
     }
 
     /// The settings it was built with.

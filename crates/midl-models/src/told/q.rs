@@ -5,7 +5,7 @@ use faer::Accum;
 use midl_core::gemm::matmul;
 use midl_core::kernels::{unary_forward_inplace, Unary};
 use midl_core::nn::{Init, LayerNorm, Linear};
-use midl_core::{Mat, MatRef, ParamId, ParamStore, Tape, Var};
+use midl_core::{Exec, Mat, MatRef, ParamId, ParamStore, Tape, Var};
 
 /// One Q head. Its parameters are named as the modules of the equivalent
 /// `torch.nn.Sequential`: `{name}.0` (linear), `{name}.1` (layer norm), `{name}.3` (linear),
@@ -30,6 +30,8 @@ pub(crate) struct QWorkspace {
     gain: Vec<f32>,
     shift: Vec<f32>,
     b3: Vec<f32>,
+    /// How the products run.
+    pub exec: Exec,
 }
 
 impl Default for QWorkspace {
@@ -42,6 +44,7 @@ impl Default for QWorkspace {
             gain: Vec::new(),
             shift: Vec::new(),
             b3: Vec::new(),
+            exec: Exec::SEQ,
         }
     }
 }
@@ -123,7 +126,7 @@ impl QNet {
             self.l0.in_dim,
             "QNet: input has the wrong width"
         );
-        let par = midl_core::par();
+        let exec = ws.exec;
         let d = self.l0.out_dim;
         ws.h1.resize_with(d, n, |_, _| 0.0);
         matmul(
@@ -132,7 +135,7 @@ impl QNet {
             store.value(self.l0.weight).as_ref(),
             za.transpose(),
             1.0,
-            par,
+            exec,
         );
         row_into(store.value(self.l0.bias), &mut ws.b0);
         row_into(store.value(self.norm.gain), &mut ws.gain);
@@ -160,7 +163,7 @@ impl QNet {
             store.value(self.l3.weight).as_ref(),
             ws.h1.as_ref(),
             1.0,
-            par,
+            exec,
         );
         for r in 0..n {
             let h = ws.h2.col_as_slice_mut(r);
@@ -176,7 +179,7 @@ impl QNet {
             store.value(self.l5.weight).as_ref(),
             ws.h2.as_ref(),
             1.0,
-            par,
+            exec,
         );
         let b5 = store.value(self.l5.bias)[(0, 0)];
         for (r, o) in out.iter_mut().enumerate() {

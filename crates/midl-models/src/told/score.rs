@@ -67,6 +67,13 @@ impl Default for ScoreWork {
     }
 }
 
+impl ScoreWork {
+    /// Hands `exec` to the workspace.
+    pub(crate) fn set_exec(&mut self, exec: midl_core::Exec) {
+        self.ws.set_exec(exec);
+    }
+}
+
 impl Told {
     /// Scores the real transitions `(obs_i, actions_i, next_obs_i)` (each `(n, ·)`) into
     /// `out`, as the [module docs](self) define.

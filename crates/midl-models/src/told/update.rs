@@ -107,6 +107,18 @@ impl Default for Work {
     }
 }
 
+impl Work {
+    /// Hands `exec` to the tapes and workspaces.
+    pub(crate) fn set_exec(&mut self, exec: midl_core::Exec) {
+        self.tape.set_exec(exec);
+        self.pi_tape.set_exec(exec);
+        self.enc_ws.set_exec(exec);
+        self.pi_ws.set_exec(exec);
+        self.mlp_ws.set_exec(exec);
+        self.q_ws.exec = exec;
+    }
+}
+
 /// The scalar settings of an update, in `f32`.
 #[derive(Clone, Copy, Debug)]
 struct Scalars {

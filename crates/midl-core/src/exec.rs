@@ -1,35 +1,78 @@
-//! How many threads midl-core's products and element-wise passes may use. One by default, so
-//! that runs are bit-for-bit reproducible; a run config may raise it (`threads = 2`), trading
-//! determinism across thread counts for speed (element-wise passes give the same bits with any
-//! count; products are reproducible for a given count).
+//! [`Exec`]: how midl-core runs a piece of work, handed down each call path as faer hands
+//! down its `Par`: the objects that do the work (a [`Tape`](crate::Tape), an
+//! [`MlpWorkspace`](crate::nn::MlpWorkspace), an [`Adam`](crate::optim::Adam)) each carry one,
+//! and the products of [`gemm`](crate::gemm) take one as an argument. There is no process-wide
+//! setting, so two runs in one process, each with its own objects, never change each other.
+//!
+//! One thread is the default. Element-wise passes give the same bits on any number of threads
+//! (each column is computed by one thread exactly as one thread would), and so do the products
+//! of midl's own kernel ([`gemm`](crate::gemm)); faer's products, cut into ranges of columns,
+//! may round differently with another thread count.
 
 use std::marker::PhantomData;
 use std::num::NonZeroUsize;
 use std::ops::Range;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use faer::{Mat, Par};
 
 use crate::gemm::{Shares, MAX_SHARES};
 
-static THREADS: AtomicUsize = AtomicUsize::new(1);
-
-/// Sets the number of threads products and element-wise passes use from now on (`0` is taken
-/// as `1`).
-pub fn set_threads(n: usize) {
-    THREADS.store(n.max(1), Ordering::Relaxed);
+/// How a piece of work runs: on how many threads. Small and `Copy`; pass it by value.
+///
+/// ```
+/// use midl_core::{Exec, Tape};
+/// let two = Exec::new(2);
+/// let tape = Tape::<f32>::with_exec(two);
+/// assert_eq!(tape.exec().threads(), 2);
+/// assert_eq!(Exec::default(), Exec::new(1));
+/// ```
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub struct Exec {
+    threads: NonZeroUsize,
 }
 
-/// The number of threads set by [`set_threads`] (1 unless changed).
-pub fn threads() -> usize {
-    THREADS.load(Ordering::Relaxed)
+impl Exec {
+    /// On the calling thread alone (the default).
+    pub const SEQ: Exec = Exec {
+        threads: NonZeroUsize::MIN,
+    };
+
+    /// On `threads` threads: the calling one and `threads − 1` of midl-core's workers.
+    ///
+    /// # Panics
+    ///
+    /// If `threads` is 0 (a config validates its thread count before it gets here).
+    #[track_caller]
+    pub fn new(threads: usize) -> Exec {
+        let threads = NonZeroUsize::new(threads).expect("Exec::new: threads must be at least 1");
+        Exec { threads }
+    }
+
+    /// The number of threads.
+    pub fn threads(self) -> usize {
+        self.threads.get()
+    }
+
+    /// The same on `threads` threads (as [`Exec::new`]).
+    #[track_caller]
+    pub fn with_threads(self, threads: usize) -> Exec {
+        Exec {
+            threads: Exec::new(threads).threads,
+        }
+    }
+
+    /// The matching faer parallelism, for the faer routines midl-core calls.
+    pub fn faer_par(self) -> Par {
+        match self.threads() {
+            1 => Par::Seq,
+            _ => Par::Rayon(self.threads),
+        }
+    }
 }
 
-/// The faer parallelism that matches [`threads`].
-pub fn par() -> Par {
-    match threads() {
-        1 => Par::Seq,
-        n => Par::Rayon(NonZeroUsize::new(n).expect("n > 1")),
+impl Default for Exec {
+    fn default() -> Self {
+        Exec::SEQ
     }
 }
 
@@ -42,14 +85,20 @@ const PAR_MIN_ELEMENTS: usize = 1 << 16;
 const PIECES_PER_THREAD: usize = 8;
 
 /// Runs `f` on ranges of column indices that together cover `0..cols` once: one range on one
-/// thread, or, with [`threads`] above one and at least [`PAR_MIN_ELEMENTS`] elements
+/// thread, or, with `exec`'s threads above one and at least [`PAR_MIN_ELEMENTS`] elements
 /// (`rows · cols`), on midl-core's worker threads (the product kernel's pool, at most
 /// [`MAX_SHARES`] of them): the columns are cut into [`PIECES_PER_THREAD`] ranges per thread,
 /// each thread takes the ranges of its own contiguous share, then those of the others' it
 /// finds not begun ([`Shares`]). Each column is processed by one thread exactly as one thread
 /// would, so an element-wise op gives the same bits whatever the thread count.
-pub(crate) fn for_col_ranges(cols: usize, rows: usize, f: &(dyn Fn(Range<usize>) + Sync)) {
-    let n = threads()
+pub(crate) fn for_col_ranges(
+    exec: Exec,
+    cols: usize,
+    rows: usize,
+    f: &(dyn Fn(Range<usize>) + Sync),
+) {
+    let n = exec
+        .threads()
         .min(MAX_SHARES)
         .min(cols)
         .min((rows.saturating_mul(cols) / PAR_MIN_ELEMENTS).max(1));
