@@ -6,10 +6,10 @@
 //! the number of matmul FLOPs per call, so criterion's "elem/s" reads as FLOP/s.
 //!
 //! `MIDL_THREADS` (default 1) sets the threads of the [`Exec`] handed to the tapes, workspaces,
-//! optimisers and products. The `matmul_*` cases call midl's `gemm::matmul`, which hands these
-//! column-major products to faer on one thread (as fast there) and runs its own kernel on
-//! more; the `faer_matmul_*` cases call faer directly (on more threads, with faer's own
-//! parallelism), as a check of both routes.
+//! optimisers and products, `MIDL_ISA` (`avx512`, `avx2` or `portable`; default the widest
+//! the CPU has) the instruction set of midl's kernels, so that the AVX2 kernel can be timed on
+//! an AVX-512 CPU. The `matmul_*` cases call midl's `gemm::matmul`; the `faer_matmul_*` cases
+//! call faer directly (on more threads, with faer's own parallelism), for comparison.
 //!
 //! Before a case is timed, the bench checks that its second call allocates nothing on the
 //! calling thread (what the tape, `Mlp` and `Adam` promise) and stops with an error otherwise.
@@ -27,7 +27,7 @@ use midl_core::gemm::matmul;
 use midl_core::nn::{Init, Mlp, MlpConfig, MlpWorkspace};
 use midl_core::optim::{Adam, AdamConfig};
 use midl_core::rng::{fill_normal, Seeds};
-use midl_core::{Exec, Mat, ParamStore, Tape, Var};
+use midl_core::{Exec, Isa, Mat, ParamStore, Tape, Var};
 
 /// Input width: latent 50 plus action 6.
 const IN: usize = 56;
@@ -57,12 +57,25 @@ fn assert_steady<R>(case: &str, exec: Exec, mut f: impl FnMut() -> R) {
     }
 }
 
-/// Threads from `MIDL_THREADS`, 1 when unset.
-fn threads() -> usize {
-    std::env::var("MIDL_THREADS")
+/// Threads from `MIDL_THREADS` (1 when unset) and the kernels' instruction set from `MIDL_ISA`
+/// (`avx512`, `avx2` or `portable`; the widest this CPU has when unset).
+fn exec() -> Exec {
+    let threads = std::env::var("MIDL_THREADS")
         .ok()
         .and_then(|s| s.parse().ok())
-        .unwrap_or(1)
+        .unwrap_or(1);
+    let exec = Exec::new(threads);
+    let exec = match std::env::var("MIDL_ISA") {
+        Ok(name) => {
+            let isa = Isa::from_name(&name)
+                .unwrap_or_else(|| panic!("MIDL_ISA={name}: expected avx512, avx2 or portable"));
+            exec.with_isa(isa)
+                .unwrap_or_else(|e| panic!("MIDL_ISA={name}: {e}"))
+        }
+        Err(_) => exec,
+    };
+    eprintln!("{} thread(s), {} kernels", exec.threads(), exec.isa());
+    exec
 }
 
 /// A `(rows, cols)` matrix of standard normal draws, as `torch.randn`.
@@ -101,7 +114,7 @@ fn mse(tape: &mut Tape<f32>, y: Var, target: Var) -> Var {
 }
 
 fn bench_core(c: &mut Criterion) {
-    let exec = Exec::new(threads());
+    let exec = exec();
     let seeds = Seeds::new(0);
     let mut rng = seeds.fork("data", 0);
     let cfg = dynamics_config();

@@ -4,10 +4,10 @@
 //! and the products of [`gemm`](crate::gemm) take one as an argument. There is no process-wide
 //! setting, so two runs in one process, each with its own objects, never change each other.
 //!
-//! One thread is the default. Element-wise passes give the same bits on any number of threads
-//! (each column is computed by one thread exactly as one thread would), and so do the products
-//! of midl's own kernel ([`gemm`](crate::gemm)); faer's products, cut into ranges of columns,
-//! may round differently with another thread count.
+//! One thread and the widest instruction set this CPU has ([`Isa`]) are the default. Neither
+//! changes the bits: element-wise passes compute each column on one thread exactly as one
+//! thread would, and the `f32` products ([`gemm`](crate::gemm)) sum each element in one order,
+//! whatever the thread count and the vector width.
 
 use std::marker::PhantomData;
 use std::num::NonZeroUsize;
@@ -16,28 +16,110 @@ use std::ops::Range;
 use faer::{Mat, Par};
 
 use crate::gemm::{Shares, MAX_SHARES};
+use crate::{Error, Result};
 
-/// How a piece of work runs: on how many threads. Small and `Copy`; pass it by value.
+/// The instruction set of midl-core's kernels: the `f32` products ([`gemm`](crate::gemm)) and
+/// the element-wise passes of a [`Tape`](crate::Tape) and an
+/// [`MlpWorkspace`](crate::nn::MlpWorkspace). Every one gives the same bits (each sum runs in
+/// one order whatever the vector width); they differ in speed only.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Isa {
+    /// AVX-512F (x86-64), with the AVX2 and FMA such CPUs have: 16 floats per register.
+    Avx512,
+    /// AVX2 with FMA (x86-64): 8 floats per register.
+    Avx2,
+    /// Plain Rust, for any CPU (vectorised where the compiler can; fused multiply-adds through
+    /// `f32::mul_add`, a call into the C library where the target lacks them).
+    Portable,
+}
+
+impl Isa {
+    /// Every instruction set, widest first.
+    pub const ALL: [Isa; 3] = [Isa::Avx512, Isa::Avx2, Isa::Portable];
+
+    /// The widest instruction set this CPU runs (detected once by the standard library, then
+    /// cached): what an [`Exec`] uses unless told otherwise.
+    pub fn widest() -> Isa {
+        Isa::ALL
+            .into_iter()
+            .find(|isa| isa.is_available())
+            .unwrap_or(Isa::Portable)
+    }
+
+    /// Whether this CPU runs the instruction set.
+    pub fn is_available(self) -> bool {
+        match self {
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx512 => {
+                std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            #[cfg(target_arch = "x86_64")]
+            Isa::Avx2 => {
+                std::arch::is_x86_feature_detected!("avx2")
+                    && std::arch::is_x86_feature_detected!("fma")
+            }
+            #[cfg(not(target_arch = "x86_64"))]
+            Isa::Avx512 | Isa::Avx2 => false,
+            Isa::Portable => true,
+        }
+    }
+
+    /// The lower-case name: `avx512`, `avx2` or `portable`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Isa::Avx512 => "avx512",
+            Isa::Avx2 => "avx2",
+            Isa::Portable => "portable",
+        }
+    }
+
+    /// The instruction set of that [`name`](Self::name), if any.
+    pub fn from_name(name: &str) -> Option<Isa> {
+        Isa::ALL.into_iter().find(|isa| isa.name() == name)
+    }
+}
+
+impl std::fmt::Display for Isa {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// How a piece of work runs: on how many threads, and with which instruction set's kernels.
+/// Small and `Copy`; pass it by value.
+///
+/// Neither changes the result: any thread count and any [`Isa`] give the same bits.
 ///
 /// ```
-/// use midl_core::{Exec, Tape};
+/// use midl_core::{Exec, Isa, Tape};
 /// let two = Exec::new(2);
 /// let tape = Tape::<f32>::with_exec(two);
 /// assert_eq!(tape.exec().threads(), 2);
 /// assert_eq!(Exec::default(), Exec::new(1));
+/// assert_eq!(Exec::SEQ.isa(), Isa::widest());
+/// // Force the AVX2 kernels on a CPU that has AVX-512 too (an error where it lacks AVX2):
+/// if let Ok(avx2) = Exec::SEQ.with_isa(Isa::Avx2) {
+///     assert_eq!(avx2.isa(), Isa::Avx2);
+/// }
 /// ```
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub struct Exec {
     threads: NonZeroUsize,
+    /// `None`: [`Isa::widest`].
+    isa: Option<Isa>,
 }
 
 impl Exec {
-    /// On the calling thread alone (the default).
+    /// On the calling thread alone, with the widest instruction set (the default).
     pub const SEQ: Exec = Exec {
         threads: NonZeroUsize::MIN,
+        isa: None,
     };
 
-    /// On `threads` threads: the calling one and `threads − 1` of midl-core's workers.
+    /// On `threads` threads (the calling one and `threads − 1` of midl-core's workers), with
+    /// the widest instruction set.
     ///
     /// # Panics
     ///
@@ -45,7 +127,7 @@ impl Exec {
     #[track_caller]
     pub fn new(threads: usize) -> Exec {
         let threads = NonZeroUsize::new(threads).expect("Exec::new: threads must be at least 1");
-        Exec { threads }
+        Exec { threads, isa: None }
     }
 
     /// The number of threads.
@@ -58,7 +140,32 @@ impl Exec {
     pub fn with_threads(self, threads: usize) -> Exec {
         Exec {
             threads: Exec::new(threads).threads,
+            ..self
         }
+    }
+
+    /// The instruction set the kernels use: the one set by [`with_isa`](Self::with_isa), else
+    /// [`Isa::widest`].
+    pub fn isa(self) -> Isa {
+        self.isa.unwrap_or_else(Isa::widest)
+    }
+
+    /// The same with `isa`'s kernels (for instance the AVX2 ones on an AVX-512 CPU, to run
+    /// what a CPU without AVX-512 runs).
+    ///
+    /// # Errors
+    ///
+    /// [`Error::InvalidInput`] if this CPU does not run `isa`.
+    pub fn with_isa(self, isa: Isa) -> Result<Exec> {
+        if !isa.is_available() {
+            return Err(Error::InvalidInput {
+                what: format!("this CPU cannot run midl's {isa} kernels"),
+            });
+        }
+        Ok(Exec {
+            isa: Some(isa),
+            ..self
+        })
     }
 
     /// The matching faer parallelism, for the faer routines midl-core calls.

@@ -1,13 +1,30 @@
-//! Matrix products: `dst = α·lhs·rhs` or `dst += α·lhs·rhs`, faer's [`matmul`] with an
-//! AVX-512 `f32` kernel of midl's own behind it.
+//! Matrix products: `dst = α·lhs·rhs` or `dst += α·lhs·rhs`, with faer's arguments and
+//! midl's own `f32` kernels behind them.
 //!
 //! [`matmul`] takes faer's arguments and means what faer's does, for any strides (transposed
-//! and reversed views included). In `f32`, on a CPU with AVX-512F, for products big enough to
-//! pay off ([`uses_own_kernel`]), it runs the kernel below; otherwise (`f64`, no AVX-512, small
-//! products, and on one thread products of column-major matrices, where faer is as fast) it
-//! calls faer unchanged.
+//! and reversed views included). Every `f32` product runs midl's own loop nest with the
+//! microkernel of the [`Isa`] its [`Exec`] names: AVX-512, AVX2 with FMA, or plain Rust (one
+//! file each beside this one). `f64` products (the gradient checks) go to faer.
 //!
-//! # The kernel
+//! # The same bits on every CPU
+//!
+//! Each element of an `f32` result is computed in one order, the same for every instruction
+//! set, thread count, layout and shape of the other dimensions:
+//!
+//! - the `k` steps are cut into blocks of [`k_step`]`(k)` steps (at most 256, all of nearly
+//!   equal size; a function of `k` alone);
+//! - within a block, one chain of fused multiply-adds runs upwards from zero:
+//!   `s ← fma(a[i, p], b[p, j], s)`;
+//! - the first block is written `c ← s·α` (or added, `c ← fma(s, α, c)`, with
+//!   [`Accum::Add`]), every later block added, `c ← fma(s, α, c)`.
+//!
+//! A vector kernel holds one such chain per lane, so its width changes which elements it
+//! computes together, never how each is summed: the AVX-512 kernel (16 lanes), the AVX2
+//! kernel (8 lanes) and the portable one (`f32::mul_add`, one element at a time) give the
+//! same bits, on one thread or many. (The portable kernel calls the C library's `fmaf`
+//! where the target has no FMA instruction: exact, but slow.)
+//!
+//! # The loop nest
 //!
 //! The design is BLIS's (Van Zee and van de Geijn, "BLIS: A Framework for Rapidly
 //! Instantiating BLAS Functionality", ACM TOMS 41(3), 2015; the loop nest of their Fig. 2 and
@@ -16,18 +33,20 @@
 //!
 //! - the product is cut into `NC` columns of the result, `KC` steps of the inner dimension and
 //!   `MC` rows, all three in blocks of nearly equal size; each `KC × NC` block of `rhs` is
-//!   copied ("packed") into panels of `NR` columns ([`NR`] = 12 as a rule, see
-//!   [`tile_width`]) stored row by row, each `MC × KC` block of `lhs` into panels of [`MR`]
-//!   rows stored column by column, zero-padded to whole panels;
-//! - a microkernel multiplies one `MR × KC` panel by one `KC × NR` panel in `2·NR` zmm
-//!   accumulators (two registers of 16 floats per column): per step of `k`, two loads of the
-//!   `lhs` panel and `NR` broadcasts of the `rhs` panel feed `2·NR` FMAs;
-//! - `KC` is chosen so that one `rhs` panel (`KC·NR` floats) stays in L1 while the `lhs`
+//!   copied ("packed") into panels of `N` columns ([`tile_width`]) stored row by row, each
+//!   `MC × KC` block of `lhs` into panels of `MR` rows stored column by column, zero-padded
+//!   to whole panels;
+//! - a microkernel multiplies one `MR × KC` panel by one `KC × N` panel in registers: per step
+//!   of `k`, `MR / lanes` loads of the `lhs` panel and `N` broadcasts of the `rhs` panel feed
+//!   `N · MR / lanes` FMAs (AVX-512: `MR = 32`, `N = 12` as a rule, 24 of the 32 zmm
+//!   registers; AVX2: `MR = 16`, `N = 6`, 12 of the 16 ymm registers);
+//! - `KC` is chosen so that one `rhs` panel (`KC·N` floats) stays in L1 while the `lhs`
 //!   panels stream from L2, where the packed `MC × KC` block lives;
 //! - a result stored row by row is computed as `dstᵀ = rhsᵀ·lhsᵀ`, and so is a column-major
-//!   one whose tiles would pad much less that way (50 rows).
+//!   one whose tiles would pad much less that way (50 rows); `fma(a, b, s)` is symmetric in
+//!   `a` and `b`, so the bits stay the same.
 //!
-//! # Threads and reproducibility
+//! # Threads
 //!
 //! On an [`Exec`] of `n` threads, the calling thread and `n − 1` persistent worker threads of
 //! this module (started on first use; between products they spin for 50 µs, then sleep on a
@@ -37,21 +56,15 @@
 //! operand is packed once, as on one thread. Each thread starts on its own share of the panels
 //! and then takes what the others have not begun, so a thread slowed down by another process
 //! on its core delays the barrier by one panel, not by half the work. When the pool is busy (a
-//! product inside a parallel element-wise pass), the parts run one after another instead,
-//! each packing its own operands. The packing buffers are thread-local and grow to the
-//! largest product seen, so a call allocates nothing after the first of its size.
+//! product inside a parallel element-wise pass, or a second run in the same process), the
+//! parts run one after another instead, each packing its own operands. The packing buffers are
+//! thread-local and grow to the largest product seen, so a call allocates nothing after the
+//! first of its size.
 //!
-//! The products [`matmul`] hands to faer run on these threads too, never on faer's own
+//! The `f64` products [`matmul`] hands to faer run on these threads too, never on faer's own
 //! (rayon's) pool: with more than one thread, `dst` is cut into column (or row) ranges, each
 //! computed by faer on one thread. Two pools on the same cores would each spin while the
-//! other computes.
-//!
-//! [`matmul`] picks its route (faer or this kernel) from the shapes and layouts alone; with
-//! one thread both are deterministic: the same inputs give the same bits on every call. On this kernel, every element of the result is summed in the same order whatever the
-//! thread count and the layouts (the `k` loop runs upwards in `KC` blocks that depend on `k`
-//! alone, one FMA chain per block, each block added to the result in turn): the same bits
-//! with any number of threads and any strides. The results differ from faer's only by
-//! rounding.
+//! other computes. A given thread count gives the same bits on every call there.
 //!
 //! # Toolchain
 //!
@@ -66,39 +79,35 @@ use std::time::{Duration, Instant};
 
 use faer::{Accum, MatMut, MatRef, Par};
 
-use crate::{Exec, Float};
+use crate::{Exec, Float, Isa};
 
-/// Rows of a microkernel tile: two zmm registers of 16 floats.
-pub const MR: usize = 32;
-/// Columns of a microkernel tile, as a rule: `2·NR = 24` accumulators, plus two registers for
-/// the `lhs` column and one broadcast, out of the 32 zmm registers. Where 12 columns would
-/// leave more than 4% of the result's columns as padding, the tile is 14, 10 or 8 columns wide
-/// instead, whichever pads least ([`tile_width`]): `n = 50` takes 10, `n = 56` takes 14.
-pub const NR: usize = 12;
-/// The widest tile: 28 accumulators.
-const NR_MAX: usize = 14;
-/// Inner-dimension block: one `rhs` panel (`KC·NR` floats, 12 KiB) stays in the 48 KiB L1
-/// next to the streamed `lhs` panels (`KC·MR` floats, 32 KiB each).
+mod avx2;
+mod avx512;
+mod portable;
+
+/// The widest `k` block: one `rhs` panel (`KC·N` floats, 12 KiB for AVX-512's 12 columns,
+/// 6 KiB for AVX2's 6) stays in L1 next to the streamed `lhs` panels. The same for every
+/// instruction set, since the blocking decides the order of the additions ([`k_step`]).
 const KC: usize = 256;
-/// Row block: the packed `MC × KC` block of `lhs` (640 KiB) lives in the 2 MiB L2; 640 keeps
-/// a planning batch of 537 rows in one block.
-const MC: usize = 640;
-/// Column block: the packed `KC × NC` block of `rhs` (2 MiB) lives in L2 and the shared L3.
-const NC: usize = 2048;
 
-/// Fewest multiply-adds (`m·k·n`) for which the own kernel is used: below it faer's small
-/// kernels, which skip packing, are as fast or faster.
-const MIN_WORK: usize = 64 * 64 * 64;
 /// Fewest multiply-adds per thread before a product is split over threads: waking a worker
 /// costs some microseconds.
 const MIN_WORK_PER_THREAD: usize = 1 << 22;
 
+/// The length of the blocks an `f32` product cuts its `k` steps into: `k` in
+/// `⌈k / 256⌉` blocks of nearly equal size (`1056` steps are five blocks of 212, not four of
+/// 256 and one of 32), each summed by one chain of FMAs (see the [module docs](self)). A
+/// function of `k` alone, so every element of every product with that `k` is summed in the
+/// same order.
+pub fn k_step(k: usize) -> usize {
+    balanced(k, KC, 1)
+}
+
 /// `dst = α·lhs·rhs` with [`Accum::Replace`], `dst += α·lhs·rhs` with [`Accum::Add`], as faer's
 /// `faer::linalg::matmul::matmul`: `lhs (m, k)`, `rhs (k, n)`, `dst (m, n)`, any strides.
 ///
-/// Uses the AVX-512 kernel of this module where [`uses_own_kernel`] says so, faer otherwise;
-/// faer also on one thread where all three matrices are column-major (unit row stride), the
-/// layout where faer's kernel is as fast there.
+/// `f32` runs midl's kernel for `exec`'s instruction set, on its threads, with the same bits
+/// whatever they are ([module docs](self)); `f64` runs faer's kernel, cut over the threads.
 /// With `Accum::Replace`, `dst` is only written (NaN there does not leak into the result).
 ///
 /// # Panics
@@ -122,16 +131,19 @@ pub fn matmul<T: Float>(
         rhs.nrows()
     );
     let threads = exec.threads();
-    // On one thread, with every operand column-major, faer's kernel is as fast or faster
-    // (measured side by side: equal at 512 × 1024 × 1024, up to 1.5× faster at
-    // 128 × 1024 × 1024, where packing the right operand weighs most). On more threads this
-    // kernel is faster, as its threads share the packed blocks where faer's parts each pack
-    // their own (two threads, the whole change against faer's split in alternating rounds:
-    // 0.77× and 0.96× the time at 512 × 1024 × 1024 in two measurements of 6 and 8 rounds).
-    let faer_is_as_fast =
-        threads == 1 && lhs.row_stride() == 1 && rhs.row_stride() == 1 && dst.row_stride() == 1;
-    if faer_is_as_fast || !uses_own_kernel::<T>(m, k, n) {
+    if !uses_own_kernel::<T>() {
         faer_on_own_threads(dst, accum, lhs, rhs, alpha, threads);
+        return;
+    }
+    if m == 0 || n == 0 {
+        return;
+    }
+    if k == 0 {
+        // An empty sum: `dst = α·0`, or `dst` unchanged.
+        if matches!(accum, Accum::Replace) {
+            let mut dst = dst;
+            dst.fill(T::ZERO);
+        }
         return;
     }
     let view = |x: MatRef<'_, T>| View {
@@ -154,22 +166,17 @@ pub fn matmul<T: Float>(
         alpha: alpha.to_f64() as f32,
         accumulate: matches!(accum, Accum::Add),
     };
-    // The microkernel writes whole columns of a tile fastest: give it a column-major result,
-    // computing `dstᵀ = rhsᵀ·lhsᵀ` when `dst` is stored row by row. A column-major result is
-    // transposed too where that pads the tiles much less (`m = 50` rows pad to 64, `n = 50`
-    // columns fit five tiles of 10); its tiles are then stored row by row.
-    let row_major = problem.c.rs != 1 && problem.c.cs == 1;
-    let pads_less = problem.c.rs == 1
-        && padded_area(problem.n, problem.m) * 10 < padded_area(problem.m, problem.n) * 9;
-    let problem = if row_major || pads_less {
-        problem.transposed()
-    } else {
-        problem
-    };
     // SAFETY: `T` is `f32` (checked by `uses_own_kernel`), so the views' pointers and strides
     // describe valid `f32` matrices of the shapes in `problem`, borrowed (and `dst` borrowed
-    // mutably) for this call; the CPU has AVX-512F, also checked there.
-    unsafe { run(&problem, threads) };
+    // mutably) for this call, none of them empty; `exec.isa()` is one this CPU runs (an `Exec`
+    // holds no other).
+    unsafe {
+        match exec.isa() {
+            Isa::Avx512 => run::<avx512::Avx512>(problem, threads),
+            Isa::Avx2 => run::<avx2::Avx2>(problem, threads),
+            Isa::Portable => run::<portable::Portable>(problem, threads),
+        }
+    }
 }
 
 /// faer's product on one thread, or, for a product big enough to split, on the threads of this
@@ -265,34 +272,131 @@ fn faer_on_own_threads<T: Float>(
     parallel(threads, &part);
 }
 
-/// The number of result elements the tiles of an `m × n` result cover, padding included.
-fn padded_area(m: usize, n: usize) -> usize {
-    let w = tile_width(n);
-    m.div_ceil(MR) * MR * n.div_ceil(w) * w
-}
-
-/// Whether [`matmul`] runs its own kernel for a `(m, k) · (k, n)` product of `T`: `T` is
-/// `f32`, the CPU has AVX-512F and the product has at least `64³` multiply-adds, with no
-/// dimension below 8 (there faer's small-matrix kernels win).
-pub fn uses_own_kernel<T: 'static>(m: usize, k: usize, n: usize) -> bool {
+/// Whether [`matmul`] runs midl's own kernels for `T`: always for `f32`, never for `f64` (faer
+/// computes those).
+pub fn uses_own_kernel<T: 'static>() -> bool {
     TypeId::of::<T>() == TypeId::of::<f32>()
-        && m >= 8
-        && n >= 8
-        && k >= 8
-        && m.saturating_mul(k).saturating_mul(n) >= MIN_WORK
-        && has_avx512()
 }
 
-/// Whether the CPU has AVX-512F (detected once by the standard library, then cached).
-fn has_avx512() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        std::arch::is_x86_feature_detected!("avx512f")
+/// The tile width [`matmul`] uses for a result of `n` columns (after any transposition) on
+/// `isa`: AVX-512 takes 12 as a rule, and where 12 would leave more than 4% of the columns as
+/// padding the width of 14, 12, 10 and 8 that pads least (`n = 50` takes 10, `n = 56` 14);
+/// AVX2 and the portable kernel take 6, else the one of 6, 5 and 4 that pads least. A result
+/// narrower than every width gets a tile of its own width.
+pub fn tile_width(isa: Isa, n: usize) -> usize {
+    match isa {
+        Isa::Avx512 => avx512::Avx512::tile_width(n),
+        Isa::Avx2 => avx2::Avx2::tile_width(n),
+        Isa::Portable => portable::Portable::tile_width(n),
     }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
+}
+
+/// `preferred` unless its last panel would leave more than 4% of the `n` columns as padding;
+/// then the one of `widths` (widest first) that pads least, the wider on a tie; `n` itself when
+/// it is narrower than every width.
+fn pick_width(n: usize, preferred: usize, widths: &[usize]) -> usize {
+    let narrowest = widths.iter().copied().min().expect("some widths");
+    if n < narrowest {
+        return n.max(1);
     }
+    let padded = |w: usize| n.div_ceil(w) * w;
+    if (padded(preferred) - n) * 25 <= n {
+        return preferred;
+    }
+    widths
+        .iter()
+        .copied()
+        .min_by_key(|&w| padded(w))
+        .expect("some widths")
+}
+
+/// One instruction set's kernels and block sizes, as the loop nest uses them.
+///
+/// The unsafe methods require that the CPU runs the instruction set, besides what each says.
+trait Arch {
+    /// Rows of a tile: a whole number of vector registers.
+    const MR: usize;
+    /// Row block: the packed `MC × KC` block of `lhs` lives in L2.
+    const MC: usize;
+    /// Column block: the packed `KC × NC` block of `rhs` lives in L2 and the shared L3.
+    const NC: usize;
+    /// Lanes [`transpose_steps`](Arch::transpose_steps) handles at a time (at most 16).
+    const TRANSPOSE: usize;
+
+    /// The tile width for a result of `n` columns.
+    fn tile_width(n: usize) -> usize;
+
+    /// [`run_with`] at `p`'s tile width ([`tile_width`](Arch::tile_width) of `p.n`).
+    ///
+    /// # Safety
+    ///
+    /// As for [`run`].
+    unsafe fn run_tiles(p: &Problem, threads: usize);
+
+    /// Packs `a[i0..i0 + mc, p0..p0 + kc]` into panels of `MR` rows ([`pack_a`]).
+    ///
+    /// # Safety
+    ///
+    /// As for [`pack_a`].
+    unsafe fn pack_a(a: View, i0: usize, mc: usize, p0: usize, kc: usize, dst: *mut f32);
+
+    /// For `p < kc` and `l < width ≤ TRANSPOSE`: `out[p·stride + l] = from[l·ls + p]` for the
+    /// `live` first lanes, zero for the others (a block of a panel whose steps are contiguous
+    /// in the source).
+    ///
+    /// # Safety
+    ///
+    /// Every `from[l·ls + p]` with `l < live`, `p < kc` is valid, `out[p·stride + l]` writable
+    /// for `l < width`.
+    unsafe fn transpose_steps(
+        from: *const f32,
+        ls: isize,
+        live: usize,
+        width: usize,
+        kc: usize,
+        out: *mut f32,
+        stride: usize,
+    );
+
+    /// One tile: `Σ_p a[p, ..] ⊗ b[p, ..]` over `kc` steps of a packed `lhs` panel (`MR`
+    /// floats a step) and a packed `rhs` panel (`N` floats a step), stored through `tile` as
+    /// the [module docs](self) say (`tile.alpha`, `tile.accumulate`).
+    ///
+    /// # Safety
+    ///
+    /// `a` holds `kc·MR` floats and `b` `kc·N`; the `mr × nr` elements of `tile` are valid for
+    /// reads and writes.
+    unsafe fn kernel<const N: usize>(kc: usize, a: *const f32, b: *const f32, tile: &Tile);
+}
+
+/// The number of result elements the tiles of an `m × n` result cover on `A`, padding
+/// included.
+fn padded_area<A: Arch>(m: usize, n: usize) -> usize {
+    let w = A::tile_width(n);
+    m.div_ceil(A::MR) * A::MR * n.div_ceil(w) * w
+}
+
+/// Computes `p` with `A`'s kernels on up to `threads` threads.
+///
+/// The microkernel writes whole columns of a tile fastest: it gets a column-major result,
+/// computing `cᵀ = bᵀ·aᵀ` when `c` is stored row by row. A column-major result is transposed
+/// too where that pads the tiles much less (`m = 50` rows pad to 64 on AVX-512, `n = 50`
+/// columns fit five tiles of 10); its tiles are then stored row by row.
+///
+/// # Safety
+///
+/// `p` describes valid, non-empty matrices (with `c` writable and not overlapping `a` or `b`)
+/// and the CPU runs `A`.
+unsafe fn run<A: Arch>(p: Problem, threads: usize) {
+    let row_major = p.c.rs != 1 && p.c.cs == 1;
+    let pads_less = p.c.rs == 1 && padded_area::<A>(p.n, p.m) * 10 < padded_area::<A>(p.m, p.n) * 9;
+    let p = if row_major || pads_less {
+        p.transposed()
+    } else {
+        p
+    };
+    // SAFETY: passed on from the caller.
+    unsafe { A::run_tiles(&p, threads) }
 }
 
 // -------------------------------------------------------------------- problem description
@@ -382,45 +486,16 @@ impl Problem {
 
 // -------------------------------------------------------------------- threads
 
-/// Splits `p` over `threads` threads (fewer when the product is small) and computes it.
-///
-/// # Safety
-///
-/// `p` describes valid matrices (with `c` writable and not overlapping `a` or `b`) and the CPU
-/// has AVX-512F.
-unsafe fn run(p: &Problem, threads: usize) {
-    // SAFETY (all four): passed on from the caller.
-    match tile_width(p.n) {
-        14 => unsafe { run_with::<14>(p, threads) },
-        10 => unsafe { run_with::<10>(p, threads) },
-        8 => unsafe { run_with::<8>(p, threads) },
-        _ => unsafe { run_with::<NR>(p, threads) },
-    }
-}
-
-/// The tile width for a result of `n` columns: [`NR`], unless its last panel would leave more
-/// than 4% of the columns as padding; then the width of 14, 10 and 8 that pads least (the
-/// wider one on a tie).
-pub fn tile_width(n: usize) -> usize {
-    let padded = |w: usize| n.div_ceil(w) * w;
-    if (padded(NR) - n) * 25 <= n {
-        return NR;
-    }
-    [14, NR, 10, 8]
-        .into_iter()
-        .min_by_key(|&w| padded(w))
-        .expect("four widths")
-}
-
-/// [`run`] with tiles of `N` columns.
+/// Splits `p` over `threads` threads (fewer when the product is small) and computes it with
+/// tiles of `N` columns.
 ///
 /// # Safety
 ///
 /// As for [`run`].
-unsafe fn run_with<const N: usize>(p: &Problem, threads: usize) {
+unsafe fn run_with<A: Arch, const N: usize>(p: &Problem, threads: usize) {
     let work = p.m * p.n * p.k;
     let by_cols = p.n >= p.m;
-    let (len, unit) = if by_cols { (p.n, N) } else { (p.m, MR) };
+    let (len, unit) = if by_cols { (p.n, N) } else { (p.m, A::MR) };
     let units = len.div_ceil(unit);
     let threads = threads
         .min(units)
@@ -428,11 +503,11 @@ unsafe fn run_with<const N: usize>(p: &Problem, threads: usize) {
         .max(1);
     if threads == 1 {
         // SAFETY: passed on from the caller.
-        unsafe { sequential::<N>(p) };
+        unsafe { sequential::<A, N>(p) };
         return;
     }
     // SAFETY: passed on from the caller.
-    if unsafe { together::<N>(p, threads, by_cols) } {
+    if unsafe { together::<A, N>(p, threads, by_cols) } {
         return;
     }
     // The pool is busy (a product inside a parallel pass) or short of workers, or there are
@@ -450,7 +525,7 @@ unsafe fn run_with<const N: usize>(p: &Problem, threads: usize) {
         if hi > lo {
             // SAFETY: `sub` is a block of `p`, so valid as `p` is; the blocks of different `t`
             // write disjoint parts of `c`.
-            unsafe { sequential::<N>(&sub) };
+            unsafe { sequential::<A, N>(&sub) };
         }
     };
     parallel(threads, &part);
@@ -476,16 +551,18 @@ unsafe fn run_with<const N: usize>(p: &Problem, threads: usize) {
 /// # Safety
 ///
 /// As for [`run`].
-unsafe fn together<const N: usize>(p: &Problem, threads: usize, by_cols: bool) -> bool {
+unsafe fn together<A: Arch, const N: usize>(p: &Problem, threads: usize, by_cols: bool) -> bool {
     if threads > MAX_SHARES {
         return false;
     }
-    let (kc_step, mc_step, nc_step) = steps::<N>(p);
+    let (kc_step, mc_step, nc_step) = steps::<A, N>(p);
     // `rhs` panels are packed in groups that cover whole cache lines (`4·12` columns are
     // three lines of a row-major `rhs`), so that no line is read by two threads.
     let b_group = 16 / gcd(N, 16);
     BUFFERS.with(|bufs| {
-        let (pa, pb) = bufs.borrow_mut().blocks::<N>(kc_step, mc_step, nc_step);
+        let (pa, pb) = bufs
+            .borrow_mut()
+            .blocks::<N>(A::MR, kc_step, mc_step, nc_step);
         let shared = Shared {
             pa,
             pb,
@@ -508,7 +585,7 @@ unsafe fn together<const N: usize>(p: &Problem, threads: usize, by_cols: bool) -
                     let accumulate = p.accumulate || pc > 0;
                     for ic in (0..p.m).step_by(mc_step) {
                         let mc = mc_step.min(p.m - ic);
-                        let mc_panels = mc.div_ceil(MR);
+                        let mc_panels = mc.div_ceil(A::MR);
                         if ic > 0 {
                             phase.end();
                         } else {
@@ -521,14 +598,24 @@ unsafe fn together<const N: usize>(p: &Problem, threads: usize, by_cols: bool) -
                                 // `nc_panels·N·kc` floats; this group is handed to this
                                 // thread alone.
                                 unsafe {
-                                    pack_b::<N>(p.b, pc, kc, jc + first, cols, pb.add(first * kc))
+                                    pack_b::<A, N>(
+                                        p.b,
+                                        pc,
+                                        kc,
+                                        jc + first,
+                                        cols,
+                                        pb.add(first * kc),
+                                    )
                                 };
                             });
                         }
                         phase.items(t, Phase::PACK_A, mc_panels, |r| {
-                            let rows = MR.min(mc - r * MR);
+                            let mr = A::MR;
+                            let rows = mr.min(mc - r * mr);
                             // SAFETY: as for `pack_b`, with `a` and `pa`.
-                            unsafe { pack_a(p.a, ic + r * MR, rows, pc, kc, pa.add(r * MR * kc)) };
+                            unsafe {
+                                A::pack_a(p.a, ic + r * mr, rows, pc, kc, pa.add(r * mr * kc))
+                            };
                         });
                         // Both blocks are whole.
                         phase.end();
@@ -544,14 +631,14 @@ unsafe fn together<const N: usize>(p: &Problem, threads: usize, by_cols: bool) -
                             phase.items(t, Phase::TILES, nc_panels, |j| {
                                 // SAFETY: both blocks are packed; each column panel is handed
                                 // to one thread.
-                                unsafe { tiles::<N>(&p, &block, (0, mc_panels), (j, j + 1)) };
+                                unsafe { tiles::<A, N>(&p, &block, (0, mc_panels), (j, j + 1)) };
                             });
                         } else {
                             // Rows in pairs of panels: the `rhs` panel stays in L1 over both.
                             phase.items(t, Phase::TILES, mc_panels.div_ceil(2), |r| {
                                 let rows = (2 * r, (2 * r + 2).min(mc_panels));
                                 // SAFETY: as above, with row panels.
-                                unsafe { tiles::<N>(&p, &block, rows, (0, nc_panels)) };
+                                unsafe { tiles::<A, N>(&p, &block, rows, (0, nc_panels)) };
                             });
                         }
                     }
@@ -962,10 +1049,16 @@ thread_local! {
 
 impl Buffers {
     /// Room for a packed `lhs` block of `mc × kc` and a packed `rhs` block of `kc × nc`, in
-    /// whole panels (tiles of `N` columns), each aligned to 64 bytes.
-    fn blocks<const N: usize>(&mut self, kc: usize, mc: usize, nc: usize) -> (*mut f32, *mut f32) {
+    /// whole panels (tiles of `mr` rows and `N` columns), each aligned to 64 bytes.
+    fn blocks<const N: usize>(
+        &mut self,
+        mr: usize,
+        kc: usize,
+        mc: usize,
+        nc: usize,
+    ) -> (*mut f32, *mut f32) {
         (
-            aligned(&mut self.a, mc.div_ceil(MR) * MR * kc),
+            aligned(&mut self.a, mc.div_ceil(mr) * mr * kc),
             aligned(&mut self.b, nc.div_ceil(N) * N * kc),
         )
     }
@@ -989,22 +1082,24 @@ fn aligned(v: &mut Vec<f32>, len: usize) -> *mut f32 {
 /// # Safety
 ///
 /// As for [`run`].
-unsafe fn sequential<const N: usize>(p: &Problem) {
-    let (kc_step, mc_step, nc_step) = steps::<N>(p);
+unsafe fn sequential<A: Arch, const N: usize>(p: &Problem) {
+    let (kc_step, mc_step, nc_step) = steps::<A, N>(p);
     BUFFERS.with(|bufs| {
-        let (pa, pb) = bufs.borrow_mut().blocks::<N>(kc_step, mc_step, nc_step);
+        let (pa, pb) = bufs
+            .borrow_mut()
+            .blocks::<N>(A::MR, kc_step, mc_step, nc_step);
         for jc in (0..p.n).step_by(nc_step) {
             let nc = nc_step.min(p.n - jc);
             for pc in (0..p.k).step_by(kc_step) {
                 let kc = kc_step.min(p.k - pc);
                 // SAFETY: the block lies within `b`, and `pb` has room for
                 // `nc.div_ceil(N)·N·kc` floats.
-                unsafe { pack_b::<N>(p.b, pc, kc, jc, nc, pb) };
+                unsafe { pack_b::<A, N>(p.b, pc, kc, jc, nc, pb) };
                 let accumulate = p.accumulate || pc > 0;
                 for ic in (0..p.m).step_by(mc_step) {
                     let mc = mc_step.min(p.m - ic);
                     // SAFETY: as for `pack_b`, with `pa`.
-                    unsafe { pack_a(p.a, ic, mc, pc, kc, pa) };
+                    unsafe { A::pack_a(p.a, ic, mc, pc, kc, pa) };
                     let block = Block {
                         pa,
                         pb,
@@ -1014,22 +1109,22 @@ unsafe fn sequential<const N: usize>(p: &Problem) {
                         cols: (jc, nc),
                     };
                     // SAFETY: both blocks are packed; passed on from the caller.
-                    unsafe { tiles::<N>(p, &block, (0, mc.div_ceil(MR)), (0, nc.div_ceil(N))) };
+                    let panels = (mc.div_ceil(A::MR), nc.div_ceil(N));
+                    unsafe { tiles::<A, N>(p, &block, (0, panels.0), (0, panels.1)) };
                 }
             }
         }
     });
 }
 
-/// The block sizes `(kc, mc, nc)` of a product with tiles of `N` columns: blocks of equal
-/// size (whole panels), so that no block is a short remainder (`1056` steps are five blocks
-/// of 212, not four of 256 and one of 32). The `k` blocking depends on `k` alone, so every
-/// element is summed in the same order whatever `m` and `n` are.
-fn steps<const N: usize>(p: &Problem) -> (usize, usize, usize) {
+/// The block sizes `(kc, mc, nc)` of a product on `A` with tiles of `N` columns: blocks of
+/// equal size (whole panels), so that no block is a short remainder. The `k` blocking is
+/// [`k_step`], the same on every instruction set: it decides the order of the additions.
+fn steps<A: Arch, const N: usize>(p: &Problem) -> (usize, usize, usize) {
     (
-        balanced(p.k, KC, 1),
-        balanced(p.m, MC, MR),
-        balanced(p.n, NC, N),
+        k_step(p.k),
+        balanced(p.m, A::MC, A::MR),
+        balanced(p.n, A::NC, N),
     )
 }
 
@@ -1053,7 +1148,7 @@ struct Block {
 /// # Safety
 ///
 /// As for [`run`], with `block` packed from `p` (whole panels of `block.kc` steps).
-unsafe fn tiles<const N: usize>(
+unsafe fn tiles<A: Arch, const N: usize>(
     p: &Problem,
     block: &Block,
     rows: (usize, usize),
@@ -1063,8 +1158,8 @@ unsafe fn tiles<const N: usize>(
     for jr in (cols.0 * N..(cols.1 * N).min(nc)).step_by(N) {
         let nr = N.min(nc - jr);
         let bp = block.pb.wrapping_add(jr * kc);
-        for ir in (rows.0 * MR..(rows.1 * MR).min(mc)).step_by(MR) {
-            let mr = MR.min(mc - ir);
+        for ir in (rows.0 * A::MR..(rows.1 * A::MR).min(mc)).step_by(A::MR) {
+            let mr = A::MR.min(mc - ir);
             let ap = block.pa.wrapping_add(ir * kc);
             let (i, j) = ((ic + ir) as isize, (jc + jr) as isize);
             let tile = Tile {
@@ -1077,8 +1172,8 @@ unsafe fn tiles<const N: usize>(
                 accumulate: block.accumulate,
             };
             // SAFETY: `ap` and `bp` hold whole packed panels of `kc` steps, and the tile's
-            // `mr × nr` elements lie within `c`; the caller checked AVX-512F.
-            unsafe { kernel::<N>(kc, ap, bp, &tile) };
+            // `mr × nr` elements lie within `c`; the CPU runs `A` (the caller's promise).
+            unsafe { A::kernel::<N>(kc, ap, bp, &tile) };
         }
     }
 }
@@ -1095,13 +1190,21 @@ fn balanced(len: usize, max: usize, unit: usize) -> usize {
 ///
 /// # Safety
 ///
-/// The block lies within `a`; `dst` has room for `mc.div_ceil(MR)·MR·kc` floats.
-unsafe fn pack_a(a: View, i0: usize, mc: usize, p0: usize, kc: usize, dst: *mut f32) {
+/// The block lies within `a`; `dst` has room for `mc.div_ceil(MR)·MR·kc` floats; the CPU runs
+/// `A`.
+unsafe fn pack_a<A: Arch, const MR: usize>(
+    a: View,
+    i0: usize,
+    mc: usize,
+    p0: usize,
+    kc: usize,
+    dst: *mut f32,
+) {
     let src = a
         .ptr
         .wrapping_offset(i0 as isize * a.rs + p0 as isize * a.cs);
     // SAFETY: passed on from the caller, with lanes = rows and steps = columns.
-    unsafe { pack::<MR>(src, a.rs, a.cs, mc, kc, dst) }
+    unsafe { pack::<A, MR>(src, a.rs, a.cs, mc, kc, dst) }
 }
 
 /// Packs `b[p0..p0 + kc, j0..j0 + nc]` into panels of `N` columns: panel `s`, step `p`,
@@ -1109,8 +1212,9 @@ unsafe fn pack_a(a: View, i0: usize, mc: usize, p0: usize, kc: usize, dst: *mut 
 ///
 /// # Safety
 ///
-/// The block lies within `b`; `dst` has room for `nc.div_ceil(N)·N·kc` floats.
-unsafe fn pack_b<const N: usize>(
+/// The block lies within `b`; `dst` has room for `nc.div_ceil(N)·N·kc` floats; the CPU runs
+/// `A`.
+unsafe fn pack_b<A: Arch, const N: usize>(
     b: View,
     p0: usize,
     kc: usize,
@@ -1122,7 +1226,7 @@ unsafe fn pack_b<const N: usize>(
         .ptr
         .wrapping_offset(p0 as isize * b.rs + j0 as isize * b.cs);
     // SAFETY: passed on from the caller, with lanes = columns and steps = rows.
-    unsafe { pack::<N>(src, b.cs, b.rs, nc, kc, dst) }
+    unsafe { pack::<A, N>(src, b.cs, b.rs, nc, kc, dst) }
 }
 
 /// Packs `lanes` lanes of `kc` steps, element `(l, p)` at `src + l·ls + p·ss`, into panels of
@@ -1131,14 +1235,14 @@ unsafe fn pack_b<const N: usize>(
 ///
 /// The loops follow the layout, so that each cache line read is used whole while it is in L1:
 /// with contiguous lanes, eight steps at a time across all panels (a panel's `W` lanes are a
-/// part of a line, the next panel reads the rest); with contiguous steps, blocks of sixteen
-/// steps (one line) of sixteen lanes, transposed in registers ([`transpose_steps`]).
+/// part of a line, the next panel reads the rest); with contiguous steps, blocks of
+/// [`Arch::TRANSPOSE`] lanes transposed in registers ([`Arch::transpose_steps`]).
 ///
 /// # Safety
 ///
 /// Every `(l, p)` with `l < lanes`, `p < kc` is a valid element; `dst` has room for
-/// `lanes.div_ceil(W)·W·kc` floats.
-unsafe fn pack<const W: usize>(
+/// `lanes.div_ceil(W)·W·kc` floats; the CPU runs `A`.
+unsafe fn pack<A: Arch, const W: usize>(
     src: *const f32,
     ls: isize,
     ss: isize,
@@ -1169,16 +1273,17 @@ unsafe fn pack<const W: usize>(
                 }
             }
         } else if ss == 1 {
-            // Steps contiguous: blocks of 16 lanes × 16 steps transposed in registers.
+            // Steps contiguous: blocks of lanes transposed in registers.
+            let t = A::TRANSPOSE;
             for s in 0..panels {
                 let n = W.min(lanes - s * W);
                 let panel = dst.add(s * W * kc);
-                for v in 0..W.div_ceil(16) {
-                    let first = s * W + v * 16;
-                    let width = (W - v * 16).min(16);
-                    let live = n.saturating_sub(v * 16).min(width);
+                for v in 0..W.div_ceil(t) {
+                    let first = s * W + v * t;
+                    let width = (W - v * t).min(t);
+                    let live = n.saturating_sub(v * t).min(width);
                     let from = src.offset(first as isize * ls);
-                    transpose_steps(from, ls, live, width, kc, panel.add(v * 16), W);
+                    A::transpose_steps(from, ls, live, width, kc, panel.add(v * t), W);
                 }
             }
         } else {
@@ -1199,100 +1304,6 @@ unsafe fn pack<const W: usize>(
     }
 }
 
-/// For `p < kc` and `l < width ≤ 16`: `out[p·stride + l] = from[l·ls + p]` for the `live`
-/// first lanes, zero for the others.
-///
-/// Each block of 16 steps is read as up to 16 lane vectors (masked loads, which never touch
-/// the masked-out elements) and transposed in registers, 64 shuffles per 256 elements: about
-/// four times the rate of one gather per step.
-///
-/// # Safety
-///
-/// Every `from[l·ls + p]` with `l < live`, `p < kc` is valid, `out[p·stride + l]` writable for
-/// `l < width`; the CPU has AVX-512F.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn transpose_steps(
-    from: *const f32,
-    ls: isize,
-    live: usize,
-    width: usize,
-    kc: usize,
-    out: *mut f32,
-    stride: usize,
-) {
-    use core::arch::x86_64::*;
-    let lanes = |n: usize| ((1u32 << n) - 1) as __mmask16;
-    let store = lanes(width);
-    for p0 in (0..kc).step_by(16) {
-        let steps = (kc - p0).min(16);
-        let mask = lanes(steps);
-        let mut r = [_mm512_setzero_ps(); 16];
-        for (l, r) in r.iter_mut().enumerate().take(live) {
-            // SAFETY: the masked-in elements are steps `p0..p0 + steps` of lane `l < live`.
-            *r = unsafe { _mm512_maskz_loadu_ps(mask, from.offset(l as isize * ls).add(p0)) };
-        }
-        let r = transpose16(r);
-        for (p, r) in r.iter().enumerate().take(steps) {
-            // SAFETY: step `p0 + p < kc` of `out`, its `width` first lanes.
-            unsafe { _mm512_mask_storeu_ps(out.add((p0 + p) * stride), store, *r) };
-        }
-    }
-}
-
-/// The transpose of a 16 × 16 block held as 16 rows: row `j` of the result is column `j`.
-///
-/// Four rounds of 16 shuffles: pairs of rows interleaved by element, then by pairs of
-/// elements, which leaves 4 × 4 blocks transposed within each 128-bit quarter; then two rounds
-/// of quarter shuffles put the quarters in place.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-fn transpose16(r: [core::arch::x86_64::__m512; 16]) -> [core::arch::x86_64::__m512; 16] {
-    use core::arch::x86_64::*;
-    let mut t = [_mm512_setzero_ps(); 16];
-    for i in 0..8 {
-        t[2 * i] = _mm512_unpacklo_ps(r[2 * i], r[2 * i + 1]);
-        t[2 * i + 1] = _mm512_unpackhi_ps(r[2 * i], r[2 * i + 1]);
-    }
-    // u[4g + c], quarter q: column 4q + c, rows 4g..4g + 4.
-    let mut u = [_mm512_setzero_ps(); 16];
-    let (pd, ps) = (_mm512_castps_pd, _mm512_castpd_ps);
-    for g in 0..4 {
-        let (a, b, c, d) = (t[4 * g], t[4 * g + 1], t[4 * g + 2], t[4 * g + 3]);
-        u[4 * g] = ps(_mm512_unpacklo_pd(pd(a), pd(c)));
-        u[4 * g + 1] = ps(_mm512_unpackhi_pd(pd(a), pd(c)));
-        u[4 * g + 2] = ps(_mm512_unpacklo_pd(pd(b), pd(d)));
-        u[4 * g + 3] = ps(_mm512_unpackhi_pd(pd(b), pd(d)));
-    }
-    let mut out = [_mm512_setzero_ps(); 16];
-    for c in 0..4 {
-        // Quarters 0 and 2 (v), 1 and 3 (w) of the row groups 0–1 and 2–3.
-        let v = _mm512_shuffle_f32x4::<0x88>(u[c], u[4 + c]);
-        let w = _mm512_shuffle_f32x4::<0xDD>(u[c], u[4 + c]);
-        let v2 = _mm512_shuffle_f32x4::<0x88>(u[8 + c], u[12 + c]);
-        let w2 = _mm512_shuffle_f32x4::<0xDD>(u[8 + c], u[12 + c]);
-        out[c] = _mm512_shuffle_f32x4::<0x88>(v, v2);
-        out[8 + c] = _mm512_shuffle_f32x4::<0xDD>(v, v2);
-        out[4 + c] = _mm512_shuffle_f32x4::<0x88>(w, w2);
-        out[12 + c] = _mm512_shuffle_f32x4::<0xDD>(w, w2);
-    }
-    out
-}
-
-/// Never called: [`uses_own_kernel`] is false off x86-64.
-#[cfg(not(target_arch = "x86_64"))]
-unsafe fn transpose_steps(
-    _: *const f32,
-    _: isize,
-    _: usize,
-    _: usize,
-    _: usize,
-    _: *mut f32,
-    _: usize,
-) {
-    unreachable!("AVX-512 exists on x86-64 only")
-}
-
 // -------------------------------------------------------------------- the microkernel
 
 /// Where a microkernel's `MR × N` result goes: the top-left `mr × nr` part of it is added
@@ -1306,122 +1317,6 @@ struct Tile {
     nr: usize,
     alpha: f32,
     accumulate: bool,
-}
-
-/// One tile: `Σ_p a[p, ..] ⊗ b[p, ..]` over `kc` steps of a packed `lhs` panel (`MR` floats a
-/// step) and a packed `rhs` panel (`N ≤ 14` floats a step), stored through `tile`.
-///
-/// # Safety
-///
-/// `a` holds `kc·MR` floats and `b` `kc·N`; the `mr × nr` elements of `tile` are valid for
-/// reads and writes; the CPU has AVX-512F.
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn kernel<const N: usize>(kc: usize, a: *const f32, b: *const f32, tile: &Tile) {
-    use core::arch::x86_64::*;
-    const { assert!(N <= NR_MAX) };
-    // Start loading the result's tile now, so that it is in L1 when the sums are stored.
-    for j in 0..tile.nr {
-        for i in [0, tile.mr - 1] {
-            let c = tile
-                .c
-                .wrapping_offset(i as isize * tile.rs + j as isize * tile.cs);
-            _mm_prefetch::<_MM_HINT_T0>(c as *const i8);
-        }
-    }
-    let mut acc = [[_mm512_setzero_ps(); 2]; N];
-    for p in 0..kc {
-        // SAFETY: step `p < kc` of each panel is in bounds.
-        unsafe {
-            let ap = a.add(p * MR);
-            let a0 = _mm512_loadu_ps(ap);
-            let a1 = _mm512_loadu_ps(ap.add(16));
-            let bp = b.add(p * N);
-            for (j, acc) in acc.iter_mut().enumerate() {
-                let bj = _mm512_set1_ps(*bp.add(j));
-                acc[0] = _mm512_fmadd_ps(a0, bj, acc[0]);
-                acc[1] = _mm512_fmadd_ps(a1, bj, acc[1]);
-            }
-        }
-    }
-    let alpha = _mm512_set1_ps(tile.alpha);
-    if tile.rs == 1 && tile.mr == MR && tile.nr == N {
-        for (j, acc) in acc.iter().enumerate() {
-            // SAFETY: column `j` of the tile is `MR` contiguous valid floats.
-            unsafe {
-                let col = tile.c.offset(j as isize * tile.cs);
-                let (lo, hi) = if tile.accumulate {
-                    (
-                        _mm512_fmadd_ps(acc[0], alpha, _mm512_loadu_ps(col)),
-                        _mm512_fmadd_ps(acc[1], alpha, _mm512_loadu_ps(col.add(16))),
-                    )
-                } else {
-                    (_mm512_mul_ps(acc[0], alpha), _mm512_mul_ps(acc[1], alpha))
-                };
-                _mm512_storeu_ps(col, lo);
-                _mm512_storeu_ps(col.add(16), hi);
-            }
-        }
-        return;
-    }
-    // A partial tile or a strided result: through a buffer, element by element, with the same
-    // arithmetic as above (one rounding of `acc·α`, then one of the fused add).
-    let mut buf = [0.0f32; MR * NR_MAX];
-    for (j, acc) in acc.iter().enumerate() {
-        // SAFETY: `buf` has room for column `j`.
-        unsafe {
-            _mm512_storeu_ps(buf.as_mut_ptr().add(j * MR), acc[0]);
-            _mm512_storeu_ps(buf.as_mut_ptr().add(j * MR + 16), acc[1]);
-        }
-    }
-    if tile.cs == 1 {
-        // Rows contiguous (a transposed problem): gather each row of the tile from `buf`.
-        let idx = _mm512_mullo_epi32(
-            _mm512_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15),
-            _mm512_set1_epi32(MR as i32),
-        );
-        let mask = ((1u32 << tile.nr) - 1) as __mmask16;
-        for i in 0..tile.mr {
-            // SAFETY: the gather reads `buf[j·MR + i]` for `j < nr ≤ 14`; the row's `nr`
-            // elements are valid.
-            unsafe {
-                let v = _mm512_mask_i32gather_ps::<4>(
-                    _mm512_setzero_ps(),
-                    mask,
-                    idx,
-                    buf.as_ptr().add(i),
-                );
-                let row = tile.c.offset(i as isize * tile.rs);
-                let out = if tile.accumulate {
-                    _mm512_fmadd_ps(v, alpha, _mm512_maskz_loadu_ps(mask, row))
-                } else {
-                    _mm512_mul_ps(v, alpha)
-                };
-                _mm512_mask_storeu_ps(row, mask, out);
-            }
-        }
-        return;
-    }
-    for j in 0..tile.nr {
-        for i in 0..tile.mr {
-            let v = buf[j * MR + i];
-            // SAFETY: `(i, j)` is within the tile's valid `mr × nr` elements.
-            unsafe {
-                let c = tile.c.offset(i as isize * tile.rs + j as isize * tile.cs);
-                *c = if tile.accumulate {
-                    v.mul_add(tile.alpha, *c)
-                } else {
-                    v * tile.alpha
-                };
-            }
-        }
-    }
-}
-
-/// Never called: [`uses_own_kernel`] is false off x86-64.
-#[cfg(not(target_arch = "x86_64"))]
-unsafe fn kernel<const N: usize>(_: usize, _: *const f32, _: *const f32, _: &Tile) {
-    unreachable!("the AVX-512 kernel exists on x86-64 only")
 }
 
 #[cfg(test)]

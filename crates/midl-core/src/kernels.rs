@@ -4,12 +4,17 @@
 //! The tape calls these on one matrix column at a time (faer stores columns contiguously), so
 //! each kernel sees plain slices of equal length.
 //!
-//! # Speed
+//! # Speed and the same bits everywhere
 //!
 //! Every loop here is compiled three times, for AVX-512, for AVX2 with FMA and for the
-//! baseline x86-64 target, and the widest version the CPU supports is picked at run time
-//! ([`dispatch`]). The loops are written so that the compiler vectorises them: no branches in
-//! the bodies (selects instead), no calls into libm.
+//! baseline target, and run for the [`Isa`] of the caller's [`Exec`](crate::Exec) (the public
+//! functions here: the widest the CPU has). The loops are written so that the compiler
+//! vectorises them: no branches in the bodies (selects instead), no calls into libm. The
+//! compiler never reorders floating-point arithmetic, so a vector loop computes each element
+//! exactly as the scalar loop would, whatever its width; the one instruction-set difference
+//! left, whether `a·b + c` is fused, is settled by always fusing (`f32::mul_add`, a call into
+//! the C library on a baseline x86-64 build, where it is slow but exact). So every
+//! instruction set gives the same bits.
 //!
 //! In `f32`, the exponential-based ops (`Exp`, `Elu`, `Tanh`, `Sigmoid`) use polynomial
 //! approximations written here instead of the standard library's scalar functions, as PyTorch
@@ -21,7 +26,7 @@
 
 use core::any::TypeId;
 
-use crate::Float;
+use crate::{Float, Isa};
 
 /// An element-wise function of one input, with its constant parameters.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -62,96 +67,73 @@ pub enum Unary<T> {
 
 // -------------------------------------------------------------------- dispatch
 
-/// The instruction set a kernel is being compiled for, as far as the kernel's arithmetic
-/// cares: whether a fused multiply-add is one instruction.
-pub(crate) trait Isa {
-    /// Whether `mul_add` compiles to an FMA instruction (else it would call libm).
-    const FMA: bool;
-}
-
-/// The baseline x86-64 (or any other) target.
-pub(crate) struct Baseline;
-/// AVX2 + FMA, or AVX-512: both have FMA.
-pub(crate) struct WithFma;
-
-impl Isa for Baseline {
-    const FMA: bool = false;
-}
-impl Isa for WithFma {
-    const FMA: bool = true;
-}
-
 /// A loop nest to run under [`dispatch`]. `run` must be `#[inline(always)]`, so that its body
 /// is compiled inside each target-feature wrapper and vectorised for that instruction set.
 pub(crate) trait Kernel {
     /// What the kernel returns.
     type Output;
-    /// The kernel's body, for the instruction set `I`.
-    fn run<I: Isa>(self) -> Self::Output;
+    /// The kernel's body.
+    fn run(self) -> Self::Output;
 }
 
-/// Runs `k` compiled for the widest instruction set this CPU has (AVX-512, AVX2 + FMA, or the
-/// baseline). The CPU's features are detected once by the standard library and cached.
+/// Runs `k` compiled for `isa` (AVX-512, AVX2 + FMA, or the baseline target).
+///
+/// `isa` must be one this CPU runs ([`Isa::is_available`]), as an [`Exec`](crate::Exec)'s is;
+/// an instruction set it lacks runs the baseline version instead.
 #[inline(always)]
-pub(crate) fn dispatch<K: Kernel>(k: K) -> K::Output {
+pub(crate) fn dispatch<K: Kernel>(isa: Isa, k: K) -> K::Output {
     #[cfg(target_arch = "x86_64")]
-    {
-        if std::arch::is_x86_feature_detected!("avx512f")
-            && std::arch::is_x86_feature_detected!("avx2")
-            && std::arch::is_x86_feature_detected!("fma")
-        {
+    match isa {
+        Isa::Avx512 if isa.is_available() => {
             // SAFETY: the CPU has every feature the wrapper is compiled with.
             return unsafe { run_avx512(k) };
         }
-        if std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
-        {
+        Isa::Avx2 if isa.is_available() => {
             // SAFETY: as above.
             return unsafe { run_avx2(k) };
         }
+        _ => {}
     }
-    k.run::<Baseline>()
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = isa;
+    k.run()
 }
 
-/// A kernel that is a closure: `vectorized(#[inline(always)] || ..)`. The attribute matters:
-/// without it the closure's body may stay a separate function, compiled for the baseline.
+/// A kernel that is a closure: `vectorized(isa, #[inline(always)] || ..)`. The attribute
+/// matters: without it the closure's body may stay a separate function, compiled for the
+/// baseline.
 pub(crate) struct Closure<F>(F);
 
 impl<R, F: FnOnce() -> R> Kernel for Closure<F> {
     type Output = R;
     #[inline(always)]
-    fn run<I: Isa>(self) -> R {
+    fn run(self) -> R {
         (self.0)()
     }
 }
 
-/// Runs `f` compiled for the widest instruction set this CPU has, as [`dispatch`]; for loops
-/// whose arithmetic is the same on every instruction set (no `mul_add`). Mark the closure
-/// `#[inline(always)]`.
+/// Runs `f` compiled for `isa`, as [`dispatch`]. Mark the closure `#[inline(always)]`.
 #[inline(always)]
-pub(crate) fn vectorized<R>(f: impl FnOnce() -> R) -> R {
-    dispatch(Closure(f))
+pub(crate) fn vectorized<R>(isa: Isa, f: impl FnOnce() -> R) -> R {
+    dispatch(isa, Closure(f))
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx2,fma")]
 unsafe fn run_avx512<K: Kernel>(k: K) -> K::Output {
-    k.run::<WithFma>()
+    k.run()
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 unsafe fn run_avx2<K: Kernel>(k: K) -> K::Output {
-    k.run::<WithFma>()
+    k.run()
 }
 
-/// `a·b + c`, fused where the instruction set has FMA.
+/// `a·b + c`, fused on every instruction set (the same bits on each).
 #[inline(always)]
-fn madd<I: Isa>(a: f32, b: f32, c: f32) -> f32 {
-    if I::FMA {
-        a.mul_add(b, c)
-    } else {
-        a * b + c
-    }
+fn madd(a: f32, b: f32, c: f32) -> f32 {
+    a.mul_add(b, c)
 }
 
 /// The slice as `f32` when `T` is `f32`.
@@ -201,12 +183,12 @@ const INV_FACT: [f32; 9] = [
 /// `x = n ln 2 + r` with `n` an integer and `|r| ≤ ln 2 / 2` (for `|x| < 2²¹`): returns
 /// `(n as f32, n, r)`.
 #[inline(always)]
-fn reduce_ln2<I: Isa>(x: f32) -> (f32, i32, f32) {
-    let t = madd::<I>(x, LOG2E, ROUND);
+fn reduce_ln2(x: f32) -> (f32, i32, f32) {
+    let t = madd(x, LOG2E, ROUND);
     let n = t - ROUND;
     let ni = (t.to_bits() as i32).wrapping_sub(ROUND.to_bits() as i32);
-    let r = madd::<I>(n, -LN2_HI, x);
-    let r = madd::<I>(n, -LN2_LO, r);
+    let r = madd(n, -LN2_HI, x);
+    let r = madd(n, -LN2_LO, r);
     (n, ni, r)
 }
 
@@ -219,15 +201,15 @@ fn pow2i(n: i32) -> f32 {
 /// `e^x` in `f32`, within 2 ulp where the result is normal; `+∞` above 88.72, subnormal or
 /// zero below −87.34, NaN for NaN.
 #[inline(always)]
-pub(crate) fn exp_f32<I: Isa>(x: f32) -> f32 {
+pub(crate) fn exp_f32(x: f32) -> f32 {
     // Comparisons rather than `max`/`min`, so that NaN passes through.
     let x = if x < -104.0 { -104.0 } else { x };
     let x = if x > 89.0 { 89.0 } else { x };
-    let (_, n, r) = reduce_ln2::<I>(x);
+    let (_, n, r) = reduce_ln2(x);
     let c = &INV_FACT;
     let mut p = c[7];
     for &k in c[..7].iter().rev() {
-        p = madd::<I>(p, r, k);
+        p = madd(p, r, k);
     }
     // n ∈ [−150, 129]: two factors keep each power of two a normal number, and the last
     // product rounds once, into the subnormals or to infinity where the result goes there.
@@ -237,37 +219,37 @@ pub(crate) fn exp_f32<I: Isa>(x: f32) -> f32 {
 
 /// `e^x − 1` in `f32`, within 2 ulp, for `x ≤ 88` (larger `x` is taken as 88); NaN for NaN.
 #[inline(always)]
-pub(crate) fn expm1_f32<I: Isa>(x: f32) -> f32 {
+pub(crate) fn expm1_f32(x: f32) -> f32 {
     let x = if x < -88.0 { -88.0 } else { x };
     let x = if x > 88.0 { 88.0 } else { x };
-    let (_, n, r) = reduce_ln2::<I>(x);
+    let (_, n, r) = reduce_ln2(x);
     // e^r − 1 = r + r²·(1/2 + r/6 + … + r⁶/8!).
     let c = &INV_FACT;
     let mut h = c[8];
     for &k in c[2..8].iter().rev() {
-        h = madd::<I>(h, r, k);
+        h = madd(h, r, k);
     }
-    let q = madd::<I>(r * r, h, r);
+    let q = madd(r * r, h, r);
     // e^x − 1 = 2ⁿ(e^r − 1) + (2ⁿ − 1); exact for n = 0, where cancellation would hurt.
     let s = pow2i(n);
-    madd::<I>(s, q, s - 1.0)
+    madd(s, q, s - 1.0)
 }
 
 /// `tanh x` in `f32` as `t / (t + 2)` with `t = e^{2|x|} − 1`, within 3 ulp; odd, so `−0`
 /// stays `−0`; NaN for NaN.
 #[inline(always)]
-pub(crate) fn tanh_f32<I: Isa>(x: f32) -> f32 {
+pub(crate) fn tanh_f32(x: f32) -> f32 {
     let a = x.abs();
     // tanh rounds to 1 beyond 9.01.
     let a = if a > 10.0 { 10.0 } else { a };
-    let t = expm1_f32::<I>(a + a);
+    let t = expm1_f32(a + a);
     (t / (t + 2.0)).copysign(x)
 }
 
 /// `1 / (1 + e^−x)` in `f32`, within 3 ulp, without overflow for any `x`; NaN for NaN.
 #[inline(always)]
-pub(crate) fn sigmoid_f32<I: Isa>(x: f32) -> f32 {
-    let e = exp_f32::<I>(-x.abs());
+pub(crate) fn sigmoid_f32(x: f32) -> f32 {
+    let e = exp_f32(-x.abs());
     let d = 1.0 / (1.0 + e);
     if x >= 0.0 {
         d
@@ -278,8 +260,8 @@ pub(crate) fn sigmoid_f32<I: Isa>(x: f32) -> f32 {
 
 /// ELU in `f32`: `x` for `x > 0`, else `α·expm1(x)`.
 #[inline(always)]
-pub(crate) fn elu_f32<I: Isa>(alpha: f32, x: f32) -> f32 {
-    let e = alpha * expm1_f32::<I>(x);
+pub(crate) fn elu_f32(alpha: f32, x: f32) -> f32 {
+    let e = alpha * expm1_f32(x);
     if x > 0.0 {
         x
     } else {
@@ -391,12 +373,12 @@ fn forward_exact<T: Float, M: Map<T>>(op: Unary<T>, m: M) {
 
 /// The `f32` approximations (only for ops where [`has_f32_form`] holds).
 #[inline(always)]
-fn forward_f32<I: Isa, M: Map<f32>>(op: Unary<f32>, m: M) {
+fn forward_f32<M: Map<f32>>(op: Unary<f32>, m: M) {
     match op {
-        Unary::Exp => m.map(exp_f32::<I>),
-        Unary::Elu(a) => m.map(|x| elu_f32::<I>(a, x)),
-        Unary::Tanh => m.map(tanh_f32::<I>),
-        Unary::Sigmoid => m.map(sigmoid_f32::<I>),
+        Unary::Exp => m.map(exp_f32),
+        Unary::Elu(a) => m.map(|x| elu_f32(a, x)),
+        Unary::Tanh => m.map(tanh_f32),
+        Unary::Sigmoid => m.map(sigmoid_f32),
         _ => unreachable!("no f32 form"),
     }
 }
@@ -410,20 +392,20 @@ struct Forward<'a, T> {
 impl<T: Float> Kernel for Forward<'_, T> {
     type Output = ();
     #[inline(always)]
-    fn run<I: Isa>(self) {
+    fn run(self) {
         let Forward { op, x, y } = self;
         if has_f32_form(op) {
             if let Some(y32) = as_f32_mut(&mut *y) {
                 let op = op_f32(op);
                 match x {
-                    Some(x) => forward_f32::<I, _>(
+                    Some(x) => forward_f32(
                         op,
                         Pair {
                             x: as_f32(x).expect("same type as y"),
                             y: y32,
                         },
                     ),
-                    None => forward_f32::<I, _>(op, InPlace { y: y32 }),
+                    None => forward_f32(op, InPlace { y: y32 }),
                 }
                 return;
             }
@@ -437,13 +419,23 @@ impl<T: Float> Kernel for Forward<'_, T> {
 
 /// `y = f(x)` element by element. `x` and `y` have the same length.
 pub fn unary_forward<T: Float>(op: Unary<T>, x: &[T], y: &mut [T]) {
+    unary_forward_on(Isa::widest(), op, x, y);
+}
+
+/// [`unary_forward`] compiled for `isa` (one this CPU runs).
+pub(crate) fn unary_forward_on<T: Float>(isa: Isa, op: Unary<T>, x: &[T], y: &mut [T]) {
     assert_eq!(x.len(), y.len());
-    dispatch(Forward { op, x: Some(x), y });
+    dispatch(isa, Forward { op, x: Some(x), y });
 }
 
 /// `x = f(x)` element by element, in place (the same values as [`unary_forward`]).
 pub fn unary_forward_inplace<T: Float>(op: Unary<T>, x: &mut [T]) {
-    dispatch(Forward { op, x: None, y: x });
+    unary_forward_inplace_on(Isa::widest(), op, x);
+}
+
+/// [`unary_forward_inplace`] compiled for `isa` (one this CPU runs).
+pub(crate) fn unary_forward_inplace_on<T: Float>(isa: Isa, op: Unary<T>, x: &mut [T]) {
+    dispatch(isa, Forward { op, x: None, y: x });
 }
 
 // -------------------------------------------------------------------- backward
@@ -483,7 +475,7 @@ struct Backward<'a, T> {
 impl<T: Float> Kernel for Backward<'_, T> {
     type Output = ();
     #[inline(always)]
-    fn run<I: Isa>(self) {
+    fn run(self) {
         let Backward {
             op,
             x,
@@ -540,8 +532,9 @@ pub fn unary_backward<T: Float>(op: Unary<T>, x: &[T], y: &[T], g: &[T], dx: &mu
     unary_backward_into(op, x, y, g, dx, true);
 }
 
-/// Like [`unary_backward`], but overwrites `dx` with `g · f'(x)` unless `accumulate`.
-pub fn unary_backward_into<T: Float>(
+/// [`unary_backward_into`] compiled for `isa` (one this CPU runs).
+pub(crate) fn unary_backward_into_on<T: Float>(
+    isa: Isa,
     op: Unary<T>,
     x: &[T],
     y: &[T],
@@ -551,14 +544,29 @@ pub fn unary_backward_into<T: Float>(
 ) {
     let n = dx.len();
     assert!(x.len() == n && y.len() == n && g.len() == n);
-    dispatch(Backward {
-        op,
-        x,
-        y,
-        g,
-        dx,
-        accumulate,
-    });
+    dispatch(
+        isa,
+        Backward {
+            op,
+            x,
+            y,
+            g,
+            dx,
+            accumulate,
+        },
+    );
+}
+
+/// Like [`unary_backward`], but overwrites `dx` with `g · f'(x)` unless `accumulate`.
+pub fn unary_backward_into<T: Float>(
+    op: Unary<T>,
+    x: &[T],
+    y: &[T],
+    g: &[T],
+    dx: &mut [T],
+    accumulate: bool,
+) {
+    unary_backward_into_on(Isa::widest(), op, x, y, g, dx, accumulate);
 }
 
 // -------------------------------------------------------------------- slice helpers
@@ -646,75 +654,61 @@ mod tests {
         x.exp_m1()
     }
 
-    /// The ulp bounds promised in the module docs, for one instruction set.
-    fn check_bounds<I: Isa>() {
+    #[test]
+    fn f32_approximations_meet_their_ulp_bounds() {
         let xs = sweep(-87.0, 88.5, 400_000);
-        let (e, at) = worst(&xs, exp_f32::<I>, f64::exp);
+        let (e, at) = worst(&xs, exp_f32, f64::exp);
         assert!(e <= 2.0, "exp: {e} ulp at {at}");
         let xs = sweep(-88.0, 88.0, 400_000);
-        let (e, at) = worst(&xs, expm1_f32::<I>, expm1_f64);
+        let (e, at) = worst(&xs, expm1_f32, expm1_f64);
         assert!(e <= 2.0, "expm1: {e} ulp at {at}");
         let (e, at) = worst(
             &xs,
-            |x| elu_f32::<I>(1.0, x),
+            |x| elu_f32(1.0, x),
             |x| if x > 0.0 { x } else { x.exp_m1() },
         );
         assert!(e <= 2.0, "elu: {e} ulp at {at}");
         let xs = sweep(-20.0, 20.0, 400_000);
-        let (e, at) = worst(&xs, tanh_f32::<I>, f64::tanh);
+        let (e, at) = worst(&xs, tanh_f32, f64::tanh);
         assert!(e <= 3.0, "tanh: {e} ulp at {at}");
         let xs = sweep(-100.0, 100.0, 400_000);
-        let (e, at) = worst(&xs, sigmoid_f32::<I>, |x| 1.0 / (1.0 + (-x).exp()));
+        let (e, at) = worst(&xs, sigmoid_f32, |x| 1.0 / (1.0 + (-x).exp()));
         assert!(e <= 3.0, "sigmoid: {e} ulp at {at}");
     }
 
     #[test]
-    fn f32_approximations_meet_their_ulp_bounds_without_fma() {
-        check_bounds::<Baseline>();
-    }
-
-    #[test]
-    fn f32_approximations_meet_their_ulp_bounds_with_fma() {
-        // `mul_add` is exact everywhere (in software without FMA hardware), so this checks the
-        // FMA variant's numbers on any machine.
-        check_bounds::<WithFma>();
-    }
-
-    #[test]
     fn f32_approximations_handle_special_values() {
-        type I = WithFma;
-        assert!(exp_f32::<I>(f32::NAN).is_nan());
-        assert_eq!(exp_f32::<I>(f32::INFINITY), f32::INFINITY);
-        assert_eq!(exp_f32::<I>(89.0), f32::INFINITY);
-        assert_eq!(exp_f32::<I>(f32::NEG_INFINITY), 0.0);
-        assert_eq!(exp_f32::<I>(-200.0), 0.0);
-        assert_eq!(exp_f32::<I>(0.0), 1.0);
+        assert!(exp_f32(f32::NAN).is_nan());
+        assert_eq!(exp_f32(f32::INFINITY), f32::INFINITY);
+        assert_eq!(exp_f32(89.0), f32::INFINITY);
+        assert_eq!(exp_f32(f32::NEG_INFINITY), 0.0);
+        assert_eq!(exp_f32(-200.0), 0.0);
+        assert_eq!(exp_f32(0.0), 1.0);
         // Subnormal results are close in absolute terms.
-        assert!((exp_f32::<I>(-100.0) as f64 - (-100f64).exp()).abs() < 1e-44);
-        assert!(expm1_f32::<I>(f32::NAN).is_nan());
-        assert_eq!(expm1_f32::<I>(f32::NEG_INFINITY), -1.0);
-        assert_eq!(expm1_f32::<I>(-30.0), -1.0);
-        assert_eq!(expm1_f32::<I>(0.0), 0.0);
-        assert_eq!(expm1_f32::<I>(1e-30), 1e-30);
-        assert!(tanh_f32::<I>(f32::NAN).is_nan());
-        assert_eq!(tanh_f32::<I>(f32::INFINITY), 1.0);
-        assert_eq!(tanh_f32::<I>(f32::NEG_INFINITY), -1.0);
-        assert_eq!(tanh_f32::<I>(-0.0).to_bits(), (-0.0f32).to_bits());
-        assert_eq!(tanh_f32::<I>(1e-20), 1e-20);
-        assert!(sigmoid_f32::<I>(f32::NAN).is_nan());
-        assert_eq!(sigmoid_f32::<I>(f32::INFINITY), 1.0);
-        assert_eq!(sigmoid_f32::<I>(f32::NEG_INFINITY), 0.0);
-        assert_eq!(sigmoid_f32::<I>(0.0), 0.5);
-        assert!(elu_f32::<I>(1.0, f32::NAN).is_nan());
-        assert_eq!(elu_f32::<I>(1.0, f32::INFINITY), f32::INFINITY);
-        assert_eq!(elu_f32::<I>(0.5, f32::NEG_INFINITY), -0.5);
-        assert_eq!(elu_f32::<I>(1.0, 3.5), 3.5);
+        assert!((exp_f32(-100.0) as f64 - (-100f64).exp()).abs() < 1e-44);
+        assert!(expm1_f32(f32::NAN).is_nan());
+        assert_eq!(expm1_f32(f32::NEG_INFINITY), -1.0);
+        assert_eq!(expm1_f32(-30.0), -1.0);
+        assert_eq!(expm1_f32(0.0), 0.0);
+        assert_eq!(expm1_f32(1e-30), 1e-30);
+        assert!(tanh_f32(f32::NAN).is_nan());
+        assert_eq!(tanh_f32(f32::INFINITY), 1.0);
+        assert_eq!(tanh_f32(f32::NEG_INFINITY), -1.0);
+        assert_eq!(tanh_f32(-0.0).to_bits(), (-0.0f32).to_bits());
+        assert_eq!(tanh_f32(1e-20), 1e-20);
+        assert!(sigmoid_f32(f32::NAN).is_nan());
+        assert_eq!(sigmoid_f32(f32::INFINITY), 1.0);
+        assert_eq!(sigmoid_f32(f32::NEG_INFINITY), 0.0);
+        assert_eq!(sigmoid_f32(0.0), 0.5);
+        assert!(elu_f32(1.0, f32::NAN).is_nan());
+        assert_eq!(elu_f32(1.0, f32::INFINITY), f32::INFINITY);
+        assert_eq!(elu_f32(0.5, f32::NEG_INFINITY), -0.5);
+        assert_eq!(elu_f32(1.0, 3.5), 3.5);
     }
 
     #[test]
     fn dispatched_f32_kernels_match_the_approximations() {
-        // Whatever instruction set `dispatch` picks here, it computes the same function; with
-        // FMA it is bit for bit the `WithFma` variant.
+        // Whatever instruction set `dispatch` picks here, it computes the same function.
         let x: Vec<f32> = (0..1000).map(|i| (i as f32 - 500.0) * 0.037).collect();
         for op in [Unary::Exp, Unary::Elu(1.0), Unary::Tanh, Unary::Sigmoid] {
             let mut y = vec![0.0; x.len()];
@@ -737,6 +731,85 @@ mod tests {
                 };
                 assert!(ulps(y, want) <= 3.0, "{op:?}({x}) = {y}, want {want}");
             }
+        }
+    }
+
+    /// Every op of [`Unary`] with its `f32` and `f64` parameters.
+    fn every_op<T: Float>() -> Vec<Unary<T>> {
+        let c = T::of;
+        vec![
+            Unary::Neg,
+            Unary::Scale(c(-1.7)),
+            Unary::AddScalar(c(0.3)),
+            Unary::Exp,
+            Unary::Log,
+            Unary::Square,
+            Unary::Sqrt,
+            Unary::Abs,
+            Unary::Powf(c(1.3)),
+            Unary::Clamp(c(-0.5), c(2.0)),
+            Unary::Relu,
+            Unary::Elu(c(0.7)),
+            Unary::Tanh,
+            Unary::Sigmoid,
+            Unary::Softplus,
+            Unary::Mish,
+        ]
+    }
+
+    /// The bits of every op's forward map and of its backward pass (written and added), on
+    /// `isa`, over inputs of both signs and a range of magnitudes (`Log`, `Sqrt` and `Powf` on
+    /// their absolute values).
+    fn op_bits<T: Float>(isa: Isa) -> Vec<u64> {
+        let n = 1037;
+        let x: Vec<T> = (0..n)
+            .map(|i| T::of(((i as f64 * 0.61).sin() * 12.0) * (1.0 + (i % 7) as f64)))
+            .collect();
+        let g: Vec<T> = (0..n).map(|i| T::of((i as f64 * 0.37).cos())).collect();
+        let mut bits = Vec::new();
+        for op in every_op::<T>() {
+            let x: Vec<T> = match op {
+                Unary::Log | Unary::Sqrt | Unary::Powf(_) => x.iter().map(|v| v.abs()).collect(),
+                _ => x.clone(),
+            };
+            let mut y = vec![T::ZERO; n];
+            unary_forward_on(isa, op, &x, &mut y);
+            let mut z = x.clone();
+            unary_forward_inplace_on(isa, op, &mut z);
+            let mut dx = g.clone();
+            unary_backward_into_on(isa, op, &x, &y, &g, &mut dx, true);
+            let mut dw = vec![T::ZERO; n];
+            unary_backward_into_on(isa, op, &x, &y, &g, &mut dw, false);
+            for v in [y, z, dx, dw] {
+                bits.extend(v.iter().map(|v| v.to_f64().to_bits()));
+            }
+        }
+        bits
+    }
+
+    #[test]
+    fn every_instruction_set_gives_the_same_bits() {
+        let want = (op_bits::<f32>(Isa::Portable), op_bits::<f64>(Isa::Portable));
+        for isa in [Isa::Avx512, Isa::Avx2] {
+            if !isa.is_available() {
+                // Past the test harness's capture, so that a passing run shows it too.
+                let _ = std::io::Write::write_fmt(
+                    &mut std::io::stderr(),
+                    format_args!(
+                        "kernels tests: this CPU has no {isa}: its element-wise kernels were NOT \
+                         exercised\n"
+                    ),
+                );
+                continue;
+            }
+            assert!(
+                op_bits::<f32>(isa) == want.0,
+                "{isa}: f32 differs from portable"
+            );
+            assert!(
+                op_bits::<f64>(isa) == want.1,
+                "{isa}: f64 differs from portable"
+            );
         }
     }
 

@@ -14,6 +14,8 @@
 //! Everything is generic over [`Float`] (`f32` for training, `f64` for gradient checks).
 //! Parallelism is an argument, not a setting: the objects that do the work carry an [`Exec`]
 //! (a [`Tape`], an [`nn::MlpWorkspace`], an [`optim::Adam`]), and [`gemm::matmul`] takes one.
+//! It names the threads and the instruction set ([`Isa`]) of the kernels; neither changes the
+//! bits, so a run gives the same numbers on one thread or two, on AVX2 or AVX-512 CPUs.
 
 pub mod alloc_count;
 pub mod checkpoint;
@@ -31,7 +33,7 @@ pub mod rng;
 mod tape;
 
 pub use error::{Error, Result};
-pub use exec::Exec;
+pub use exec::{Exec, Isa};
 pub use faer::{Mat, MatMut, MatRef};
 pub use float::Float;
 pub use param::{ParamId, ParamStore};

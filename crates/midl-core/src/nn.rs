@@ -40,22 +40,15 @@
 //! assert!((out[(4, 1)] - tape.value(y)[(4, 1)]).abs() < 1e-6);
 //! ```
 
-use faer::dyn_stack::{MemBuffer, MemStack};
-use faer::linalg::householder::{
-    apply_block_householder_sequence_on_the_left_in_place_scratch,
-    apply_block_householder_sequence_on_the_left_in_place_with_conj,
-};
-use faer::linalg::qr::no_pivoting::factor::{
-    qr_in_place, qr_in_place_scratch, recommended_block_size,
-};
-use faer::{Accum, Conj, Mat, MatRef, Par};
+use faer::{Accum, Mat, MatRef};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
 use crate::exec::{for_col_ranges, ColsMut};
 use crate::gemm::matmul;
-use crate::kernels::{unary_forward, Unary};
+use crate::kernels::{unary_forward, unary_forward_on, vectorized, Unary};
 use crate::rng::{fill_normal, uniform};
+use crate::Isa;
 use crate::{Exec, Float, ParamId, ParamStore, Tape, Var};
 
 /// Elements per stack chunk in the fused bias + activation passes: the kernel reads one slice
@@ -212,11 +205,13 @@ pub fn xavier_uniform<T: Float, R: RngCore + ?Sized>(
 /// `rows ≥ cols`) or rows (otherwise), times `gain`; what PyTorch's `nn.init.orthogonal_` does.
 ///
 /// The method (Mezzadri, 2007): fill the tall orientation `(m, n)`, `m ≥ n`, with standard
-/// normals, factor it as `QR` with faer's Householder QR, and flip each column of the thin `Q`
+/// normals, factor it as `QR` by Householder reflections, and flip each column of the thin `Q`
 /// by the sign of the matching diagonal entry of `R`. Without that flip, `Q` is not uniformly
 /// distributed (the factorisation's sign convention biases it). The wide orientation is the
-/// transpose of the tall one. Everything runs in `f64` on one thread, so the result depends on
-/// the generator alone, and is rounded to `T` at the end.
+/// transpose of the tall one. Everything runs in `f64` on one thread, in loops whose order of
+/// operations is fixed (vectorised across columns only, no fused multiply-adds), so the result
+/// depends on the generator alone, the same to the bit on every CPU, and is rounded to `T` at
+/// the end.
 pub fn orthogonal<T: Float, R: RngCore + ?Sized>(
     rows: usize,
     cols: usize,
@@ -230,52 +225,106 @@ pub fn orthogonal<T: Float, R: RngCore + ?Sized>(
     let (m, n) = if tall { (rows, cols) } else { (cols, rows) };
     let mut z = vec![0.0f64; m * n];
     fill_normal(&mut z, rng);
-    let mut a = Mat::from_fn(m, n, |i, j| z[i + j * m]);
-
-    let par = Par::Seq;
-    let block = recommended_block_size::<f64>(m, n);
-    let mut coeff = Mat::<f64>::zeros(block, n);
-    let mut mem = MemBuffer::new(qr_in_place_scratch::<f64>(
-        m,
-        n,
-        block,
-        par,
-        Default::default(),
-    ));
-    qr_in_place(
-        a.as_mut(),
-        coeff.as_mut(),
-        par,
-        MemStack::new(&mut mem),
-        Default::default(),
-    );
-
-    // `a` now holds R on and above its diagonal and the Householder vectors below it.
-    let signs: Vec<f64> = (0..n)
-        .map(|j| if a[(j, j)] < 0.0 { -1.0 } else { 1.0 })
-        .collect();
-    let basis = Mat::from_fn(m, n, |i, j| match i.cmp(&j) {
-        core::cmp::Ordering::Less => 0.0,
-        core::cmp::Ordering::Equal => 1.0,
-        core::cmp::Ordering::Greater => a[(i, j)],
-    });
-    let mut q = Mat::<f64>::identity(m, n);
-    let mut mem = MemBuffer::new(
-        apply_block_householder_sequence_on_the_left_in_place_scratch::<f64>(m, block, n),
-    );
-    apply_block_householder_sequence_on_the_left_in_place_with_conj(
-        basis.as_ref(),
-        coeff.as_ref(),
-        Conj::No,
-        q.as_mut(),
-        par,
-        MemStack::new(&mut mem),
-    );
-    if tall {
-        Mat::from_fn(rows, cols, |i, j| T::of(gain * signs[j] * q[(i, j)]))
-    } else {
-        Mat::from_fn(rows, cols, |i, j| T::of(gain * signs[i] * q[(j, i)]))
+    // Row-major: `a[i·n + j]` is element (i, j) of the column-major draw `z[i + j·m]`.
+    let mut a = vec![0.0f64; m * n];
+    for j in 0..n {
+        for i in 0..m {
+            a[i * n + j] = z[i + j * m];
+        }
     }
+    let (q, signs) = householder_q(Isa::widest(), m, n, &mut a);
+    if tall {
+        Mat::from_fn(rows, cols, |i, j| T::of(gain * signs[j] * q[i * n + j]))
+    } else {
+        Mat::from_fn(rows, cols, |i, j| T::of(gain * signs[i] * q[j * n + i]))
+    }
+}
+
+/// The thin `Q` (row-major `m × n`, `m ≥ n`) of the Householder QR factorisation of the
+/// row-major `a` (overwritten), and the sign of each diagonal entry of `R` (`±1`).
+///
+/// Reflector `k` is `H = I − τ v vᵀ` with `v_k = 1` (LAPACK's `dlarfg`: `β = −sign(α)‖x‖`,
+/// `τ = (β − α)/β`, `v = x / (α − β)` below the diagonal), stored below the diagonal of `a`.
+/// Each reflector is applied to the columns right of it row by row, `w = Σ_i v_i a_i`
+/// accumulated over the rows in order, so every element is computed in one order whatever the
+/// vector width; `Q = H_0 ⋯ H_{n−1} [I; 0]` is accumulated backwards the same way. The loops
+/// are compiled for `isa` (one this CPU runs).
+fn householder_q(isa: Isa, m: usize, n: usize, a: &mut [f64]) -> (Vec<f64>, Vec<f64>) {
+    let mut tau = vec![0.0f64; n];
+    let mut signs = vec![1.0f64; n];
+    let mut w = vec![0.0f64; n];
+    for k in 0..n {
+        let alpha = a[k * n + k];
+        let mut sq = 0.0f64;
+        for i in k..m {
+            let x = a[i * n + k];
+            sq += x * x;
+        }
+        let norm = sq.sqrt();
+        if norm == 0.0 {
+            continue; // H = I; R_kk = 0 (probability zero for Gaussian entries)
+        }
+        let beta = -norm.copysign(alpha);
+        tau[k] = (beta - alpha) / beta;
+        let scale = 1.0 / (alpha - beta);
+        for i in k + 1..m {
+            a[i * n + k] *= scale;
+        }
+        a[k * n + k] = beta;
+        signs[k] = if beta < 0.0 { -1.0 } else { 1.0 };
+        apply_reflector(isa, (m, n), k, k + 1, tau[k], a, None, &mut w);
+    }
+    let mut q = vec![0.0f64; m * n];
+    for j in 0..n {
+        q[j * n + j] = 1.0;
+    }
+    for k in (0..n).rev() {
+        apply_reflector(isa, (m, n), k, k, tau[k], a, Some(&mut q), &mut w);
+    }
+    (q, signs)
+}
+
+/// Applies reflector `k` (stored in column `k` of `a` below the diagonal, `τ = tau`) to
+/// columns `from..n` of rows `k..m` of `target` (`a` itself when `None`), each `m × n`
+/// row-major; `w` is scratch of `n`.
+#[allow(clippy::too_many_arguments)]
+fn apply_reflector(
+    isa: Isa,
+    (m, n): (usize, usize),
+    k: usize,
+    from: usize,
+    tau: f64,
+    a: &mut [f64],
+    target: Option<&mut [f64]>,
+    w: &mut [f64],
+) {
+    if tau == 0.0 || from >= n {
+        return;
+    }
+    let v: Vec<f64> = (k..m)
+        .map(|i| if i == k { 1.0 } else { a[i * n + k] })
+        .collect();
+    let t = match target {
+        Some(t) => t,
+        None => a,
+    };
+    vectorized(
+        isa,
+        #[inline(always)]
+        || {
+            let w = &mut w[from..n];
+            w.copy_from_slice(&t[k * n + from..k * n + n]);
+            for (i, &vi) in v.iter().enumerate().skip(1) {
+                let row = &t[(k + i) * n + from..(k + i) * n + n];
+                w.iter_mut().zip(row).for_each(|(w, &x)| *w += vi * x);
+            }
+            for (i, &vi) in v.iter().enumerate() {
+                let c = tau * vi;
+                let row = &mut t[(k + i) * n + from..(k + i) * n + n];
+                row.iter_mut().zip(w.iter()).for_each(|(x, &w)| *x -= c * w);
+            }
+        },
+    );
 }
 
 // -------------------------------------------------------------------- linear
@@ -631,9 +680,16 @@ fn row_into<T: Float>(m: &Mat<T>, buf: &mut Vec<T>) {
     buf.extend((0..m.ncols()).map(|j| m[(0, j)]));
 }
 
-/// `h ← act(h + b)` for one sample's features `h` (contiguous), chunk by chunk on the stack.
+/// `h ← act(h + b)` for one sample's features `h` (contiguous), chunk by chunk on the stack,
+/// the activation compiled for `isa`.
 #[inline]
-fn bias_act_features<T: Float>(op: Option<Unary<T>>, b: &[T], h: &mut [T], tmp: &mut [T; CHUNK]) {
+fn bias_act_features<T: Float>(
+    isa: Isa,
+    op: Option<Unary<T>>,
+    b: &[T],
+    h: &mut [T],
+    tmp: &mut [T; CHUNK],
+) {
     match op {
         None => h.iter_mut().zip(b).for_each(|(x, &b)| *x += b),
         Some(op) => {
@@ -642,7 +698,7 @@ fn bias_act_features<T: Float>(op: Option<Unary<T>>, b: &[T], h: &mut [T], tmp: 
                 t.iter_mut()
                     .zip(c.iter().zip(b))
                     .for_each(|(t, (&x, &b))| *t = x + b);
-                unary_forward(op, t, c);
+                unary_forward_on(isa, op, t, c);
             }
         }
     }
@@ -682,6 +738,7 @@ fn feature_stats<T: Float, const L: usize>(cols: [&[T]; L], eps: T) -> [(T, T); 
 /// `h ← act((h − mean)·rstd·gain + shift)` for one sample's features `h` (contiguous).
 #[inline]
 fn norm_act_features<T: Float>(
+    isa: Isa,
     op: Option<Unary<T>>,
     (mean, rstd): (T, T),
     gain: &[T],
@@ -700,7 +757,7 @@ fn norm_act_features<T: Float>(
             .zip(g.iter().zip(s))
             .for_each(|((t, &x), (&g, &s))| *t = (x - mean) * rstd * g + s);
         match op {
-            Some(op) => unary_forward(op, t, c),
+            Some(op) => unary_forward_on(isa, op, t, c),
             None => c.copy_from_slice(t),
         }
     }
@@ -709,6 +766,7 @@ fn norm_act_features<T: Float>(
 /// `act(layer_norm(h + bias))` for the samples (columns) `r0 .. r0 + L` of a feature-major `h`.
 #[inline]
 fn bias_norm_act_block<T: Float, const L: usize>(
+    isa: Isa,
     op: Option<Unary<T>>,
     (bias, gain, shift): (&[T], &[T], &[T]),
     eps: T,
@@ -717,11 +775,11 @@ fn bias_norm_act_block<T: Float, const L: usize>(
     tmp: &mut [T; CHUNK],
 ) {
     for l in 0..L {
-        bias_act_features(None, bias, h.col_as_slice_mut(r0 + l), tmp);
+        bias_act_features(isa, None, bias, h.col_as_slice_mut(r0 + l), tmp);
     }
     let stats = feature_stats::<T, L>(core::array::from_fn(|l| h.col_as_slice(r0 + l)), eps);
     for (l, st) in stats.into_iter().enumerate() {
-        norm_act_features(op, st, gain, shift, h.col_as_slice_mut(r0 + l), tmp);
+        norm_act_features(isa, op, st, gain, shift, h.col_as_slice_mut(r0 + l), tmp);
     }
 }
 
@@ -860,17 +918,18 @@ impl Mlp {
     }
 
     /// Without a tape: `x: (batch, in_dim) -> (batch, out_dim)`, returned as a view into
-    /// `ws` (column-major). Gives the values of [`forward`](Self::forward): the same faer
-    /// products, kernels and summation orders. No allocation once `ws` has served a batch this
+    /// `ws` (column-major). Gives the values of [`forward`](Self::forward): the same kernels
+    /// and summation orders (in `f32` the products sum each element in one order whatever the
+    /// layout, so the bits are the tape's). No allocation once `ws` has served a batch this
     /// large.
     ///
     /// The hidden activations are kept feature-major, `hᵀ: (features, batch)`, so that each
-    /// layer is one faer product `hᵀ ← W·hᵀ` with both operands column-major (faer is several
-    /// times slower when the right operand is a transposed view, as `x·Wᵀ` needs), followed by
-    /// one pass over each sample's contiguous features that adds the bias and applies the
-    /// activation (with layer norm: one pass for the bias, two for each sample's mean and
-    /// variance, eight samples side by side, and one that normalises and activates). The last layer's output is transposed into
-    /// `(batch, out_dim)`.
+    /// layer is one product `hᵀ ← W·hᵀ` with both operands column-major (in `f64`, faer is
+    /// several times slower when the right operand is a transposed view, as `x·Wᵀ` needs),
+    /// followed by one pass over each sample's contiguous features that adds the bias and
+    /// applies the activation (with layer norm: one pass for the bias, two for each sample's
+    /// mean and variance, eight samples side by side, and one that normalises and activates).
+    /// The last layer's output is transposed into `(batch, out_dim)`.
     #[track_caller]
     pub fn forward_inference<'w, T: Float>(
         &self,
@@ -913,10 +972,21 @@ impl Mlp {
                 let (params, eps) = ((&bias[..], &gain[..], &shift[..]), T::of(ln.eps));
                 let full = n - n % NORM_BLOCK;
                 for r0 in (0..full).step_by(NORM_BLOCK) {
-                    bias_norm_act_block::<T, NORM_BLOCK>(hidden, params, eps, next, r0, &mut tmp);
+                    let isa = exec.isa();
+                    bias_norm_act_block::<T, NORM_BLOCK>(
+                        isa, hidden, params, eps, next, r0, &mut tmp,
+                    );
                 }
                 for r0 in full..n {
-                    bias_norm_act_block::<T, 1>(hidden, params, eps, next, r0, &mut tmp);
+                    bias_norm_act_block::<T, 1>(
+                        exec.isa(),
+                        hidden,
+                        params,
+                        eps,
+                        next,
+                        r0,
+                        &mut tmp,
+                    );
                 }
             } else {
                 let act = if k < last { hidden } else { output };
@@ -925,7 +995,8 @@ impl Mlp {
                     let mut tmp = [T::ZERO; CHUNK];
                     for r in rs {
                         // SAFETY: each sample's column is written by one thread.
-                        bias_act_features(act, bias, unsafe { samples.col(r) }, &mut tmp);
+                        let h = unsafe { samples.col(r) };
+                        bias_act_features(exec.isa(), act, bias, h, &mut tmp);
                     }
                 });
             }
@@ -956,13 +1027,13 @@ mod tests {
         let b: Vec<f64> = (0..d).map(|i| (i as f64 * 0.11).cos()).collect();
         let mut tmp = [0.0; CHUNK];
         let mut h = x.clone();
-        bias_act_features(Some(Unary::Tanh), &b, &mut h, &mut tmp);
+        bias_act_features(Isa::widest(), Some(Unary::Tanh), &b, &mut h, &mut tmp);
         assert!(h
             .iter()
             .zip(x.iter().zip(&b))
             .all(|(h, (x, b))| *h == (x + b).tanh()));
         let mut h = x.clone();
-        bias_act_features(None, &b, &mut h, &mut tmp);
+        bias_act_features(Isa::widest(), None, &b, &mut h, &mut tmp);
         assert!(h
             .iter()
             .zip(x.iter().zip(&b))
@@ -976,6 +1047,7 @@ mod tests {
         let h0 = Mat::from_fn(d, n, |i, r| x[(i + 31 * r) % d] * (1.0 + r as f64));
         let mut h = h0.clone();
         bias_norm_act_block::<f64, NORM_BLOCK>(
+            Isa::widest(),
             Some(Unary::Elu(1.0)),
             (&b, &g, &s),
             1e-5,
@@ -984,6 +1056,7 @@ mod tests {
             &mut tmp,
         );
         bias_norm_act_block::<f64, 1>(
+            Isa::widest(),
             Some(Unary::Elu(1.0)),
             (&b, &g, &s),
             1e-5,
@@ -1011,6 +1084,29 @@ mod tests {
     fn join_handles_an_empty_prefix() {
         assert_eq!(join("", 3), "3");
         assert_eq!(join("q1", 0), "q1.0");
+    }
+
+    #[test]
+    fn householder_q_gives_the_same_bits_on_every_instruction_set() {
+        let (m, n) = (230, 170);
+        let mut z = vec![0.0f64; m * n];
+        fill_normal(&mut z, &mut Seeds::new(5).fork("z", 0));
+        let q = |isa| householder_q(isa, m, n, &mut z.clone());
+        let want = q(Isa::Portable);
+        for isa in [Isa::Avx512, Isa::Avx2] {
+            if isa.is_available() {
+                assert!(q(isa) == want, "{isa} differs from portable");
+            }
+        }
+        // Orthonormal columns.
+        let (q, _) = want;
+        for a in 0..n {
+            for b in 0..n {
+                let dot: f64 = (0..m).map(|i| q[i * n + a] * q[i * n + b]).sum();
+                let want = if a == b { 1.0 } else { 0.0 };
+                assert!((dot - want).abs() < 1e-12, "column {a}·{b} = {dot}");
+            }
+        }
     }
 
     #[test]

@@ -27,7 +27,7 @@ use faer::{Accum, Mat, MatMut, MatRef};
 
 use crate::exec::{for_col_ranges, ColsMut};
 use crate::gemm::{self, matmul};
-use crate::kernels::{self, unary_backward_into, unary_forward, vectorized, Unary};
+use crate::kernels::{self, unary_backward_into_on, unary_forward_on, vectorized, Unary};
 use crate::{Exec, Float, ParamId, ParamStore};
 use std::ops::Range;
 
@@ -353,6 +353,7 @@ impl<T: Float> Tape<T> {
         for_col_ranges(exec, cols, rows, &|js| {
             let (o, js) = (&out, js.clone());
             vectorized(
+                exec.isa(),
                 #[inline(always)]
                 || match op {
                     Binary::Add => binary_cols(|x, y| x + y, av, bv, o, js),
@@ -429,7 +430,7 @@ impl<T: Float> Tape<T> {
         for_col_ranges(exec, c, r, &|cols| {
             for j in cols {
                 // SAFETY: each column is written by one thread.
-                unary_forward(op, xv.col_as_slice(j), unsafe { out.col(j) });
+                unary_forward_on(exec.isa(), op, xv.col_as_slice(j), unsafe { out.col(j) });
             }
         });
         Var(i as u32)
@@ -530,6 +531,7 @@ impl<T: Float> Tape<T> {
         let xv = &vals[x.idx()];
         let (gv, bv) = (&vals[gain.idx()], &vals[bias.idx()]);
         vectorized(
+            self.exec.isa(),
             #[inline(always)]
             || {
                 // Mean, then variance about it (two passes: stable for large offsets).
@@ -584,6 +586,7 @@ impl<T: Float> Tape<T> {
             Op::Sum(how, x)
         };
         let i = self.push(op, self.ng(x), r, c);
+        let isa = self.exec.isa();
         let (vals, out) = self.split(i);
         let xv = &vals[x.idx()];
         let count = match how {
@@ -597,6 +600,7 @@ impl<T: Float> Tape<T> {
             T::ONE
         };
         vectorized(
+            isa,
             #[inline(always)]
             || match how {
                 Reduce::All => {
@@ -878,6 +882,7 @@ impl<T: Float> Tape<T> {
                     continue; // not reached by backward (created after the loss)
                 }
                 vectorized(
+                    self.exec.isa(),
                     #[inline(always)]
                     || {
                         for j in 0..g.ncols() {
@@ -955,7 +960,8 @@ impl<T: Float> Tape<T> {
                         let (xc, yc, gc) =
                             (xv.col_as_slice(j), y.col_as_slice(j), g.col_as_slice(j));
                         // SAFETY: each column is written by one thread.
-                        unary_backward_into(op, xc, yc, gc, unsafe { dx.col(j) }, acc);
+                        let dx = unsafe { dx.col(j) };
+                        unary_backward_into_on(exec.isa(), op, xc, yc, gc, dx, acc);
                     }
                 });
             }
@@ -963,6 +969,7 @@ impl<T: Float> Tape<T> {
                 let scratch = &mut self.scratch;
                 let aux = &self.aux[i];
                 vectorized(
+                    exec.isa(),
                     #[inline(always)]
                     || {
                         let (mean, rstd) = (aux.col_as_slice(0), aux.col_as_slice(1));
@@ -1036,6 +1043,7 @@ impl<T: Float> Tape<T> {
                     T::ONE
                 };
                 vectorized(
+                    exec.isa(),
                     #[inline(always)]
                     || {
                         for j in 0..d {
@@ -1195,9 +1203,9 @@ impl<T: Float> Default for ProductScratch<T> {
 
 /// `dst = lhs · rhs` (or `dst += ..` with `Accum::Add`), with [`gemm::matmul`].
 ///
-/// Where that runs midl's own kernel (`f32` on AVX-512, [`gemm::uses_own_kernel`]), it packs
-/// its operands whatever their layout, and the product goes straight to it. Otherwise faer
-/// computes it, and faer's kernel reads the right operand in place, column by column; stored row by row (a
+/// In `f32` that runs midl's own kernels ([`gemm::uses_own_kernel`]), which pack their operands
+/// whatever their layout, so the product goes straight to them. In `f64` faer computes it,
+/// and faer's kernel reads the right operand in place, column by column; stored row by row (a
 /// transposed view, as `x·Wᵀ` has), each step down a column jumps a whole row, and with rows
 /// of 2ᵏ floats those loads fall into one L1 cache set: the product runs 2–4× slower (measured
 /// at 128–512 × 1024 × 1024). Where that layout comes in at a size where it matters, one
@@ -1213,7 +1221,7 @@ fn product<T: Float>(
     exec: Exec,
 ) {
     let (m, k, n) = (lhs.nrows(), lhs.ncols(), rhs.ncols());
-    if gemm::uses_own_kernel::<T>(m, k, n) {
+    if gemm::uses_own_kernel::<T>() {
         matmul(dst, accum, lhs, rhs, T::ONE, exec);
         return;
     }
@@ -1375,6 +1383,7 @@ fn binary_backward<T: Float>(
     let run = |js: Range<usize>| {
         let (d, js) = (&d, js.clone());
         vectorized(
+            exec.isa(),
             #[inline(always)]
             || match (op, wrt_a) {
                 (Binary::Add, _) | (Binary::Sub, true) => reduce_grad(one, g, d, one_col, acc, js),

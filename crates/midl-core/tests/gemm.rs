@@ -1,11 +1,15 @@
 //! `midl_core::gemm::matmul` against a naive `f64` product: random shapes (odd, tiny, and
 //! across the kernel's block sizes), every layout of every operand (column-major, row-major,
 //! both strides non-unit, rows reversed), `Accum::Add`, `alpha ≠ 1`, one and two threads; the
-//! elements around each view stay untouched; results are bitwise reproducible.
+//! elements around each view stay untouched; results are bitwise reproducible. And to the
+//! bit against the order of additions the module documents, on every instruction set this
+//! CPU runs (AVX-512, AVX2, portable): each says so on stderr when one cannot run here.
+
+use std::io::Write;
 
 use faer::Accum;
 use midl_core::gemm::{self, matmul};
-use midl_core::{Exec, MatMut, MatRef};
+use midl_core::{Exec, Isa, MatMut, MatRef};
 use proptest::prelude::*;
 
 /// How an operand is laid out in its buffer.
@@ -131,6 +135,21 @@ fn par(threads: usize) -> Exec {
     Exec::new(threads)
 }
 
+/// `threads` threads on `isa`'s kernels, or `None` (said on stderr, past the test harness's
+/// capture, so that a passing run shows it too) where this CPU does not run `isa`.
+fn on(isa: Isa, threads: usize) -> Option<Exec> {
+    match Exec::new(threads).with_isa(isa) {
+        Ok(exec) => Some(exec),
+        Err(_) => {
+            let _ = writeln!(
+                std::io::stderr(),
+                "gemm tests: this CPU has no {isa}: midl's {isa} kernel was NOT exercised"
+            );
+            None
+        }
+    }
+}
+
 /// One product checked against `f64`: the error of each element within `(k + 4)·ε` times the
 /// sum of the magnitudes of its terms (the standard bound for a sum of `k` products, Higham,
 /// "Accuracy and Stability of Numerical Algorithms", 2nd ed., §3.1, plus the scaling and the
@@ -146,12 +165,28 @@ fn check(
     threads: usize,
     seed: u64,
 ) -> Result<(), TestCaseError> {
+    check_on(m, k, n, layouts, accum, alpha, par(threads), seed)
+}
+
+/// [`check`] on `exec`.
+#[allow(clippy::too_many_arguments)]
+fn check_on(
+    m: usize,
+    k: usize,
+    n: usize,
+    layouts: [Layout; 3],
+    accum: Accum,
+    alpha: f32,
+    exec: Exec,
+    seed: u64,
+) -> Result<(), TestCaseError> {
+    let threads = exec.threads();
     let mut v = values(seed);
     let a = Stored::new(m, k, layouts[0], &mut v);
     let b = Stored::new(k, n, layouts[1], &mut v);
     let mut c = Stored::new(m, n, layouts[2], &mut v);
     let before: Vec<f32> = (0..m * n).map(|x| c.get(x % m, x / m)).collect();
-    matmul(c.view_mut(), accum, a.view(), b.view(), alpha, par(threads));
+    matmul(c.view_mut(), accum, a.view(), b.view(), alpha, exec);
     let eps = f32::EPSILON as f64;
     let add = matches!(accum, Accum::Add);
     for j in 0..n {
@@ -169,8 +204,9 @@ fn check(
             let got = c.get(i, j) as f64;
             prop_assert!(
                 (got - want).abs() <= bound,
-                "{m}x{k}x{n} {layouts:?} {accum:?} alpha {alpha} threads {threads}: \
-                 ({i}, {j}) = {got}, want {want} (bound {bound:e})"
+                "{m}x{k}x{n} {layouts:?} {accum:?} alpha {alpha} threads {threads} {}: \
+                 ({i}, {j}) = {got}, want {want} (bound {bound:e})",
+                exec.isa()
             );
         }
     }
@@ -192,7 +228,7 @@ fn accum() -> impl Strategy<Value = Accum> {
 proptest! {
     #![proptest_config(ProptestConfig { cases: 160, ..ProptestConfig::default() })]
 
-    /// Shapes where faer's path and the own kernel both occur, with odd edges.
+    /// Small and odd shapes, with edges in every direction.
     #[test]
     fn matches_f64_on_random_shapes(
         m in 1usize..150,
@@ -211,7 +247,7 @@ proptest! {
 proptest! {
     #![proptest_config(ProptestConfig { cases: 24, ..ProptestConfig::default() })]
 
-    /// Shapes that always take the own kernel (where the CPU has AVX-512F).
+    /// Shapes of several tiles and `k` blocks.
     #[test]
     fn matches_f64_on_kernel_shapes(
         m in 40usize..200,
@@ -223,7 +259,7 @@ proptest! {
         threads in 1usize..=2,
         seed in any::<u64>(),
     ) {
-        prop_assert!(gemm::uses_own_kernel::<f32>(m, k, n) || !std::arch::is_x86_feature_detected!("avx512f"));
+        prop_assert!(gemm::uses_own_kernel::<f32>());
         check(m, k, n, layouts, accum, alpha, threads, seed)?;
     }
 }
@@ -259,8 +295,8 @@ fn large_shapes_cross_every_block() {
 
 #[test]
 fn column_major_products_split_over_two_threads() {
-    // With every matrix column-major, two threads run midl's kernel in `f32` (one thread runs
-    // faer), and faer in `f64`, each part on this module's threads: split by columns (n ≥ m) or
+    // With every matrix column-major: midl's kernel in `f32` (the same bits on one and two
+    // threads), faer in `f64`, each part on this module's threads: split by columns (n ≥ m) or
     // by rows, big enough to be split (≥ 2²² multiply-adds).
     for (m, k, n) in [(300, 200, 100), (100, 300, 700)] {
         let a = faer::Mat::<f64>::from_fn(m, k, |i, j| ((i * 7 + j * 3) % 11) as f64 - 5.0);
@@ -294,27 +330,43 @@ fn column_major_products_split_over_two_threads() {
         (129, 257, 131, Accum::Add),
     ] {
         check(m, k, n, l, accum, 0.75, 2, 5).unwrap_or_else(|e| panic!("{e}"));
-        let want = bits(m, k, n, l, 2, 7);
+        let want = bits(m, k, n, l, 1, 7);
+        assert_eq!(bits(m, k, n, l, 2, 7), want, "{m}x{k}x{n}: two threads");
         assert_eq!(bits(m, k, n, l, 2, 7), want, "{m}x{k}x{n}: second call");
     }
 }
 
 #[test]
 fn every_tile_width() {
-    // 12 columns as a rule; 14, 10 or 8 where 12 would pad more than 4%.
-    let widths: Vec<usize> = [1024, 50, 56, 40, 60, 13]
-        .iter()
-        .map(|&n| gemm::tile_width(n))
-        .collect();
-    assert_eq!(widths, [12, 10, 14, 10, 12, 14]);
-    for (n, seed) in [(50, 1), (56, 2), (40, 3), (13, 4), (16, 5)] {
-        for layouts in [
-            [Layout::Col; 3],
-            [Layout::Row, Layout::Col, Layout::Strided],
+    // AVX-512: 12 columns as a rule; 14, 10 or 8 where 12 would pad more than 4%; narrower
+    // results their own width. AVX2 and portable: 6, else 5 or 4.
+    let ns = [1024, 50, 56, 40, 60, 13, 5, 1];
+    let widths = |isa| ns.map(|n| gemm::tile_width(isa, n));
+    assert_eq!(widths(Isa::Avx512), [12, 10, 14, 10, 12, 14, 5, 1]);
+    assert_eq!(widths(Isa::Avx2), [6, 5, 4, 5, 6, 5, 5, 1]);
+    assert_eq!(widths(Isa::Portable), widths(Isa::Avx2));
+    for isa in [Isa::Avx512, Isa::Avx2] {
+        for (n, seed) in [
+            (50, 1),
+            (56, 2),
+            (40, 3),
+            (13, 4),
+            (16, 5),
+            (7, 6),
+            (3, 7),
+            (1, 8),
         ] {
-            for threads in [1, 2] {
-                check(300, 260, n, layouts, Accum::Add, -0.5, threads, seed)
-                    .unwrap_or_else(|e| panic!("{e}"));
+            for layouts in [
+                [Layout::Col; 3],
+                [Layout::Row, Layout::Col, Layout::Strided],
+            ] {
+                for threads in [1, 2] {
+                    let Some(exec) = on(isa, threads) else {
+                        continue;
+                    };
+                    check_on(300, 260, n, layouts, Accum::Add, -0.5, exec, seed)
+                        .unwrap_or_else(|e| panic!("{e}"));
+                }
             }
         }
     }
@@ -370,17 +422,15 @@ fn bitwise_reproducible_across_calls_threads_and_layouts() {
         (200, 300, 50),
         (50, 400, 300),
     ] {
-        // (With every matrix column-major, faer computes the product.)
         let col = [Layout::Row, Layout::Col, Layout::Col];
         let want = bits(m, k, n, col, 1, 11);
         assert_eq!(bits(m, k, n, col, 1, 11), want, "{m}x{k}x{n}: second call");
         assert_eq!(bits(m, k, n, col, 2, 11), want, "{m}x{k}x{n}: two threads");
         let all_col = [Layout::Col; 3];
-        let faer_bits = bits(m, k, n, all_col, 1, 11);
         assert_eq!(
             bits(m, k, n, all_col, 1, 11),
-            faer_bits,
-            "{m}x{k}x{n}: faer, second call"
+            want,
+            "{m}x{k}x{n}: column-major"
         );
         let row = [Layout::Row, Layout::Strided, Layout::Row];
         assert_eq!(
@@ -419,7 +469,7 @@ fn threads_that_share_packed_blocks_give_the_same_bits() {
 
 #[test]
 fn f64_goes_to_faer_unchanged() {
-    assert!(!gemm::uses_own_kernel::<f64>(512, 512, 512));
+    assert!(!gemm::uses_own_kernel::<f64>());
     let a = faer::Mat::<f64>::from_fn(70, 90, |i, j| (i as f64 - j as f64) / 7.0);
     let b = faer::Mat::<f64>::from_fn(90, 80, |i, j| (i * j % 5) as f64 - 2.0);
     let mut got = faer::Mat::<f64>::zeros(70, 80);
@@ -457,4 +507,134 @@ fn mismatched_shapes_panic() {
         1.0,
         Exec::SEQ,
     );
+}
+
+/// `c (+)= α·a·b` in the order the module documents: `k` in blocks of `gemm::k_step(k)`, each
+/// summed by one chain of `f32::mul_add` from zero, the first block written `s·α` (with
+/// `Accum::Replace`) and every other added as `fma(s, α, c)`.
+fn in_documented_order(
+    a: &Stored,
+    b: &Stored,
+    c: &[f32],
+    (m, k, n): (usize, usize, usize),
+    accum: Accum,
+    alpha: f32,
+) -> Vec<u32> {
+    let step = gemm::k_step(k);
+    let mut out = Vec::with_capacity(m * n);
+    for j in 0..n {
+        for i in 0..m {
+            let mut v = c[j * m + i];
+            for (block, p0) in (0..k).step_by(step).enumerate() {
+                let mut s = 0.0f32;
+                for p in p0..(p0 + step).min(k) {
+                    s = a.get(i, p).mul_add(b.get(p, j), s);
+                }
+                v = if block == 0 && matches!(accum, Accum::Replace) {
+                    s * alpha
+                } else {
+                    s.mul_add(alpha, v)
+                };
+            }
+            out.push(v.to_bits());
+        }
+    }
+    out
+}
+
+/// One product on every instruction set this CPU runs, on `threads` threads, each to the bit
+/// the documented order.
+#[allow(clippy::too_many_arguments)]
+fn check_order(
+    m: usize,
+    k: usize,
+    n: usize,
+    layouts: [Layout; 3],
+    accum: Accum,
+    alpha: f32,
+    threads: usize,
+    seed: u64,
+) -> Result<(), TestCaseError> {
+    let mut v = values(seed);
+    let a = Stored::new(m, k, layouts[0], &mut v);
+    let b = Stored::new(k, n, layouts[1], &mut v);
+    let c0 = Stored::new(m, n, layouts[2], &mut v);
+    let before: Vec<f32> = (0..m * n).map(|x| c0.get(x % m, x / m)).collect();
+    let want = in_documented_order(&a, &b, &before, (m, k, n), accum, alpha);
+    for isa in Isa::ALL {
+        let Some(exec) = on(isa, threads) else {
+            continue;
+        };
+        let mut c = Stored::new(m, n, layouts[2], &mut values(seed + 1));
+        for j in 0..n {
+            for i in 0..m {
+                let at = c.index(i, j);
+                c.buf[at] = before[j * m + i];
+            }
+        }
+        matmul(c.view_mut(), accum, a.view(), b.view(), alpha, exec);
+        let got: Vec<u32> = (0..n)
+            .flat_map(|j| (0..m).map(move |i| (i, j)))
+            .map(|(i, j)| c.get(i, j).to_bits())
+            .collect();
+        let differ = got.iter().zip(&want).filter(|(g, w)| g != w).count();
+        prop_assert!(
+            differ == 0,
+            "{isa}, {threads} threads, {m}x{k}x{n} {layouts:?} {accum:?} alpha {alpha}: \
+             {differ} of {} elements differ from the documented order",
+            m * n
+        );
+        prop_assert!(c.outside_untouched(), "{isa}: wrote outside dst");
+    }
+    Ok(())
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 48, ..ProptestConfig::default() })]
+
+    /// Every instruction set gives the bits of the documented order: small and odd shapes,
+    /// several `k` blocks (`k` up to 600), every layout, one and two threads.
+    #[test]
+    fn every_instruction_set_gives_the_documented_bits(
+        m in 1usize..90,
+        k in 1usize..600,
+        n in 1usize..90,
+        layouts in [layout(), layout(), layout()],
+        accum in accum(),
+        alpha in prop_oneof![Just(1.0f32), -2.0f32..2.0],
+        threads in 1usize..=2,
+        seed in any::<u64>(),
+    ) {
+        check_order(m, k, n, layouts, accum, alpha, threads, seed)?;
+    }
+}
+
+#[test]
+fn every_instruction_set_gives_the_documented_bits_at_training_shapes() {
+    // A dynamics MLP's products at a batch of 64 (forward, input and weight gradients), a
+    // product over several row and column blocks, and one with `k` in five blocks of 212.
+    let (c, r) = (Layout::Col, Layout::Row);
+    for (m, k, n, layouts) in [
+        (64, 56, 1024, [c, r, c]),
+        (64, 1024, 1024, [c, r, c]),
+        (64, 1024, 56, [c, c, c]),
+        (1024, 64, 1024, [r, c, c]),
+        (700, 300, 2100, [r, c, c]),
+        (33, 1056, 70, [c, r, r]),
+    ] {
+        for threads in [1, 2] {
+            check_order(m, k, n, layouts, Accum::Add, 0.5, threads, 9)
+                .unwrap_or_else(|e| panic!("{e}"));
+        }
+    }
+}
+
+#[test]
+fn an_exec_refuses_an_instruction_set_the_cpu_lacks() {
+    for isa in Isa::ALL {
+        assert_eq!(Exec::SEQ.with_isa(isa).is_ok(), isa.is_available(), "{isa}");
+    }
+    assert!(Isa::Portable.is_available());
+    assert_eq!(Exec::SEQ.isa(), Isa::widest());
+    assert!(Isa::widest().is_available());
 }

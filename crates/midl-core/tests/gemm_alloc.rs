@@ -8,7 +8,7 @@
 use faer::{Accum, Mat};
 use midl_core::alloc_count::{self, Counting};
 use midl_core::gemm::{matmul, uses_own_kernel};
-use midl_core::Exec;
+use midl_core::{Exec, Isa};
 
 #[global_allocator]
 static GLOBAL: Counting = Counting;
@@ -23,15 +23,22 @@ fn main() {
     let a = Mat::<f32>::from_fn(m, k, |i, j| ((i * 7 + j * 3) % 11) as f32 - 5.0);
     let b = Mat::<f32>::from_fn(n, k, |i, j| ((i * 5 + j) % 13) as f32 - 6.0);
     let mut c = Mat::<f32>::zeros(m, n);
-    let two = Exec::new(2);
-    let own = uses_own_kernel::<f32>(m, k, n);
-    for (par, what) in [(Exec::SEQ, "one thread"), (two, "two threads")] {
+    assert!(uses_own_kernel::<f32>());
+    let mut first_call = true;
+    let runs = Isa::ALL
+        .into_iter()
+        .filter(|isa| isa.is_available())
+        .flat_map(|isa| [(1, isa), (2, isa)]);
+    for (threads, isa) in runs {
+        let par = Exec::new(threads).with_isa(isa).expect("available");
+        let what = format!("{isa} on {threads} thread(s)");
         let mut product = |accum| {
             matmul(c.as_mut(), accum, a.as_ref(), b.transpose(), 0.5, par);
         };
         let first = allocations_in(|| product(Accum::Replace));
-        if own && what == "one thread" {
+        if first_call {
             assert!(first > 0, "the first call should size the packing buffers");
+            first_call = false;
         }
         for (call, accum) in [Accum::Replace, Accum::Add, Accum::Replace]
             .into_iter()
@@ -61,8 +68,10 @@ fn main() {
             "{what}: a smaller product allocated {count} times"
         );
     }
-    println!(
-        "gemm_alloc: ok ({})",
-        if own { "own kernel" } else { "faer's kernel" }
-    );
+    let isas: Vec<&str> = Isa::ALL
+        .into_iter()
+        .filter(|isa| isa.is_available())
+        .map(Isa::name)
+        .collect();
+    println!("gemm_alloc: ok ({})", isas.join(", "));
 }

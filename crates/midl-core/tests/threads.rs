@@ -1,13 +1,16 @@
-//! Threads are an argument ([`Exec`]), not a process-wide setting: element-wise passes and Adam
-//! split over two threads give the same bits as on one, and two runs on two OS threads at the
-//! same time, each with its own thread count, give the bits each gives alone.
+//! Threads and instruction sets are arguments ([`Exec`]), not process-wide settings:
+//! element-wise passes, Adam and the products split over two threads give the same bits as on
+//! one; two runs on two OS threads at the same time, each with its own thread count, give the
+//! bits each gives alone; and a short training run gives the same bits on every instruction
+//! set this CPU runs (it says so on stderr when one cannot run here).
 
+use std::io::Write;
 use std::sync::Barrier;
 
 use midl_core::nn::{Mlp, MlpConfig, MlpWorkspace};
 use midl_core::optim::{Adam, AdamConfig};
 use midl_core::rng::{fill_normal, Seeds};
-use midl_core::{Exec, Mat, ParamStore, Tape};
+use midl_core::{Exec, Isa, Mat, ParamStore, Tape};
 
 /// The bits of `m`, column by column.
 fn bits_of(m: &Mat<f32>) -> impl Iterator<Item = u32> + '_ {
@@ -80,17 +83,18 @@ fn forward(exec: Exec) -> Mat<f32> {
         .to_owned()
 }
 
-/// A short MLP regression (20 → 256 → 256 → 8, ELU, batch 512, five Adam steps) from `seed`:
-/// the bits of every parameter at the end, and of the forward pass without a tape.
+/// A short MLP regression (20 → 256 → 256 → 8, layer norm and ELU, batch 512, five Adam
+/// steps) from `seed`, its loss a mean squared error plus terms through a log-softmax, a
+/// softmax and a logsumexp: the bits of every parameter at the end, and of the forward pass
+/// without a tape.
 fn training(exec: Exec, seed: u64) -> Vec<u32> {
     let seeds = Seeds::new(seed);
     let mut store = ParamStore::<f32>::new();
-    let mlp = Mlp::new(
-        &mut store,
-        "mlp",
-        &MlpConfig::new(&[20, 256, 256, 8]),
-        &mut seeds.fork("init", 0),
-    );
+    let cfg = MlpConfig {
+        layer_norm: true,
+        ..MlpConfig::new(&[20, 256, 256, 8])
+    };
+    let mlp = Mlp::new(&mut store, "mlp", &cfg, &mut seeds.fork("init", 0));
     let mut rng = seeds.fork("data", 0);
     let mut randn = |rows: usize, cols: usize| {
         let mut m = Mat::<f32>::zeros(rows, cols);
@@ -111,7 +115,17 @@ fn training(exec: Exec, seed: u64) -> Vec<u32> {
         let out = mlp.forward(&mut tape, &store, xv);
         let d = tape.sub(out, yv);
         let sq = tape.square(d);
-        let loss = tape.mean(sq);
+        let mse = tape.mean(sq);
+        let ls = tape.log_softmax(out);
+        let p = tape.softmax(yv);
+        let ce = tape.mul(ls, p);
+        let ce = tape.mean(ce);
+        let lse = tape.logsumexp(out);
+        let lse = tape.row_mean(lse);
+        let lse = tape.mean(lse);
+        let extra = tape.sub(lse, ce);
+        let extra = tape.scale(extra, 0.1);
+        let loss = tape.add(mse, extra);
         tape.backward(loss);
         tape.accumulate_grads(&mut store);
         adam.step(&mut store);
@@ -141,28 +155,47 @@ fn elementwise_ops_and_adam_give_the_same_bits_on_two_threads() {
     let n = differ(&one, &two);
     assert_eq!(n, 0, "{n} of {} values differ", one.len());
 
-    // The no-tape forward pass splits its bias-and-activation passes too; its products of
-    // column-major matrices (faer's, in column ranges) may round differently on two threads.
+    // The no-tape forward pass splits its products and its bias-and-activation passes too.
     let (one, two) = (forward(Exec::SEQ), forward(Exec::new(2)));
-    assert_eq!(
-        forward(Exec::new(2)),
-        two,
+    assert!(one == two, "forward_inference: 1 and 2 threads differ");
+    assert!(
+        forward(Exec::new(2)) == two,
         "two threads: the same bits on a second run"
     );
-    let worst = (0..50)
-        .flat_map(|j| (0..537).map(move |i| (i, j)))
-        .map(|(i, j)| (one[(i, j)] - two[(i, j)]).abs() / (1.0 + one[(i, j)].abs()))
-        .fold(0.0f32, f32::max);
-    assert!(
-        worst < 1e-5,
-        "forward_inference on 1 and 2 threads differs by {worst}"
-    );
+}
+
+#[test]
+fn a_training_run_gives_the_same_bits_on_every_instruction_set_and_thread_count() {
+    let want = training(Exec::SEQ.with_isa(Isa::Portable).expect("portable"), 3);
+    for isa in Isa::ALL {
+        let Ok(exec) = Exec::SEQ.with_isa(isa) else {
+            let _ = writeln!(
+                std::io::stderr(),
+                "threads tests: this CPU has no {isa}: midl's {isa} kernels were NOT exercised"
+            );
+            continue;
+        };
+        for threads in [1, 2] {
+            let got = training(exec.with_threads(threads), 3);
+            let n = differ(&want, &got);
+            assert_eq!(
+                n,
+                0,
+                "{isa} on {threads} threads: {n} of {} values differ from portable on one",
+                want.len()
+            );
+        }
+    }
 }
 
 #[test]
 fn two_runs_at_once_with_different_thread_counts_give_their_own_bits() {
     let (one, two) = (Exec::SEQ, Exec::new(2));
     let alone = [training(one, 1), training(two, 2)];
+    assert!(
+        training(two, 1) == alone[0],
+        "one run on 1 and 2 threads differs"
+    );
     // Both runs start together and each repeats its loop, so that they overlap throughout.
     let start = Barrier::new(2);
     let together: Vec<Vec<Vec<u32>>> = std::thread::scope(|s| {

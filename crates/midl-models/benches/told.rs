@@ -18,7 +18,8 @@
 //! has no logit penalty on the gate (a `(2560, 4)` square here).
 //!
 //! `MIDL_THREADS` (default 1) sets the threads of the [`Exec`] handed to the model
-//! ([`Told::set_exec`]). Before a case is timed, the bench checks that its second call
+//! ([`Told::set_exec`]), `MIDL_ISA` (`avx512`, `avx2` or `portable`; default the widest the CPU
+//! has) the instruction set of midl's kernels. Before a case is timed, the bench checks that its second call
 //! allocates nothing on the calling thread (with one thread; with more it reports the count).
 
 use std::hint::black_box;
@@ -27,7 +28,7 @@ use std::time::Duration;
 use criterion::{criterion_group, criterion_main, Criterion};
 use midl_core::alloc_count::{self, Counting};
 use midl_core::rng::{fill_normal, uniform, Seeds};
-use midl_core::Exec;
+use midl_core::{Exec, Isa};
 use midl_models::{SequenceBatch, Told, ToldConfig, WorldModel};
 use midl_plan::{Mode, Mppi, MppiConfig, Planner};
 
@@ -58,12 +59,25 @@ fn assert_steady<R>(case: &str, exec: Exec, mut f: impl FnMut() -> R) {
     }
 }
 
-/// Threads from `MIDL_THREADS`, 1 when unset.
-fn threads() -> usize {
-    std::env::var("MIDL_THREADS")
+/// Threads from `MIDL_THREADS` (1 when unset) and the kernels' instruction set from `MIDL_ISA`
+/// (`avx512`, `avx2` or `portable`; the widest this CPU has when unset).
+fn exec() -> Exec {
+    let threads = std::env::var("MIDL_THREADS")
         .ok()
         .and_then(|s| s.parse().ok())
-        .unwrap_or(1)
+        .unwrap_or(1);
+    let exec = Exec::new(threads);
+    let exec = match std::env::var("MIDL_ISA") {
+        Ok(name) => {
+            let isa = Isa::from_name(&name)
+                .unwrap_or_else(|| panic!("MIDL_ISA={name}: expected avx512, avx2 or portable"));
+            exec.with_isa(isa)
+                .unwrap_or_else(|e| panic!("MIDL_ISA={name}: {e}"))
+        }
+        Err(_) => exec,
+    };
+    eprintln!("{} thread(s), {} kernels", exec.threads(), exec.isa());
+    exec
 }
 
 /// The anchor's batch: standard normal observations, uniform actions in [-1, 1], standard
@@ -86,7 +100,7 @@ fn batch() -> SequenceBatch {
 }
 
 fn bench_told(c: &mut Criterion) {
-    let exec = Exec::new(threads());
+    let exec = exec();
     let mut group = c.benchmark_group("told");
     group
         .sample_size(10)
