@@ -9,20 +9,23 @@
 //! Every loop here is compiled three times, for AVX-512, for AVX2 with FMA and for the
 //! baseline target, and run for the [`Isa`] of the caller's [`Exec`](crate::Exec) (the public
 //! functions here: the widest the CPU has). The loops are written so that the compiler
-//! vectorises them: no branches in the bodies (selects instead), no calls into libm. The
-//! compiler never reorders floating-point arithmetic, so a vector loop computes each element
-//! exactly as the scalar loop would, whatever its width; the one instruction-set difference
-//! left, whether `a·b + c` is fused, is settled by always fusing (`f32::mul_add`, a call into
-//! the C library on a baseline x86-64 build, where it is slow but exact). So every
-//! instruction set gives the same bits.
+//! vectorises them: no branches in the bodies (selects instead), no calls into libm where an
+//! approximation of midl's own exists. The compiler never reorders floating-point arithmetic,
+//! so a vector loop computes each element exactly as the scalar loop would, whatever its
+//! width; the one instruction-set difference left, whether `a·b + c` is fused, is settled by
+//! always fusing (`f32::mul_add`, a call into the C library on a baseline x86-64 build, where
+//! it is slow but exact). So every instruction set gives the same bits. The ops without an
+//! approximation here (`Log`, `Powf`, `Softplus`, `Mish`, and every op in `f64`) call the C
+//! library's functions, which give the same bits wherever the same C library runs.
 //!
 //! In `f32`, the exponential-based ops (`Exp`, `Elu`, `Tanh`, `Sigmoid`) use polynomial
 //! approximations written here instead of the standard library's scalar functions, as PyTorch
 //! does. Their accuracy, checked against `f64` in the tests below, is within 2 ulp for `exp`,
 //! `expm1` and ELU, and within 3 ulp for `tanh` and the sigmoid, over the range where the
 //! result is a normal number (over every 37th `f32`, the worst cases found were 1.2, 1.4, 2.4
-//! and 2.8 ulp; glibc's scalar `expf` and `tanhf` reach 0.5 and 2.2). In `f64` every op uses the standard library, so the gradient
-//! checks see exactly the functions they differentiate; there the loops are only vectorised.
+//! and 2.8 ulp; glibc's scalar `expf` and `tanhf` reach 0.5 and 2.2). In `f64` every op uses
+//! the standard library, so the gradient checks see exactly the functions they differentiate;
+//! there the loops are only vectorised.
 
 use core::any::TypeId;
 
