@@ -1,15 +1,20 @@
-//! `cargo xtask reproduce native [--scale smoke|small] [--seeds N] [--jobs J]`: pretraining and
+//! `cargo xtask reproduce native [--scale smoke|small] [--seeds N]`: pretraining and
 //! finetuning on the TD-MPC backbone for every native domain of midl-envs, in the layout of the
 //! paper's Table 3.
 //!
-//! It builds the release `midl` binary, then in two passes, `--jobs` processes at a time:
+//! It builds the release `midl` binary and reads the domains from midl's environment registry
+//! (`midl envs list --json`: the rows of suite `native`, each with its benchmark tasks, kept in
+//! `results/native/runs/domains.json`). Its [`manifest`] holds two phases, run by the sweep
+//! machinery ([`crate::sweep`]: here `--jobs` processes at a time, a finetuning run as soon as
+//! its pretraining run finished, or on Slurm):
 //! 1. `midl pretrain configs/native.toml` (reward-free) for MIDL and UMP on each domain and seed,
 //!    into `results/native/runs/pre-<domain>-<method>-s<seed>`;
 //! 2. `midl finetune` on every task of the domain from each pretraining folder, and the Oracle
 //!    (`midl finetune` without `--from`: TD-MPC from scratch) with the same finetuning budget,
 //!    into `results/native/runs/ft-<domain>-<task>-<method>-s<seed>`.
 //!
-//! It then reads every `result.json` and `metrics.csv` and writes
+//! It then reads every `result.json` and `metrics.csv` (marking the runs that left none) and
+//! writes
 //! `results/native/summary.md` (each task's final evaluation return, mean ± standard error over
 //! seeds, and each domain's total; the budgets and the wall time) and
 //! `results/native/curves.png` (training-episode returns against environment steps, mean over
@@ -20,38 +25,72 @@ use std::fmt::Write as _;
 use std::fs;
 use std::path::Path;
 use std::process::{Command, Stdio};
-use std::time::Instant;
 
 use anyhow::{bail, ensure, Context, Result};
 use plotters::prelude::*;
 use serde_json::Value;
 
-use crate::reproduce::{build_midl, run_pool};
+use crate::reproduce::build_midl;
+use crate::sweep::{self, Manifest, Phase, Run, Timing};
 use crate::{repo_root, write_atomic};
 
-/// The domains and their downstream tasks.
-const DOMAINS: [(&str, &[&str]); 4] = [
-    ("pendulum", &["swingup"]),
-    ("cartpole", &["balance", "swingup"]),
-    (
-        "reacher",
-        &[
-            "reach_top_left",
-            "reach_top_right",
-            "reach_bottom_left",
-            "reach_bottom_right",
-        ],
-    ),
-    (
-        "point_mass",
-        &[
-            "reach_top_left",
-            "reach_top_right",
-            "reach_bottom_left",
-            "reach_bottom_right",
-        ],
-    ),
-];
+/// A row of the table's domains: a domain and the tasks its benchmark reports.
+#[derive(Debug, Clone, PartialEq)]
+struct Domain {
+    name: String,
+    tasks: Vec<String>,
+}
+
+/// The native domains of midl's environment registry with their benchmark tasks, in the
+/// registry's order, from the JSON of `midl envs list --json`: the rows of suite `native`.
+fn native_domains(json: &str) -> Result<Vec<Domain>> {
+    let v: Value = serde_json::from_str(json).context("parsing `midl envs list --json`")?;
+    let rows = v["domains"]
+        .as_array()
+        .context("`midl envs list --json` has no `domains` list")?;
+    let strings = |row: &Value, key: &str| -> Result<Vec<String>> {
+        row[key]
+            .as_array()
+            .with_context(|| format!("a row of `midl envs list --json` has no `{key}` list"))?
+            .iter()
+            .map(|t| {
+                t.as_str()
+                    .map(str::to_owned)
+                    .context("a task that is not a string")
+            })
+            .collect()
+    };
+    let mut domains = Vec::new();
+    for row in rows.iter().filter(|r| r["suite"] == "native") {
+        let name = row["name"]
+            .as_str()
+            .context("a row of `midl envs list --json` has no name")?
+            .to_owned();
+        let tasks = strings(row, "benchmark_tasks")?;
+        ensure!(
+            !tasks.is_empty(),
+            "the registry gives `{name}` no benchmark task"
+        );
+        domains.push(Domain { name, tasks });
+    }
+    ensure!(!domains.is_empty(), "the registry lists no native domain");
+    Ok(domains)
+}
+
+/// Runs `midl envs list --json`.
+fn envs_list_json(midl: &Path) -> Result<String> {
+    let out = Command::new(midl)
+        .args(["envs", "list", "--json"])
+        .stderr(Stdio::inherit())
+        .output()
+        .with_context(|| format!("running {} envs list --json", midl.display()))?;
+    ensure!(
+        out.status.success(),
+        "`midl envs list --json` failed ({})",
+        out.status
+    );
+    String::from_utf8(out.stdout).context("`midl envs list --json` wrote non-UTF-8")
+}
 
 /// The methods of the table, in column order; the Oracle has no pretraining.
 const METHODS: [&str; 3] = ["midl", "ump", "oracle"];
@@ -62,7 +101,7 @@ pub struct Scale {
     name: &'static str,
     pretrain_steps: usize,
     finetune_steps: usize,
-    /// TOLD updates per agent step while finetuning (`train.updates_per_step`), the same for
+    /// TOLD updates per agent step while finetuning (`finetune.updates`), the same for
     /// all three methods: two let the Oracle solve cart-pole swing-up in 10 000 steps.
     finetune_updates: usize,
     seed_steps: usize,
@@ -95,17 +134,15 @@ const SMALL: Scale = Scale {
 pub struct Args {
     scale: Scale,
     seeds: u64,
-    jobs: usize,
-    /// Only re-read the run folders of an earlier run and rewrite the summary and the figure.
-    summary_only: bool,
+    /// Where and how the runs run.
+    sweep: sweep::Options,
 }
 
 /// Parses the arguments after `reproduce native`.
 pub fn parse_args(rest: &[String]) -> Result<Args> {
     let mut scale = SMALL;
     let mut seeds = None;
-    let mut jobs = 2;
-    let mut summary_only = false;
+    let mut options = sweep::Options::default();
     let mut it = rest.iter();
     while let Some(arg) = it.next() {
         let (flag, inline) = match arg.split_once('=') {
@@ -133,28 +170,24 @@ pub fn parse_args(rest: &[String]) -> Result<Args> {
                     _ => bail!("`--seeds` must be a whole number of at least 1, got `{raw}`"),
                 });
             }
-            "--jobs" => {
-                let raw = value()?;
-                jobs = match raw.parse::<usize>() {
-                    Ok(n) if n >= 1 => n,
-                    _ => bail!("`--jobs` must be a whole number of at least 1, got `{raw}`"),
-                };
+            _ => {
+                if !options.take(flag, &mut value)? {
+                    bail!("unknown option `{arg}` for `reproduce native`");
+                }
             }
-            "--summary-only" => summary_only = true,
-            _ => bail!("unknown option `{arg}` for `reproduce native`"),
         }
     }
     Ok(Args {
         scale,
         seeds: seeds.unwrap_or(scale.seeds),
-        jobs,
-        summary_only,
+        sweep: options,
     })
 }
 
 /// One finished finetuning run.
 #[derive(Debug, Clone)]
 struct Finetuned {
+    seed: u64,
     eval_return: f64,
     /// Mean training-episode return over the episodes that end within the first half of the
     /// finetuning budget.
@@ -164,161 +197,176 @@ struct Finetuned {
     seconds: f64,
 }
 
-fn fresh(dir: &Path) -> Result<()> {
-    if dir.exists() {
-        fs::remove_dir_all(dir)
-            .with_context(|| format!("removing the old run {}", dir.display()))?;
-    }
-    Ok(())
+/// The methods that pretrain.
+const PRETRAINED: [&str; 2] = ["midl", "ump"];
+
+/// The id of the pretraining run of `method` on `domain` with `seed`.
+fn pre_id(domain: &str, method: &str, seed: u64) -> String {
+    format!("pre-{domain}-{method}-s{seed}")
 }
 
-fn midl_cmd(midl: &Path, root: &Path, verb: &str, sets: &[String], dir: &Path) -> Command {
-    let mut cmd = Command::new(midl);
-    cmd.current_dir(root).arg(verb).arg("configs/native.toml");
-    for s in sets {
-        cmd.arg("--set").arg(s);
+/// The id of the finetuning run of `method` on `domain`'s `task` with `seed`.
+fn ft_id(domain: &str, task: &str, method: &str, seed: u64) -> String {
+    format!("ft-{domain}-{task}-{method}-s{seed}")
+}
+
+/// The native sweep's runs on `domains`: reward-free pretraining of MIDL and UMP per domain and
+/// seed, then finetuning from each on every task of its domain, and the Oracle per task and
+/// seed. Every command line of the target is built here.
+fn manifest(args: &Args, out: &Path, domains: &[Domain]) -> Manifest {
+    let s = args.scale;
+    let runs_dir = out.join("runs");
+    let common = |seed: u64, domain: &str| {
+        [
+            format!("seed={seed}"),
+            format!("env.domain={domain}"),
+            format!("pretrain.seed_steps={}", s.seed_steps),
+            format!("finetune.seed_steps={}", s.seed_steps),
+            format!("finetune.eval_episodes={}", s.eval_episodes),
+        ]
+    };
+    let midl_args = |sets: &[String]| {
+        let mut a = vec!["configs/native.toml".to_owned()];
+        for set in sets {
+            a.push("--set".into());
+            a.push(set.clone());
+        }
+        a
+    };
+    let mut runs = Vec::new();
+    for domain in domains.iter().map(|d| d.name.as_str()) {
+        for method in PRETRAINED {
+            for seed in 0..args.seeds {
+                let mut sets = common(seed, domain).to_vec();
+                sets.extend([
+                    format!("method={method}"),
+                    format!("pretrain.steps={}", s.pretrain_steps),
+                ]);
+                let id = pre_id(domain, method, seed);
+                let dir = runs_dir.join(&id);
+                runs.push(Run::new(id, Phase::Pretrain, midl_args(&sets), dir));
+            }
+        }
     }
-    cmd.arg("--out")
-        .arg(dir)
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped());
-    cmd
+    for Domain {
+        name: domain,
+        tasks,
+    } in domains
+    {
+        for task in tasks {
+            for method in METHODS {
+                for seed in 0..args.seeds {
+                    let mut sets = common(seed, domain).to_vec();
+                    sets.extend([
+                        format!("env.task={task}"),
+                        format!("finetune.steps={}", s.finetune_steps),
+                        format!("finetune.updates={}", s.finetune_updates),
+                    ]);
+                    if !PRETRAINED.contains(&method) {
+                        // The Oracle: TD-MPC from scratch, no pretraining folder.
+                        sets.push(format!("method={method}"));
+                    }
+                    let mut a = midl_args(&sets);
+                    let after = PRETRAINED.contains(&method).then(|| {
+                        let pre = pre_id(domain, method, seed);
+                        a.push("--from".into());
+                        a.push(runs_dir.join(&pre).display().to_string());
+                        pre
+                    });
+                    let id = ft_id(domain, task, method, seed);
+                    let dir = runs_dir.join(&id);
+                    let mut run = Run::new(id, Phase::Finetune, a, dir);
+                    run.after = after;
+                    runs.push(run);
+                }
+            }
+        }
+    }
+    Manifest {
+        target: "native".into(),
+        out: out.to_owned(),
+        runs,
+        aggregate: [
+            vec![
+                "reproduce".to_owned(),
+                "native".into(),
+                "--scale".into(),
+                s.name.into(),
+                "--seeds".into(),
+                args.seeds.to_string(),
+            ],
+            sweep::Options::aggregate_args(out),
+        ]
+        .concat(),
+    }
+}
+
+/// The domains of the sweep into `out`: from the registry of a freshly built `midl`, kept in
+/// `out/runs/domains.json`; with `--summary-only`, the ones kept there by the sweep.
+fn domains(args: &Args, out: &Path) -> Result<Vec<Domain>> {
+    let runs = out.join("runs");
+    let path = runs.join("domains.json");
+    let json = if args.sweep.summary_only {
+        fs::read_to_string(&path)
+            .with_context(|| format!("reading {} (from the sweep)", path.display()))?
+    } else {
+        let json = envs_list_json(&build_midl(&repo_root())?)?;
+        fs::create_dir_all(&runs).with_context(|| format!("creating {}", runs.display()))?;
+        write_atomic(&path, &json)?;
+        json
+    };
+    native_domains(&json)
 }
 
 /// Runs the reproduction (see the [module docs](self)).
 pub fn reproduce(args: &Args) -> Result<()> {
-    let root = repo_root();
-    let midl = if args.summary_only {
-        std::path::PathBuf::new()
-    } else {
-        build_midl(&root)?
-    };
-    let s = args.scale;
-    let out = root.join("results").join("native");
-    let runs = out.join("runs");
-    let started = Instant::now();
-    let load = fs::read_to_string("/proc/loadavg")
-        .ok()
-        .and_then(|t| t.split_whitespace().next().map(str::to_owned));
+    let out = args.sweep.out_dir("native")?;
+    let domains = domains(args, &out)?;
+    let manifest = manifest(args, &out, &domains);
+    sweep::run_target(&manifest, &args.sweep, &|timing| {
+        aggregate(args, &domains, &manifest, timing)
+    })
+}
 
-    let common = |seed: u64, domain: &str| {
-        vec![
-            format!("seed={seed}"),
-            format!("env.domain={domain}"),
-            format!("train.seed_steps={}", s.seed_steps),
-            format!("train.eval_episodes={}", s.eval_episodes),
-        ]
-    };
-    let pre_dir =
-        |domain: &str, method: &str, seed: u64| runs.join(format!("pre-{domain}-{method}-s{seed}"));
-    let mut pre = Vec::new();
-    for (domain, _) in DOMAINS {
-        for method in ["midl", "ump"] {
-            for seed in 0..args.seeds {
-                let dir = pre_dir(domain, method, seed);
-                if !args.summary_only {
-                    fresh(&dir)?;
-                }
-                let mut sets = common(seed, domain);
-                sets.extend([
-                    format!("method={method}"),
-                    "env.task=reward_free".into(),
-                    format!("steps={}", s.pretrain_steps),
-                ]);
-                let cmd = midl_cmd(&midl, &root, "pretrain", &sets, &dir);
-                pre.push((format!("pretrain {domain} {method} seed {seed}"), cmd));
-            }
-        }
-    }
-    let mut ft = Vec::new();
-    for (domain, tasks) in DOMAINS {
+/// Writes the summary and the figure from the finetuning runs' folders.
+fn aggregate(
+    args: &Args,
+    domains: &[Domain],
+    manifest: &Manifest,
+    timing: Option<&Timing>,
+) -> Result<()> {
+    let s = args.scale;
+    let out = &manifest.out;
+    let mut results: BTreeMap<(&str, &str, &str), Vec<Finetuned>> = BTreeMap::new();
+    for Domain { name, tasks } in domains {
         for task in tasks {
             for method in METHODS {
+                let runs = results.entry((name, task, method)).or_default();
                 for seed in 0..args.seeds {
-                    let dir = runs.join(format!("ft-{domain}-{task}-{method}-s{seed}"));
-                    if !args.summary_only {
-                        fresh(&dir)?;
+                    let dir = out.join("runs").join(ft_id(name, task, method, seed));
+                    if dir.join("result.json").is_file() {
+                        runs.push(read_finetuned(&dir, seed, s.finetune_steps as f64 / 2.0)?);
                     }
-                    let mut sets = common(seed, domain);
-                    sets.extend([
-                        format!("env.task={task}"),
-                        format!("steps={}", s.finetune_steps),
-                        format!("train.updates_per_step={}", s.finetune_updates),
-                    ]);
-                    let mut cmd = midl_cmd(&midl, &root, "finetune", &sets, &dir);
-                    if method != "oracle" {
-                        cmd.arg("--from").arg(pre_dir(domain, method, seed));
-                    }
-                    ft.push(((domain, *task, method, seed), dir, cmd));
                 }
             }
         }
     }
-    let timing_path = runs.join("timing.json");
-    let timing = if args.summary_only {
-        let text = fs::read_to_string(&timing_path)
-            .with_context(|| format!("reading {} (from the full run)", timing_path.display()))?;
-        serde_json::from_str::<Value>(&text)
-            .with_context(|| format!("parsing {}", timing_path.display()))?
-    } else {
-        eprintln!(
-            "pass 1: {} pretraining runs, {} at a time",
-            pre.len(),
-            args.jobs
-        );
-        run_pool(
-            pre.iter_mut().map(|(w, c)| (w.clone(), c)).collect(),
-            args.jobs,
-        )?;
-        let pretrain_seconds = started.elapsed().as_secs_f64();
-        eprintln!(
-            "pass 2: {} finetuning runs, {} at a time",
-            ft.len(),
-            args.jobs
-        );
-        run_pool(
-            ft.iter_mut()
-                .map(|((d, t, m, seed), _, c)| (format!("finetune {d} {t} {m} seed {seed}"), c))
-                .collect(),
-            args.jobs,
-        )?;
-        let wall = started.elapsed().as_secs_f64();
-        let timing = serde_json::json!({
-            "wall_seconds": wall,
-            "pretrain_seconds": pretrain_seconds,
-            "load_average": load,
-        });
-        write_atomic(&timing_path, &timing.to_string())?;
-        timing
-    };
-    let wall = timing["wall_seconds"].as_f64().unwrap_or(f64::NAN);
-    let pretrain_seconds = timing["pretrain_seconds"].as_f64().unwrap_or(f64::NAN);
-    let load = timing["load_average"].as_str().map(str::to_owned);
-
-    let mut results: BTreeMap<(&str, &str, &str), Vec<Finetuned>> = BTreeMap::new();
-    for ((domain, task, method, _), dir, _) in &ft {
-        results
-            .entry((domain, task, method))
-            .or_default()
-            .push(read_finetuned(dir, s.finetune_steps as f64 / 2.0)?);
-    }
-    let summary = summary_md(args, &results, wall, pretrain_seconds, load.as_deref());
-    fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    let summary = summary_md(args, domains, &results, timing);
+    fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     write_atomic(&out.join("summary.md"), &summary)?;
     let tmp = out.join(".curves.tmp.png");
-    draw_curves(&tmp, &results, s.finetune_steps as f64)?;
+    draw_curves(&tmp, domains, &results, s.finetune_steps as f64)?;
     let png = out.join("curves.png");
     fs::rename(&tmp, &png).with_context(|| format!("renaming {}", tmp.display()))?;
     eprintln!(
-        "wrote {} and {} ({} runs in {wall:.0} s)",
+        "wrote {} and {}",
         out.join("summary.md").display(),
-        png.display(),
-        pre.len() + ft.len()
+        png.display()
     );
     Ok(())
 }
 
-fn read_finetuned(dir: &Path, half: f64) -> Result<Finetuned> {
+fn read_finetuned(dir: &Path, seed: u64, half: f64) -> Result<Finetuned> {
     let path = dir.join("result.json");
     let text = fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
     let v: Value =
@@ -353,6 +401,7 @@ fn read_finetuned(dir: &Path, half: f64) -> Result<Finetuned> {
         path.display()
     );
     Ok(Finetuned {
+        seed,
         eval_return,
         early_return: early.iter().sum::<f64>() / early.len() as f64,
         curve,
@@ -371,10 +420,18 @@ fn mean_se(v: &[f64]) -> (f64, f64) {
     (mean, (var / n).sqrt())
 }
 
-/// A table cell: mean ± standard error, rounded to whole returns.
-fn cell(v: &[f64]) -> String {
+/// A table cell: mean ± standard error over the `seeds` runs, rounded to whole returns; the
+/// runs that left no result are marked (all of them: `–`).
+fn cell(v: &[f64], seeds: u64) -> String {
+    if v.is_empty() {
+        return "–".to_owned();
+    }
     let (m, se) = mean_se(v);
-    format!("{m:.0} ± {se:.0}")
+    if (v.len() as u64) < seeds {
+        format!("{m:.0} ± {se:.0} ({} of {seeds} runs)", v.len())
+    } else {
+        format!("{m:.0} ± {se:.0}")
+    }
 }
 
 /// One figure of each seed's run, per method in [`METHODS`]' order (empty where none ran).
@@ -399,20 +456,19 @@ fn best_mean(values: &[Vec<f64>; 3]) -> Option<usize> {
 }
 
 /// A task's row of a summary table.
-fn task_row(domain: &str, task: &str, values: &[Vec<f64>; 3]) -> String {
+fn task_row(domain: &str, task: &str, values: &[Vec<f64>; 3], seeds: u64) -> String {
     let mut row = format!("| {domain} | {task} |");
     for v in values {
-        let _ = write!(row, " {} |", cell(v));
+        let _ = write!(row, " {} |", cell(v, seeds));
     }
     row
 }
 
 fn summary_md(
     args: &Args,
+    domains: &[Domain],
     results: &BTreeMap<(&str, &str, &str), Vec<Finetuned>>,
-    wall: f64,
-    pretrain_seconds: f64,
-    load: Option<&str>,
+    timing: Option<&Timing>,
 ) -> String {
     let s = args.scale;
     let mut md = String::new();
@@ -448,28 +504,42 @@ fn summary_md(
     );
     let mut wins = [0usize; 3];
     let mut tasks = 0;
-    for (domain, ts) in DOMAINS {
-        // Per-seed domain totals, so the total's standard error is over seeds too.
-        let mut totals = vec![vec![0.0; args.seeds as usize]; 3];
+    for Domain {
+        name: domain,
+        tasks: ts,
+    } in domains
+    {
         for task in ts {
             let values = per_method(results, domain, task, |f| f.eval_return);
-            for (total, v) in totals.iter_mut().zip(&values) {
-                for (t, x) in total.iter_mut().zip(v) {
-                    *t += x;
-                }
-            }
             if let Some(best) = best_mean(&values) {
                 wins[best] += 1;
             }
             tasks += 1;
-            let _ = writeln!(md, "{}", task_row(domain, task, &values));
+            let _ = writeln!(md, "{}", task_row(domain, task, &values, args.seeds));
         }
+        // Per-seed domain totals, so the total's standard error is over seeds too; a seed
+        // with a run missing on some task is left out of the total.
+        let totals = METHODS.map(|method| {
+            (0..args.seeds)
+                .filter_map(|seed| {
+                    ts.iter()
+                        .map(|task| {
+                            results
+                                .get(&(domain.as_str(), task.as_str(), method))
+                                .and_then(|runs| {
+                                    runs.iter().find(|f| f.seed == seed).map(|f| f.eval_return)
+                                })
+                        })
+                        .sum::<Option<f64>>()
+                })
+                .collect::<Vec<f64>>()
+        });
         let _ = writeln!(
             md,
             "| **{domain}** | **total** | **{}** | **{}** | **{}** |",
-            cell(&totals[0]),
-            cell(&totals[1]),
-            cell(&totals[2])
+            cell(&totals[0], args.seeds),
+            cell(&totals[1], args.seeds),
+            cell(&totals[2], args.seeds)
         );
     }
     let secs: Vec<f64> = results.values().flatten().map(|f| f.seconds).collect();
@@ -493,13 +563,17 @@ fn summary_md(
         "| Domain | Task | MIDL | UMP | Oracle |\n|---|---|---|---|---|"
     );
     let mut early_wins = [0usize; 3];
-    for (domain, ts) in DOMAINS {
+    for Domain {
+        name: domain,
+        tasks: ts,
+    } in domains
+    {
         for task in ts {
             let values = per_method(results, domain, task, |f| f.early_return);
             if let Some(best) = best_mean(&values) {
                 early_wins[best] += 1;
             }
-            let _ = writeln!(md, "{}", task_row(domain, task, &values));
+            let _ = writeln!(md, "{}", task_row(domain, task, &values, args.seeds));
         }
     }
     let _ = writeln!(
@@ -507,55 +581,125 @@ fn summary_md(
         "\nHighest early mean per task (ties count for none): MIDL {} of {tasks}, UMP {}, Oracle {}.\n",
         early_wins[0], early_wins[1], early_wins[2]
     );
-    let _ = writeln!(
-        md,
-        "Wall time: {wall:.0} s in all ({pretrain_seconds:.0} s for the pretraining pass), {} \
-         processes at a time on this machine{}; one finetuning run took {ft_mean:.0} s on average.\n",
-        args.jobs,
-        load.map(|l| format!(" (load average {l} at the start)")).unwrap_or_default()
-    );
+    let expected = tasks as u64 * METHODS.len() as u64 * args.seeds;
+    let present = results.values().map(Vec::len).sum::<usize>() as u64;
+    if present < expected {
+        let _ = writeln!(
+            md,
+            "{} of the {expected} finetuning runs left no result: the cells say over how many \
+             runs they are (`–`: none), and a domain's total leaves out the seeds with a task \
+             missing.\n",
+            expected - present
+        );
+    }
+    match timing {
+        Some(t) => {
+            let _ = writeln!(
+                md,
+                "Wall time: {:.0} s in all for {} runs (the last pretraining run ended after {:.0} s), \
+                 {} processes at a time on this machine{}; one finetuning run took {ft_mean:.0} s on \
+                 average.\n",
+                t.wall_seconds,
+                t.ran,
+                t.phase_seconds.get("pretrain").copied().unwrap_or(0.0),
+                t.jobs,
+                t.load_average
+                    .as_ref()
+                    .map(|l| format!(" (load average {l} at the start)"))
+                    .unwrap_or_default()
+            );
+        }
+        None => {
+            let _ = writeln!(
+                md,
+                "No wall time of the whole sweep: its runs did not run here in one invocation (they \
+                 ran on Slurm, or the folders come from elsewhere); one finetuning run took \
+                 {ft_mean:.0} s on average.\n"
+            );
+        }
+    }
     let _ = writeln!(
         md,
         "`curves.png`: one panel per task, in the table's order, left to right; each line is the \
-         training-episode return against environment steps (0 to {}; y from 0 to 1000), mean \
-         over seeds: MIDL blue, UMP orange, Oracle green. Training episodes plan with exploration \
-         noise, so they sit below the evaluation returns.",
+         training-episode return against environment steps (0 to {}), mean over seeds: MIDL \
+         blue, UMP orange, Oracle green, as its legend says. Training episodes plan with \
+         exploration noise, so they sit below the evaluation returns.",
         s.finetune_steps
     );
     md
 }
 
+/// The methods' colours in [`METHODS`]' order, and their names in the legend.
+const METHOD_STYLES: [(RGBColor, &str); 3] = [
+    (RGBColor(31, 119, 180), "MIDL"),
+    (RGBColor(255, 127, 14), "UMP"),
+    (RGBColor(44, 160, 44), "Oracle (TD-MPC from scratch)"),
+];
+
+/// Writes `curves.png`: a title and a legend across the top, then one panel per task (titled
+/// `domain / task`) of the training-episode return against environment steps (0 to `max_step`),
+/// mean over seeds, one line per method.
+///
+/// # Errors
+/// When the font cannot be loaded ([`crate::plot::load_font`]) or the file cannot be written.
 fn draw_curves(
     path: &Path,
+    domains: &[Domain],
     results: &BTreeMap<(&str, &str, &str), Vec<Finetuned>>,
     max_step: f64,
 ) -> Result<()> {
-    let colours = [
-        RGBColor(31, 119, 180),
-        RGBColor(255, 127, 14),
-        RGBColor(44, 160, 44),
-    ];
-    let panels: Vec<(&str, &str)> = DOMAINS
+    use crate::plot::{self, Mark};
+    const PANEL: (u32, u32) = (340, 260);
+    const TOP: u32 = 44 + 36;
+    plot::load_font()?;
+    let panels: Vec<(&str, &str)> = domains
         .iter()
-        .flat_map(|(d, ts)| ts.iter().map(move |t| (*d, *t)))
+        .flat_map(|d| d.tasks.iter().map(|t| (d.name.as_str(), t.as_str())))
         .collect();
     let cols = 4;
     let rows = panels.len().div_ceil(cols);
-    let root = BitMapBackend::new(path, (300 * cols as u32, 220 * rows as u32)).into_drawing_area();
+    let size = (PANEL.0 * cols as u32, TOP + PANEL.1 * rows as u32);
+    let root = BitMapBackend::new(path, size).into_drawing_area();
     let err = |e: String| anyhow::anyhow!("drawing {}: {e}", path.display());
     root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
-    let areas = root.split_evenly((rows, cols));
+    let (top, grid) = root.split_vertically(TOP);
+    let (title, legend) = top.split_vertically(44);
+    let seeds = results.values().map(Vec::len).max().unwrap_or(0);
+    let heading = format!(
+        "Native domains: training-episode return while finetuning, mean over {seeds} seed{}",
+        if seeds == 1 { "" } else { "s" }
+    );
+    plot::title(&title, &heading).map_err(|e| err(e.to_string()))?;
+    let entries: Vec<(Mark, &str)> = METHOD_STYLES
+        .iter()
+        .map(|&(c, name)| (Mark::Line(c, 3), name))
+        .collect();
+    plot::legend(&legend, &entries).map_err(|e| err(e.to_string()))?;
+    let areas = grid.split_evenly((rows, cols));
     for ((domain, task), area) in panels.iter().zip(&areas) {
         let mut chart = ChartBuilder::on(area)
-            .margin(12)
+            .margin(8)
+            .margin_right(18)
+            .caption(
+                format!("{domain} / {task}"),
+                plot::text(plot::PANEL_TITLE_SIZE),
+            )
+            .x_label_area_size(40)
+            .y_label_area_size(52)
             .build_cartesian_2d(0.0..max_step, 0.0..1000.0)
             .map_err(|e| err(e.to_string()))?;
         chart
             .configure_mesh()
-            .disable_x_mesh()
-            .disable_y_mesh()
-            .x_labels(0)
-            .y_labels(0)
+            .light_line_style(RGBColor(235, 235, 235))
+            .bold_line_style(RGBColor(215, 215, 215))
+            .x_labels(6)
+            .y_labels(6)
+            .x_label_formatter(&|x| plot::steps_label(*x))
+            .y_label_formatter(&|y| format!("{y:.0}"))
+            .label_style(plot::text(plot::TICK_SIZE))
+            .axis_desc_style(plot::text(plot::LABEL_SIZE))
+            .x_desc("environment steps")
+            .y_desc("episode return")
             .draw()
             .map_err(|e| err(e.to_string()))?;
         for (m, method) in METHODS.iter().enumerate() {
@@ -571,7 +715,7 @@ fn draw_curves(
                 })
                 .collect();
             chart
-                .draw_series(LineSeries::new(line, colours[m].stroke_width(2)))
+                .draw_series(LineSeries::new(line, METHOD_STYLES[m].0.stroke_width(2)))
                 .map_err(|e| err(e.to_string()))?;
         }
     }
@@ -591,7 +735,7 @@ mod tests {
     fn parses_scale_seeds_and_jobs() {
         let a = parse_args(&args(&["--scale", "smoke"])).unwrap();
         assert_eq!(
-            (a.scale, a.seeds, a.jobs, a.summary_only),
+            (a.scale, a.seeds, a.sweep.jobs, a.sweep.summary_only),
             (SMOKE, 1, 2, false)
         );
         let a = parse_args(&args(&[
@@ -603,12 +747,133 @@ mod tests {
         ]))
         .unwrap();
         assert_eq!(
-            (a.scale, a.seeds, a.jobs, a.summary_only),
+            (a.scale, a.seeds, a.sweep.jobs, a.sweep.summary_only),
             (SMALL, 2, 1, true)
         );
         let e = parse_args(&args(&["--scale", "huge"])).unwrap_err();
         assert!(e.to_string().contains("unknown scale `huge`"), "{e}");
         assert!(parse_args(&args(&["--seeds", "0"])).is_err());
+    }
+
+    #[test]
+    fn finetuning_runs_start_from_their_own_pretraining_run_and_the_oracle_from_none() {
+        let a = parse_args(&args(&["--scale", "smoke", "--seeds", "2"])).unwrap();
+        let d = |name: &str, tasks: &[&str]| Domain {
+            name: name.into(),
+            tasks: tasks.iter().map(|t| t.to_string()).collect(),
+        };
+        let domains = [
+            d("pendulum", &["swingup"]),
+            d("cartpole", &["balance", "swingup"]),
+        ];
+        let m = manifest(&a, Path::new("/r/out"), &domains);
+        m.check().unwrap();
+        assert_eq!(m.phase_count(Phase::Pretrain), 2 * 2 * 2);
+        assert_eq!(m.phase_count(Phase::Finetune), 3 * 3 * 2);
+        for run in m.runs.iter().filter(|r| r.phase == Phase::Finetune) {
+            let from = run.args.iter().position(|a| a == "--from");
+            match &run.after {
+                Some(pre) => {
+                    assert_eq!(
+                        run.args[from.unwrap() + 1],
+                        format!("/r/out/runs/{pre}"),
+                        "{}",
+                        run.id
+                    );
+                    assert!(run.id.ends_with(&pre[pre.len() - 3..]), "{}", run.id);
+                }
+                None => assert!(run.id.contains("-oracle-") && from.is_none(), "{}", run.id),
+            }
+        }
+        let back = parse_args(&m.aggregate[2..]).unwrap();
+        assert_eq!((back.scale, back.seeds), (SMOKE, 2));
+        assert!(back.sweep.summary_only);
+    }
+
+    #[test]
+    fn a_cell_says_over_how_many_runs_it_is() {
+        assert_eq!(cell(&[1.0, 3.0], 2), "2 ± 1");
+        assert_eq!(cell(&[1.0, 3.0], 3), "2 ± 1 (2 of 3 runs)");
+        assert_eq!(cell(&[], 3), "–");
+    }
+
+    #[test]
+    fn native_domains_are_the_registrys_native_rows_and_benchmark_tasks() {
+        let json = r#"{"domains": [
+            {"name": "point_mass_wind", "suite": "toy", "tasks": ["reach_origin"],
+             "benchmark_tasks": ["reach_origin"]},
+            {"name": "cartpole", "suite": "native", "tasks": ["balance", "balance_sparse"],
+             "benchmark_tasks": ["balance"]},
+            {"name": "pendulum", "suite": "native", "tasks": ["swingup"],
+             "benchmark_tasks": ["swingup"]},
+            {"name": "walker", "suite": "urlb", "tasks": ["stand"], "benchmark_tasks": ["stand"]}
+        ]}"#;
+        let domains = native_domains(json).unwrap();
+        let d = |name: &str, tasks: &[&str]| Domain {
+            name: name.into(),
+            tasks: tasks.iter().map(|t| t.to_string()).collect(),
+        };
+        assert_eq!(
+            domains,
+            [d("cartpole", &["balance"]), d("pendulum", &["swingup"])]
+        );
+        for (bad, expected) in [
+            ("[]", "no `domains` list"),
+            (r#"{"domains": []}"#, "no native domain"),
+            (
+                r#"{"domains": [{"name": "x", "suite": "native", "benchmark_tasks": []}]}"#,
+                "gives `x` no benchmark task",
+            ),
+            (
+                r#"{"domains": [{"name": "x", "suite": "native"}]}"#,
+                "no `benchmark_tasks` list",
+            ),
+        ] {
+            let e = format!("{:#}", native_domains(bad).unwrap_err());
+            assert!(e.contains(expected), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn draws_the_curves_with_their_text() {
+        let dir = std::env::temp_dir().join(format!("xtask-curves-test-{}", std::process::id()));
+        fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("curves.png");
+        let run = |slope: f64| Finetuned {
+            seed: 0,
+            eval_return: 0.0,
+            early_return: 0.0,
+            curve: (1..=10)
+                .map(|i| (i as f64 * 1000.0, slope * i as f64))
+                .collect(),
+            seconds: 1.0,
+        };
+        let domains = [
+            Domain {
+                name: "cartpole".into(),
+                tasks: vec!["balance".into(), "swingup".into()],
+            },
+            Domain {
+                name: "reacher".into(),
+                tasks: vec!["reach_top_left".into()],
+            },
+        ];
+        let mut results = BTreeMap::new();
+        for d in &domains {
+            for task in &d.tasks {
+                for (m, method) in METHODS.iter().enumerate() {
+                    let slope = 30.0 * (m + 1) as f64;
+                    results.insert(
+                        (d.name.as_str(), task.as_str(), *method),
+                        vec![run(slope), run(slope + 5.0)],
+                    );
+                }
+            }
+        }
+        draw_curves(&path, &domains, &results, 10_000.0).unwrap();
+        let bytes = fs::read(&path).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG");
+        fs::remove_dir_all(dir).unwrap();
     }
 
     #[test]

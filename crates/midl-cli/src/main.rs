@@ -2,11 +2,12 @@
 //! config, and hands it to midl-agents; all the work is in library functions.
 //!
 //! ```text
-//! midl pretrain configs/toy.toml --set method=ump --set matching=shared --out runs/ump-0
+//! midl pretrain configs/toy.toml --set method=ump --out runs/ump-0
 //! midl pretrain --resume runs/ump-0
-//! midl pretrain configs/cartpole.toml --out runs/cartpole-midl-0
-//! midl finetune configs/cartpole.toml --set env.task=swingup --from runs/cartpole-midl-0 --out runs/ft-0
-//! midl finetune configs/cartpole.toml --set env.task=swingup --out runs/oracle-0
+//! midl pretrain configs/native.toml --set env.domain=cartpole --out runs/cartpole-midl-0
+//! midl finetune configs/native.toml --set env.domain=cartpole --set env.task=swingup \
+//!     --from runs/cartpole-midl-0 --out runs/ft-0
+//! midl finetune configs/native.toml --set method=oracle --set env.task=swingup --out runs/oracle-0
 //! midl envs list
 //! midl envs rollout --env walker --task walk --seed 0 --actions a.csv --out traj.csv
 //! ```
@@ -16,16 +17,10 @@ use std::process::ExitCode;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use midl_agents::latent::Backbone;
-use midl_agents::{resume_pretrain, run_pretrain_with, ExperimentConfig, RunControl};
+use midl_agents::{Outcome, RunConfig, RunControl, RunResult};
 
-mod latent;
-
-/// Runs go to their end with a progress line on stderr when it is a terminal.
-const PROGRESS: RunControl = RunControl {
-    stop_after: None,
-    progress: true,
-};
+mod envs;
+mod signals;
 
 /// Mutual Information Dynamics Learning: reward-free pretraining of skills and a dynamics
 /// ensemble.
@@ -38,15 +33,18 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Pretrains without rewards (Algorithm 1) as the config says and writes config.toml,
-    /// metrics.csv (as it goes), visits.csv and result.json into the output folder, and with
-    /// `checkpoint_every` > 0 a checkpoint/ folder; or continues a killed run with --resume.
+    /// Pretrains without rewards (Algorithm 1) on the domain's reward-free task as the config
+    /// says and writes config.toml, metrics.csv (as it goes), the model files and result.json
+    /// into the output folder, and with `pretrain.checkpoint_every` > 0 a checkpoint/ folder;
+    /// or continues a killed run with --resume. SIGTERM or SIGINT stops the run at the end of
+    /// its episode with a checkpoint, and midl exits with 143 or 130.
     Pretrain {
         /// The run's TOML config (e.g. configs/toy.toml); missing keys take their defaults.
         #[arg(required_unless_present = "resume")]
         config: Option<PathBuf>,
-        /// Overrides a config key with a TOML value, e.g. `--set env.action_bound=0.5` or
+        /// Overrides a config key with a TOML value, e.g. `--set env.domain=walker` or
         /// `--set 'env.winds=[[0.3,0.3],[-0.3,0.3],[-0.3,-0.3],[0.3,-0.3]]'`; may repeat.
+        /// `--set preset=NAME` picks one of the file's `[presets.NAME]` tables.
         #[arg(long = "set", value_name = "KEY=VALUE")]
         sets: Vec<String>,
         /// The folder to write into; created if missing. Nothing is written if the config is
@@ -58,18 +56,20 @@ enum Command {
         #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "sets", "out"])]
         resume: Option<PathBuf>,
     },
-    /// Finetunes on a task reward (Algorithm 2) from a pretraining folder of a `backbone =
-    /// "told"` config, or without --from trains the Oracle (TD-MPC from scratch); writes
-    /// config.toml, metrics.csv (as it goes), model.safetensors, target.safetensors and
-    /// result.json (with the final evaluation returns) into the output folder.
+    /// Finetunes on a task reward (Algorithm 2) from a pretraining folder, or trains the
+    /// Oracle (`method = "oracle"`: TD-MPC from scratch); writes config.toml, metrics.csv (as
+    /// it goes), model.safetensors, target.safetensors and result.json (with the final
+    /// evaluation returns) into the output folder. SIGTERM or SIGINT stops the run at the end
+    /// of its episode with a checkpoint, and midl exits with 143 or 130.
     Finetune {
-        /// The run's TOML config with `backbone = "told"` (e.g. configs/cartpole.toml).
+        /// The run's TOML config (e.g. configs/native.toml).
         #[arg(required_unless_present = "resume")]
         config: Option<PathBuf>,
         /// Overrides a config key with a TOML value, e.g. `--set env.task=swingup`; may repeat.
         #[arg(long = "set", value_name = "KEY=VALUE")]
         sets: Vec<String>,
-        /// The pretraining run to start from (its TOLD settings replace the config's).
+        /// The pretraining run to start from: its method and backbone settings replace the
+        /// config's.
         #[arg(long, value_name = "DIR")]
         from: Option<PathBuf>,
         /// The folder to write into; created if missing. Nothing is written if the config is
@@ -81,106 +81,103 @@ enum Command {
         #[arg(long, value_name = "DIR", conflicts_with_all = ["config", "sets", "from", "out"])]
         resume: Option<PathBuf>,
     },
-    /// Lists the DeepMind Control environments or replays actions through one (needs the
-    /// `mujoco` feature).
+    /// Lists the environment registry (every domain, its tasks and defaults) or replays
+    /// actions through a domain.
     Envs {
         #[command(subcommand)]
-        command: EnvsCommand,
-    },
-}
-
-#[derive(Debug, Subcommand)]
-enum EnvsCommand {
-    /// Lists every domain and task with its observation and action sizes.
-    List,
-    /// Replays an action sequence and writes the rewards and observations of every step.
-    Rollout {
-        /// The domain, e.g. `walker` (see `midl envs list`).
-        #[arg(long = "env", value_name = "DOMAIN")]
-        domain: String,
-        /// The task whose reward is written, e.g. `walk`.
-        #[arg(long)]
-        task: String,
-        /// Seeds the initial state (a ChaCha8 generator); required unless --init-state is given.
-        #[arg(
-            long,
-            required_unless_present = "init_state",
-            conflicts_with = "init_state"
-        )]
-        seed: Option<u64>,
-        /// Starts from this physics state instead: JSON `{"qpos": [...], "qvel": [...]}`, the
-        /// rest of the physics state reset as dm_control's reset_context leaves it. For jaco,
-        /// the brick's pose may be given apart, `"prop": {"pos": [x, y, z], "quat": [w, x, y,
-        /// z]}`, with qpos then holding the robot's 9 joints (qvel always has all 15).
-        #[arg(long, value_name = "FILE")]
-        init_state: Option<PathBuf>,
-        /// The actions: CSV without a header, one action per row, each value in [-1, 1].
-        #[arg(long, value_name = "FILE")]
-        actions: PathBuf,
-        /// The CSV to write: a header `step,reward,obs_0,...`, then one row per step. Nothing
-        /// is written if any input is bad.
-        #[arg(long, value_name = "FILE")]
-        out: PathBuf,
+        command: envs::EnvsCommand,
     },
 }
 
 fn main() -> ExitCode {
-    match run(Cli::parse()) {
+    let cli = Cli::parse();
+    // Runs go to their end with a progress line on stderr when it is a terminal, or stop with a
+    // checkpoint on SIGTERM or SIGINT.
+    let stop = match cli.command {
+        Command::Pretrain { .. } | Command::Finetune { .. } => match signals::Stop::install() {
+            Ok(stop) => Some(stop),
+            Err(err) => {
+                eprintln!("error: {err:#}");
+                return ExitCode::FAILURE;
+            }
+        },
+        Command::Envs { .. } => None,
+    };
+    let control = RunControl {
+        progress: true,
+        stop: stop.as_ref().map(signals::Stop::flag),
+        ..RunControl::default()
+    };
+    match run(cli, &control) {
         Ok(()) => ExitCode::SUCCESS,
-        Err(err) => {
-            eprintln!("error: {err:#}");
-            ExitCode::FAILURE
-        }
+        Err(err) => match stop.as_ref().and_then(|s| s.report(&err)) {
+            Some(code) => ExitCode::from(code),
+            None => {
+                eprintln!("error: {err:#}");
+                ExitCode::FAILURE
+            }
+        },
     }
 }
 
-fn run(cli: Cli) -> Result<()> {
+/// Reads and resolves a config file with its overrides.
+fn load(config: &Path, sets: &[String]) -> Result<RunConfig> {
+    let text =
+        std::fs::read_to_string(config).with_context(|| format!("reading {}", config.display()))?;
+    RunConfig::load(&text, sets).with_context(|| format!("config {}", config.display()))
+}
+
+/// The line a finished run prints; an error for a run that stopped.
+fn report(outcome: Outcome, out: &Path) -> Result<()> {
+    let Some(result) = outcome.finished() else {
+        anyhow::bail!(
+            "the run stopped before its end; continue it with --resume {}",
+            out.display()
+        );
+    };
+    eprintln!("{}; wrote {}", summary(&result), out.display());
+    Ok(())
+}
+
+/// What a finished run achieved, in one line.
+fn summary(r: &RunResult) -> String {
+    let eval = r
+        .eval_return
+        .map(|v| format!(", evaluation return {v:.1}"))
+        .unwrap_or_default();
+    let winds = r
+        .evaluation
+        .get("winds_recovered")
+        .and_then(|v| v.as_u64())
+        .map(|n| format!(", {n} of 4 winds recovered"))
+        .unwrap_or_default();
+    format!(
+        "{} {} {} on {} {} seed {}: {} steps, {} episodes in {:.1} s{eval}{winds}",
+        r.phase, r.method, r.backbone, r.domain, r.task, r.seed, r.steps, r.episodes, r.seconds
+    )
+}
+
+fn run(cli: Cli, control: &RunControl) -> Result<()> {
     match cli.command {
         Command::Pretrain {
             config,
             sets,
             out,
             resume,
-        } => {
-            let (result, out) = match (resume, config, out) {
-                (Some(dir), _, _) if dir.join("launch.json").is_file() => {
-                    return latent::resume(&dir, PROGRESS);
-                }
-                (Some(dir), _, _) => {
-                    let result = resume_pretrain(&dir, PROGRESS)
-                        .with_context(|| format!("resuming {}", dir.display()))?
-                        .context("the resumed run stopped early")?;
-                    (result, dir)
-                }
-                (None, Some(config), Some(out)) => {
-                    let text = std::fs::read_to_string(&config)
-                        .with_context(|| format!("reading {}", config.display()))?;
-                    let backbone = latent::backbone_of(&text, &sets)
-                        .with_context(|| format!("config {}", config.display()))?;
-                    if backbone == Backbone::Told {
-                        return latent::pretrain(&text, &sets, &out, PROGRESS)
-                            .with_context(|| format!("config {}", config.display()));
-                    }
-                    let cfg = ExperimentConfig::load(&text, &sets)
-                        .with_context(|| format!("config {}", config.display()))?;
-                    let result = run_pretrain_with(&cfg, &out, PROGRESS)
-                        .with_context(|| format!("pretraining into {}", out.display()))?
-                        .context("the run stopped early")?;
-                    (result, out)
-                }
-                _ => anyhow::bail!("give a config and --out, or --resume DIR"),
-            };
-            eprintln!(
-                "{} seed {}: {} steps in {:.2} s, {} of 4 winds recovered; wrote {}",
-                result.method,
-                result.seed,
-                result.steps,
-                result.seconds,
-                result.winds_recovered,
-                out.display()
-            );
-            Ok(())
-        }
+        } => match (resume, config, out) {
+            (Some(dir), _, _) => {
+                let outcome = midl_agents::resume(&dir, control)
+                    .with_context(|| format!("resuming {}", dir.display()))?;
+                report(outcome, &dir)
+            }
+            (None, Some(config), Some(out)) => {
+                let cfg = load(&config, &sets)?;
+                let outcome = midl_agents::pretrain(&cfg, &out, control)
+                    .with_context(|| format!("pretraining into {}", out.display()))?;
+                report(outcome, &out)
+            }
+            _ => anyhow::bail!("give a config and --out, or --resume DIR"),
+        },
         Command::Finetune {
             config,
             sets,
@@ -188,106 +185,19 @@ fn run(cli: Cli) -> Result<()> {
             out,
             resume,
         } => match (resume, config, out) {
-            (Some(dir), _, _) => latent::resume(&dir, PROGRESS),
+            (Some(dir), _, _) => {
+                let outcome = midl_agents::resume(&dir, control)
+                    .with_context(|| format!("resuming {}", dir.display()))?;
+                report(outcome, &dir)
+            }
             (None, Some(config), Some(out)) => {
-                let text = std::fs::read_to_string(&config)
-                    .with_context(|| format!("reading {}", config.display()))?;
-                latent::finetune(&text, &sets, from.as_deref(), &out, PROGRESS)
-                    .with_context(|| format!("config {}", config.display()))
+                let cfg = load(&config, &sets)?;
+                let outcome = midl_agents::finetune(&cfg, from.as_deref(), &out, control)
+                    .with_context(|| format!("finetuning into {}", out.display()))?;
+                report(outcome, &out)
             }
             _ => anyhow::bail!("give a config and --out, or --resume DIR"),
         },
-        Command::Envs { command } => envs(command),
+        Command::Envs { command } => envs::run(command),
     }
-}
-
-#[cfg(not(feature = "mujoco"))]
-fn envs(_: EnvsCommand) -> Result<()> {
-    anyhow::bail!(
-        "this midl was built without the `mujoco` feature, so it has no DeepMind Control \
-         environments; run `cargo xtask setup-mujoco`, then build with `--features midl-cli/mujoco`"
-    )
-}
-
-#[cfg(feature = "mujoco")]
-fn envs(command: EnvsCommand) -> Result<()> {
-    use midl_envs::mujoco;
-    match command {
-        EnvsCommand::List => {
-            print!("{}", list_text());
-            Ok(())
-        }
-        EnvsCommand::Rollout {
-            domain,
-            task,
-            seed,
-            init_state,
-            actions,
-            out,
-        } => {
-            let mut env = mujoco::make(&domain, &task)?;
-            let init = match &init_state {
-                Some(path) => Some(
-                    mujoco::InitState::from_json(&read(path)?)
-                        .with_context(|| format!("in {}", path.display()))?,
-                ),
-                None => None,
-            };
-            let actions =
-                mujoco::parse_actions_csv(&read(&actions)?, midl_envs::Env::action_dim(&env))
-                    .with_context(|| format!("in {}", actions.display()))?;
-            let trajectory = mujoco::rollout(&mut env, seed.unwrap_or(0), init.as_ref(), &actions)?;
-            write_atomically(&out, &trajectory.to_csv())?;
-            eprintln!(
-                "{domain} {task}: {} steps, return {:.6}; wrote {}",
-                trajectory.rewards.len(),
-                trajectory.rewards.iter().sum::<f64>(),
-                out.display()
-            );
-            Ok(())
-        }
-    }
-}
-
-/// The table `midl envs list` prints: one row per domain and task.
-#[cfg(feature = "mujoco")]
-fn list_text() -> String {
-    let domains = midl_envs::mujoco::domains();
-    let width = domains
-        .iter()
-        .flat_map(|d| d.tasks.iter().map(|t| t.len()))
-        .chain(["task".len()])
-        .max()
-        .unwrap_or(4);
-    let mut text = format!("domain     {:<width$} obs  action  steps\n", "task");
-    for info in domains {
-        for task in info.tasks {
-            text.push_str(&format!(
-                "{:<10} {:<width$} {:>3}  {:>6}  {:>5}\n",
-                info.name,
-                task,
-                info.obs_dim,
-                info.action_dim,
-                info.episode_steps()
-            ));
-        }
-    }
-    text
-}
-
-#[cfg(feature = "mujoco")]
-fn read(path: &Path) -> Result<String> {
-    std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))
-}
-
-/// Writes `text` to a temporary file beside `path`, then renames it, so that a failure
-/// leaves no partial file.
-#[cfg_attr(not(feature = "mujoco"), allow(dead_code))]
-fn write_atomically(path: &Path, text: &str) -> Result<()> {
-    let name = path
-        .file_name()
-        .with_context(|| format!("{} names no file", path.display()))?;
-    let tmp = path.with_file_name(format!(".{}.partial", name.to_string_lossy()));
-    std::fs::write(&tmp, text).with_context(|| format!("writing {}", path.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))
 }

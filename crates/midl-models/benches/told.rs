@@ -1,26 +1,22 @@
-//! TOLD's benchmark cases at the shapes of the shared PyTorch anchor (`torch_anchor.py`, which
-//! takes them from MIDL's Table 9): observations 24, actions 6, latent 50, encoder 256, MLPs
-//! 1024, gate 256, batch 512, horizon 5.
+//! TOLD's benchmark cases at MIDL's Table 9 shapes, as the PyTorch reference
+//! (`bench/torch_told.py` in the repository) times them: observations 24, actions 6, latent 50,
+//! encoder 256, MLPs 1024, gate 256, batch 512, horizon 5.
 //!
-//! Criterion group `told`, with the anchor's case names:
+//! Criterion group `told`, with the reference's case names:
 //!
 //! - `told_update`: one TD-MPC update ([`Told::update`]) with a single dynamics model;
 //! - `ensemble_update`: the same with 4 latent dynamics members and the gate, `skill`
-//!   matching, each quarter of the batch from one skill (the anchor's "row i of quarter k
-//!   uses expert k");
+//!   matching, each quarter of the batch from one skill (member k rolls out quarter k);
 //! - `mppi_plan`: one plan call of midl-plan's [`Mppi`] from an encoded observation on the
 //!   gated 4-member mixture (6 iterations, 512 sequences of which 24 follow the policy,
-//!   horizon 5, 64 elites, temperature 0.5), the encoding included, as the anchor's `plan`;
+//!   horizon 5, 64 elites, temperature 0.5), the encoding included;
 //! - `mppi_plan_single`: the same on the single dynamics model of `told_update`.
-//!
-//! Differences from the anchor's update that cost time: none of substance. The anchor EMAs the
-//! target encoder and Qs every update, this model every second one (paper Table 9); the anchor
-//! has no logit penalty on the gate (a `(2560, 4)` square here).
 //!
 //! `MIDL_THREADS` (default 1) sets the threads of the [`Exec`] handed to the model
 //! ([`Told::set_exec`]), `MIDL_ISA` (`avx512`, `avx2` or `portable`; default the widest the CPU
-//! has) the instruction set of midl's kernels. Before a case is timed, the bench checks that its second call
-//! allocates nothing on the calling thread (with one thread; with more it reports the count).
+//! has) the instruction set of midl's kernels. Before a case is timed, the bench checks that
+//! its second call allocates nothing on the calling thread (with one thread; with more it
+//! reports the count).
 
 use std::hint::black_box;
 use std::time::Duration;
@@ -29,7 +25,9 @@ use criterion::{criterion_group, criterion_main, Criterion};
 use midl_core::alloc_count::{self, Counting};
 use midl_core::rng::{fill_normal, uniform, Seeds};
 use midl_core::{Exec, Isa};
-use midl_models::{SequenceBatch, Told, ToldConfig, WorldModel};
+use midl_models::{
+    EnsembleConfig, MatchingConfig, MatchingSettings, SequenceBatch, Told, ToldConfig,
+};
 use midl_plan::{Mode, Mppi, MppiConfig, Planner};
 
 const OBS_DIM: usize = 24;
@@ -80,7 +78,7 @@ fn exec() -> Exec {
     exec
 }
 
-/// The anchor's batch: standard normal observations, uniform actions in [-1, 1], standard
+/// The reference's batch: standard normal observations, uniform actions in [-1, 1], standard
 /// normal rewards; sequence `i` from skill `i / (B / 4)` (for the ensemble).
 fn batch() -> SequenceBatch {
     let mut rng = Seeds::new(0).fork("data", 0);
@@ -99,6 +97,27 @@ fn batch() -> SequenceBatch {
     b
 }
 
+/// The paper's TOLD ([`ToldConfig::paper`], [`EnsembleConfig::told`]) with `members` latent
+/// members and `skill` matching, running as `exec` says.
+fn paper_told(members: usize, exec: Exec) -> Told {
+    let ensemble = EnsembleConfig {
+        num_members: members,
+        ..EnsembleConfig::told()
+    };
+    let mut told = Told::new(
+        &ToldConfig::paper(),
+        &ensemble,
+        MatchingConfig::Skill,
+        &MatchingSettings::default(),
+        OBS_DIM,
+        ACTION_DIM,
+        &Seeds::new(0),
+    )
+    .expect("paper config");
+    told.set_exec(exec);
+    told
+}
+
 fn bench_told(c: &mut Criterion) {
     let exec = exec();
     let mut group = c.benchmark_group("told");
@@ -111,12 +130,7 @@ fn bench_told(c: &mut Criterion) {
         if members == 1 {
             data.skills.fill(0);
         }
-        let cfg = ToldConfig {
-            num_members: members,
-            ..ToldConfig::paper()
-        };
-        let mut told = Told::new(&cfg, OBS_DIM, ACTION_DIM, &Seeds::new(0)).expect("paper config");
-        told.set_exec(exec);
+        let mut told = paper_told(members, exec);
         let mut rng = Seeds::new(0).fork("noise", 0);
         let mut update = || told.update(&data, &mut rng).expect("finite losses");
         assert_steady(case, exec, &mut update);
@@ -124,7 +138,7 @@ fn bench_told(c: &mut Criterion) {
     }
 
     // Planning: 488 Gaussian sequences plus int(mixture_coef · 488) = 24 policy sequences,
-    // 512 in all, as the anchor's MPPI_SAMPLES and MPPI_PI_TRAJS.
+    // 512 in all, as the reference's GAUSSIAN and PI_TRAJS.
     let mppi_cfg = MppiConfig {
         num_samples: 488,
         mixture_coef: 24.5 / 488.0,
@@ -137,19 +151,15 @@ fn bench_told(c: &mut Criterion) {
         obs[(0, j)] = midl_core::rng::standard_normal(&mut rng);
     }
     for (case, members) in [("mppi_plan", N_EXPERTS), ("mppi_plan_single", 1)] {
-        let cfg = ToldConfig {
-            num_members: members,
-            ..ToldConfig::paper()
-        };
-        let mut told = Told::new(&cfg, OBS_DIM, ACTION_DIM, &Seeds::new(0)).expect("paper config");
-        told.set_exec(exec);
-        let mut mppi = Mppi::new(mppi_cfg.clone(), cfg.latent_dim, ACTION_DIM).expect("config");
-        let mut z = midl_core::Mat::zeros(1, cfg.latent_dim);
-        let mut state = vec![0.0f32; cfg.latent_dim];
+        let mut told = paper_told(members, exec);
+        let latent = told.latent_dim();
+        let mut mppi = Mppi::new(mppi_cfg.clone(), latent, ACTION_DIM).expect("config");
+        let mut z = midl_core::Mat::zeros(1, latent);
+        let mut state = vec![0.0f32; latent];
         let mut action = vec![0.0f32; ACTION_DIM];
         let mut rng = Seeds::new(0).fork("plan", 0);
         let mut plan = || {
-            // The first call of an episode, as the anchor's (no warm start).
+            // The first call of an episode, as the reference's (no warm start).
             mppi.reset();
             told.encode(obs.as_ref(), z.as_mut());
             for (j, s) in state.iter_mut().enumerate() {

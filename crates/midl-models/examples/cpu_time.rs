@@ -17,7 +17,9 @@ use midl_core::nn::{Init, Mlp, MlpConfig, MlpWorkspace};
 use midl_core::optim::{Adam, AdamConfig};
 use midl_core::rng::{fill_normal, uniform, Seeds};
 use midl_core::{Exec, Mat, ParamStore, Tape, Var};
-use midl_models::{SequenceBatch, Told, ToldConfig, WorldModel};
+use midl_models::{
+    EnsembleConfig, MatchingConfig, MatchingSettings, SequenceBatch, Told, ToldConfig,
+};
 use midl_plan::{Mode, Mppi, MppiConfig, Planner};
 use std::time::Instant;
 
@@ -31,6 +33,27 @@ fn cpu_ns() -> u64 {
         }
     }
     t
+}
+
+/// The paper's TOLD ([`ToldConfig::paper`], [`EnsembleConfig::told`]) with `members` latent
+/// members and `skill` matching, as `benches/told.rs` builds it, running as `exec` says.
+fn paper_told(members: usize, obs_dim: usize, action_dim: usize, exec: Exec) -> Told {
+    let ensemble = EnsembleConfig {
+        num_members: members,
+        ..EnsembleConfig::told()
+    };
+    let mut told = Told::new(
+        &ToldConfig::paper(),
+        &ensemble,
+        MatchingConfig::Skill,
+        &MatchingSettings::default(),
+        obs_dim,
+        action_dim,
+        &Seeds::new(0),
+    )
+    .unwrap();
+    told.set_exec(exec);
+    told
 }
 
 /// A `(r, c)` matrix of standard normal draws.
@@ -207,12 +230,7 @@ fn main() {
         if members == 1 {
             data.skills.fill(0);
         }
-        let cfg = ToldConfig {
-            num_members: members,
-            ..ToldConfig::paper()
-        };
-        let mut told = Told::new(&cfg, od, ad, &Seeds::new(0)).unwrap();
-        told.set_exec(exec);
+        let mut told = paper_told(members, od, ad, exec);
         let mut rng = Seeds::new(0).fork("noise", 0);
         time(case, 7, || {
             told.update(&data, &mut rng).unwrap();
@@ -233,15 +251,11 @@ fn main() {
         if !want(case) {
             continue;
         }
-        let cfg = ToldConfig {
-            num_members: members,
-            ..ToldConfig::paper()
-        };
-        let mut told = Told::new(&cfg, od, ad, &Seeds::new(0)).unwrap();
-        told.set_exec(exec);
-        let mut mppi = Mppi::new(mppi_cfg.clone(), cfg.latent_dim, ad).unwrap();
-        let mut z = Mat::zeros(1, cfg.latent_dim);
-        let mut state = vec![0.0f32; cfg.latent_dim];
+        let mut told = paper_told(members, od, ad, exec);
+        let latent = told.latent_dim();
+        let mut mppi = Mppi::new(mppi_cfg.clone(), latent, ad).unwrap();
+        let mut z = Mat::zeros(1, latent);
+        let mut state = vec![0.0f32; latent];
         let mut action = vec![0.0f32; ad];
         let mut rng = Seeds::new(0).fork("plan", 0);
         time(case, 7, || {
