@@ -220,6 +220,11 @@ fn no_damaged_checkpoint_loads_and_none_panics() {
                 }
             };
             prop_assume!(new != bytes);
+            // The manifest is checked by what it says: without its final newline it says the
+            // same, and loads.
+            prop_assume!(
+                FILES[file] != "manifest.json" || new.trim_ascii_end() != bytes.trim_ascii_end()
+            );
             std::fs::write(&path, &new).unwrap();
             let outcome = std::panic::catch_unwind(|| resume(&work, &RunControl::default()));
             let result = outcome.map_err(|_| TestCaseError::fail("resume panicked"))?;
