@@ -275,8 +275,8 @@ impl Default for FinetuneConfig {
 pub struct RunConfig {
     /// The run's seed; every random stream is forked from it by name. Default 0.
     pub seed: u64,
-    /// Threads for midl-core's products and element-wise passes; at least 1. Default 1, with
-    /// which a run is reproducible bit for bit.
+    /// Threads for midl-core's products, element-wise passes and optimiser steps; at least 1.
+    /// Default 1. A run gives the same bits with any count.
     pub threads: usize,
     /// A method of the method table ([`crate::methods`]). Default `midl`.
     pub method: String,

@@ -1,11 +1,13 @@
 //! The kind of CPU a run computes on, as its checkpoints record it.
 //!
-//! midl's products take a different code path by instruction set (midl-core's own AVX-512
-//! kernel where the CPU has AVX-512F, faer's elsewhere, and element-wise passes for AVX-512,
-//! AVX2 or neither), and the paths need not round alike. A run resumed on another kind of CPU
-//! (a requeued cluster job landing on another node) may then no longer end with the bytes of a
-//! run never interrupted. So a checkpoint keeps the kinds its run has computed on, and a
-//! resume on another kind says so on stderr and in `result.json` (`cpu_note`).
+//! midl-core's products and element-wise passes give the same bits on every instruction set
+//! (its kernels for AVX-512, AVX2 and portable code each sum in one order), but not all of a
+//! run's arithmetic is midl's own: some ops call the C library's math functions (`ln`, `powf`,
+//! every `f64` op), MuJoCo's physics is compiled C, and both may pick their code by CPU. A run
+//! resumed on another kind of CPU (a requeued cluster job landing on another node) may then no
+//! longer end with the bytes of a run never interrupted. So a checkpoint keeps the kinds its
+//! run has computed on, and a resume on another kind says so on stderr and in `result.json`
+//! (`cpu_note`).
 
 use serde::{Deserialize, Serialize};
 
@@ -14,8 +16,8 @@ use serde::{Deserialize, Serialize};
 pub struct CpuKind {
     /// The `model name` of `/proc/cpuinfo` (`unknown` where there is none).
     pub model: String,
-    /// The product path: `avx512f` (midl-core's own kernel), `avx2` (faer's, with AVX2 and
-    /// FMA) or `generic`.
+    /// The widest instruction set midl-core's kernels run on it: `avx512f`, `avx2` (with FMA)
+    /// or `generic`.
     pub kernel: String,
 }
 
@@ -88,9 +90,9 @@ pub fn note(kinds: &[CpuKind]) -> Option<String> {
 pub(crate) fn warn_if_moved(kinds: &[CpuKind]) {
     if let [.., before, now] = kinds {
         eprintln!(
-            "warning: resuming on {now}, from a checkpoint written on {before}: the products \
-             may round differently, so the run may not end with the bytes of a run on one kind \
-             of CPU"
+            "warning: resuming on {now}, from a checkpoint written on {before}: the C library's \
+             math functions may round differently there, so the run may not end with the bytes \
+             of a run on one kind of CPU"
         );
     }
 }

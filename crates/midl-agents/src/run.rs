@@ -112,8 +112,8 @@ pub struct RunResult {
     /// Threads midl-core used.
     pub threads: usize,
     /// Set when the run was resumed on another kind of CPU than it started on, saying which
-    /// ([`crate::cpu::note`]): the products may round differently there, so its numbers may
-    /// differ from those of a run on one kind of CPU. Absent otherwise.
+    /// ([`crate::cpu::note`]): the C library's math functions may round differently there, so
+    /// its numbers may differ from those of a run on one kind of CPU. Absent otherwise.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub cpu_note: Option<String>,
     /// The domain evaluation's fields ([`crate::evaluate`]; the toy's winds).

@@ -183,8 +183,8 @@ fn estimate(
         Phase::Finetune => "finetune",
     };
     let members = get("ensemble.num_members").max(1.0);
-    let batch =
-        get(&format!("{section}.batch_size")).max(get(&format!("{section}.agent_batch_size")));
+    let model_batch = get(&format!("{section}.batch_size"));
+    let agent_batch = get(&format!("{section}.agent_batch_size"));
     let horizon = get("told.horizon").max(1.0);
     let skills = all
         .iter()
@@ -198,8 +198,10 @@ fn estimate(
     // The sections whose networks this run builds.
     let reward = format!("reward_settings.{}.", config.method);
     let told = config.backbone == crate::config::BackboneKind::Told;
+    let state = config.backbone == crate::config::BackboneKind::State;
     let active = |key: &str| {
-        key.starts_with("ensemble.")
+        (state && key.starts_with("ensemble.member."))
+            || ((state || told) && key.starts_with("ensemble.gate."))
             || (told && key.starts_with("told."))
             || key.starts_with("agent.")
             || key.starts_with(&reward)
@@ -210,7 +212,9 @@ fn estimate(
         .filter(|(k, _)| active(k) && WIDTHS.contains(&name(k)))
     {
         let w = *v as f64;
-        let copies = if key.starts_with("ensemble.") || key.starts_with("told.") {
+        let model = key.starts_with("ensemble.") || key.starts_with("told.");
+        let batch = if model { model_batch } else { agent_batch };
+        let copies = if model {
             members
         } else if key.starts_with("reward_settings.disagreement.") {
             get("reward_settings.disagreement.num_models").max(1.0)

@@ -47,12 +47,15 @@
 //! episode and keeps the best). Evaluation acts with the actor's mean.
 //!
 //! All randomness comes from the run's seed through named streams ([`Streams::NAMES`]), so a
-//! run is a function of its config; with one thread it is reproducible bit for bit.
+//! run is a function of its config, reproducible bit for bit. The config's `threads` become one
+//! [`Exec`] that the loop hands to everything that computes: the backbone, the DDPG agent and
+//! the intrinsic reward. Neither the thread count nor the CPU's instruction set changes the
+//! bits, and two runs in one process never change each other.
 
 use std::time::Instant;
 
 use midl_core::rng::{below, uniform, unit_f64, Rng, Seeds};
-use midl_core::Mat;
+use midl_core::{Exec, Mat};
 use midl_envs::Env;
 use midl_models::{
     Backbone, Batch, FinetuneSkill, IntrinsicReward, NoModel, SequenceBatch, SkillPrior,
@@ -420,6 +423,8 @@ pub fn build_backbone(
 pub struct Trainer {
     pub(crate) phase: Phase,
     pub(crate) config: RunConfig,
+    /// How the backbone, the agent and the reward compute (the config's `threads`).
+    exec: Exec,
     pub(crate) method: &'static Method,
     pub(crate) settings: PhaseSettings,
     pub(crate) env: Box<dyn Env>,
@@ -725,6 +730,7 @@ impl Trainer {
         let mut trainer = Trainer {
             phase,
             config: config.clone(),
+            exec: Exec::SEQ,
             method,
             settings,
             env,
@@ -787,6 +793,7 @@ impl Trainer {
             checkpointed_at: 0,
             cpus: vec![crate::cpu::CpuKind::current()],
         };
+        trainer.set_exec(Exec::new(config.threads));
         trainer.begin_episode()?;
         Ok(trainer)
     }
@@ -864,6 +871,26 @@ impl Trainer {
     /// The config the run was built from.
     pub fn config(&self) -> &RunConfig {
         &self.config
+    }
+
+    /// How the backbone, the agent and the reward compute: the config's `threads` on the
+    /// widest instruction set of this CPU unless [`set_exec`](Self::set_exec) said otherwise.
+    pub fn exec(&self) -> Exec {
+        self.exec
+    }
+
+    /// Hands `exec` to the backbone, the agent and the reward, for every step from now on. The
+    /// values do not depend on it: a run gives the same bits on any thread count and
+    /// instruction set.
+    pub fn set_exec(&mut self, exec: Exec) {
+        self.exec = exec;
+        self.backbone.set_exec(exec);
+        if let Some(agent) = &mut self.agent {
+            agent.set_exec(exec);
+        }
+        if let Some(reward) = &mut self.reward {
+            reward.set_exec(exec);
+        }
     }
 
     /// The replay.

@@ -336,9 +336,8 @@ fn random_and_oracle_seeds(extra: &[&str], name: &str) -> (f64, Vec<f64>) {
 fn the_oracle_learns_to_balance_the_cartpole() {
     // TD-MPC from scratch on cart-pole balance (1000-step episodes, action repeat 8): after
     // 8000 environment steps (the first 1000 random) its planner without noise must hold the
-    // pole clearly better than random actions do (about 260). Returns vary between seeds and
-    // with the products' rounding, so the test asserts the mean of three seeds with a wide
-    // margin.
+    // pole clearly better than random actions do (about 260). Returns vary between seeds, so
+    // the test asserts the mean of three seeds with a wide margin.
     let extra = [
         "env.task=balance",
         "finetune.steps=8000",
@@ -357,14 +356,16 @@ fn the_oracle_learns_to_balance_the_cartpole() {
 #[test]
 fn the_oracle_swings_the_cartpole_up() {
     // Swing-up with two TOLD updates per agent step, as `cargo xtask reproduce native`
-    // finetunes: after 10000 environment steps (the first 1000 random) the planner without
+    // finetunes: after 15000 environment steps (the first 1000 random) the planner without
     // noise must bring the pole up and keep it there for much of the episode. A return near
-    // 850 is the pole held upright from early on; random actions earn about 115. Seeds differ
-    // by CPU kind (the products' rounding), from 462 to 833 per seed: the test asks for two of
-    // three seeds above 600 and a mean well above random.
+    // 850 is the pole held upright from early on; random actions earn about 115. Seeds 0-2
+    // give 825, 853, 833, the same on every instruction set; at 10000 steps 506, 553, 789:
+    // not every seed has learnt the swing by then, so a test there would hinge on the
+    // rounding of one build. The test asks for two of three seeds above 600 and a mean well
+    // above random.
     let extra = [
         "env.task=swingup",
-        "finetune.steps=10000",
+        "finetune.steps=15000",
         "finetune.updates=2",
     ];
     let (random, learned) = random_and_oracle_seeds(&extra, "oracle-swingup");

@@ -13,11 +13,16 @@
 //! - [`alloc_count`]: counting allocations, for the tests that show a hot loop allocates nothing.
 //!
 //! Everything is generic over [`Float`] (`f32` for training, `f64` for gradient checks).
+//! Parallelism is an argument, not a setting: the objects that do the work carry an [`Exec`]
+//! (a [`Tape`], an [`nn::MlpWorkspace`], an [`optim::Adam`]), and [`gemm::matmul`] takes one.
+//! It names the threads and the instruction set ([`Isa`]) of the kernels; neither changes the
+//! bits, so a run gives the same numbers on one thread or two, on AVX2 or AVX-512 CPUs.
 
 pub mod alloc_count;
 pub mod checkpoint;
 pub mod dist;
 mod error;
+mod exec;
 mod float;
 pub mod gemm;
 pub mod kernels;
@@ -28,11 +33,10 @@ mod param;
 pub mod rng;
 pub mod snapshot;
 mod tape;
-mod threads;
 
 pub use error::{Error, Result};
-pub use faer::{Mat, MatMut, MatRef, Par};
+pub use exec::{Exec, Isa};
+pub use faer::{Mat, MatMut, MatRef};
 pub use float::Float;
 pub use param::{ParamId, ParamStore};
 pub use tape::{Tape, Var};
-pub use threads::{par, set_threads, threads};

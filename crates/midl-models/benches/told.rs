@@ -12,9 +12,11 @@
 //!   horizon 5, 64 elites, temperature 0.5), the encoding included;
 //! - `mppi_plan_single`: the same on the single dynamics model of `told_update`.
 //!
-//! `MIDL_THREADS` (default 1) sets the threads faer may use. Before a case is timed, the bench
-//! checks that its second call allocates nothing on the calling thread (with one thread; with
-//! more it reports the count, faer's thread pool allocates job records).
+//! `MIDL_THREADS` (default 1) sets the threads of the [`Exec`] handed to the model
+//! ([`Told::set_exec`]), `MIDL_ISA` (`avx512`, `avx2` or `portable`; default the widest the CPU
+//! has) the instruction set of midl's kernels. Before a case is timed, the bench checks that
+//! its second call allocates nothing on the calling thread (with one thread; with more it
+//! reports the count).
 
 use std::hint::black_box;
 use std::time::Duration;
@@ -22,6 +24,7 @@ use std::time::Duration;
 use criterion::{criterion_group, criterion_main, Criterion};
 use midl_core::alloc_count::{self, Counting};
 use midl_core::rng::{fill_normal, uniform, Seeds};
+use midl_core::{Exec, Isa};
 use midl_models::{
     EnsembleConfig, MatchingConfig, MatchingSettings, SequenceBatch, Told, ToldConfig,
 };
@@ -39,27 +42,40 @@ static GLOBAL: Counting = Counting;
 /// Calls `f` twice and panics if the second call allocates on this thread (with one thread;
 /// with more, prints the count).
 #[track_caller]
-fn assert_steady<R>(case: &str, mut f: impl FnMut() -> R) {
+fn assert_steady<R>(case: &str, exec: Exec, mut f: impl FnMut() -> R) {
     black_box(f());
     let ((), n) = alloc_count::on_this_thread(|| {
         black_box(f());
     });
-    if midl_core::threads() == 1 {
+    if exec.threads() == 1 {
         assert_eq!(n, 0, "{case}: the second call allocated {n} times");
     } else if n > 0 {
         eprintln!(
             "{case}: {n} allocations per call with {} threads",
-            midl_core::threads()
+            exec.threads()
         );
     }
 }
 
-/// Threads from `MIDL_THREADS`, 1 when unset.
-fn threads() -> usize {
-    std::env::var("MIDL_THREADS")
+/// Threads from `MIDL_THREADS` (1 when unset) and the kernels' instruction set from `MIDL_ISA`
+/// (`avx512`, `avx2` or `portable`; the widest this CPU has when unset).
+fn exec() -> Exec {
+    let threads = std::env::var("MIDL_THREADS")
         .ok()
         .and_then(|s| s.parse().ok())
-        .unwrap_or(1)
+        .unwrap_or(1);
+    let exec = Exec::new(threads);
+    let exec = match std::env::var("MIDL_ISA") {
+        Ok(name) => {
+            let isa = Isa::from_name(&name)
+                .unwrap_or_else(|| panic!("MIDL_ISA={name}: expected avx512, avx2 or portable"));
+            exec.with_isa(isa)
+                .unwrap_or_else(|e| panic!("MIDL_ISA={name}: {e}"))
+        }
+        Err(_) => exec,
+    };
+    eprintln!("{} thread(s), {} kernels", exec.threads(), exec.isa());
+    exec
 }
 
 /// The reference's batch: standard normal observations, uniform actions in [-1, 1], standard
@@ -82,13 +98,13 @@ fn batch() -> SequenceBatch {
 }
 
 /// The paper's TOLD ([`ToldConfig::paper`], [`EnsembleConfig::told`]) with `members` latent
-/// members and `skill` matching.
-fn paper_told(members: usize) -> Told {
+/// members and `skill` matching, running as `exec` says.
+fn paper_told(members: usize, exec: Exec) -> Told {
     let ensemble = EnsembleConfig {
         num_members: members,
         ..EnsembleConfig::told()
     };
-    Told::new(
+    let mut told = Told::new(
         &ToldConfig::paper(),
         &ensemble,
         MatchingConfig::Skill,
@@ -97,11 +113,13 @@ fn paper_told(members: usize) -> Told {
         ACTION_DIM,
         &Seeds::new(0),
     )
-    .expect("paper config")
+    .expect("paper config");
+    told.set_exec(exec);
+    told
 }
 
 fn bench_told(c: &mut Criterion) {
-    midl_core::set_threads(threads());
+    let exec = exec();
     let mut group = c.benchmark_group("told");
     group
         .sample_size(10)
@@ -112,10 +130,10 @@ fn bench_told(c: &mut Criterion) {
         if members == 1 {
             data.skills.fill(0);
         }
-        let mut told = paper_told(members);
+        let mut told = paper_told(members, exec);
         let mut rng = Seeds::new(0).fork("noise", 0);
         let mut update = || told.update(&data, &mut rng).expect("finite losses");
-        assert_steady(case, &mut update);
+        assert_steady(case, exec, &mut update);
         group.bench_function(case, |b| b.iter(&mut update));
     }
 
@@ -133,7 +151,7 @@ fn bench_told(c: &mut Criterion) {
         obs[(0, j)] = midl_core::rng::standard_normal(&mut rng);
     }
     for (case, members) in [("mppi_plan", N_EXPERTS), ("mppi_plan_single", 1)] {
-        let mut told = paper_told(members);
+        let mut told = paper_told(members, exec);
         let latent = told.latent_dim();
         let mut mppi = Mppi::new(mppi_cfg.clone(), latent, ACTION_DIM).expect("config");
         let mut z = midl_core::Mat::zeros(1, latent);
@@ -151,7 +169,7 @@ fn bench_told(c: &mut Criterion) {
                 .expect("a plan");
             action[0]
         };
-        assert_steady(case, &mut plan);
+        assert_steady(case, exec, &mut plan);
         group.bench_function(case, |b| b.iter(&mut plan));
     }
     group.finish();

@@ -13,7 +13,7 @@
 
 use midl_core::rng::Seeds;
 use midl_core::snapshot::{Snapshot, SnapshotError};
-use midl_core::{MatMut, MatRef, ParamStore};
+use midl_core::{Exec, MatMut, MatRef, ParamStore};
 use midl_plan::Rollout;
 use rand::RngCore;
 
@@ -141,6 +141,11 @@ pub trait Backbone: Rollout + Send + std::fmt::Debug {
     /// phase whose rate differs from the one it was built with (paper Table 9: 1e-4 in
     /// pretraining, 1e-3 in finetuning).
     fn set_learning_rate(&mut self, lr: f64);
+
+    /// How every update, encoding, rollout step and score runs from now on: handed to each
+    /// tape, workspace and optimiser of the backbone. One thread on the widest instruction set
+    /// unless set; the values do not depend on it.
+    fn set_exec(&mut self, exec: Exec);
 
     /// The parameter stores by file name (`model`, and TOLD's `target`): what a finished run
     /// writes as `{name}.safetensors` and a finetuning run loads.

@@ -3,7 +3,7 @@
 //! reward's own representation; a run with `backbone = "none"` trains those alone.
 
 use midl_core::snapshot::{Snapshot, SnapshotError};
-use midl_core::{MatMut, MatRef, ParamStore};
+use midl_core::{Exec, MatMut, MatRef, ParamStore};
 use midl_plan::Rollout;
 use rand::RngCore;
 
@@ -95,6 +95,8 @@ impl Backbone for NoModel {
     }
 
     fn set_learning_rate(&mut self, _: f64) {}
+
+    fn set_exec(&mut self, _: Exec) {}
 
     fn stores(&self) -> Vec<(&'static str, &ParamStore<f32>)> {
         Vec::new()

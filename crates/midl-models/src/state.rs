@@ -3,7 +3,7 @@
 
 use midl_core::rng::Seeds;
 use midl_core::snapshot::{Snapshot, SnapshotError};
-use midl_core::{Mat, MatMut, MatRef, ParamStore};
+use midl_core::{Exec, Mat, MatMut, MatRef, ParamStore};
 use midl_plan::Rollout;
 use rand::RngCore;
 
@@ -171,6 +171,11 @@ impl Backbone for StateBackbone {
         for opt in self.trainer.optimisers_mut() {
             opt.set_lr(lr);
         }
+    }
+
+    fn set_exec(&mut self, exec: Exec) {
+        // The trainer's tape and optimisers follow the ensemble's (`Ensemble::exec`).
+        self.ensemble.set_exec(exec);
     }
 
     fn stores(&self) -> Vec<(&'static str, &ParamStore<f32>)> {

@@ -4,7 +4,7 @@
 use midl_core::nn::{Activation, Mlp};
 use midl_core::rng::Seeds;
 use midl_core::snapshot::{Snapshot, SnapshotError};
-use midl_core::{Float, Mat, MatRef, ParamStore, Tape, Var};
+use midl_core::{Exec, Float, Mat, MatRef, ParamStore, Tape, Var};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
@@ -250,6 +250,11 @@ impl<T: Float> IntrinsicReward<T> for Aps<T> {
 
     fn name(&self) -> &'static str {
         "aps"
+    }
+
+    fn set_exec(&mut self, exec: Exec) {
+        self.learner.set_exec(exec);
+        self.pbe.set_exec(exec);
     }
 
     fn skills(&self) -> Option<SkillSpace> {

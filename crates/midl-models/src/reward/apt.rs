@@ -4,7 +4,7 @@
 use midl_core::nn::{Activation, Mlp};
 use midl_core::rng::Seeds;
 use midl_core::snapshot::{Snapshot, SnapshotError};
-use midl_core::{Float, Mat, ParamStore, Tape, Var};
+use midl_core::{Exec, Float, Mat, ParamStore, Tape, Var};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
@@ -152,6 +152,7 @@ impl<T: Float> Apt<T> {
             &mut self.pre,
             &mut self.stats,
             &mut self.rep,
+            self.learner.exec,
         );
         self.pbe.reward(self.rep.as_ref(), learn, out);
         check_out(out, "APT")
@@ -183,6 +184,11 @@ impl<T: Float> IntrinsicReward<T> for Apt<T> {
 
     fn name(&self) -> &'static str {
         "apt"
+    }
+
+    fn set_exec(&mut self, exec: Exec) {
+        self.learner.set_exec(exec);
+        self.pbe.set_exec(exec);
     }
 
     fn snapshot(&self) -> Snapshot {

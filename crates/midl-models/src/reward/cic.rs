@@ -5,7 +5,7 @@
 use midl_core::nn::{Activation, Mlp};
 use midl_core::rng::Seeds;
 use midl_core::snapshot::{Snapshot, SnapshotError};
-use midl_core::{Float, Mat, ParamStore, Tape, Var};
+use midl_core::{Exec, Float, Mat, ParamStore, Tape, Var};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
@@ -225,6 +225,11 @@ impl<T: Float> IntrinsicReward<T> for Cic<T> {
 
     fn name(&self) -> &'static str {
         "cic"
+    }
+
+    fn set_exec(&mut self, exec: Exec) {
+        self.learner.set_exec(exec);
+        self.pbe.set_exec(exec);
     }
 
     fn skills(&self) -> Option<SkillSpace> {

@@ -5,7 +5,7 @@ use midl_core::dist::log_softmax_values;
 use midl_core::nn::{Activation, Mlp};
 use midl_core::rng::Seeds;
 use midl_core::snapshot::{Snapshot, SnapshotError};
-use midl_core::{Float, Mat, MatRef, ParamStore, Tape, Var};
+use midl_core::{Exec, Float, Mat, MatRef, ParamStore, Tape, Var};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
@@ -179,6 +179,10 @@ impl<T: Float> IntrinsicReward<T> for Diayn<T> {
 
     fn name(&self) -> &'static str {
         "diayn"
+    }
+
+    fn set_exec(&mut self, exec: Exec) {
+        self.learner.set_exec(exec);
     }
 
     fn skills(&self) -> Option<SkillSpace> {

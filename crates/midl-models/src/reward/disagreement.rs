@@ -7,7 +7,7 @@ use midl_core::nn::Activation;
 use midl_core::optim::{Adam, AdamConfig};
 use midl_core::rng::Seeds;
 use midl_core::snapshot::{Snapshot, SnapshotError};
-use midl_core::{Float, Tape};
+use midl_core::{Exec, Float, Tape};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
@@ -253,6 +253,12 @@ impl<T: Float> IntrinsicReward<T> for Disagreement<T> {
 
     fn name(&self) -> &'static str {
         "disagreement"
+    }
+
+    fn set_exec(&mut self, exec: Exec) {
+        self.ensemble.set_exec(exec);
+        self.adam.set_exec(exec);
+        self.tape.set_exec(exec);
     }
 
     fn learned_winds(&self) -> Option<Vec<[f64; 2]>> {

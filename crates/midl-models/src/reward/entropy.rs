@@ -4,7 +4,7 @@
 
 use faer::Accum;
 use midl_core::gemm::matmul;
-use midl_core::{Float, Mat, MatRef};
+use midl_core::{Exec, Float, Mat, MatRef};
 use serde::{Deserialize, Serialize};
 
 use super::check_positive;
@@ -142,6 +142,7 @@ pub struct ParticleEntropy {
     norms: Vec<f32>,
     column: Vec<f32>,
     knn: Vec<f64>,
+    exec: Exec,
 }
 
 impl ParticleEntropy {
@@ -155,7 +156,14 @@ impl ParticleEntropy {
             norms: Vec::new(),
             column: Vec::new(),
             knn: Vec::new(),
+            exec: Exec::SEQ,
         }
+    }
+
+    /// How the Gram matrix's product runs from now on (one thread unless set; the values do
+    /// not depend on it).
+    pub fn set_exec(&mut self, exec: Exec) {
+        self.exec = exec;
     }
 
     /// The running statistics.
@@ -194,7 +202,7 @@ impl ParticleEntropy {
             self.centred.as_ref(),
             self.centred.as_ref().transpose(),
             1.0,
-            midl_core::par(),
+            self.exec,
         );
         self.norms.resize(n, 0.0);
         for (i, v) in self.norms.iter_mut().enumerate() {

@@ -4,7 +4,7 @@
 use midl_core::nn::{Activation, Mlp};
 use midl_core::rng::Seeds;
 use midl_core::snapshot::{Snapshot, SnapshotError};
-use midl_core::{Float, Mat, ParamStore, Tape, Var};
+use midl_core::{Exec, Float, Mat, ParamStore, Tape, Var};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
@@ -149,6 +149,10 @@ impl<T: Float> IntrinsicReward<T> for Icm<T> {
 
     fn name(&self) -> &'static str {
         "icm"
+    }
+
+    fn set_exec(&mut self, exec: Exec) {
+        self.learner.set_exec(exec);
     }
 
     fn snapshot(&self) -> Snapshot {

@@ -6,19 +6,20 @@ use midl_core::nn::{Activation, Init, Mlp, MlpConfig, MlpWorkspace};
 use midl_core::optim::{Adam, AdamConfig};
 use midl_core::rng::Rng;
 use midl_core::snapshot::{Snapshot, SnapshotError};
-use midl_core::{Float, Mat, ParamId, ParamStore, Tape, Var};
+use midl_core::{Exec, Float, Mat, ParamId, ParamStore, Tape, Var};
 
 use crate::{Error, Result};
 
 /// A reward's networks: one store, one Adam per group of parameters (URLB gives each of a
 /// method's networks its own optimiser), the tape of the update and a workspace for
-/// tape-free passes.
+/// tape-free passes, all running as its [`Exec`] says.
 #[derive(Debug)]
 pub(crate) struct Learner<T: Float> {
     pub store: ParamStore<T>,
     pub opts: Vec<(&'static str, Adam<T>)>,
     pub tape: Tape<T>,
     pub ws: MlpWorkspace<T>,
+    pub exec: Exec,
 }
 
 impl<T: Float> Learner<T> {
@@ -28,13 +29,25 @@ impl<T: Float> Learner<T> {
             opts: Vec::new(),
             tape: Tape::new(),
             ws: MlpWorkspace::new(),
+            exec: Exec::SEQ,
+        }
+    }
+
+    /// How the update, the tape-free passes and the optimisers run from now on (one thread
+    /// unless set; the values do not depend on it).
+    pub fn set_exec(&mut self, exec: Exec) {
+        self.exec = exec;
+        self.tape.set_exec(exec);
+        self.ws.set_exec(exec);
+        for (_, opt) in &mut self.opts {
+            opt.set_exec(exec);
         }
     }
 
     /// Adds an Adam (PyTorch's defaults) with learning rate `lr` over `params`, as `name` in
     /// snapshots.
     pub fn add_opt(&mut self, name: &'static str, params: Vec<ParamId>, lr: f64) {
-        let adam = Adam::for_params(
+        let mut adam = Adam::for_params(
             &self.store,
             params,
             AdamConfig {
@@ -42,6 +55,7 @@ impl<T: Float> Learner<T> {
                 ..AdamConfig::default()
             },
         );
+        adam.set_exec(self.exec);
         self.opts.push((name, adam));
     }
 
@@ -242,7 +256,8 @@ impl Trunk {
         tape.tanh(h)
     }
 
-    /// Without a tape, into `out` (`pre` and `stats` are scratch).
+    /// Without a tape, into `out` (`pre` and `stats` are scratch), its product run as `exec`
+    /// says.
     pub fn forward_inference<T: Float>(
         &self,
         store: &ParamStore<T>,
@@ -250,8 +265,9 @@ impl Trunk {
         pre: &mut Mat<T>,
         stats: &mut Mat<T>,
         out: &mut Mat<T>,
+        exec: Exec,
     ) {
-        self.linear.forward_inference(store, x, pre);
+        self.linear.forward_inference(store, x, pre, exec);
         self.norm.forward_inference(store, pre.as_ref(), out, stats);
         Activation::Tanh.apply_inplace(out);
     }

@@ -42,7 +42,7 @@ use std::fmt;
 
 use midl_core::rng::{fill_normal, fill_uniform, Seeds};
 use midl_core::snapshot::{Snapshot, SnapshotError};
-use midl_core::Float;
+use midl_core::{Exec, Float};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
@@ -198,6 +198,14 @@ pub trait IntrinsicReward<T: Float = f32>: fmt::Debug + Send {
 
     /// The config name of the reward (`midl`, `disagreement`, ...).
     fn name(&self) -> &'static str;
+
+    /// How whatever the reward computes with its own networks (its update, its tape-free
+    /// passes, its optimisers, its particle entropy's product) runs from now on: one thread
+    /// unless set, and the values do not depend on it. Nothing for rewards without networks of
+    /// their own (the default).
+    fn set_exec(&mut self, exec: Exec) {
+        let _ = exec;
+    }
 
     /// The method's skill vectors, for a method whose skills are vectors (DIAYN, APS, CIC,
     /// SMM); `None` (the default) for one whose skills are the backbone's member indices or

@@ -4,7 +4,7 @@
 use midl_core::nn::{Activation, Mlp};
 use midl_core::rng::Seeds;
 use midl_core::snapshot::{Snapshot, SnapshotError};
-use midl_core::{Float, Mat, MatRef, ParamStore, Tape, Var};
+use midl_core::{Exec, Float, Mat, MatRef, ParamStore, Tape, Var};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
@@ -223,6 +223,10 @@ impl<T: Float> IntrinsicReward<T> for Rnd<T> {
 
     fn name(&self) -> &'static str {
         "rnd"
+    }
+
+    fn set_exec(&mut self, exec: Exec) {
+        self.learner.set_exec(exec);
     }
 
     fn snapshot(&self) -> Snapshot {

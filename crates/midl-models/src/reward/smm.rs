@@ -4,7 +4,7 @@
 use midl_core::nn::{Activation, Init, Linear, Mlp};
 use midl_core::rng::{fill_normal, Seeds};
 use midl_core::snapshot::{Snapshot, SnapshotError};
-use midl_core::{Float, Mat, MatRef, ParamStore, Tape, Var};
+use midl_core::{Exec, Float, Mat, MatRef, ParamStore, Tape, Var};
 use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
@@ -352,6 +352,10 @@ impl<T: Float> IntrinsicReward<T> for Smm<T> {
 
     fn name(&self) -> &'static str {
         "smm"
+    }
+
+    fn set_exec(&mut self, exec: Exec) {
+        self.learner.set_exec(exec);
     }
 
     fn skills(&self) -> Option<SkillSpace> {

@@ -3,7 +3,7 @@
 
 use midl_core::rng::Seeds;
 use midl_core::snapshot::{Snapshot, SnapshotError};
-use midl_core::{MatMut, MatRef, ParamStore};
+use midl_core::{Exec, MatMut, MatRef, ParamStore};
 use rand::RngCore;
 
 use super::Told;
@@ -109,6 +109,10 @@ impl Backbone for Told {
     fn set_learning_rate(&mut self, lr: f64) {
         self.model_opt.set_lr(lr);
         self.pi_opt.set_lr(lr);
+    }
+
+    fn set_exec(&mut self, exec: Exec) {
+        Told::set_exec(self, exec);
     }
 
     fn stores(&self) -> Vec<(&'static str, &ParamStore<f32>)> {
