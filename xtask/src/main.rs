@@ -16,9 +16,9 @@ use anyhow::{bail, ensure, Context, Result};
 use serde_json::Value;
 
 mod mujoco;
-mod native;
 mod plot;
 mod reproduce;
+mod suite;
 mod sweep;
 
 const USAGE: &str = "\
@@ -54,14 +54,7 @@ commands:
       results/toy/runs/.
         --paper-only     only the five method rows, not the changed-wind rows
         --set KEY=VALUE  a config override for every run, after the row's own (may repeat)
-  reproduce native [--scale smoke|small] [--seeds N]
-      Pretrains MIDL and UMP without rewards on every native domain (pendulum, cartpole,
-      reacher, point_mass) on the TD-MPC backbone, finetunes each on every task of its domain,
-      and trains the Oracle (TD-MPC from scratch) with the same finetuning budget; writes
-      results/native/summary.md (Table 3's layout) and results/native/curves.png. `small`
-      (default: 3 seeds, 15k pretraining and 10k finetuning steps) takes about an hour on two
-      cores; `smoke` (1 seed, 2k and 2k) a few minutes.
-REPRODUCE_OPTIONS  sweep status DIR
+SUITE_TARGETSREPRODUCE_OPTIONS  sweep status DIR
       Says how many runs of the sweep in the results folder DIR are done, running, pending or
       failed (each failure with its exit status and the last lines of its log), from the run
       folders, and with what squeue lists where the sweep was submitted to Slurm.
@@ -75,9 +68,12 @@ REPRODUCE_OPTIONS  sweep status DIR
       Prints this message.
 ";
 
-/// The usage message, with the options that every reproduce target takes.
+/// The usage message, with the suite targets and the options that every reproduce target
+/// takes.
 fn usage() -> String {
-    USAGE.replace("REPRODUCE_OPTIONS", sweep::OPTIONS_HELP)
+    USAGE
+        .replace("SUITE_TARGETS", &suite::help())
+        .replace("REPRODUCE_OPTIONS", sweep::OPTIONS_HELP)
 }
 
 /// One criterion benchmark target and what the xtask reads from it.
@@ -175,7 +171,7 @@ const BENCHES: &[BenchSpec] = &[
 enum Cmd {
     Bench(BenchArgs),
     Reproduce(reproduce::Args),
-    ReproduceNative(native::Args),
+    ReproduceSuite(suite::Args),
     Sweep(Vec<String>),
     SetupMujoco,
     Ci,
@@ -217,7 +213,7 @@ fn main() {
         Cmd::Bench(args) => bench(&args),
         Cmd::Ci => ci(),
         Cmd::Reproduce(args) => reproduce::reproduce(&args),
-        Cmd::ReproduceNative(args) => native::reproduce(&args),
+        Cmd::ReproduceSuite(args) => suite::reproduce(&args),
         Cmd::Sweep(args) => sweep::status_command(&args),
         Cmd::SetupMujoco => mujoco::setup(&repo_root(), "python3"),
     };
@@ -239,8 +235,8 @@ fn parse_args(args: &[String]) -> Result<Cmd> {
             Ok(Cmd::Ci)
         }
         "bench" => parse_bench_args(rest),
-        "reproduce" if rest.first().map(String::as_str) == Some("native") => {
-            native::parse_args(&rest[1..]).map(Cmd::ReproduceNative)
+        "reproduce" if rest.first().is_some_and(|name| suite::find(name).is_some()) => {
+            suite::parse_args(rest).map(Cmd::ReproduceSuite)
         }
         "reproduce" => reproduce::parse_args(rest).map(Cmd::Reproduce),
         "sweep" => Ok(Cmd::Sweep(rest.to_vec())),

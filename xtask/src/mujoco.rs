@@ -166,6 +166,11 @@ pub fn parse_args(args: &[String]) -> Result<bool> {
     }
 }
 
+/// Whether the workspace at `root` has MuJoCo set up (by [`setup`]) with the current pins.
+pub(crate) fn is_set_up(root: &Path) -> bool {
+    is_complete(&root.join(DIR_NAME))
+}
+
 /// Whether `dir` already holds a complete set-up with the current pins.
 fn is_complete(dir: &Path) -> bool {
     let stamp_ok = fs::read_to_string(dir.join("SETUP_COMPLETE")).is_ok_and(|s| s == stamp());

@@ -84,6 +84,8 @@ pub enum Mark {
     Dot(RGBColor),
     /// An arrow of this colour and width.
     Arrow(RGBColor, u32),
+    /// A filled box of this colour, as a bar is drawn.
+    Bar(RGBColor),
 }
 
 /// A drawing area of the bitmap backend, as the figures use.
@@ -117,6 +119,12 @@ pub fn legend(area: &Area<'_>, entries: &[(Mark, &str)]) -> DrawResult {
             }
             Mark::Dot(colour) => {
                 area.draw(&Circle::new((x + MARK / 2, mid), 5, colour.filled()))?;
+            }
+            Mark::Bar(colour) => {
+                area.draw(&Rectangle::new(
+                    [(x + 4, mid - 7), (x + MARK - 4, mid + 7)],
+                    colour.filled(),
+                ))?;
             }
             Mark::Arrow(colour, stroke) => {
                 let style = colour.stroke_width(stroke);

@@ -36,14 +36,24 @@ pub struct Args {
     pub sweep: sweep::Options,
 }
 
+/// The experiments `reproduce` knows: the toy and the suite targets.
+fn known() -> String {
+    let suites = crate::suite::TARGETS.iter().map(|t| t.name);
+    std::iter::once("toy")
+        .chain(suites)
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 /// Parses the arguments after `reproduce`.
 pub fn parse_args(args: &[String]) -> Result<Args> {
     let Some((what, rest)) = args.split_first() else {
-        bail!("`reproduce` needs an experiment: toy or native");
+        bail!("`reproduce` needs an experiment: {}", known());
     };
     ensure!(
         what == "toy",
-        "unknown experiment `{what}` for `reproduce` (known: toy, native)"
+        "unknown experiment `{what}` for `reproduce` (known: {})",
+        known()
     );
     let mut parsed = Args {
         seeds: 10,
@@ -267,6 +277,7 @@ pub(crate) fn manifest(args: &Args, out: &Path) -> Manifest {
     Manifest {
         target: "toy".into(),
         out: out.to_owned(),
+        features: Vec::new(),
         runs,
         aggregate: [
             vec!["reproduce".into(), "toy".into()],
@@ -333,19 +344,32 @@ fn aggregate(args: &Args, manifest: &Manifest, timing: Option<&Timing>) -> Resul
     Ok(())
 }
 
-/// Builds the release `midl` binary of the workspace at `root` and returns its path.
-pub(crate) fn build_midl(root: &Path) -> Result<PathBuf> {
-    run(cargo()
-        .args([
-            "build",
-            "--release",
-            "--locked",
-            "-p",
-            "midl-cli",
-            "--bin",
-            "midl",
-        ])
-        .current_dir(root))?;
+/// Builds the release `midl` binary of the workspace at `root` with midl-cli's `features`
+/// and returns its path. The `mujoco` feature needs `cargo xtask setup-mujoco` first.
+pub(crate) fn build_midl(root: &Path, features: &[impl AsRef<str>]) -> Result<PathBuf> {
+    let features: Vec<&str> = features.iter().map(AsRef::as_ref).collect();
+    if features.contains(&"mujoco") {
+        ensure!(
+            crate::mujoco::is_set_up(root),
+            "these runs need midl's `mujoco` feature, which needs MuJoCo in {}: run `cargo \
+             xtask setup-mujoco` first",
+            root.join(".mujoco").display()
+        );
+    }
+    let mut cmd = cargo();
+    cmd.args([
+        "build",
+        "--release",
+        "--locked",
+        "-p",
+        "midl-cli",
+        "--bin",
+        "midl",
+    ]);
+    if !features.is_empty() {
+        cmd.arg("--features").arg(features.join(","));
+    }
+    run(cmd.current_dir(root))?;
     let midl = target_dir(root)?
         .join("release")
         .join(format!("midl{}", std::env::consts::EXE_SUFFIX));

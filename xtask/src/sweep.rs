@@ -121,10 +121,12 @@ impl Run {
 /// A reproduce target's sweep.
 #[derive(Debug, Clone, PartialEq)]
 pub(crate) struct Manifest {
-    /// The target's name (`toy`, `native`).
+    /// The target's name (`toy`, `urlb`, ...).
     pub target: String,
     /// The results folder: the summary, the figures, `runs/`, `slurm/`.
     pub out: PathBuf,
+    /// The cargo features of midl-cli its `midl` is built with (`mujoco`).
+    pub features: Vec<String>,
     /// Every run, each after the run it starts from.
     pub runs: Vec<Run>,
     /// The xtask arguments (after `cargo xtask`) that write the summary and figures from the
@@ -224,6 +226,7 @@ impl Manifest {
         json!({
             "target": self.target,
             "out": self.out.display().to_string(),
+            "features": self.features,
             "aggregate": self.aggregate,
             "runs": self.runs.iter().map(|r| json!({
                 "id": r.id,
@@ -284,6 +287,12 @@ impl Manifest {
         let m = Manifest {
             target: text_of(&v["target"], "target").with_context(ctx)?,
             out: PathBuf::from(text_of(&v["out"], "out").with_context(ctx)?),
+            // Without `features`, midl is built without any.
+            features: if v["features"].is_null() {
+                Vec::new()
+            } else {
+                strings(&v["features"], "features").with_context(ctx)?
+            },
             runs,
             aggregate: strings(&v["aggregate"], "aggregate").with_context(ctx)?,
         };
@@ -558,7 +567,7 @@ pub(crate) fn run_target(
             aggregate(Timing::read(&manifest.out).as_ref())
         }
         Mode::Local => {
-            let midl = crate::reproduce::build_midl(&root)?;
+            let midl = crate::reproduce::build_midl(&root, &manifest.features)?;
             prepare(manifest, options.fresh)?;
             let load = load_average();
             let started = Instant::now();
@@ -582,7 +591,7 @@ pub(crate) fn run_target(
             if submit {
                 slurm::find_sbatch()?;
             }
-            let midl = crate::reproduce::build_midl(&root)?;
+            let midl = crate::reproduce::build_midl(&root, &manifest.features)?;
             prepare(manifest, options.fresh)?;
             // A timing of an earlier local run would not describe these runs.
             let _ = fs::remove_file(Timing::path(&manifest.out));
@@ -679,6 +688,7 @@ pub(crate) mod tests {
         Manifest {
             target: "test".into(),
             out: out.clone(),
+            features: vec!["mujoco".into()],
             runs: runs
                 .iter()
                 .map(|&(id, phase, after)| {

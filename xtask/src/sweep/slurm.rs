@@ -753,7 +753,6 @@ pub(crate) fn submit(written: &Written) -> Result<Vec<(String, String)>> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::sweep::{Manifest, Run};
 
     fn paths() -> Paths {
         Paths {
@@ -763,50 +762,17 @@ mod tests {
         }
     }
 
-    /// The paper's URLB sweep in shape: 3 domains × 8 methods × 5 seeds pretraining runs, each
-    /// finetuned on its domain's 4 tasks.
-    fn urlb_shape() -> Manifest {
-        let out = PathBuf::from("/out");
-        let mut runs = Vec::new();
-        for domain in ["walker", "quadruped", "jaco"] {
-            for method in 0..8 {
-                for seed in 0..5 {
-                    let pre = format!("pre-{domain}-m{method}-s{seed}");
-                    runs.push(Run::new(
-                        pre.clone(),
-                        Phase::Pretrain,
-                        vec!["configs/urlb.toml".into()],
-                        out.join("runs").join(&pre),
-                    ));
-                    for task in 0..4 {
-                        let id = format!("ft-{domain}-t{task}-m{method}-s{seed}");
-                        let mut run = Run::new(
-                            id.clone(),
-                            Phase::Finetune,
-                            vec!["configs/urlb.toml".into(), "--from".into(), pre.clone()],
-                            out.join("runs").join(&id),
-                        );
-                        run.after = Some(pre.clone());
-                        runs.push(run);
-                    }
-                }
-            }
-        }
-        Manifest {
-            target: "urlb".into(),
-            out,
-            runs,
-            aggregate: vec!["reproduce".into(), "urlb".into(), "--summary-only".into()],
-        }
-    }
-
     fn script<'a>(w: &'a Written, name: &str) -> &'a str {
         &w.files.iter().find(|f| f.0 == name).unwrap().1
     }
 
     #[test]
-    fn the_paper_sweep_is_one_pretraining_array_and_four_finetuning_arrays_after_it() {
-        let m = urlb_shape();
+    fn the_paper_urlb_sweep_is_one_pretraining_array_four_finetuning_arrays_after_it_and_the_oracles(
+    ) {
+        // `cargo xtask reproduce urlb --scale paper`: 105 pretraining runs (3 domains × 7
+        // methods × 5 seeds), each finetuned on its domain's 4 tasks (420 runs), and the
+        // Oracle's 60 runs from scratch (3 domains × 4 tasks × 5 seeds).
+        let m = crate::suite::tests::urlb_paper_manifest(Path::new("/out"));
         m.check().unwrap();
         let settings = Settings {
             partition: Some("gpu".into()),
@@ -822,6 +788,7 @@ mod tests {
             [
                 "pretrain",
                 "finetune-1",
+                "finetune",
                 "finetune-2",
                 "finetune-3",
                 "finetune-4"
@@ -833,6 +800,7 @@ mod tests {
             [
                 "pretrain.sh",
                 "finetune-1.sh",
+                "finetune.sh",
                 "finetune-2.sh",
                 "finetune-3.sh",
                 "finetune-4.sh",
@@ -841,12 +809,14 @@ mod tests {
                 "arrays.json"
             ]
         );
-        assert_eq!(w.arrays[0].tasks.len(), 120);
-        assert_eq!(w.arrays[0].spec(), "0-119");
-        for a in &w.arrays[1..] {
+        assert_eq!(w.arrays[0].tasks.len(), 105);
+        assert_eq!(w.arrays[0].spec(), "0-104");
+        for a in w.arrays.iter().filter(|a| a.name.starts_with("finetune-")) {
             assert_eq!(
                 (a.after, a.tasks.len(), a.spec().as_str()),
-                (Some(0), 120, "0-119")
+                (Some(0), 105, "0-104"),
+                "{}",
+                a.name
             );
             // Task k of each finetuning array starts from task k of the pretraining array.
             for &(task, r) in &a.tasks {
@@ -854,6 +824,15 @@ mod tests {
                 assert_eq!(m.runs[w.arrays[0].tasks[task].1].id, parent);
             }
         }
+        let oracle = &w.arrays[2];
+        assert_eq!(
+            (oracle.after, oracle.tasks.len(), oracle.spec().as_str()),
+            (None, 60, "0-59")
+        );
+        assert!(oracle
+            .tasks
+            .iter()
+            .all(|&(_, r)| m.runs[r].id.contains("-oracle-") && m.runs[r].after.is_none()));
         // Every run is one task of one array.
         let mut all: Vec<usize> = w
             .arrays
@@ -861,12 +840,12 @@ mod tests {
             .flat_map(|a| a.tasks.iter().map(|t| t.1))
             .collect();
         all.sort_unstable();
-        assert_eq!(all, (0..600).collect::<Vec<_>>());
+        assert_eq!(all, (0..585).collect::<Vec<_>>());
 
         let pre = script(&w, "pretrain.sh");
         for line in [
             "#SBATCH --job-name=midl-urlb-pretrain\n",
-            "#SBATCH --array=0-119\n",
+            "#SBATCH --array=0-104\n",
             "#SBATCH --requeue\n",
             "#SBATCH --signal=B:USR1@120\n",
             "#SBATCH --partition=gpu\n",
@@ -874,17 +853,30 @@ mod tests {
             "#SBATCH --cpus-per-task=8\n",
             "#SBATCH --gres=gpu:1\n",
             "#SBATCH --output=/out/slurm/logs/pretrain-%A_%a.out\n",
-            "  119) id=pre-jaco-m7-s4 dir=/out/runs/pre-jaco-m7-s4\n",
+            "  0) id=pre-walker-diayn-s0 dir=/out/runs/pre-walker-diayn-s0\n",
+            "  104) id=pre-jaco-midl-s4 dir=/out/runs/pre-jaco-midl-s4\n",
             "args=(pretrain --resume \"$dir\")",
         ] {
             assert!(pre.contains(line), "pretrain.sh lacks {line:?}");
         }
+        // The third finetuning array holds each pretraining run's third task (walker run).
         let ft = script(&w, "finetune-3.sh");
-        assert!(ft.contains("  0) id=ft-walker-t2-m0-s0 "), "{ft}");
+        assert!(ft.contains("  0) id=ft-walker-run-diayn-s0 "), "{ft}");
+        assert!(
+            ft.contains("  104) id=ft-jaco-reach_bottom_left-midl-s4 "),
+            "{ft}"
+        );
         assert!(ft.contains("args=(finetune --resume \"$dir\")"));
+        let oracles = script(&w, "finetune.sh");
+        assert!(oracles.contains("#SBATCH --array=0-59\n"), "{oracles}");
+        assert!(oracles.contains("  59) id=ft-jaco-reach_bottom_right-oracle-s4 "));
         let submit = script(&w, "submit.sh");
         assert!(
             submit.contains("pretrain=$(submit pretrain.sh)\n"),
+            "{submit}"
+        );
+        assert!(
+            submit.contains("finetune=$(submit finetune.sh)\n"),
             "{submit}"
         );
         for k in 1..=4 {
@@ -894,16 +886,18 @@ mod tests {
             assert!(submit.contains(&line), "{submit}");
         }
         assert!(submit.contains(
-            "aggregate=$(submit --dependency=afterany:$pretrain:$finetune_1:$finetune_2:$finetune_3:$finetune_4 aggregate.sh)\n"
+            "aggregate=$(submit --dependency=afterany:$pretrain:$finetune_1:$finetune:$finetune_2:$finetune_3:$finetune_4 aggregate.sh)\n"
         ), "{submit}");
         assert_eq!(
             submit.matches("$(submit ").count(),
-            6,
-            "five arrays and the aggregation"
+            7,
+            "six arrays and the aggregation"
         );
         let agg = script(&w, "aggregate.sh");
         assert!(
-            agg.contains("exec /out/slurm/bin/xtask reproduce urlb --summary-only\n"),
+            agg.contains(
+                "exec /out/slurm/bin/xtask reproduce urlb --scale paper --seeds 5 --out /out --summary-only\n"
+            ),
             "{agg}"
         );
         assert!(
