@@ -646,10 +646,35 @@ fn summary_md(
          no result."
     );
     let _ = writeln!(s, "\n## Reading the paper\n");
+    // The mean number of winds a row recovered over its finished seeds, as measured here.
+    let mean = |name: &str| {
+        let got: Vec<f64> = results
+            .get(name)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .map(|r| r.recovered_count as f64)
+            .collect();
+        if got.is_empty() {
+            "–".to_owned()
+        } else {
+            format!("{:.1}", got.iter().sum::<f64>() / got.len() as f64)
+        }
+    };
     let _ = writeln!(
         s,
-        "The paper reports one run per method: MIDL recovers all four winds, EUCLID three and UMP two \
-         (Table 1). How each method is set up where the paper is silent (the action bound, σ, UMP's \
+        "Winds recovered per run on average here, against the paper's one run per method (Table 1): \
+         MIDL with per-skill matching {} and with EM {} (paper: 4), EUCLID {} (paper: 3), UMP {} \
+         (paper: 2), UMP with its ensemble as the gated mixture {}.",
+        mean("midl"),
+        mean("midl-em"),
+        mean("euclid"),
+        mean("ump"),
+        mean("ump-moe")
+    );
+    let _ = writeln!(
+        s,
+        "\nHow each method is set up where the paper is silent (the action bound, σ, UMP's \
          members, EUCLID's diversity term, β, the skill interval, skill relabelling, the matching and \
          the members' start) is written in `configs/toy.toml` and in midl-agents' crate documentation."
     );
@@ -660,10 +685,13 @@ fn summary_md(
          term is about zero wherever a skill's member is the best, whether the skill has its quadrant \
          to itself or shares it, and the wind members' disagreement is the same in every state: \
          nothing in the reward keeps skills apart, and the *skills apart* column shows how often \
-         they end apart anyway. Members that follow the data (EM, and UMP's gated mixture) recover \
+         they end apart anyway. Members that follow the data (EM, and UMP-MoE's gated mixture) recover \
          the winds from whatever every skill and `z'` collect, the first steps of each episode in \
          its random start quadrant included; members that follow their skill (per-skill matching, \
-         EUCLID) end up sharing a quadrant when their skills do."
+         EUCLID) end up sharing a quadrant when their skills do. UMP as the paper defines it fits \
+         one dense model to all data, and its winds are those of its Disagreement ensemble, whose \
+         members are fitted to the same batches with no gate to split them: in the runs here they \
+         end at one and the same wind (see seed 0's column above)."
     );
     s
 }
