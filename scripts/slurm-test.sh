@@ -181,18 +181,21 @@ aggregate=$(awk '$1 == "aggregate" { print $2 }' "$tmp/submit.out")
 wait_job "$aggregate" 300
 [ -f "$tmp/slurm/summary.md" ] || fail "the aggregation job wrote no summary: $(cat "$tmp"/slurm/slurm/logs/aggregate-*.out)"
 cargo xtask sweep status "$tmp/slurm" 2>/dev/null | tee "$tmp/status.out"
-grep -q '^  done        20$' "$tmp/status.out" || fail "not all 20 runs are done"
+# The toy's manifest: one run per row and seed (two seeds here).
+runs=$(sed -n 's/^reproduce toy in .*: \([0-9]*\) runs$/\1/p' "$tmp/status.out")
+[ -n "$runs" ] || fail "sweep status names no run count: $(cat "$tmp/status.out")"
+grep -Eq "^  done +${runs}\$" "$tmp/status.out" || fail "not all $runs runs are done"
 if ! diff <(counts "$tmp/local") <(counts "$tmp/slurm"); then
   fail "the recovery counts of the Slurm sweep differ from the local runner's"
 fi
-[ "$(counts "$tmp/local" | wc -l)" = 10 ] || fail "the summary has not 10 rows: $(counts "$tmp/local")"
+[ "$(counts "$tmp/local" | wc -l)" = $((runs / 2)) ] || fail "the summary has not $((runs / 2)) rows: $(counts "$tmp/local")"
 for run in "$tmp"/local/runs/*/; do
   id=$(basename "$run")
   for f in metrics.csv visits.csv config.toml; do
     cmp -s "$run/$f" "$tmp/slurm/runs/$id/$f" || fail "$id/$f differs between the local runner and Slurm"
   done
 done
-say "same counts and the same metrics.csv, visits.csv and config.toml in all 20 runs"
+say "same counts and the same metrics.csv, visits.csv and config.toml in all $runs runs"
 
 # ---- 2. tasks stopped part-way end with the bytes of uninterrupted runs --------------------
 

@@ -26,7 +26,7 @@ usage: cargo xtask <command> [options]
 
 commands:
   bench [NAME...] [--threads N] [--rounds R] [--busy P] [--quick] [--torch PYTHON]
-      Runs midl's criterion benchmarks (all of them, or the named ones: core, told, plan, envs),
+      Runs midl's criterion benchmarks (all of them, or the named ones: core, told, baselines, plan, envs),
       prints the median of every case in milliseconds and writes target/bench/<NAME>.json.
       envs needs `cargo xtask setup-mujoco` first (without names it is skipped until then);
       with MIDL_DM_CONTROL_PYTHON naming a Python that has dm-control 1.0.50 and mujoco 3.17.0
@@ -42,7 +42,7 @@ commands:
                          benchmarks run, midl's and PyTorch's alike: a core shared with
                          another process, to see how the threads of each cope with it
         --quick          criterion's quick mode: few samples, for a smoke run
-        --torch PYTHON   also runs the PyTorch reference of core and told (bench/torch_<NAME>.py)
+        --torch PYTHON   also runs the PyTorch reference of core, told and baselines (bench/torch_<NAME>.py)
                          with this interpreter, which needs torch 2.15.0 (see bench/README.md),
                          prints both side by side and writes target/bench/torch_<NAME>.json
   ci
@@ -134,6 +134,26 @@ const BENCHES: &[BenchSpec] = &[
             "mppi_plan_single",
         ],
         torch_script: Some("torch_told.py"),
+    },
+    BenchSpec {
+        name: "baselines",
+        package: "midl-agents",
+        target: "baselines",
+        features: &[],
+        group: "baselines",
+        cases: &[
+            "ddpg_update",
+            "ddpg_update_sf",
+            "disagreement_update_reward",
+            "icm_update_reward",
+            "rnd_update_reward",
+            "apt_update_reward",
+            "diayn_update_reward",
+            "aps_update_reward",
+            "cic_update_reward",
+            "smm_update_reward",
+        ],
+        torch_script: Some("torch_baselines.py"),
     },
     BenchSpec {
         name: "plan",

@@ -277,6 +277,9 @@ pub struct Ddpg {
     critic_opt: Adam<f32>,
     tape: Tape<f32>,
     actor_tape: Tape<f32>,
+    /// The actor step's critic pass, on a tape of its own: its graph differs from the critic
+    /// step's, and a tape keeps its buffers only while its graph keeps its shape.
+    q_tape: Tape<f32>,
     ws: Workspace,
     /// `[s, z]` of the batch, then of `s'`: (n, state_dim + skill_dim).
     x_actor: Mat<f32>,
@@ -370,6 +373,7 @@ impl Ddpg {
             critic_store,
             tape: Tape::new(),
             actor_tape: Tape::new(),
+            q_tape: Tape::new(),
             ws: Workspace::default(),
             x_actor: Mat::new(),
             x_critic: Mat::new(),
@@ -393,6 +397,7 @@ impl Ddpg {
     pub fn set_exec(&mut self, exec: Exec) {
         self.tape.set_exec(exec);
         self.actor_tape.set_exec(exec);
+        self.q_tape.set_exec(exec);
         self.ws.mlp.set_exec(exec);
         self.actor_opt.set_exec(exec);
         self.critic_opt.set_exec(exec);
@@ -680,24 +685,24 @@ impl Ddpg {
                 }
             }
         }
-        self.tape.clear();
-        let sz = self.tape.constant(self.x_actor.as_ref());
-        let a = self.tape.input(self.actions.as_ref());
-        let x = self.tape.concat_cols(&[sz, a]);
-        let w = sf.then(|| self.tape.constant(skill));
+        self.q_tape.clear();
+        let sz = self.q_tape.constant(self.x_actor.as_ref());
+        let a = self.q_tape.input(self.actions.as_ref());
+        let x = self.q_tape.concat_cols(&[sz, a]);
+        let w = sf.then(|| self.q_tape.constant(skill));
         let (q1, q2) = self
             .critic
-            .forward(&mut self.tape, &self.critic_store, x, w);
-        let q = self.tape.min(q1, q2);
-        let q = self.tape.mean(q);
-        let actor_loss = self.tape.neg(q);
-        let actor_loss_value = self.tape.scalar(actor_loss);
+            .forward(&mut self.q_tape, &self.critic_store, x, w);
+        let q = self.q_tape.min(q1, q2);
+        let q = self.q_tape.mean(q);
+        let actor_loss = self.q_tape.neg(q);
+        let actor_loss_value = self.q_tape.scalar(actor_loss);
         if !actor_loss_value.is_finite() {
             return Err(Error::NonFinite { what: "actor loss" });
         }
-        self.tape.backward(actor_loss);
+        self.q_tape.backward(actor_loss);
         let grad_a = self
-            .tape
+            .q_tape
             .grad(a)
             .expect("the actor loss depends on the action");
         self.actor_tape.backward_with(mu, grad_a.as_ref());
