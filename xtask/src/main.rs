@@ -1210,7 +1210,10 @@ mod tests {
                 );
             }
         }
-        assert_eq!(references, 2, "core and told have PyTorch references");
+        assert_eq!(
+            references, 3,
+            "core, told and baselines have PyTorch references"
+        );
     }
 
     #[test]
