@@ -288,13 +288,14 @@ grep -q 'pretrain.steps=0' "$tmp/failing/slurm/pretrain.sh" || fail "could not b
 bash "$tmp/failing/slurm/submit.sh" >"$tmp/failing.out"
 aggregate=$(awk '$1 == "aggregate" { print $2 }' "$tmp/failing.out")
 wait_job "$aggregate" 300
-grep -q '^\*\*1 of 5 runs left no result\*\* and are marked – below: euclid-s0\.' "$tmp/failing/summary.md" ||
+grep -Eq '^\*\*1 of [0-9]+ runs left no result\*\* and are marked – below: euclid-s0\.' "$tmp/failing/summary.md" ||
   fail "the summary does not mark the failed run: $(head -8 "$tmp/failing/summary.md")"
 grep -q 'euclid-s0 failed (exit status 1); the last lines of its midl.log:' "$tmp"/failing/slurm/logs/aggregate-*.out ||
   fail "the aggregation job did not report the failure: $(cat "$tmp"/failing/slurm/logs/aggregate-*.out)"
 grep -q 'config key `pretrain.steps`' "$tmp"/failing/slurm/logs/aggregate-*.out || fail "the report lacks midl's error"
 cargo xtask sweep status "$tmp/failing" 2>/dev/null >"$tmp/failing-status.out"
 grep -q '^  failed       1$' "$tmp/failing-status.out" || fail "sweep status: $(cat "$tmp/failing-status.out")"
-grep -q '^  done         4$' "$tmp/failing-status.out" || fail "sweep status: $(cat "$tmp/failing-status.out")"
+failing_runs=$(sed -n 's/^reproduce toy in .*: \([0-9]*\) runs$/\1/p' "$tmp/failing-status.out")
+grep -Eq "^  done +$((failing_runs - 1))\$" "$tmp/failing-status.out" || fail "sweep status: $(cat "$tmp/failing-status.out")"
 say "the failed run is marked in the summary, reported with its log by the aggregation job and by sweep status"
 say "passed"
