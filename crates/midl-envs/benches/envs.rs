@@ -1,5 +1,5 @@
 //! Steps per second of each MuJoCo domain through midl's `Env`, against raw MuJoCo stepping of
-//! the same model (issue 5: the wrapper's overhead over raw stepping stays under 5%), and,
+//! the same model (the target: the wrapper's overhead over raw stepping stays under 5%), and,
 //! where a Python with dm_control is named, against the reference implementation's own `step`
 //! measured in the same run.
 //!

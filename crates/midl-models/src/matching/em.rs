@@ -198,8 +198,8 @@ mod tests {
     /// The toy's σ: a member one quadrant off is 8 nats below the right one.
     const TOY_SIGMA: f64 = 0.1;
 
-    /// The bad optimum of issue 3: members 0 and 1 both on the wind of quadrant I, member 2
-    /// at 180°, between the winds of quadrants II and III, member 3 on quadrant IV's.
+    /// A bad optimum plain EM gets stuck in: members 0 and 1 both on the wind of quadrant I,
+    /// member 2 at 180°, between the winds of quadrants II and III, member 3 on quadrant IV's.
     const STUCK: [[f64; 2]; 4] = [
         [0.2, 0.2],
         [0.2, 0.2],
