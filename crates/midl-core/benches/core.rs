@@ -27,7 +27,7 @@ use midl_core::gemm::matmul;
 use midl_core::nn::{Init, Mlp, MlpConfig, MlpWorkspace};
 use midl_core::optim::{Adam, AdamConfig};
 use midl_core::rng::{fill_normal, Seeds};
-use midl_core::{Exec, Isa, Mat, ParamStore, Tape, Var};
+use midl_core::{Exec, Mat, ParamStore, Tape, Var};
 
 /// Input width: latent 50 plus action 6.
 const IN: usize = 56;
@@ -60,20 +60,7 @@ fn assert_steady<R>(case: &str, exec: Exec, mut f: impl FnMut() -> R) {
 /// Threads from `MIDL_THREADS` (1 when unset) and the kernels' instruction set from `MIDL_ISA`
 /// (`avx512`, `avx2` or `portable`; the widest this CPU has when unset).
 fn exec() -> Exec {
-    let threads = std::env::var("MIDL_THREADS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(1);
-    let exec = Exec::new(threads);
-    let exec = match std::env::var("MIDL_ISA") {
-        Ok(name) => {
-            let isa = Isa::from_name(&name)
-                .unwrap_or_else(|| panic!("MIDL_ISA={name}: expected avx512, avx2 or portable"));
-            exec.with_isa(isa)
-                .unwrap_or_else(|e| panic!("MIDL_ISA={name}: {e}"))
-        }
-        Err(_) => exec,
-    };
+    let exec = Exec::from_env().unwrap_or_else(|e| panic!("{e}"));
     eprintln!("{} thread(s), {} kernels", exec.threads(), exec.isa());
     exec
 }

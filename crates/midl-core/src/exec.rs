@@ -168,6 +168,39 @@ impl Exec {
         })
     }
 
+    /// The `Exec` that the environment asks for, for benchmarks and examples: `MIDL_THREADS`
+    /// threads (1 when unset) and `MIDL_ISA`'s kernels (`avx512`, `avx2` or `portable`; the
+    /// widest this CPU runs when unset).
+    ///
+    /// # Errors
+    ///
+    /// [`Error::InvalidInput`] naming the variable for a value that is no thread count, no
+    /// instruction set, or one this CPU cannot run.
+    pub fn from_env() -> Result<Exec> {
+        let threads = match std::env::var("MIDL_THREADS") {
+            Ok(text) => text
+                .parse::<usize>()
+                .ok()
+                .filter(|&n| n > 0)
+                .ok_or_else(|| Error::InvalidInput {
+                    what: format!("MIDL_THREADS={text}: expected a thread count of at least 1"),
+                })?,
+            Err(_) => 1,
+        };
+        let exec = Exec::new(threads);
+        match std::env::var("MIDL_ISA") {
+            Ok(name) => {
+                let isa = Isa::from_name(&name).ok_or_else(|| Error::InvalidInput {
+                    what: format!("MIDL_ISA={name}: expected avx512, avx2 or portable"),
+                })?;
+                exec.with_isa(isa).map_err(|e| Error::InvalidInput {
+                    what: format!("MIDL_ISA={name}: {e}"),
+                })
+            }
+            Err(_) => Ok(exec),
+        }
+    }
+
     /// The matching faer parallelism, for the faer routines midl-core calls.
     pub fn faer_par(self) -> Par {
         match self.threads() {

@@ -24,7 +24,7 @@ use std::time::Duration;
 use criterion::{criterion_group, criterion_main, Criterion};
 use midl_core::alloc_count::{self, Counting};
 use midl_core::rng::{fill_normal, uniform, Seeds};
-use midl_core::{Exec, Isa};
+use midl_core::Exec;
 use midl_models::{
     EnsembleConfig, MatchingConfig, MatchingSettings, SequenceBatch, Told, ToldConfig,
 };
@@ -60,20 +60,7 @@ fn assert_steady<R>(case: &str, exec: Exec, mut f: impl FnMut() -> R) {
 /// Threads from `MIDL_THREADS` (1 when unset) and the kernels' instruction set from `MIDL_ISA`
 /// (`avx512`, `avx2` or `portable`; the widest this CPU has when unset).
 fn exec() -> Exec {
-    let threads = std::env::var("MIDL_THREADS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(1);
-    let exec = Exec::new(threads);
-    let exec = match std::env::var("MIDL_ISA") {
-        Ok(name) => {
-            let isa = Isa::from_name(&name)
-                .unwrap_or_else(|| panic!("MIDL_ISA={name}: expected avx512, avx2 or portable"));
-            exec.with_isa(isa)
-                .unwrap_or_else(|e| panic!("MIDL_ISA={name}: {e}"))
-        }
-        Err(_) => exec,
-    };
+    let exec = Exec::from_env().unwrap_or_else(|e| panic!("{e}"));
     eprintln!("{} thread(s), {} kernels", exec.threads(), exec.isa());
     exec
 }

@@ -100,19 +100,7 @@ fn time(case: &str, iters: usize, mut f: impl FnMut() -> f32) {
 }
 
 fn main() {
-    let threads: usize = std::env::var("MIDL_THREADS")
-        .ok()
-        .and_then(|s| s.parse().ok())
-        .unwrap_or(1);
-    let exec = Exec::new(threads);
-    let exec = match std::env::var("MIDL_ISA") {
-        Ok(name) => {
-            let isa = midl_core::Isa::from_name(&name).expect("MIDL_ISA: avx512, avx2 or portable");
-            exec.with_isa(isa)
-                .expect("an instruction set this CPU runs")
-        }
-        Err(_) => exec,
-    };
+    let exec = Exec::from_env().unwrap_or_else(|e| panic!("{e}"));
     eprintln!("{} thread(s), {} kernels", exec.threads(), exec.isa());
     let only = std::env::var("CASES").unwrap_or_default();
     let want = |c: &str| only.is_empty() || only.split(',').any(|o| c.starts_with(o));
