@@ -9,7 +9,7 @@ use rand::RngCore;
 use serde::{Deserialize, Serialize};
 
 use super::entropy::{KnnNormalisation, ParticleEntropy, ParticleEntropyConfig, RunningMeanVar};
-use super::learner::{put_f64, relu_mlp, row_norm, take_f64, Learner, Trunk};
+use super::learner::{put_f64, relu_mlp, take_f64, Learner, Trunk};
 use super::{check_batch, check_lr, check_out, check_positive, IntrinsicReward};
 use crate::{Batch, Result, TransitionScores};
 
@@ -71,17 +71,7 @@ impl Nets {
         let s_next = tape.constant(batch.s_next.as_ref());
         let h = self.trunk.forward(tape, store, s);
         let h_next = self.trunk.forward(tape, store, s_next);
-        let ha = tape.concat_cols(&[h, a]);
-        let pred = self.forward.forward(tape, store, ha);
-        let e = tape.sub(h_next, pred);
-        let fe = row_norm(tape, e);
-        let hh = tape.concat_cols(&[h, h_next]);
-        let a_hat = self.backward.forward(tape, store, hh);
-        let e = tape.sub(a, a_hat);
-        let be = row_norm(tape, e);
-        let fm = tape.mean(fe);
-        let bm = tape.mean(be);
-        tape.add(fm, bm)
+        super::icm::forward_inverse_loss(tape, store, &self.forward, &self.backward, h, a, h_next)
     }
 }
 

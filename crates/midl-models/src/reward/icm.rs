@@ -58,18 +58,33 @@ impl Nets {
         let s = tape.constant(batch.s.as_ref());
         let a = tape.constant(batch.a.as_ref());
         let s_next = tape.constant(batch.s_next.as_ref());
-        let sa = tape.concat_cols(&[s, a]);
-        let pred = self.forward.forward(tape, store, sa);
-        let e = tape.sub(s_next, pred);
-        let fe = row_norm(tape, e);
-        let ss = tape.concat_cols(&[s, s_next]);
-        let a_hat = self.backward.forward(tape, store, ss);
-        let e = tape.sub(a, a_hat);
-        let be = row_norm(tape, e);
-        let fm = tape.mean(fe);
-        let bm = tape.mean(be);
-        tape.add(fm, bm)
+        forward_inverse_loss(tape, store, &self.forward, &self.backward, s, a, s_next)
     }
+}
+
+/// ICM's two losses on the features `x` of `s` and `x_next` of `s'`: `mean ‖x' − f([x, a])‖₂ +
+/// mean ‖a − g([x, x'])‖₂`, with `f` the forward and `g` the inverse model. ICM passes the
+/// states themselves, APT its trunk's representations of them.
+pub(crate) fn forward_inverse_loss<T: Float>(
+    tape: &mut Tape<T>,
+    store: &ParamStore<T>,
+    forward: &Mlp,
+    inverse: &Mlp,
+    x: Var,
+    a: Var,
+    x_next: Var,
+) -> Var {
+    let xa = tape.concat_cols(&[x, a]);
+    let pred = forward.forward(tape, store, xa);
+    let e = tape.sub(x_next, pred);
+    let fe = row_norm(tape, e);
+    let xx = tape.concat_cols(&[x, x_next]);
+    let a_hat = inverse.forward(tape, store, xx);
+    let e = tape.sub(a, a_hat);
+    let be = row_norm(tape, e);
+    let fm = tape.mean(fe);
+    let bm = tape.mean(be);
+    tape.add(fm, bm)
 }
 
 /// `r = log(1 + icm_scale · ‖s' − f([s, a])‖₂)` with the forward model `f: [s, a] → hidden →
