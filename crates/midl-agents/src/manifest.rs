@@ -1,5 +1,6 @@
 //! `manifest.json`: what ties a folder's files together. A checkpoint folder and a finished run
-//! folder each end with one, written after every file it lists: the run's id (a hash of its
+//! folder each end with one, written after every file it lists (but a finished run's
+//! `result.json`, which comes after it, so that it marks a complete folder): the run's id (a hash of its
 //! resolved config, so a file of another seed's or another config's run is told apart), its
 //! phase, the environment step, and every file's size and SHA-256. Reading checks each of them
 //! and refuses the first mismatch naming the file, so a truncated file, a flipped bit, an edited
@@ -89,11 +90,32 @@ impl Manifest {
         phase: &str,
         step: usize,
     ) -> Result<()> {
+        Self::write_before(dir, names, None, run, phase, step)
+    }
+
+    /// As [`Manifest::write`], and also lists `last`, a file not yet written, by the bytes it
+    /// will hold: the caller writes it after the manifest, so that its presence means every
+    /// other file and the manifest are complete.
+    pub(crate) fn write_before(
+        dir: &RunDir,
+        names: &[String],
+        last: Option<(&str, &[u8])>,
+        run: String,
+        phase: &str,
+        step: usize,
+    ) -> Result<()> {
         let mut files = BTreeMap::new();
         for name in names {
             let path = dir.path().join(name);
             let s = sum(&path).map_err(|source| Error::Io { path, source })?;
             files.insert(name.clone(), s);
+        }
+        if let Some((name, bytes)) = last {
+            let s = Sum {
+                bytes: bytes.len() as u64,
+                sha256: hex(&Sha256::digest(bytes)),
+            };
+            files.insert(name.to_owned(), s);
         }
         let manifest = Manifest {
             format: FORMAT,

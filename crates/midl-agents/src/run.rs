@@ -481,15 +481,17 @@ fn complete(
         evaluation: trainer.evaluation_result(),
     };
     let text = serde_json::to_string_pretty(&result).expect("a result serialises") + "\n";
-    dir.write("result.json", text.as_bytes())?;
-    written.push("result.json".into());
-    Manifest::write(
+    // `result.json` comes last, after the manifest that lists it, so that a folder holding it
+    // is complete however the process ends.
+    Manifest::write_before(
         &dir,
         &written,
+        Some(("result.json", text.as_bytes())),
         run_id(&config.to_toml()),
         phase.name(),
         trainer.env_steps(),
     )?;
+    dir.write("result.json", text.as_bytes())?;
     Ok(Outcome::Finished(Box::new(result)))
 }
 

@@ -239,12 +239,12 @@ fn kill_after(mut cmd: Command, ms: u64) -> bool {
 }
 
 /// Runs `make()` into the fresh folder `out` and kills it after `delay` ms; when the run was
-/// already over, removes `out` and tries again with half the delay. Returns the delay that
-/// killed it.
+/// already over (it exited, or wrote `result.json`, its last file, before the kill), removes
+/// `out` and tries again with half the delay. Returns the delay that killed it.
 fn kill_while_running(out: &std::path::Path, mut delay: u64, make: impl Fn() -> Command) -> u64 {
     loop {
         let _ = std::fs::remove_dir_all(out);
-        if kill_after(make(), delay) {
+        if kill_after(make(), delay) && !out.join("result.json").exists() {
             return delay;
         }
         assert!(delay > 0, "the run ends before any kill");
@@ -289,7 +289,8 @@ fn a_run_killed_at_a_random_moment_resumes_to_the_same_bytes() {
     let killed_twice = kill_after(resume, second);
     let delays = format!("killed after {delay} ms, then after {second} ms ({killed_twice})");
 
-    if killed_twice {
+    // A kill after `result.json`, the last file, leaves a finished run.
+    if killed_twice && !killed.join("result.json").exists() {
         let output = midl()
             .arg("pretrain")
             .arg("--resume")
