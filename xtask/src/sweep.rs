@@ -106,9 +106,14 @@ impl Run {
         ]
     }
 
-    /// Whether every output is there.
+    /// Whether every output is there and the run did not fail.
     pub(crate) fn is_done(&self) -> bool {
-        self.outputs.iter().all(|f| self.dir.join(f).is_file())
+        self.outputs.iter().all(|f| self.dir.join(f).is_file()) && self.failure().is_none()
+    }
+
+    /// What the run's `result.json` says of its failure, if it failed.
+    pub(crate) fn failure(&self) -> Option<String> {
+        failure_in(&self.dir)
     }
 
     /// Whether an earlier attempt got as far as writing the run's config, so that `--resume`
@@ -116,6 +121,30 @@ impl Run {
     pub(crate) fn has_started(&self) -> bool {
         self.dir.join("config.toml").is_file()
     }
+}
+
+/// The failure that `dir/result.json` records, in one line (`failed at step 49: ...; likely
+/// keys: ...`), if the run there failed: midl writes `"status": "failed"` there when a value
+/// stops being finite or the environment refuses a step.
+pub(crate) fn failure_in(dir: &Path) -> Option<String> {
+    let text = fs::read_to_string(dir.join("result.json")).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    if v["status"] != "failed" {
+        return None;
+    }
+    let keys: Vec<&str> = v["likely_keys"]
+        .as_array()
+        .map(|a| a.iter().filter_map(|k| k.as_str()).collect())
+        .unwrap_or_default();
+    let mut line = format!(
+        "failed at step {}: {}",
+        v["step"],
+        v["error"].as_str().unwrap_or("no reason given")
+    );
+    if !keys.is_empty() {
+        line.push_str(&format!(" (likely keys: {})", keys.join(", ")));
+    }
+    Some(line)
 }
 
 /// A reproduce target's sweep.

@@ -48,11 +48,27 @@ pub enum Error {
         /// Which quantity (`critic loss`, `intrinsic reward`).
         what: &'static str,
     },
-    /// An error during training, with the environment step at which it happened.
-    #[error("at step {step}")]
+    /// An error during training, with the environment step at which it happened and the
+    /// config keys that govern the computation that failed.
+    #[error("at step {step}{}", likely_keys(likely))]
     AtStep {
         /// The environment step.
         step: usize,
+        /// The config keys likely at fault (a learning rate, a reward's table), most likely
+        /// first; empty when none is.
+        likely: Vec<String>,
+        /// What went wrong.
+        #[source]
+        source: Box<Error>,
+    },
+    /// A run that failed during training (a non-finite value, an environment's refusal): its
+    /// `result.json` records the failure, and its last checkpoint stays as it was.
+    #[error("the run failed ({} records it{})", path.display(), checkpoint.map(|s| format!("; its checkpoint of step {s} stays")).unwrap_or_default())]
+    RunFailed {
+        /// The `result.json` written.
+        path: PathBuf,
+        /// The step of the last checkpoint, if the run wrote one.
+        checkpoint: Option<usize>,
         /// What went wrong.
         #[source]
         source: Box<Error>,
@@ -103,6 +119,21 @@ pub enum Error {
     },
 }
 
+/// The tail of [`Error::AtStep`]'s message naming `keys`.
+fn likely_keys(keys: &[String]) -> String {
+    match keys {
+        [] => String::new(),
+        [key] => format!(" (the key likely at fault: `{key}`)"),
+        _ => format!(
+            " (the keys likely at fault: {})",
+            keys.iter()
+                .map(|k| format!("`{k}`"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    }
+}
+
 /// Result with midl-agents' [`Error`].
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
@@ -112,6 +143,17 @@ impl Error {
         Error::InvalidConfig {
             key: key.into(),
             reason: reason.into(),
+        }
+    }
+
+    /// Whether the error is a failure of the run's computation (a non-finite value, a
+    /// matching that did not converge, an environment's refusal) rather than of its files or
+    /// of a stop request: such a run fails the same way again from its checkpoint.
+    pub fn is_run_failure(&self) -> bool {
+        match self {
+            Error::AtStep { source, .. } => source.is_run_failure(),
+            Error::Env(_) | Error::Core(_) | Error::Models(_) | Error::NonFinite { .. } => true,
+            _ => false,
         }
     }
 

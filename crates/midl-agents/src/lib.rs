@@ -71,5 +71,8 @@ pub use error::{Error, Result};
 pub use eval::{match_winds, WindMatch, RECOVERY_TOLERANCE};
 pub use output::RunDir;
 pub use replay::Replay;
-pub use run::{finetune, pretrain, resume, Outcome, RunControl, RunResult};
+pub use run::{
+    failure_of, finetune, pretrain, resume, Outcome, RunControl, RunFailure, RunResult, FAILED,
+    FINISHED,
+};
 pub use trainer::{Phase, Row, Trainer};

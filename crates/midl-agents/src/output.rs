@@ -46,6 +46,8 @@ enum Holds {
     Nothing,
     /// A run that finished (`result.json`).
     Finished,
+    /// A run that failed (`result.json` with the failed status).
+    Failed,
     /// A run that did not finish (killed or stopped): `--resume` continues it.
     Unfinished,
     /// Some of a run's files, but no launch record.
@@ -73,6 +75,8 @@ fn holds(path: &Path) -> Result<Holds> {
     }
     Ok(if !any {
         Holds::Nothing
+    } else if crate::run::failure_of(path).is_some() {
+        Holds::Failed
     } else if path.join("result.json").exists() {
         Holds::Finished
     } else if path.join("launch.json").exists() {
@@ -96,6 +100,10 @@ pub(crate) fn check_out(path: &Path, overwrite: bool) -> Result<()> {
         _ if overwrite => return Ok(()),
         Holds::Finished => {
             "it holds a finished run; choose another --out, or give --overwrite to replace it"
+                .to_owned()
+        }
+        Holds::Failed => {
+            "it holds a run that failed (its result.json says where and why); choose another --out, or give --overwrite to start it over"
                 .to_owned()
         }
         Holds::Unfinished => format!(

@@ -75,9 +75,21 @@ pub(crate) fn read_snapshot(path: &Path) -> Result<midl_core::snapshot::Snapshot
     Ok(midl_core::snapshot::Snapshot { tensors, counters })
 }
 
+/// [`RunResult::status`] of a run that ran to its end.
+pub const FINISHED: &str = "finished";
+/// [`RunFailure::status`].
+pub const FAILED: &str = "failed";
+
+fn finished() -> String {
+    FINISHED.into()
+}
+
 /// The summary of a finished run, written as `result.json`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RunResult {
+    /// `finished` ([`FINISHED`]); a failed run's `result.json` is a [`RunFailure`].
+    #[serde(default = "finished")]
+    pub status: String,
     /// `pretrain` or `finetune`.
     pub phase: String,
     /// The method's name.
@@ -119,6 +131,91 @@ pub struct RunResult {
     /// The domain evaluation's fields ([`crate::evaluate`]; the toy's winds).
     #[serde(flatten)]
     pub evaluation: serde_json::Map<String, serde_json::Value>,
+}
+
+/// `result.json` of a run that failed during training: a value that is no longer finite, a
+/// matching that did not converge, or an environment's refusal stopped it. It names the step,
+/// the error and the config keys likely at fault; the run's last checkpoint stays as it was
+/// (a resume would fail the same way, so the folder is refused for `--resume` and `--from`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RunFailure {
+    /// `failed` ([`FAILED`]).
+    pub status: String,
+    /// `pretrain` or `finetune`.
+    pub phase: String,
+    /// The method's name.
+    pub method: String,
+    /// The domain.
+    pub domain: String,
+    /// The run's seed.
+    pub seed: u64,
+    /// The environment step at which it failed.
+    pub step: usize,
+    /// The error, with its causes.
+    pub error: String,
+    /// The config keys likely at fault, most likely first.
+    pub likely_keys: Vec<String>,
+    /// The step of the last checkpoint, which stays in the folder; `None` if none was written.
+    pub checkpoint_step: Option<usize>,
+}
+
+/// The failure recorded in `dir/result.json`, if the run there failed.
+pub fn failure_of(dir: &Path) -> Option<RunFailure> {
+    let text = std::fs::read_to_string(dir.join("result.json")).ok()?;
+    let value: serde_json::Value = serde_json::from_str(&text).ok()?;
+    if value.get("status").and_then(|s| s.as_str()) != Some(FAILED) {
+        return None;
+    }
+    serde_json::from_value(value).ok()
+}
+
+/// Records `err`, which stopped `trainer`'s run in `dir`, as its failed `result.json`, and
+/// returns the error the run ends with. The checkpoint folder is not touched.
+fn fail(trainer: &Trainer, dir: &RunDir, err: Error) -> Error {
+    // The step and the keys have fields of their own; `error` says what went wrong.
+    let (step, likely, error) = match &err {
+        Error::AtStep {
+            step,
+            likely,
+            source,
+        } => (*step, likely.clone(), error_chain(source)),
+        _ => (trainer.env_steps(), Vec::new(), error_chain(&err)),
+    };
+    let checkpoint_step = crate::checkpoint::latest(dir.path()).map(|_| trainer.checkpointed_at);
+    let config = trainer.config();
+    let failure = RunFailure {
+        status: FAILED.into(),
+        phase: trainer.phase().name().into(),
+        method: trainer.method().name.into(),
+        domain: config.env.domain.clone(),
+        seed: config.seed,
+        step,
+        error,
+        likely_keys: likely,
+        checkpoint_step,
+    };
+    let text = serde_json::to_string_pretty(&failure).expect("a failure serialises") + "\n";
+    if let Err(write) = dir.write("result.json", text.as_bytes()) {
+        // The run's own error says more than the failure to record it.
+        eprintln!("warning: the failure could not be recorded: {write}");
+    }
+    Error::RunFailed {
+        path: dir.path().join("result.json"),
+        checkpoint: checkpoint_step,
+        source: Box::new(err),
+    }
+}
+
+/// `err` and its causes, joined by `: ` (as the `midl` binary prints them).
+fn error_chain(err: &Error) -> String {
+    let mut text = err.to_string();
+    let mut source = std::error::Error::source(err);
+    while let Some(e) = source {
+        text.push_str(": ");
+        text.push_str(&e.to_string());
+        source = e.source();
+    }
+    text
 }
 
 /// How far a run goes and what it shows: the CLI's and the tests' hooks.
@@ -410,12 +507,22 @@ fn complete(
     mut metrics: MetricsFile,
     control: &RunControl,
 ) -> Result<Outcome> {
-    if !drive(&mut trainer, &dir, &mut metrics, control)? {
-        return Ok(Outcome::Stopped);
+    match drive(&mut trainer, &dir, &mut metrics, control) {
+        Ok(true) => {}
+        Ok(false) => return Ok(Outcome::Stopped),
+        Err(e) if e.is_run_failure() => return Err(fail(&trainer, &dir, e)),
+        Err(e) => return Err(e),
     }
     let phase = trainer.phase();
     let eval_returns = match phase {
-        Phase::Finetune => trainer.evaluate(trainer.config().finetune.eval_episodes)?,
+        Phase::Finetune => {
+            let episodes = trainer.config().finetune.eval_episodes;
+            match trainer.evaluate(episodes) {
+                Ok(returns) => returns,
+                Err(e) if e.is_run_failure() => return Err(fail(&trainer, &dir, e)),
+                Err(e) => return Err(e),
+            }
+        }
         Phase::Pretrain => Vec::new(),
     };
     let seconds = trainer.seconds();
@@ -461,6 +568,7 @@ fn complete(
     let k = trainer.backbone().num_members();
     let method = trainer.method();
     let result = RunResult {
+        status: FINISHED.into(),
         phase: phase.name().into(),
         method: method.name.into(),
         backbone: config.backbone.name().into(),
@@ -496,7 +604,7 @@ fn complete(
 }
 
 /// A unit enum's serde name (`"em"`).
-fn plain<E: Serialize>(e: &E) -> String {
+pub(crate) fn plain<E: Serialize>(e: &E) -> String {
     serde_json::to_value(e)
         .ok()
         .and_then(|v| v.as_str().map(str::to_owned))
@@ -550,6 +658,15 @@ fn start_pretrain(
 /// `reward_settings`), which decide the model it loads; the written `config.toml` and
 /// `result.json` show them.
 fn from_pretrained(config: &RunConfig, from: &Path) -> Result<RunConfig> {
+    if let Some(f) = failure_of(from) {
+        return Err(Error::Checkpoint {
+            path: from.join("result.json"),
+            reason: format!(
+                "the pretraining run failed at step {} ({}), so it has no model to finetune",
+                f.step, f.error
+            ),
+        });
+    }
     let manifest = Manifest::verify(from, None, Some(Phase::Pretrain.name()))?;
     for name in ["config.toml", "result.json"] {
         if !manifest.lists(name) {
@@ -712,6 +829,15 @@ pub fn resume(out: &Path, control: &RunControl) -> Result<Outcome> {
         })
     };
     let config = RunConfig::load(&read("config.toml")?, &[])?;
+    if let Some(f) = failure_of(out) {
+        return Err(resume(&format!(
+            "the run failed at step {} ({}), and would fail the same way again; change the \
+             config (likely: {}) and start it over with --overwrite",
+            f.step,
+            f.error,
+            f.likely_keys.join(", ")
+        )));
+    }
     if out.join("result.json").exists() {
         return Err(resume("the run finished (result.json exists)"));
     }

@@ -417,6 +417,24 @@ pub fn build_backbone(
     })
 }
 
+/// The parts of an agent step, for the config keys likely at fault when one fails
+/// ([`Trainer::likely_keys`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(crate) enum Part {
+    /// Choosing the action: the planner, or the skill policy.
+    Act,
+    /// The environment's step or reset.
+    Environment,
+    /// The backbone's updates (and the intrinsic rewards of the windows they relabel).
+    Backbone,
+    /// The DDPG agent's update (and the reward's own step and rewards before it).
+    Agent,
+    /// The intrinsic return of the episode that ended.
+    Reward,
+    /// APS's regression of its task vector.
+    Regression,
+}
+
 /// Pretraining or finetuning, stepped by the caller ([`step`](Self::step) until
 /// [`is_done`](Self::is_done)). See the [module docs](self).
 #[derive(Debug)]
@@ -1346,10 +1364,6 @@ impl Trainer {
     /// A non-finite action, loss or reward, or an environment failure, with the step.
     pub fn step(&mut self) -> Result<Option<Row>> {
         let step = self.env_steps;
-        let at = move |e: Error| Error::AtStep {
-            step,
-            source: Box::new(e),
-        };
         if self.phase == Phase::Pretrain
             && self.episode_agent_steps > 0
             && self
@@ -1372,15 +1386,16 @@ impl Trainer {
                     && self.agent_steps.is_multiple_of(every as u64)
                     && !self.replay.is_empty()
                 {
-                    self.regress_skill().map_err(at)?;
+                    self.regress_skill()
+                        .map_err(|e| self.at(step, Part::Regression, e))?;
                 }
             }
         }
-        self.act().map_err(at)?;
+        self.act().map_err(|e| self.at(step, Part::Act, e))?;
         let outcome = self
             .env
             .step(&self.action, &mut self.next_obs)
-            .map_err(|e| at(e.into()))?;
+            .map_err(|e| self.at(step, Part::Environment, e.into()))?;
         self.env_steps += self.env_repeat();
         self.agent_steps += 1;
         self.episode_agent_steps += 1;
@@ -1413,7 +1428,8 @@ impl Trainer {
             && self.env_steps > self.settings.seed_steps
             && self.replay.can_sample(h, self.settings.batch_size)
         {
-            self.update_backbone().map_err(at)?;
+            self.update_backbone()
+                .map_err(|e| self.at(step, Part::Backbone, e))?;
         }
         let agent_learns = match self.phase {
             Phase::Pretrain => self.agent.is_some(),
@@ -1427,7 +1443,8 @@ impl Trainer {
                 .agent_steps
                 .is_multiple_of(self.settings.agent_update_every as u64)
         {
-            self.update_agent().map_err(at)?;
+            self.update_agent()
+                .map_err(|e| self.at(step, Part::Agent, e))?;
         }
         if !outcome.done() {
             std::mem::swap(&mut self.obs, &mut self.next_obs);
@@ -1445,7 +1462,9 @@ impl Trainer {
                 self.skill_returns[z] = Some(self.episode_return);
             }
         }
-        let intrinsic_return = self.intrinsic_return().map_err(at)?;
+        let intrinsic_return = self
+            .intrinsic_return()
+            .map_err(|e| self.at(step, Part::Reward, e))?;
         let winds = self.reward.as_ref().and_then(|r| r.learned_winds());
         let extra = match &mut self.evaluation {
             Some(e) => {
@@ -1479,9 +1498,65 @@ impl Trainer {
         };
         self.rows.push(row.clone());
         if !self.is_done() {
-            self.begin_episode().map_err(at)?;
+            self.begin_episode()
+                .map_err(|e| self.at(step, Part::Environment, e))?;
         }
         Ok(Some(row))
+    }
+
+    /// `e`, which stopped the part `part` of the agent step at environment step `step`, with
+    /// that step and the config keys that govern the part.
+    fn at(&self, step: usize, part: Part, e: Error) -> Error {
+        Error::AtStep {
+            step,
+            likely: self.likely_keys(part),
+            source: Box::new(e),
+        }
+    }
+
+    /// The config keys that govern `part` of an agent step in this run, most likely at fault
+    /// first when it fails (a value no longer finite comes most often from a learning rate
+    /// too high for the networks it drives).
+    pub(crate) fn likely_keys(&self, part: Part) -> Vec<String> {
+        let config = &self.config;
+        let pretrain = self.phase == Phase::Pretrain;
+        // A reward that reads the members' log-likelihoods also scales with their `σ`.
+        let reward: Vec<String> = self
+            .method
+            .reward
+            .filter(|_| pretrain)
+            .map(|r| {
+                let own = format!("reward_settings.{}", crate::run::plain(&r));
+                let sigma = (r.reads_members() && config.backbone != BackboneKind::None)
+                    .then(|| "ensemble.sigma".to_owned());
+                std::iter::once(own).chain(sigma).collect()
+            })
+            .unwrap_or_default();
+        let backbone: &[&str] = match config.backbone {
+            BackboneKind::State => &[
+                "matching_settings.optim.member_lr",
+                "matching_settings.optim.gate_lr",
+            ],
+            BackboneKind::Told if !pretrain && config.finetune.lr.is_some() => {
+                &["finetune.lr", "told.grad_clip"]
+            }
+            BackboneKind::Told => &["told.lr", "told.grad_clip"],
+            BackboneKind::None => &[],
+        };
+        let backbone = backbone.iter().map(|k| (*k).to_owned());
+        let agent = || std::iter::once("agent.lr".to_owned());
+        let keys: Vec<String> = match part {
+            Part::Act if self.planner.is_some() => std::iter::once("planner".to_owned())
+                .chain(backbone)
+                .collect(),
+            Part::Act => agent().collect(),
+            Part::Environment => vec!["env".to_owned()],
+            Part::Backbone => backbone.chain(reward).collect(),
+            Part::Agent => agent().chain(reward).collect(),
+            Part::Reward => reward,
+            Part::Regression => vec!["reward_settings.aps".to_owned()],
+        };
+        keys
     }
 
     /// Environment steps per agent step.

@@ -178,6 +178,103 @@ fn a_run_folder_is_never_overwritten_by_accident() {
 }
 
 #[test]
+fn a_value_no_longer_finite_fails_the_run_naming_the_step_and_the_likely_keys() {
+    let root = scratch("failed");
+    let out = root.join("run");
+    // A σ this small makes the members' log-likelihoods (Eq. 8's terms) overflow.
+    let sets = ["pretrain.steps=400", "ensemble.sigma=1e-30"];
+    let (ok, stderr) = pretrain(&toy_config(), &sets, &out);
+    assert!(!ok, "the run succeeded");
+    assert_eq!(stderr.lines().count(), 1, "{stderr}");
+    for part in [
+        "the run failed",
+        "result.json",
+        "at step 49",
+        "`ensemble.sigma`",
+        "not finite",
+    ] {
+        assert!(stderr.contains(part), "no `{part}` in: {stderr}");
+    }
+    let text = std::fs::read_to_string(out.join("result.json")).unwrap();
+    let v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    assert_eq!(v["status"], "failed", "{text}");
+    assert_eq!(v["step"], 49, "{text}");
+    assert!(v["error"].as_str().unwrap().contains("NaN"), "{text}");
+    let keys: Vec<&str> = v["likely_keys"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|k| k.as_str().unwrap())
+        .collect();
+    assert_eq!(keys, ["reward_settings.midl", "ensemble.sigma"], "{text}");
+    // It failed before its first checkpoint, and says so.
+    assert!(v["checkpoint_step"].is_null(), "{text}");
+    assert!(!out.join(".result.json.tmp").exists());
+
+    // Neither a resume nor a finetuning run takes it, nor a new run onto it without
+    // --overwrite; each says why in one line.
+    let refusals = [
+        (
+            midl()
+                .arg("pretrain")
+                .arg("--resume")
+                .arg(&out)
+                .output()
+                .unwrap(),
+            "failed at step 49",
+        ),
+        (
+            midl()
+                .arg("finetune")
+                .arg(toy_config())
+                .arg("--from")
+                .arg(&out)
+                .arg("--out")
+                .arg(root.join("finetuned"))
+                .output()
+                .unwrap(),
+            "the pretraining run failed at step 49",
+        ),
+        (
+            midl()
+                .arg("pretrain")
+                .arg(toy_config())
+                .arg("--out")
+                .arg(&out)
+                .output()
+                .unwrap(),
+            "holds a run that failed",
+        ),
+    ];
+    for (output, want) in refusals {
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!output.status.success(), "{stderr}");
+        assert!(stderr.contains(want), "no `{want}` in: {stderr}");
+        assert_eq!(stderr.lines().count(), 1, "{stderr}");
+    }
+    assert_eq!(
+        std::fs::read_to_string(out.join("result.json")).unwrap(),
+        text
+    );
+    // --overwrite starts it over, here with a σ that works.
+    let output = midl()
+        .arg("pretrain")
+        .arg(toy_config())
+        .args(["--set", "pretrain.steps=400", "--overwrite", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let text = std::fs::read_to_string(out.join("result.json")).unwrap();
+    assert!(text.contains("\"status\": \"finished\""), "{text}");
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
 fn a_second_process_on_a_running_folder_is_refused() {
     let out = scratch("lock");
     let mut first = midl()

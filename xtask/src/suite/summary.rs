@@ -54,6 +54,8 @@ pub(crate) struct Results {
     pub missing: Vec<String>,
     /// The runs whose `result.json` could not be read, with the reason.
     pub unreadable: Vec<(String, String)>,
+    /// The runs whose `result.json` records a failure, with what it says.
+    pub failed: Vec<(String, String)>,
     /// The settings, from the `config.toml` of a finished finetuning run and of its
     /// pretraining run.
     pub settings: Option<Settings>,
@@ -85,7 +87,12 @@ pub(crate) fn collect(target: &Target, domains: &[Domain], seeds: u64, out: &Pat
         for column in target.columns.iter().filter(|c| c.pretrains) {
             for seed in 0..seeds {
                 let id = pre_id(&d.name, column.method, seed);
-                match read_json(&runs.join(&id)) {
+                let dir = runs.join(&id);
+                if let Some(why) = crate::sweep::failure_in(&dir) {
+                    r.failed.push((id, why));
+                    continue;
+                }
+                match read_json(&dir) {
                     None => r.missing.push(id),
                     Some(Err(e)) => r.unreadable.push((id, format!("{e:#}"))),
                     Some(Ok(v)) => r
@@ -106,6 +113,10 @@ pub(crate) fn collect(target: &Target, domains: &[Domain], seeds: u64, out: &Pat
                 for seed in 0..seeds {
                     let id = ft_id(&d.name, task, column.method, seed);
                     let dir = runs.join(&id);
+                    if let Some(why) = crate::sweep::failure_in(&dir) {
+                        r.failed.push((id, why));
+                        continue;
+                    }
                     let read = read_json(&dir).map(|v| v.and_then(|v| finetuned(&v, &dir, seed)));
                     match read {
                         None => r.missing.push(id),
@@ -430,17 +441,18 @@ pub(crate) fn summary_md(
     let expected = (domains.len() * t.columns.iter().filter(|c| c.pretrains).count()
         + all_tasks(domains).len() * t.columns.len()) as u64
         * n;
-    if !results.missing.is_empty() || !results.unreadable.is_empty() {
+    let lacking = results.missing.len() + results.unreadable.len() + results.failed.len();
+    if lacking > 0 {
         let _ = writeln!(
             md,
-            "**{} of the {expected} runs left no result** (the cells say over how many runs \
-             they are, `–` for none, and a domain's total leaves out the seeds with a task \
+            "**{lacking} of the {expected} runs left no result** (the cells say over how many \
+             runs they are, `–` for none, and a domain's total leaves out the seeds with a task \
              missing): {}.\n",
-            results.missing.len() + results.unreadable.len(),
             results
                 .missing
                 .iter()
                 .chain(results.unreadable.iter().map(|u| &u.0))
+                .chain(results.failed.iter().map(|u| &u.0))
                 .map(String::as_str)
                 .collect::<Vec<_>>()
                 .join(", ")
@@ -448,7 +460,10 @@ pub(crate) fn summary_md(
         for (id, why) in &results.unreadable {
             let _ = writeln!(md, "- `{id}`: its result could not be read: {why}");
         }
-        if !results.unreadable.is_empty() {
+        for (id, why) in &results.failed {
+            let _ = writeln!(md, "- `{id}`: it {why}");
+        }
+        if !results.unreadable.is_empty() || !results.failed.is_empty() {
             md.push('\n');
         }
     }
@@ -977,8 +992,18 @@ mod tests {
         let broken = out.join("runs").join(ft_id("humanoid", "walk", "midl", 0));
         fs::write(broken.join("result.json"), "{ not json").unwrap();
 
+        // Disagreement's pretraining seed 1 failed part-way (its finetuning runs are faked
+        // here all the same).
+        let failed = out.join("runs").join(pre_id("humanoid", "disagreement", 1));
+        fs::write(
+            failed.join("result.json"),
+            r#"{"status": "failed", "step": 700, "error": "the TOLD model loss (NaN) is not finite", "likely_keys": ["told.lr"]}"#,
+        )
+        .unwrap();
+
         let r = collect(a.target, &domains, 2, &out);
         assert_eq!(r.missing, ["ft-humanoid-run-euclid-s1"]);
+        assert_eq!(r.failed.len(), 1);
         assert_eq!(r.unreadable.len(), 1);
         assert_eq!(r.unreadable[0].0, "ft-humanoid-walk-midl-s0");
         let f = &r.runs("humanoid", "stand", "ump")[1];
@@ -1002,9 +1027,15 @@ mod tests {
         assert_eq!(rows[3][4], "**600 ± 0 (1 of 2 runs)**");
         assert_eq!(rows[3][6], "**794**");
         assert_eq!(rows.len(), 4, "{md}");
-        assert!(md.contains("**2 of the 32 runs left no result**"), "{md}");
+        assert!(md.contains("**3 of the 32 runs left no result**"), "{md}");
         assert!(
-            md.contains("ft-humanoid-run-euclid-s1, ft-humanoid-walk-midl-s0"),
+            md.contains(
+                "ft-humanoid-run-euclid-s1, ft-humanoid-walk-midl-s0, pre-humanoid-disagreement-s1"
+            ),
+            "{md}"
+        );
+        assert!(
+            md.contains("`pre-humanoid-disagreement-s1`: it failed at step 700: the TOLD model loss (NaN) is not finite (likely keys: told.lr)"),
             "{md}"
         );
         assert!(md.contains("`ft-humanoid-walk-midl-s0`: its result could not be read"));

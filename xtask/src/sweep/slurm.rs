@@ -489,6 +489,12 @@ done_already() {
   for f in "${outputs[@]}"; do [ -f "$dir/$f" ] || return 1; done
 }
 if done_already; then
+  if grep -q '"status": "failed"' "$dir/result.json" 2>/dev/null; then
+    # A failed run fails the same way again; its result.json says where and why.
+    echo "$id failed before; its result.json:" >&2
+    cat "$dir/result.json" >&2
+    exit 1
+  fi
   echo "$id finished before; nothing to do"
   exit 0
 fi
@@ -519,7 +525,7 @@ echo "$status" >"$dir/exit-status"
 echo "== $id: midl exited with $status" >>"$log"
 case $status in
   0)
-    if done_already; then exit 0; fi
+    if done_already && ! grep -q '"status": "failed"' "$dir/result.json"; then exit 0; fi
     echo "$id: midl exited with 0 but left not all of: ${outputs[*]}" >&2
     exit 1 ;;
   130|143)

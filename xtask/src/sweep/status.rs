@@ -122,6 +122,13 @@ fn state_of(run: &Run, slurm: Option<&SlurmView>, here: &str) -> RunState {
     if run.is_done() {
         return RunState::Done;
     }
+    if let Some(why) = run.failure() {
+        return RunState::Failed(Failure {
+            id: run.id.clone(),
+            status: why,
+            log_tail: tail(&run.dir.join("midl.log"), LOG_LINES),
+        });
+    }
     if let Some(state) = slurm.and_then(|s| s.states.get(&run.id)) {
         return match state.as_str() {
             "R" | "CG" | "CF" | "S" | "ST" => RunState::Running("on Slurm".into()),
@@ -312,6 +319,7 @@ mod tests {
         let mut m = manifest(&[
             ("done", Pretrain, None),
             ("failed", Pretrain, None),
+            ("nan", Pretrain, None),
             ("after", Finetune, Some("failed")),
             ("stopped", Pretrain, None),
             ("killed", Pretrain, None),
@@ -333,6 +341,13 @@ mod tests {
             "midl.log",
             "== failed\nerror: config key `x`: bad\n",
         );
+        // A run that failed part-way leaves a result.json saying so (and midl's exit status 1).
+        file(
+            "nan",
+            "result.json",
+            r#"{"status": "failed", "step": 49, "error": "the MIDL reward of row 0 (NaN) is not finite", "likely_keys": ["reward_settings.midl", "ensemble.sigma"]}"#,
+        );
+        file("nan", "exit-status", "1\n");
         file("stopped", "exit-status", "143\n");
         file("stopped", "config.toml", "");
         file("killed", "config.toml", "");
@@ -348,7 +363,7 @@ mod tests {
             trouble: None,
         };
         let report = scan(&m, Some(&slurm));
-        assert_eq!(report.counts(), [1, 1, 5, 1]);
+        assert_eq!(report.counts(), [1, 1, 5, 2]);
         let text = report.text(&m);
         assert!(text.contains("  done         1\n"), "{text}");
         assert!(
@@ -356,6 +371,10 @@ mod tests {
             "{text}"
         );
         assert!(text.contains("failed failed (exit status 101); the last lines of its midl.log:\n    == failed\n    error: config key `x`: bad"), "{text}");
+        assert!(
+            text.contains("nan failed (failed at step 49: the MIDL reward of row 0 (NaN) is not finite (likely keys: reward_settings.midl, ensemble.sigma))"),
+            "{text}"
+        );
         assert!(
             text.contains("Slurm jobs: pretrain 12; squeue lists 1 of the runs"),
             "{text}"
