@@ -1543,7 +1543,11 @@ impl Trainer {
             BackboneKind::Told => &["told.lr", "told.grad_clip"],
             BackboneKind::None => &[],
         };
-        let backbone = backbone.iter().map(|k| (*k).to_owned());
+        // OT's Sinkhorn iterations (G.2) have settings of their own.
+        let ot = (config.backbone != BackboneKind::None
+            && config.matching_for(self.method) == midl_models::MatchingConfig::Ot)
+            .then(|| "matching_settings.ot".to_owned());
+        let backbone = backbone.iter().map(|k| (*k).to_owned()).chain(ot);
         let agent = || std::iter::once("agent.lr".to_owned());
         let keys: Vec<String> = match part {
             Part::Act if self.planner.is_some() => std::iter::once("planner".to_owned())
