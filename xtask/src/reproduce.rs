@@ -197,6 +197,32 @@ fn experiments(paper_only: bool) -> Vec<Experiment> {
                 ]),
             });
         }
+        // The ablations of Eq. 8's terms and of the number of skills, on MIDL + EM.
+        for (tag, what, set) in [
+            (
+                "beta0",
+                "β = 0 (no disagreement term)",
+                "reward_settings.midl.beta=0",
+            ),
+            (
+                "no-mixture",
+                "without the mixture term",
+                "reward_settings.midl.mixture=none",
+            ),
+            (
+                "uniform",
+                "uniform mixing instead of the gate",
+                "reward_settings.midl.mixture=uniform",
+            ),
+            ("z2", "|Z| = 2", "ensemble.num_members=2"),
+            ("z8", "|Z| = 8", "ensemble.num_members=8"),
+        ] {
+            list.push(Experiment {
+                name: format!("midl-em-{tag}"),
+                label: format!("MIDL + EM, {what}"),
+                sets: sets(&["method=midl", "matching=em", set]),
+            });
+        }
         let (x, y) = (0.07320508f64, 0.27320508f64);
         let winds = [
             (
@@ -792,7 +818,7 @@ mod tests {
         let a = parse_args(&args(&["toy", "--seeds", "2", "--set", "steps=100"])).unwrap();
         let m = manifest(&a, Path::new("/r/out"));
         m.check().unwrap();
-        assert_eq!(m.runs.len(), 26);
+        assert_eq!(m.runs.len(), 36);
         let run = m.runs.iter().find(|r| r.id == "midl-em-s1").unwrap();
         assert_eq!(
             run.start_args().join(" "),

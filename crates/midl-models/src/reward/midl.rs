@@ -17,6 +17,25 @@ pub struct MidlRewardConfig {
     /// A factor on the pure Disagreement reward of the exploration skill `z'`; finite. Default
     /// `1.0` (Algorithm 1, line 7 gives `z'` the pure exploration reward, unscaled).
     pub exploration_scale: f64,
+    /// What Eq. 8 subtracts from the skill's own log-likelihood: the gated mixture of Eq. 5–6
+    /// (`gated`, the paper's reward and the default), the uniform average of the members
+    /// (`uniform`: the gate ablated, `log (1/|Z|) Σ_z q_θ(s'|s,a,z)`), or nothing (`none`: the
+    /// mixture term ablated, leaving `log q_θ(s'|s,a,z) + β Dis`). Only the reward changes; the
+    /// matching and the planner still read the gate.
+    pub mixture: Mixture,
+}
+
+/// The denominator of Eq. 8 ([`MidlRewardConfig::mixture`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Mixture {
+    /// `log q_{θ,ψ}(s'|s,a) = log Σ_z q_θ(s'|s,a,z) q_ψ(z|s,a)` (Eq. 5–6).
+    #[default]
+    Gated,
+    /// `log (1/|Z|) Σ_z q_θ(s'|s,a,z)`: every member weighed alike.
+    Uniform,
+    /// No mixture term.
+    None,
 }
 
 impl Default for MidlRewardConfig {
@@ -24,6 +43,7 @@ impl Default for MidlRewardConfig {
         Self {
             beta: 1.0,
             exploration_scale: 1.0,
+            mixture: Mixture::Gated,
         }
     }
 }
@@ -42,6 +62,7 @@ impl Default for MidlRewardConfig {
 pub struct MidlReward<T: Float = f32> {
     beta: T,
     exploration_scale: T,
+    mixture: Mixture,
 }
 
 impl<T: Float> MidlReward<T> {
@@ -58,6 +79,7 @@ impl<T: Float> MidlReward<T> {
         Ok(Self {
             beta: T::of(cfg.beta),
             exploration_scale: T::of(cfg.exploration_scale),
+            mixture: cfg.mixture,
         })
     }
 }
@@ -72,10 +94,24 @@ impl<T: Float> IntrinsicReward<T> for MidlReward<T> {
     ) -> Result<()> {
         check_rows(scores, batch, out)?;
         let k = scores.num_members();
+        let log_k = T::of((k.max(1) as f64).ln());
         for (i, (o, &z)) in out.iter_mut().zip(&batch.z).enumerate() {
             let dis = scores.disagreement[i];
             *o = if z < k {
-                scores.member_log_probs[(i, z)] - scores.mixture_log_probs[i] + self.beta * dis
+                let mixture = match self.mixture {
+                    Mixture::Gated => scores.mixture_log_probs[i],
+                    Mixture::Uniform => {
+                        // log-sum-exp over the members, shifted by the largest for range.
+                        let row = |j: usize| scores.member_log_probs[(i, j)];
+                        let top = (0..k).map(row).fold(-T::infinity(), T::max);
+                        let sum = (0..k)
+                            .map(|j| (row(j) - top).exp())
+                            .fold(T::ZERO, |a, b| a + b);
+                        top + sum.ln() - log_k
+                    }
+                    Mixture::None => T::ZERO,
+                };
+                scores.member_log_probs[(i, z)] - mixture + self.beta * dis
             } else {
                 self.exploration_scale * dis
             };
@@ -115,6 +151,7 @@ mod tests {
         let cfg = MidlRewardConfig {
             beta: 0.5,
             exploration_scale: 2.0,
+            mixture: Mixture::Gated,
         };
         let mut reward = MidlReward::new(&cfg).unwrap();
         let mut r = [0.0; 3];
@@ -148,5 +185,64 @@ mod tests {
             (r[2] - 2.0 * dis).abs() < 1e-12,
             "z' gets the scaled disagreement alone"
         );
+
+        // The ablations of the mixture term. With the gate uniform, `uniform` is the gated
+        // reward; `none` drops the term and so keeps the Gaussian's constant, `−(d/2) log(2πσ²)
+        // = −log π`: row 0's own member has error 0, row 1's 0.16.
+        let c = -std::f64::consts::PI.ln();
+        for (mixture, want) in [
+            (
+                Mixture::Uniform,
+                [-lse + 0.5 * dis, -0.16 - lse + 0.5 * dis],
+            ),
+            (Mixture::None, [c + 0.5 * dis, c - 0.16 + 0.5 * dis]),
+        ] {
+            let mut reward = MidlReward::new(&MidlRewardConfig {
+                mixture,
+                ..cfg.clone()
+            })
+            .unwrap();
+            reward.reward(&scores, &batch, &mut r).unwrap();
+            for j in 0..2 {
+                assert!(
+                    (r[j] - want[j]).abs() < 1e-9,
+                    "{mixture:?} row {j}: {} vs {}",
+                    r[j],
+                    want[j]
+                );
+            }
+            assert!((r[2] - 2.0 * dis).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn uniform_mixing_ignores_the_gate_where_the_gated_mixture_follows_it() {
+        // Two members, one transition: log-likelihoods −1 and −3 (up to the Gaussian's
+        // constant, which cancels), a gate of (0.9, 0.1) on row 0.
+        let mut scores = TransitionScores::<f64>::new();
+        scores.member_log_probs = midl_core::Mat::zeros(1, 2);
+        scores.member_log_probs[(0, 0)] = -1.0;
+        scores.member_log_probs[(0, 1)] = -3.0;
+        scores.gate_log_probs = midl_core::Mat::zeros(1, 2);
+        scores.mixture_log_probs = vec![(0.9 * (-1.0f64).exp() + 0.1 * (-3.0f64).exp()).ln()];
+        scores.disagreement = vec![0.0];
+        let mut batch = Batch::zeros(1, 2, 2);
+        batch.z[0] = 1;
+        let reward_of = |mixture| {
+            let cfg = MidlRewardConfig {
+                mixture,
+                ..MidlRewardConfig::default()
+            };
+            let mut r = [0.0];
+            MidlReward::new(&cfg)
+                .unwrap()
+                .reward(&scores, &batch, &mut r)
+                .unwrap();
+            r[0]
+        };
+        let uniform = (0.5 * ((-1.0f64).exp() + (-3.0f64).exp())).ln();
+        assert!((reward_of(Mixture::Gated) - (-3.0 - scores.mixture_log_probs[0])).abs() < 1e-12);
+        assert!((reward_of(Mixture::Uniform) - (-3.0 - uniform)).abs() < 1e-12);
+        assert!((reward_of(Mixture::None) - -3.0).abs() < 1e-12);
     }
 }

@@ -55,7 +55,7 @@ pub use entropy::{KnnNormalisation, ParticleEntropy, ParticleEntropyConfig, Runn
 pub use euclid::{DiversitySign, EuclidConfig, EuclidReward};
 pub use icm::{Icm, IcmConfig};
 pub use member_disagreement::{MemberDisagreement, MemberDisagreementConfig};
-pub use midl::{MidlReward, MidlRewardConfig};
+pub use midl::{MidlReward, MidlRewardConfig, Mixture};
 pub use rnd::{Rnd, RndConfig};
 pub use smm::{Smm, SmmConfig};
 
