@@ -698,6 +698,22 @@ fn summary_md(
         mean("ump"),
         mean("ump-moe")
     );
+    if results.contains_key("midl-em-beta0") {
+        let _ = writeln!(
+            s,
+            "\nThe ablations of MIDL + EM, winds recovered per run on average: {} with Eq. 8 whole, \
+             {} without the disagreement term (β = 0), {} without the mixture term, {} with uniform \
+             mixing instead of the gate, {} with 2 skills (two members can match two winds at \
+             most) and {} with 8. On the toy the matching recovers the winds whatever the reward \
+             (see below); the reward's terms show in the *skills apart* column instead.",
+            mean("midl-em"),
+            mean("midl-em-beta0"),
+            mean("midl-em-no-mixture"),
+            mean("midl-em-uniform"),
+            mean("midl-em-z2"),
+            mean("midl-em-z8"),
+        );
+    }
     let _ = writeln!(
         s,
         "\nHow each method is set up where the paper is silent (the action bound, σ, UMP's \
