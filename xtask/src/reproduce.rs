@@ -125,12 +125,12 @@ fn experiments(paper_only: bool) -> Vec<Experiment> {
     let mut list = vec![
         Experiment {
             name: "ump".into(),
-            label: "UMP (one dense model, Disagreement of its own four winds, D.3)".into(),
+            label: "UMP (one dense model + Disagreement, D.3)".into(),
             sets: sets(&["method=ump"]),
         },
         Experiment {
             name: "euclid".into(),
-            label: "EUCLID (per-skill heads, Eq. 16 read as diversity, a head per quarter)".into(),
+            label: "EUCLID (per-skill heads, Eq. 16 as diversity)".into(),
             sets: sets(&["method=euclid", "matching=skill"]),
         },
         Experiment {
@@ -144,7 +144,7 @@ fn experiments(paper_only: bool) -> Vec<Experiment> {
         },
         Experiment {
             name: "ump-moe".into(),
-            label: "UMP-MoE (the backbone's four gated members as the ensemble)".into(),
+            label: "UMP-MoE (gated members as the ensemble)".into(),
             sets: sets(&["method=ump-moe", "matching=shared"]),
         },
         Experiment {
