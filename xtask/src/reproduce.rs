@@ -214,8 +214,8 @@ fn experiments(paper_only: bool) -> Vec<Experiment> {
                 "uniform mixing instead of the gate",
                 "reward_settings.midl.mixture=uniform",
             ),
-            ("z2", "|Z| = 2", "ensemble.num_members=2"),
-            ("z8", "|Z| = 8", "ensemble.num_members=8"),
+            ("z2", "2 skills", "ensemble.num_members=2"),
+            ("z8", "8 skills", "ensemble.num_members=8"),
         ] {
             list.push(Experiment {
                 name: format!("midl-em-{tag}"),

@@ -45,6 +45,8 @@ pub(crate) use targets::TARGETS;
 pub(crate) struct Target {
     /// The name after `reproduce`, and the results folder `results/<name>`.
     pub name: &'static str,
+    /// The domains it runs unless `--domains` says otherwise; empty for all of the suite's.
+    pub default_domains: &'static [&'static str],
     /// The registry's suite whose domains it runs (`midl envs list`'s `suite` column).
     pub suite: &'static str,
     /// The summary's heading.
@@ -72,7 +74,10 @@ pub(crate) struct Target {
 /// A method of a target's table.
 #[derive(Debug, PartialEq)]
 pub(crate) struct Column {
-    /// The method's name in midl (`method = ...`), and in the run ids.
+    /// Its name in the run ids, the results and the figures' colours: the method's name, or
+    /// an ablation's (`midl-beta0`).
+    pub name: &'static str,
+    /// The method's name in midl (`method = ...`).
     pub method: &'static str,
     /// Its name in the table's header and the figures' legends.
     pub label: &'static str,
@@ -110,9 +115,9 @@ impl Target {
             .with_context(|| format!("unknown scale `{name}` (known: {})", names.join(", ")))
     }
 
-    /// The column of `method`.
-    fn column(&self, method: &str) -> Option<&Column> {
-        self.columns.iter().find(|c| c.method == method)
+    /// The column named `name`.
+    fn column(&self, name: &str) -> Option<&Column> {
+        self.columns.iter().find(|c| c.name == name)
     }
 
     /// Its entry of `cargo xtask help`.
@@ -349,6 +354,13 @@ pub fn parse_args(args: &[String]) -> Result<Args> {
             }
         }
     }
+    if domains.is_empty() {
+        domains = target
+            .default_domains
+            .iter()
+            .map(|d| d.to_string())
+            .collect();
+    }
     Ok(Args {
         target,
         scale,
@@ -409,7 +421,7 @@ pub(crate) fn manifest(args: &Args, out: &Path, domains: &[Domain]) -> Manifest 
             for seed in 0..args.seeds {
                 let mut sets = vec![format!("seed={seed}"), format!("env.domain={domain}")];
                 sets.extend(own(column));
-                let id = pre_id(domain, column.method, seed);
+                let id = pre_id(domain, column.name, seed);
                 let dir = runs_dir.join(&id);
                 runs.push(Run::new(id, Phase::Pretrain, midl_args(&sets), dir));
             }
@@ -434,12 +446,12 @@ pub(crate) fn manifest(args: &Args, out: &Path, domains: &[Domain]) -> Manifest 
                     }
                     let mut a = midl_args(&sets);
                     let after = column.pretrains.then(|| {
-                        let pre = pre_id(domain, column.method, seed);
+                        let pre = pre_id(domain, column.name, seed);
                         a.push("--from".into());
                         a.push(runs_dir.join(&pre).display().to_string());
                         pre
                     });
-                    let id = ft_id(domain, task, column.method, seed);
+                    let id = ft_id(domain, task, column.name, seed);
                     let dir = runs_dir.join(&id);
                     let mut run = Run::new(id, Phase::Finetune, a, dir);
                     run.after = after;

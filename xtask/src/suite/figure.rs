@@ -28,6 +28,12 @@ const COLOURS: &[(&str, RGBColor)] = &[
     ("cic", RGBColor(140, 86, 75)),
     ("aps", RGBColor(227, 119, 194)),
     ("diayn", RGBColor(127, 127, 127)),
+    // MIDL's ablations (`reproduce ablations`): tab10's last colour, then tab20's light ones.
+    ("midl-beta0", RGBColor(23, 190, 207)),
+    ("midl-no-mixture", RGBColor(174, 199, 232)),
+    ("midl-uniform", RGBColor(255, 187, 120)),
+    ("midl-z2", RGBColor(152, 223, 138)),
+    ("midl-z8", RGBColor(197, 176, 213)),
 ];
 
 /// The colour of `method` (olive for one the table does not list).
@@ -111,7 +117,7 @@ pub(crate) fn draw_returns(
     let mut legend: Vec<(Mark, &str)> = target
         .columns
         .iter()
-        .map(|c| (Mark::Bar(colour(c.method)), c.label))
+        .map(|c| (Mark::Bar(colour(c.name)), c.label))
         .collect();
     if target.published.is_some() {
         legend.push((Mark::Line(BLACK, 3), "the paper's mean"));
@@ -129,7 +135,7 @@ pub(crate) fn draw_returns(
             .iter()
             .map(|c| {
                 let v: Vec<f64> = results
-                    .runs(domain, task, c.method)
+                    .runs(domain, task, c.name)
                     .iter()
                     .map(|f| f.eval_return)
                     .collect();
@@ -139,7 +145,7 @@ pub(crate) fn draw_returns(
         let published: Vec<Option<f64>> = target
             .columns
             .iter()
-            .map(|c| Some(target.published?.cell(domain, task, c.method)?.0))
+            .map(|c| Some(target.published?.cell(domain, task, c.name)?.0))
             .collect();
         let top = bars
             .iter()
@@ -175,7 +181,7 @@ pub(crate) fn draw_returns(
         for (i, (bar, c)) in bars.iter().zip(target.columns).enumerate() {
             let x = i as f64;
             if let Some((mean, se)) = *bar {
-                let fill = colour(c.method);
+                let fill = colour(c.name);
                 chart
                     .draw_series(std::iter::once(Rectangle::new(
                         [(x - 0.38, 0.0), (x + 0.38, mean)],
@@ -231,7 +237,7 @@ pub(crate) fn draw_curves(
     let legend: Vec<(Mark, &str)> = target
         .columns
         .iter()
-        .map(|c| (Mark::Line(colour(c.method), 3), c.label))
+        .map(|c| (Mark::Line(colour(c.name), 3), c.label))
         .collect();
     let heading = format!(
         "{}: training-episode return while finetuning, mean over {}",
@@ -245,7 +251,7 @@ pub(crate) fn draw_curves(
             .columns
             .iter()
             .filter_map(|c| {
-                let runs = results.runs(domain, task, c.method);
+                let runs = results.runs(domain, task, c.name);
                 let n = runs.iter().map(|r| r.curve.len()).min()?;
                 let line = (0..n)
                     .map(|i| {
@@ -254,7 +260,7 @@ pub(crate) fn draw_curves(
                         (x, y)
                     })
                     .collect();
-                Some((colour(c.method), line))
+                Some((colour(c.name), line))
             })
             .collect();
         let top = lines
@@ -314,7 +320,7 @@ mod tests {
     fn every_method_of_every_target_has_its_own_colour() {
         for t in super::super::TARGETS.iter() {
             for c in t.columns {
-                assert!(COLOURS.iter().any(|x| x.0 == c.method), "{}", c.method);
+                assert!(COLOURS.iter().any(|x| x.0 == c.name), "{}", c.name);
             }
         }
         for (i, a) in COLOURS.iter().enumerate() {

@@ -86,7 +86,7 @@ pub(crate) fn collect(target: &Target, domains: &[Domain], seeds: u64, out: &Pat
     for d in domains {
         for column in target.columns.iter().filter(|c| c.pretrains) {
             for seed in 0..seeds {
-                let id = pre_id(&d.name, column.method, seed);
+                let id = pre_id(&d.name, column.name, seed);
                 let dir = runs.join(&id);
                 if let Some(why) = crate::sweep::failure_in(&dir) {
                     r.failed.push((id, why));
@@ -97,7 +97,7 @@ pub(crate) fn collect(target: &Target, domains: &[Domain], seeds: u64, out: &Pat
                     Some(Err(e)) => r.unreadable.push((id, format!("{e:#}"))),
                     Some(Ok(v)) => r
                         .pretrained
-                        .entry((d.name.clone(), column.method.to_owned()))
+                        .entry((d.name.clone(), column.name.to_owned()))
                         .or_default()
                         .push(Pretrained {
                             seconds: v["seconds"].as_f64().unwrap_or(f64::NAN),
@@ -111,7 +111,7 @@ pub(crate) fn collect(target: &Target, domains: &[Domain], seeds: u64, out: &Pat
         for task in &d.tasks {
             for column in target.columns {
                 for seed in 0..seeds {
-                    let id = ft_id(&d.name, task, column.method, seed);
+                    let id = ft_id(&d.name, task, column.name, seed);
                     let dir = runs.join(&id);
                     if let Some(why) = crate::sweep::failure_in(&dir) {
                         r.failed.push((id, why));
@@ -122,14 +122,14 @@ pub(crate) fn collect(target: &Target, domains: &[Domain], seeds: u64, out: &Pat
                         None => r.missing.push(id),
                         Some(Err(e)) => r.unreadable.push((id, format!("{e:#}"))),
                         Some(Ok(f)) => {
-                            if r.settings.is_none() && column.method == "midl" {
+                            if r.settings.is_none() && column.name == "midl" {
                                 r.settings = Settings::read(
                                     &dir,
-                                    &runs.join(pre_id(&d.name, column.method, seed)),
+                                    &runs.join(pre_id(&d.name, column.name, seed)),
                                 );
                             }
                             r.finetuned
-                                .entry((d.name.clone(), task.clone(), column.method.to_owned()))
+                                .entry((d.name.clone(), task.clone(), column.name.to_owned()))
                                 .or_default()
                                 .push(f);
                         }
@@ -567,7 +567,7 @@ fn returns_table(md: &mut String, args: &Args, domains: &[Domain], results: &Res
             let values: Vec<Vec<f64>> = t
                 .columns
                 .iter()
-                .map(|c| results.returns(&d.name, task, c.method))
+                .map(|c| results.returns(&d.name, task, c.name))
                 .collect();
             if let Some(best) = best_mean(&values) {
                 wins[best] += 1;
@@ -611,7 +611,7 @@ fn total_row(
 ) {
     let _ = write!(md, "| **{name}** | **total** |");
     for c in args.target.columns {
-        let totals = seed_totals(results, tasks, c.method, args.seeds);
+        let totals = seed_totals(results, tasks, c.name, args.seeds);
         let _ = write!(md, " **{}** |", cell(&totals, args.seeds));
     }
     if let Some((p, m)) = paper_midl {
@@ -669,7 +669,7 @@ fn expert_table(md: &mut String, args: &Args, domains: &[Domain], results: &Resu
     };
     for c in t.columns {
         let ours = |d: &str, task: &str| {
-            let v = results.returns(d, task, c.method);
+            let v = results.returns(d, task, c.name);
             if v.is_empty() {
                 return None;
             }
@@ -682,8 +682,7 @@ fn expert_table(md: &mut String, args: &Args, domains: &[Domain], results: &Resu
         }
         let _ = write!(md, " {} |", shown(mean_over(&every, ours), every.len()));
         if let Some(p) = t.published {
-            let theirs =
-                |d: &str, task: &str| Some(p.cell(d, task, c.method)?.0 / expert(d, task)?);
+            let theirs = |d: &str, task: &str| Some(p.cell(d, task, c.name)?.0 / expert(d, task)?);
             let _ = write!(md, " {} |", shown(mean_over(&every, theirs), every.len()));
         }
         md.push('\n');
@@ -749,7 +748,7 @@ fn iqm_table(
             .zip(&scale)
             .map(|(&(d, task), s)| match s {
                 Some(s) => results
-                    .returns(d, task, c.method)
+                    .returns(d, task, c.name)
                     .iter()
                     .map(|r| r / s)
                     .collect(),
@@ -794,7 +793,7 @@ fn early_table(md: &mut String, args: &Args, domains: &[Domain], results: &Resul
             let _ = write!(md, "| {} | {task} |", d.name);
             for c in t.columns {
                 let v: Vec<f64> = results
-                    .runs(&d.name, task, c.method)
+                    .runs(&d.name, task, c.name)
                     .iter()
                     .filter_map(|f| f.early_return)
                     .collect();
@@ -847,12 +846,12 @@ fn times(
         for d in domains {
             let pre = results
                 .pretrained
-                .get(&(d.name.clone(), c.method.to_owned()))
+                .get(&(d.name.clone(), c.name.to_owned()))
                 .map_or(&[][..], Vec::as_slice);
             let ft: Vec<&Finetuned> = d
                 .tasks
                 .iter()
-                .flat_map(|task| results.runs(&d.name, task, c.method))
+                .flat_map(|task| results.runs(&d.name, task, c.name))
                 .collect();
             pre_s.extend(pre.iter().map(|p| p.seconds));
             ft_s.extend(ft.iter().map(|f| f.seconds));

@@ -8,6 +8,7 @@ const MODEL_FREE: &[&str] = &["backbone=none"];
 
 const fn pretrained(method: &'static str, label: &'static str) -> Column {
     Column {
+        name: method,
         method,
         label,
         pretrains: true,
@@ -17,6 +18,7 @@ const fn pretrained(method: &'static str, label: &'static str) -> Column {
 
 const fn model_free(method: &'static str, label: &'static str) -> Column {
     Column {
+        name: method,
         method,
         label,
         pretrains: true,
@@ -26,6 +28,7 @@ const fn model_free(method: &'static str, label: &'static str) -> Column {
 
 /// TD-MPC from scratch on the task reward, with the finetuning budget.
 const ORACLE: Column = Column {
+    name: "oracle",
     method: "oracle",
     label: "Oracle",
     pretrains: false,
@@ -70,10 +73,26 @@ const MUJOCO_SMOKE: &[&str] = &[
 const SMOKE_ABOUT: &str = "checks the whole path in minutes (tiny networks, episodes of 200 \
                            environment steps; its returns say nothing about the methods):";
 
+/// An ablation of MIDL: its pretraining with `sets` on top, under its own name.
+const fn ablation(
+    name: &'static str,
+    label: &'static str,
+    sets: &'static [&'static str],
+) -> Column {
+    Column {
+        name,
+        method: "midl",
+        label,
+        pretrains: true,
+        sets,
+    }
+}
+
 /// Every suite target, in the order `cargo xtask help` lists them.
-pub(crate) static TARGETS: [Target; 3] = [
+pub(crate) static TARGETS: [Target; 4] = [
     Target {
         name: "native",
+        default_domains: &[],
         suite: "native",
         title: "Native domains: pretraining and finetuning on TD-MPC",
         config: "configs/native.toml",
@@ -125,6 +144,7 @@ pub(crate) static TARGETS: [Target; 3] = [
     },
     Target {
         name: "urlb",
+        default_domains: &[],
         suite: "urlb",
         title: "URLB: walker, quadruped and jaco (paper Section 4.3, Table 3)",
         config: "configs/urlb.toml",
@@ -178,6 +198,7 @@ pub(crate) static TARGETS: [Target; 3] = [
     },
     Target {
         name: "humanoid",
+        default_domains: &[],
         suite: "humanoid",
         title: "Humanoid: stand, walk and run (paper Section 4.4, Table 4)",
         config: "configs/humanoid.toml",
@@ -222,5 +243,58 @@ pub(crate) static TARGETS: [Target; 3] = [
         about: "Disagreement is URLB's model-free agent (DDPG alone, `backbone = \"none\"`); \
                 UMP, EUCLID and MIDL pretrain the TD-MPC backbone and their skills without \
                 rewards (Algorithm 1) and finetune by planning with it (Algorithm 2).",
+    },
+    Target {
+        name: "ablations",
+        default_domains: &["walker"],
+        suite: "urlb",
+        title: "Ablations of MIDL on URLB's walker: Eq. 8's terms, the gate, the number of skills",
+        config: "configs/urlb.toml",
+        features: &["mujoco"],
+        columns: &[
+            pretrained("midl", "MIDL"),
+            ablation("midl-beta0", "β = 0", &["reward_settings.midl.beta=0"]),
+            ablation(
+                "midl-no-mixture",
+                "no mixture term",
+                &["reward_settings.midl.mixture=none"],
+            ),
+            ablation(
+                "midl-uniform",
+                "uniform mixing",
+                &["reward_settings.midl.mixture=uniform"],
+            ),
+            ablation("midl-z2", "2 skills", &["ensemble.num_members=2"]),
+            ablation("midl-z8", "8 skills", &["ensemble.num_members=8"]),
+        ],
+        scales: &[
+            Scale {
+                name: "smoke",
+                about: SMOKE_ABOUT,
+                seeds: 1,
+                pretrain_steps: 1000,
+                finetune_steps: 1000,
+                sets: MUJOCO_SMOKE,
+            },
+            Scale {
+                name: "small",
+                about: "the config's small preset, sized for two CPU cores (hours):",
+                seeds: 3,
+                pretrain_steps: 20_000,
+                finetune_steps: 10_000,
+                sets: &["preset=small"],
+            },
+        ],
+        default_scale: "small",
+        published: None,
+        experts: URLB_EXPERTS,
+        normaliser: Some("midl"),
+        about: "MIDL as in `reproduce urlb`, and the same with one part changed each: Eq. 8 \
+                without its disagreement term (β = 0), without its mixture term (the skill's \
+                own log-likelihood alone), with the uniform average of the members in place of \
+                the gated mixture, and with 2 or 8 skills instead of 4 (`ensemble.num_members`, \
+                one latent member per skill). Only the pretraining reward or the ensemble \
+                changes; every run finetunes by planning with its own pretrained model \
+                (Algorithm 2). `--domains` picks other URLB domains.",
     },
 ];
