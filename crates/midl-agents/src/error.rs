@@ -107,11 +107,12 @@ pub enum Error {
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 impl Error {
-    /// Shorthand for [`Error::InvalidConfig`].
+    /// Shorthand for [`Error::InvalidConfig`]. Line breaks in the key or the reason (a
+    /// multi-line string value quoted in it) are written as `\n`, so the error stays one line.
     pub fn config(key: impl Into<String>, reason: impl Into<String>) -> Self {
         Error::InvalidConfig {
-            key: key.into(),
-            reason: reason.into(),
+            key: one_line(&key.into()),
+            reason: one_line(&reason.into()),
         }
     }
 
@@ -122,6 +123,12 @@ impl Error {
             _ => None,
         }
     }
+}
+
+/// `text` with its line breaks written as `\n` and `\r`: a config's keys and values quoted in
+/// an error, which is one line.
+pub(crate) fn one_line(text: &str) -> String {
+    text.replace('\r', "\\r").replace('\n', "\\n")
 }
 
 /// A models config error with its key (midl-models already writes the full key).

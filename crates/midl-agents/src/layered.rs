@@ -33,6 +33,7 @@ use serde::de::DeserializeOwned;
 use serde::Serialize;
 use toml::{Table, Value};
 
+use crate::error::one_line;
 use crate::{Error, Result};
 
 /// What the defaults of a config type do not show: see the [module docs](self).
@@ -132,8 +133,8 @@ pub fn to_toml<C: Serialize>(config: &C) -> String {
 /// Applies one `key=value` override to `tree`.
 fn apply_override(tree: &mut Table, text: &str) -> Result<()> {
     let bad = |reason: String| Error::BadOverride {
-        text: text.to_owned(),
-        reason,
+        text: one_line(text),
+        reason: one_line(&reason),
     };
     let Some((key, raw)) = text.split_once('=') else {
         return Err(bad("expected key=value".into()));
@@ -210,7 +211,7 @@ fn check_keys(
             None => {
                 return Err(Error::UnknownKey {
                     closest: closest_key(&path, root),
-                    key: path,
+                    key: one_line(&path),
                 })
             }
             Some(Value::Table(sub)) => {
