@@ -251,11 +251,98 @@ fn attribute<C: DeserializeOwned>(user: &Table, defaults: &Table) -> Option<Erro
     for (path, value) in leaves {
         let mut single = defaults.clone();
         set_path(&mut single, &path, value.clone());
-        if let Err(err) = single.try_into::<C>() {
-            return Some(Error::config(path, message(&err)));
+        if let Err(err) = single.clone().try_into::<C>() {
+            let reason = message(&err);
+            if let Some(found) = within_kind::<C>(defaults, &single, &path, value, &reason) {
+                return Some(found);
+            }
+            return Some(Error::config(
+                &path,
+                self::reason::<C>(defaults, &path, value, &reason),
+            ));
         }
     }
     None
+}
+
+/// For a tagged table (`planner = { kind = "cem", ... }`) at `path` of `tree` that does not
+/// deserialise, the key of it at fault: its kind, or the first key that fails with the kind
+/// alone.
+fn within_kind<C: DeserializeOwned>(
+    defaults: &Table,
+    tree: &Table,
+    path: &str,
+    value: &Value,
+    reason: &str,
+) -> Option<Error> {
+    let Value::Table(table) = value else {
+        return None;
+    };
+    // The kind itself, when it alone (every other key at its default) does not deserialise.
+    let kind = table.get("kind")?;
+    let mut alone = Table::new();
+    alone.insert("kind".into(), kind.clone());
+    let mut probe = tree.clone();
+    set_path(&mut probe, path, Value::Table(alone.clone()));
+    if probe.try_into::<C>().is_err() {
+        let key = format!("{path}.kind");
+        let reason = self::reason::<C>(defaults, &key, kind, reason);
+        return Some(Error::config(key, reason));
+    }
+    table.iter().filter(|(k, _)| *k != "kind").find_map(|(key, v)| {
+        let mut with = alone.clone();
+        with.insert(key.clone(), v.clone());
+        let mut single = tree.clone();
+        set_path(&mut single, path, Value::Table(with));
+        let given = v.to_string();
+        single.try_into::<C>().err().map(|_| {
+            let reason = if reason.contains(&given) {
+                reason.to_owned()
+            } else {
+                format!("{given}: {reason}")
+            };
+            Error::config(format!("{path}.{key}"), reason)
+        })
+    })
+}
+
+/// Why `value` at `path` does not deserialise, naming the value and what the key allows.
+fn reason<C: DeserializeOwned>(defaults: &Table, path: &str, value: &Value, err: &str) -> String {
+    let given = value.to_string();
+    // A name (an enum's variant) given as another type: serde's message ("invalid type: unit
+    // variant", "wanted exactly 1 element") says neither what was given nor what is allowed.
+    // A string that names no variant draws the list of names from the type itself.
+    if !value.is_str() && matches!(get_path(defaults, path), Some(Value::String(_))) {
+        let mut probe = defaults.clone();
+        set_path(&mut probe, path, Value::String("\u{1}".into()));
+        if let Err(e) = probe.try_into::<C>() {
+            if let Some((_, allowed)) = message(&e).split_once("expected ") {
+                return format!("{given} is not a name; expected {allowed}");
+            }
+        }
+    }
+    let named = err.contains(&given)
+        || value
+            .as_str()
+            .is_some_and(|s| err.contains(&format!("`{s}`")));
+    if named {
+        err.to_owned()
+    } else {
+        format!("{given}: {err}")
+    }
+}
+
+/// The value at a dotted path, if there is one.
+fn get_path<'a>(tree: &'a Table, path: &str) -> Option<&'a Value> {
+    let (parents, last) = match path.rsplit_once('.') {
+        Some((p, l)) => (Some(p), l),
+        None => (None, path),
+    };
+    let mut table = tree;
+    for part in parents.into_iter().flat_map(|p| p.split('.')) {
+        table = table.get(part)?.as_table()?;
+    }
+    table.get(last)
 }
 
 /// Every non-table value of `tree` with its dotted path, in key order.
