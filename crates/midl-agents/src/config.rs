@@ -375,7 +375,9 @@ impl RunConfig {
     /// [`Error::BadOverride`], each naming what is wrong.
     pub fn load(text: &str, overrides: &[String]) -> Result<Self> {
         let config: RunConfig = layered::resolve_with(text, overrides, &SCHEMA)?;
-        config.validate()?;
+        config
+            .validate()
+            .map_err(|e| layered::locate(e, text, overrides))?;
         Ok(config)
     }
 

@@ -60,21 +60,89 @@ where
     C: Serialize + DeserializeOwned + Default,
 {
     let mut user: Table = toml::from_str(text).map_err(|e| Error::Toml(e.to_string()))?;
-    apply_preset(&mut user, overrides)?;
+    let preset = take_preset(&mut user, overrides)?;
+    if let Some((_, table)) = &preset {
+        merge(&mut user, table);
+    }
+    let file = user.clone();
+    let written = |err: Error| written_as(err, preset.as_ref(), &file, overrides);
     for text in overrides {
         if !is_preset_override(text) {
             apply_override(&mut user, text)?;
         }
     }
     let defaults = Table::try_from(C::default()).expect("a config's defaults serialise to TOML");
-    check_keys(&user, &defaults, "", &defaults, schema)?;
+    check_keys(&user, &defaults, "", &defaults, schema).map_err(written)?;
     let mut merged = defaults.clone();
     merge(&mut merged, &user);
     match merged.try_into::<C>() {
         Ok(config) => Ok(config),
-        Err(err) => {
-            Err(attribute::<C>(&user, &defaults).unwrap_or_else(|| Error::Toml(message(&err))))
+        Err(err) => Err(written(
+            attribute::<C>(&user, &defaults).unwrap_or_else(|| Error::Toml(message(&err))),
+        )),
+    }
+}
+
+/// `err` (of the config that `text` and `overrides` resolve to) with its key as the user wrote
+/// it: a key that the chosen preset gives is `presets.NAME.KEY` in the file. For the errors of
+/// a config type's own checks, which see the resolved config alone.
+pub fn locate(err: Error, text: &str, overrides: &[String]) -> Error {
+    let Ok(mut user) = toml::from_str::<Table>(text) else {
+        return err;
+    };
+    match take_preset(&mut user, overrides) {
+        Ok(preset) => {
+            if let Some((_, table)) = &preset {
+                merge(&mut user, table);
+            }
+            written_as(err, preset.as_ref(), &user, overrides)
         }
+        Err(_) => err,
+    }
+}
+
+/// `err` with its key moved under `presets.NAME.` when the chosen preset gives the key's value
+/// in `file` (the file with the preset laid over it) and no override sets it (an override's
+/// value wins over the preset's).
+fn written_as(
+    err: Error,
+    preset: Option<&(String, Table)>,
+    file: &Table,
+    overrides: &[String],
+) -> Error {
+    let Some((name, table)) = preset else {
+        return err;
+    };
+    // A table the preset gives may have keys from the rest of the file too: only a table that
+    // the preset gives whole is its.
+    let moved = |key: &str, whole: bool| {
+        let plain = key.split('[').next().unwrap_or(key);
+        let overridden = overrides.iter().any(|o| {
+            o.split_once('=').is_some_and(|(k, _)| {
+                let k = k.trim();
+                k == plain || plain.starts_with(&format!("{k}."))
+            })
+        });
+        let given = match get_path(table, plain) {
+            // By text: NaN is not equal to itself.
+            Some(t @ Value::Table(_)) => {
+                whole || get_path(file, plain).map(Value::to_string) == Some(t.to_string())
+            }
+            Some(_) => true,
+            None => false,
+        };
+        (!overridden && given).then(|| format!("presets.{name}.{key}"))
+    };
+    match err {
+        Error::UnknownKey { key, closest } => Error::UnknownKey {
+            key: moved(&key, true).unwrap_or(key),
+            closest,
+        },
+        Error::InvalidConfig { key, reason } => Error::InvalidConfig {
+            key: moved(&key, false).unwrap_or(key),
+            reason,
+        },
+        other => other,
     }
 }
 
@@ -84,9 +152,9 @@ fn is_preset_override(text: &str) -> bool {
         .is_some_and(|(k, _)| k.trim() == "preset")
 }
 
-/// Takes the `preset` and `presets` keys out of `user` and lays the chosen preset's table over
-/// the rest of it.
-fn apply_preset(user: &mut Table, overrides: &[String]) -> Result<()> {
+/// Takes the `preset` and `presets` keys out of `user`; returns the chosen preset's name and
+/// table.
+fn take_preset(user: &mut Table, overrides: &[String]) -> Result<Option<(String, Table)>> {
     let presets = match user.remove("presets") {
         None => Table::new(),
         Some(Value::Table(t)) => t,
@@ -106,13 +174,10 @@ fn apply_preset(user: &mut Table, overrides: &[String]) -> Result<()> {
         let raw = text.split_once('=').expect("checked").1.trim();
         name = Some(raw.trim_matches('"').to_owned());
     }
-    let Some(name) = name else { return Ok(()) };
+    let Some(name) = name else { return Ok(None) };
     let names = presets.keys().cloned().collect::<Vec<_>>().join(", ");
     match presets.get(&name) {
-        Some(Value::Table(preset)) => {
-            merge(user, preset);
-            Ok(())
-        }
+        Some(Value::Table(preset)) => Ok(Some((name, preset.clone()))),
         Some(_) => Err(Error::config(format!("presets.{name}"), "must be a table")),
         None if names.is_empty() => Err(Error::config(
             "preset",
