@@ -138,7 +138,7 @@ impl PlannerConfig {
         state_dim: usize,
         action_dim: usize,
     ) -> Result<Box<dyn midl_plan::Planner + Send>> {
-        let key = |e: midl_plan::Error| Error::config("planner", e.to_string());
+        let key = plan_key("planner");
         Ok(match self {
             PlannerConfig::Mppi(c) => {
                 Box::new(midl_plan::Mppi::new(c.clone(), state_dim, action_dim).map_err(key)?)
@@ -491,16 +491,22 @@ impl RunConfig {
             self.told.validate().map_err(crate::error::models_key)?;
         }
         if let PlannerConfig::Mppi(c) = &self.planner {
-            c.validate()
-                .map_err(|e| Error::config("planner", e.to_string()))?;
+            c.validate().map_err(plan_key("planner"))?;
         }
         if let PlannerConfig::Cem(c) = &self.planner {
-            c.validate()
-                .map_err(|e| Error::config("planner", e.to_string()))?;
+            c.validate().map_err(plan_key("planner"))?;
         }
-        self.schedules
-            .validate()
-            .map_err(|e| Error::config("schedules", e.to_string()))
+        self.schedules.validate().map_err(plan_key("schedules"))
+    }
+}
+
+/// A planner error of the table `table`, naming its key in full (`planner.temperature`).
+fn plan_key(table: &'static str) -> impl Fn(midl_plan::Error) -> Error {
+    move |e| match e {
+        midl_plan::Error::InvalidConfig { key, value, reason } => {
+            Error::config(format!("{table}.{key}"), format!("{value}: {reason}"))
+        }
+        other => Error::config(table, other.to_string()),
     }
 }
 

@@ -124,7 +124,7 @@ impl Population {
             return Err(Error::config(
                 "std_lower_bound",
                 std_lb,
-                format!("must be finite in [0, max_std = {max_std}]"),
+                format!("must be finite in [0, `max_std` = {max_std}]"),
             ));
         }
         self.std_lb = std_lb;
@@ -433,7 +433,7 @@ pub(crate) fn check_common(c: &Common) -> Result<()> {
         return Err(Error::config(
             "num_elites",
             c.num_elites,
-            format!("must be in 1..=num_samples = {}", c.num_samples),
+            format!("must be in 1..=`num_samples` = {}", c.num_samples),
         ));
     }
     if !(c.momentum.is_finite() && (0.0..=1.0).contains(&c.momentum)) {
@@ -450,7 +450,7 @@ pub(crate) fn check_common(c: &Common) -> Result<()> {
         return Err(Error::config(
             "min_std",
             c.min_std,
-            format!("must be finite in [0, max_std = {}]", c.max_std),
+            format!("must be finite in [0, `max_std` = {}]", c.max_std),
         ));
     }
     if c.horizon == 0 {
