@@ -141,22 +141,31 @@ pub(crate) fn check(
         return Ok(());
     };
     let terms = estimate(config, &all, phase, obs_dim, action_dim);
-    let total: f64 = terms.iter().map(|(_, b)| b).sum();
+    let total: f64 = terms.iter().map(|t| t.bytes).sum();
     if total > limit as f64 {
-        let (key, bytes) = terms
+        let term = terms
             .iter()
-            .max_by(|a, b| a.1.total_cmp(&b.1))
+            .max_by(|a, b| a.bytes.total_cmp(&b.bytes))
             .expect("the estimate has terms");
-        let v = all
+        let value = |key: &str| all.iter().find(|(k, _)| k == key).map(|(_, v)| *v);
+        let v = value(&term.key).map_or(String::new(), |v| format!("{v}: "));
+        // The other keys of the term, since any of them may be the one given too large.
+        let with: Vec<String> = term
+            .with
             .iter()
-            .find(|(k, _)| k == key)
-            .map_or(String::new(), |(_, v)| format!("{v}: "));
+            .filter_map(|k| value(k).map(|v| format!("`{k}` = {v}")))
+            .collect();
+        let with = if with.is_empty() {
+            String::new()
+        } else {
+            format!(", with {}", with.join(", "))
+        };
         return Err(Error::config(
-            key.as_str(),
+            term.key.as_str(),
             format!(
-                "{v}the run would need at least {} of memory ({} of it for this key), more than the {} available",
+                "{v}the run would need at least {} of memory ({} of it for this key{with}), more than the {} available",
                 human(total),
-                human(*bytes),
+                human(term.bytes),
                 human(limit as f64)
             ),
         ));
@@ -164,14 +173,22 @@ pub(crate) fn check(
     Ok(())
 }
 
-/// The largest allocations of a run, each with the key that sizes it.
+/// One of the largest allocations of a run: the key that sizes it most, its bytes, and the
+/// other keys that size it.
+struct Term {
+    key: String,
+    bytes: f64,
+    with: Vec<String>,
+}
+
+/// The largest allocations of a run.
 fn estimate(
     config: &RunConfig,
     all: &[(String, i64)],
     phase: Phase,
     obs_dim: usize,
     action_dim: usize,
-) -> Vec<(String, f64)> {
+) -> Vec<Term> {
     const F32: f64 = 4.0;
     let get = |key: &str| {
         all.iter()
@@ -183,20 +200,35 @@ fn estimate(
         Phase::Finetune => "finetune",
     };
     let members = get("ensemble.num_members").max(1.0);
-    let model_batch = get(&format!("{section}.batch_size"));
-    let agent_batch = get(&format!("{section}.agent_batch_size"));
+    let model_batch_key = format!("{section}.batch_size");
+    let agent_batch_key = format!("{section}.agent_batch_size");
+    let model_batch = get(&model_batch_key);
+    let agent_batch = get(&agent_batch_key);
     let horizon = get("told.horizon").max(1.0);
-    let skills = all
-        .iter()
-        .filter(|(k, _)| name(k) == "skill_dim" || name(k) == "sf_dim")
-        .map(|(_, v)| *v as f64)
-        .fold(0.0, f64::max);
-    let mut terms = Vec::new();
-    let capacity_key = format!("{section}.replay_capacity");
-    let row = (2 * obs_dim + action_dim) as f64 + skills + 3.0;
-    terms.push((capacity_key.clone(), get(&capacity_key) * row * F32));
     // The sections whose networks this run builds.
     let reward = format!("reward_settings.{}.", config.method);
+    // The skill vector a replay row holds: the method's reward's, not another method's.
+    let (skill_key, skills) = all
+        .iter()
+        .filter(|(k, _)| k.starts_with(&reward) && (name(k) == "skill_dim" || name(k) == "sf_dim"))
+        .map(|(k, v)| (k.as_str(), *v as f64))
+        .fold(("", 0.0), |a, b| if b.1 > a.1 { b } else { a });
+    let mut terms = Vec::new();
+    let capacity_key = format!("{section}.replay_capacity");
+    let rest = (2 * obs_dim + action_dim) as f64 + 3.0;
+    let replay = get(&capacity_key) * (rest + skills) * F32;
+    // The key that makes the replay this large: the capacity, or a skill vector wider than the
+    // rest of a row.
+    let (key, with) = if skills > rest {
+        (skill_key.to_owned(), vec![capacity_key])
+    } else {
+        (capacity_key, vec![skill_key.to_owned()])
+    };
+    terms.push(Term {
+        key,
+        bytes: replay,
+        with,
+    });
     let told = config.backbone == crate::config::BackboneKind::Told;
     let state = config.backbone == crate::config::BackboneKind::State;
     let active = |key: &str| {
@@ -213,24 +245,46 @@ fn estimate(
     {
         let w = *v as f64;
         let model = key.starts_with("ensemble.") || key.starts_with("told.");
-        let batch = if model { model_batch } else { agent_batch };
+        let (batch, batch_key) = if model {
+            (model_batch, &model_batch_key)
+        } else {
+            (agent_batch, &agent_batch_key)
+        };
+        let mut with = vec![batch_key.clone()];
         let copies = if model {
+            with.push("ensemble.num_members".into());
             members
         } else if key.starts_with("reward_settings.disagreement.") {
+            with.push("reward_settings.disagreement.num_models".into());
             get("reward_settings.disagreement.num_models").max(1.0)
         } else {
             1.0
         };
+        if told {
+            with.push("told.horizon".into());
+        }
         // Weights, gradients and two Adam moments; one batch's activations and their
         // gradients through the horizon.
         let weights = 4.0 * w * w * copies * F32;
         let activations = 2.0 * batch * w * copies * horizon * F32;
-        terms.push((key.clone(), weights + activations));
+        terms.push(Term {
+            key: key.clone(),
+            bytes: weights + activations,
+            with,
+        });
     }
     if told {
         let samples = get("planner.num_samples");
         let per = (get("told.latent_dim") + action_dim as f64) * get("planner.horizon").max(1.0);
-        terms.push(("planner.num_samples".into(), samples * per * members * F32));
+        terms.push(Term {
+            key: "planner.num_samples".into(),
+            bytes: samples * per * members * F32,
+            with: vec![
+                "planner.horizon".into(),
+                "told.latent_dim".into(),
+                "ensemble.num_members".into(),
+            ],
+        });
     }
     terms
 }
