@@ -28,6 +28,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::ddpg::DdpgConfig;
 use crate::layered::{self, Schema};
+use crate::trainer::Phase;
 use crate::{methods, Error, Result};
 
 /// Which world model a run trains: the state-space ensemble (members on raw states; the toy's),
@@ -379,6 +380,22 @@ impl RunConfig {
             .validate()
             .map_err(|e| layered::locate(e, text, overrides))?;
         Ok(config)
+    }
+
+    /// Everything a run of `phase` checks before it builds a network: the values
+    /// ([`RunConfig::validate`]), the environment (domain, task and the domain's own options)
+    /// and the sizes, against their ceilings and the memory available. What `midl pretrain` and
+    /// `midl finetune` refuse before they write anything; returns the environment's observation
+    /// and action sizes.
+    ///
+    /// # Errors
+    /// As [`RunConfig::validate`], or a key the environment or the size checks refuse.
+    pub fn preflight(&self, phase: Phase) -> Result<(usize, usize)> {
+        self.validate()?;
+        let env = crate::env::make(&self.env, phase, false)?;
+        let dims = (env.spec().observation.dim(), env.spec().action.dim());
+        crate::sizes::check(self, phase, dims.0, dims.1)?;
+        Ok(dims)
     }
 
     /// The fully resolved config as TOML, every key included.

@@ -525,8 +525,7 @@ fn start_pretrain(
     claim: impl FnOnce() -> Result<RunDir>,
 ) -> Result<Outcome> {
     let method = config.method_row()?;
-    let (obs_dim, action_dim) = dims(config, Phase::Pretrain)?;
-    crate::sizes::check(config, Phase::Pretrain, obs_dim, action_dim)?;
+    let (obs_dim, action_dim) = config.preflight(Phase::Pretrain)?;
     let backbone = build_backbone(
         config,
         method,
@@ -673,9 +672,7 @@ pub fn finetune(
         }
         None => config.clone(),
     };
-    crate::env::task(&config.env, Phase::Finetune)?;
-    let (obs_dim, action_dim) = dims(&config, Phase::Finetune)?;
-    crate::sizes::check(&config, Phase::Finetune, obs_dim, action_dim)?;
+    config.preflight(Phase::Finetune)?;
     let backbone = finetune_backbone(&config, from)?;
     let mut trainer = Trainer::new(&config, Phase::Finetune, backbone)?;
     if let Some(from) = from {
