@@ -80,7 +80,10 @@ impl DdpgConfig {
     pub fn validate(&self, prefix: &str) -> Result<()> {
         let key = |k: &str| format!("{prefix}.{k}");
         if self.hidden_dim == 0 {
-            return Err(Error::config(key("hidden_dim"), "must be at least 1, got 0"));
+            return Err(Error::config(
+                key("hidden_dim"),
+                "must be at least 1, got 0",
+            ));
         }
         if self.nstep == 0 {
             return Err(Error::config(key("nstep"), "must be at least 1, got 0"));

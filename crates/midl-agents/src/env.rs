@@ -80,15 +80,13 @@ pub fn make(cfg: &EnvConfig, phase: Phase, unit: bool) -> Result<Box<dyn Env>> {
         options: cfg.options.clone(),
     };
     // The domain is named too: a key of one domain's options is unknown to another.
-    let env = domain(cfg)?
-        .build(&request)
-        .map_err(|e| match env_key(e) {
-            Error::InvalidConfig { key, reason } => Error::config(
-                key,
-                format!("{reason} (the options of domain `{}`)", cfg.domain),
-            ),
-            other => other,
-        })?;
+    let env = domain(cfg)?.build(&request).map_err(|e| match env_key(e) {
+        Error::InvalidConfig { key, reason } => Error::config(
+            key,
+            format!("{reason} (the options of domain `{}`)", cfg.domain),
+        ),
+        other => other,
+    })?;
     let a = &env.spec().action;
     let unit_bounds = a.high.iter().all(|&h| h == 1.0) && a.low.iter().all(|&l| l == -1.0);
     if unit && !unit_bounds {

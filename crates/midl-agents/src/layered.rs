@@ -354,21 +354,24 @@ fn within_kind<C: DeserializeOwned>(
         let reason = self::reason::<C>(defaults, &key, kind, reason);
         return Some(Error::config(key, reason));
     }
-    table.iter().filter(|(k, _)| *k != "kind").find_map(|(key, v)| {
-        let mut with = alone.clone();
-        with.insert(key.clone(), v.clone());
-        let mut single = tree.clone();
-        set_path(&mut single, path, Value::Table(with));
-        let given = v.to_string();
-        single.try_into::<C>().err().map(|_| {
-            let reason = if reason.contains(&given) {
-                reason.to_owned()
-            } else {
-                format!("{given}: {reason}")
-            };
-            Error::config(format!("{path}.{key}"), reason)
+    table
+        .iter()
+        .filter(|(k, _)| *k != "kind")
+        .find_map(|(key, v)| {
+            let mut with = alone.clone();
+            with.insert(key.clone(), v.clone());
+            let mut single = tree.clone();
+            set_path(&mut single, path, Value::Table(with));
+            let given = v.to_string();
+            single.try_into::<C>().err().map(|_| {
+                let reason = if reason.contains(&given) {
+                    reason.to_owned()
+                } else {
+                    format!("{given}: {reason}")
+                };
+                Error::config(format!("{path}.{key}"), reason)
+            })
         })
-    })
 }
 
 /// Why `value` at `path` does not deserialise, naming the value and what the key allows.

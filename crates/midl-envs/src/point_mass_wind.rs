@@ -151,14 +151,18 @@ impl PointMassWindConfig {
                 return Err(Error::config(
                     format!("init_low[{i}]"),
                     lo,
-                    format!("must be finite and inside the arena [-{a}, {a}] of `arena_half_width`"),
+                    format!(
+                        "must be finite and inside the arena [-{a}, {a}] of `arena_half_width`"
+                    ),
                 ));
             }
             if !(hi.is_finite() && -a <= hi && hi <= a) {
                 return Err(Error::config(
                     format!("init_high[{i}]"),
                     hi,
-                    format!("must be finite and inside the arena [-{a}, {a}] of `arena_half_width`"),
+                    format!(
+                        "must be finite and inside the arena [-{a}, {a}] of `arena_half_width`"
+                    ),
                 ));
             }
             if lo > hi {
