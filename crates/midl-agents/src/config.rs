@@ -603,7 +603,7 @@ mod tests {
         let config = load("[planner]\nkind = \"cem\"\nnum_elites = 16\n", &[]).unwrap();
         assert!(matches!(config.planner, PlannerConfig::Cem(ref c) if c.num_elites == 16));
         let err = load("[planner]\nkind = \"cem\"\ntemperature = 1.0\n", &[]).unwrap_err();
-        assert_eq!(err.key(), Some("planner"), "{err}");
+        assert_eq!(err.key(), Some("planner.temperature"), "{err}");
         assert!(err.to_string().contains("temperature"), "{err}");
     }
 }
