@@ -93,7 +93,8 @@ pub enum Error {
         reason: String,
     },
     /// An output file or folder could not be written.
-    #[error("writing {path}: {source}")]
+    // The OS error is the source, not part of the message, so that midl says it once.
+    #[error("writing {path}")]
     Io {
         /// The file or folder.
         path: PathBuf,

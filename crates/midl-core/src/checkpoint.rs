@@ -350,9 +350,10 @@ fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
         f.sync_all()
     })();
     if let Err(e) = written {
-        // The temporary file is ours and incomplete; failing to remove it changes nothing.
+        // The temporary file is ours and incomplete; failing to remove it changes nothing. The
+        // error names the file being written, which the temporary one was to become.
         let _ = fs::remove_file(&tmp);
-        return Err(io(&tmp, e));
+        return Err(io(path, e));
     }
     if let Err(e) = fs::rename(&tmp, path) {
         let _ = fs::remove_file(&tmp);

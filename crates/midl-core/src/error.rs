@@ -23,7 +23,9 @@ pub enum Error {
     #[error("{what} is not finite")]
     NonFinite { what: String },
     /// A checkpoint file could not be read or written.
-    #[error("checkpoint {path}: {source}")]
+    // The OS error is the source, not part of the message: a chain of errors printed with its
+    // sources says it once.
+    #[error("checkpoint {path}")]
     Io {
         path: PathBuf,
         #[source]
