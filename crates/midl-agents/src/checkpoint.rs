@@ -288,6 +288,30 @@ impl Trainer {
             fs::remove_dir_all(&tmp).map_err(io(&tmp))?;
         }
         fs::create_dir(&tmp).map_err(io(&tmp))?;
+        // A checkpoint that cannot be written whole (a full disk) leaves no folder behind.
+        if let Err(err) = self.write_checkpoint(&tmp, metrics_bytes) {
+            let _ = fs::remove_dir_all(&tmp);
+            return Err(err);
+        }
+        let (dir, old) = (run.join(DIR), run.join(OLD_DIR));
+        // Without `checkpoint/` (a kill between the renames of the previous write), the
+        // complete `checkpoint.old/` stays until the new one is in place.
+        if dir.exists() {
+            if old.exists() {
+                fs::remove_dir_all(&old).map_err(io(&old))?;
+            }
+            fs::rename(&dir, &old).map_err(io(&dir))?;
+        }
+        fs::rename(&tmp, &dir).map_err(io(&dir))?;
+        sync_dir(run)?;
+        if old.exists() {
+            fs::remove_dir_all(&old).map_err(io(&old))?;
+        }
+        Ok(())
+    }
+
+    /// Writes the files of a checkpoint into the folder `tmp`, flushed to disk.
+    fn write_checkpoint(&mut self, tmp: &Path, metrics_bytes: u64) -> Result<()> {
         self.checkpointed_at = self.env_steps;
 
         let mut snap = Snapshot::new();
@@ -359,7 +383,7 @@ impl Trainer {
             .collect();
         save_tensors(tmp.join(TENSORS), &refs, &Metadata::new())?;
         let json = serde_json::to_vec(&state).expect("a checkpoint state serialises");
-        let tmp_dir = crate::RunDir::create(&tmp)?;
+        let tmp_dir = crate::RunDir::create(tmp)?;
         tmp_dir.write(STATE, &json)?;
         Manifest::write(
             &tmp_dir,
@@ -368,22 +392,7 @@ impl Trainer {
             self.phase.name(),
             self.env_steps,
         )?;
-        sync_dir(&tmp)?;
-        let (dir, old) = (run.join(DIR), run.join(OLD_DIR));
-        // Without `checkpoint/` (a kill between the renames of the previous write), the
-        // complete `checkpoint.old/` stays until the new one is in place.
-        if dir.exists() {
-            if old.exists() {
-                fs::remove_dir_all(&old).map_err(io(&old))?;
-            }
-            fs::rename(&dir, &old).map_err(io(&dir))?;
-        }
-        fs::rename(&tmp, &dir).map_err(io(&dir))?;
-        sync_dir(run)?;
-        if old.exists() {
-            fs::remove_dir_all(&old).map_err(io(&old))?;
-        }
-        Ok(())
+        sync_dir(tmp)
     }
 
     /// Restores the run from the checkpoint folder `dir`; returns the byte length of

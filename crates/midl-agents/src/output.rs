@@ -216,11 +216,19 @@ impl RunDir {
             path: target.clone(),
             source,
         };
-        let mut file = fs::File::create(&tmp).map_err(io)?;
-        file.write_all(contents).map_err(io)?;
-        file.sync_all().map_err(io)?;
-        drop(file);
-        fs::rename(&tmp, &target).map_err(io)?;
+        let written = (|| {
+            let mut file = fs::File::create(&tmp)?;
+            file.write_all(contents)?;
+            file.sync_all()?;
+            drop(file);
+            fs::rename(&tmp, &target)
+        })();
+        if let Err(source) = written {
+            // Half a file (a full disk) stays under no name; failing to remove it changes
+            // nothing.
+            let _ = fs::remove_file(&tmp);
+            return Err(io(source));
+        }
         Ok(target)
     }
 }
