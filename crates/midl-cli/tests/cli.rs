@@ -507,3 +507,325 @@ fn sigterm_and_sigint_stop_with_a_checkpoint_and_the_resumed_run_has_the_same_by
     assert!(int.join("checkpoint/state.json").is_file());
     std::fs::remove_dir_all(root).unwrap();
 }
+
+/// The settings of the full-disk and read-only runs: long enough to be running when the folder
+/// is taken away, with a checkpoint every 250 steps.
+#[cfg(unix)]
+const CHECKPOINTED: [&str; 5] = [
+    "pretrain.steps=3000",
+    "pretrain.checkpoint_every=250",
+    "pretrain.batch_size=32",
+    "seed=7",
+    "threads=1",
+];
+
+/// `midl pretrain` of the toy with `sets` into `out`.
+#[cfg(unix)]
+fn pretrain_command(sets: &[&str], out: &std::path::Path) -> Command {
+    let mut cmd = midl();
+    cmd.arg("pretrain").arg(toy_config());
+    for s in sets {
+        cmd.arg("--set").arg(s);
+    }
+    cmd.arg("--out").arg(out);
+    cmd
+}
+
+/// `midl pretrain --resume dir`.
+#[cfg(unix)]
+fn resume_command(dir: &std::path::Path) -> Command {
+    let mut cmd = midl();
+    cmd.arg("pretrain").arg("--resume").arg(dir);
+    cmd
+}
+
+/// Runs `cmd` to its end; returns (success, stderr).
+fn finish(mut cmd: Command) -> (bool, String) {
+    let output = cmd.output().expect("the midl binary runs");
+    (
+        output.status.success(),
+        String::from_utf8_lossy(&output.stderr).into_owned(),
+    )
+}
+
+/// Limits every file `cmd` writes to `bytes` bytes (`RLIMIT_FSIZE`), with `SIGXFSZ` ignored so
+/// that a write past the limit fails (`EFBIG`) as a write to a full disk does (`ENOSPC`): a full
+/// disk that needs no privileges, no particular file system, and binds root too.
+#[cfg(unix)]
+fn on_full_disk(cmd: &mut Command, bytes: u64) {
+    use std::os::unix::process::CommandExt;
+    let limit = libc::rlimit {
+        rlim_cur: bytes as libc::rlim_t,
+        rlim_max: bytes as libc::rlim_t,
+    };
+    // SAFETY: between fork and exec the closure calls only async-signal-safe functions
+    // (signal, setrlimit) and allocates nothing.
+    unsafe {
+        cmd.pre_exec(move || {
+            if libc::signal(libc::SIGXFSZ, libc::SIG_IGN) == libc::SIG_ERR
+                || libc::setrlimit(libc::RLIMIT_FSIZE, &limit) != 0
+            {
+                return Err(std::io::Error::last_os_error());
+            }
+            Ok(())
+        });
+    }
+}
+
+/// The files of a run folder that `midl` writes whole (by a temporary name, then a rename), with
+/// the temporary files and folders, relative to `dir`.
+#[cfg(unix)]
+fn listing(dir: &std::path::Path) -> Vec<String> {
+    let mut out = Vec::new();
+    for entry in std::fs::read_dir(dir).unwrap() {
+        let entry = entry.unwrap();
+        let name = entry.file_name().into_string().unwrap();
+        if entry.path().is_dir() {
+            out.push(format!("{name}/"));
+            for inner in std::fs::read_dir(entry.path()).unwrap() {
+                out.push(format!(
+                    "{name}/{}",
+                    inner.unwrap().file_name().into_string().unwrap()
+                ));
+            }
+        } else {
+            out.push(name);
+        }
+    }
+    out.sort();
+    out
+}
+
+/// What a run that failed on its folder must leave: a one-line error naming a file in `dir`,
+/// every file under its final name complete (`metrics.csv`, appended as the run goes, a prefix of
+/// the uninterrupted run's) and no temporary file.
+#[cfg(unix)]
+fn check_failed_run(dir: &std::path::Path, whole: &std::path::Path, stderr: &str, cause: &str) {
+    assert_eq!(stderr.trim().lines().count(), 1, "not one line: {stderr}");
+    assert!(stderr.contains(cause), "not a {cause} error: {stderr}");
+    assert!(
+        stderr.contains(&format!("{}/", dir.display())),
+        "the error names no file in the run folder: {stderr}"
+    );
+    assert!(
+        !dir.join("result.json").exists(),
+        "a failed run wrote result.json"
+    );
+    for name in listing(dir) {
+        assert!(
+            !name.contains(".tmp"),
+            "{name} is left behind in {}: {stderr}",
+            dir.display()
+        );
+        if name.ends_with('/') {
+            continue;
+        }
+        let (ours, reference) = (
+            std::fs::read(dir.join(&name)).unwrap(),
+            std::fs::read(whole.join(&name)).unwrap_or_default(),
+        );
+        match name.as_str() {
+            ".lock" => {}
+            "metrics.csv" => assert!(
+                reference.starts_with(&ours),
+                "metrics.csv is not a prefix of the uninterrupted run's"
+            ),
+            // A checkpoint of an earlier step than the uninterrupted run's last: whole, by its
+            // manifest (checked when it is resumed), not equal.
+            n if n.starts_with("checkpoint/") => {}
+            _ => assert!(
+                ours == reference,
+                "{name} differs from the uninterrupted run's"
+            ),
+        }
+    }
+}
+
+/// The files two runs of one config share byte for byte (`result.json` holds timings).
+#[cfg(unix)]
+fn assert_same_run(a: &std::path::Path, b: &std::path::Path, after: &str) {
+    for name in [
+        "metrics.csv",
+        "visits.csv",
+        "config.toml",
+        "model.safetensors",
+        "agent.safetensors",
+    ] {
+        assert!(
+            std::fs::read(a.join(name)).unwrap() == std::fs::read(b.join(name)).unwrap(),
+            "{name} differs after {after}"
+        );
+    }
+}
+
+#[cfg(unix)]
+#[test]
+fn a_full_disk_fails_naming_the_file_and_the_resumed_run_has_the_same_bytes() {
+    let root = scratch("full");
+    let whole = root.join("whole");
+    let (ok, stderr) = finish(pretrain_command(&CHECKPOINTED, &whole));
+    assert!(ok, "{stderr}");
+    // The checkpoint's tensors are the largest file a checkpoint writes: one byte less, and no
+    // checkpoint fits, while every file before the first does.
+    let tensors = std::fs::metadata(whole.join("checkpoint/tensors.safetensors"))
+        .unwrap()
+        .len();
+    let largest_before = ["config.toml", "launch.json", "metrics.csv"]
+        .iter()
+        .map(|n| std::fs::metadata(whole.join(n)).unwrap().len())
+        .max()
+        .unwrap();
+    assert!(
+        largest_before < tensors - 1,
+        "the limit would stop the run before a checkpoint"
+    );
+
+    // Full from the start: the first checkpoint fails.
+    let run = root.join("run");
+    let mut cmd = pretrain_command(&CHECKPOINTED, &run);
+    on_full_disk(&mut cmd, tensors - 1);
+    let (ok, stderr) = finish(cmd);
+    assert!(!ok, "a run on a full disk succeeded");
+    check_failed_run(&run, &whole, &stderr, "File too large");
+    assert!(stderr.contains("tensors.safetensors"), "{stderr}");
+    assert!(!run.join("checkpoint").exists());
+
+    // Space again: the run starts over and ends with the bytes of one never interrupted.
+    let (ok, stderr) = finish(resume_command(&run));
+    assert!(ok, "{stderr}");
+    assert_same_run(
+        &whole,
+        &run,
+        "a full disk before the first checkpoint and a resume",
+    );
+
+    // A run stopped with a checkpoint, resumed on a full disk: the next checkpoint fails and
+    // the previous one stays.
+    let run = root.join("stopped");
+    let (code, stderr) = signal_while_running(&CHECKPOINTED, &run, "TERM");
+    assert_eq!(code, 143, "{stderr}");
+    let stopped = std::fs::read(run.join("checkpoint/state.json")).unwrap();
+    let mut cmd = resume_command(&run);
+    on_full_disk(&mut cmd, tensors - 1);
+    let (ok, stderr) = finish(cmd);
+    assert!(!ok, "a resume on a full disk succeeded");
+    check_failed_run(&run, &whole, &stderr, "File too large");
+    assert!(
+        std::fs::read(run.join("checkpoint/state.json")).unwrap() == stopped,
+        "the previous checkpoint changed"
+    );
+
+    // Space again: the run resumes from the previous checkpoint to the bytes of one never
+    // interrupted.
+    let (ok, stderr) = finish(resume_command(&run));
+    assert!(ok, "{stderr}");
+    assert_same_run(&whole, &run, "a full disk and a resume");
+    std::fs::remove_dir_all(root).unwrap();
+}
+
+/// Where a test takes write permission away from a run: as root, which permissions do not
+/// stop, the runs are started as the user `nobody` (65534) in a folder it owns; as anyone else,
+/// as that user.
+#[cfg(unix)]
+struct Writer {
+    as_nobody: bool,
+}
+
+#[cfg(unix)]
+impl Writer {
+    const NOBODY: u32 = 65534;
+
+    fn new() -> Self {
+        // SAFETY: geteuid has no preconditions.
+        Writer {
+            as_nobody: unsafe { libc::geteuid() } == 0,
+        }
+    }
+
+    /// A fresh folder the runs may write into.
+    fn folder(&self, name: &str) -> PathBuf {
+        let dir = scratch(name);
+        std::fs::create_dir_all(&dir).unwrap();
+        if self.as_nobody {
+            std::os::unix::fs::chown(&dir, Some(Self::NOBODY), Some(Self::NOBODY)).unwrap();
+        }
+        dir
+    }
+
+    /// `cmd`, run as the writer.
+    fn command(&self, mut cmd: Command) -> Command {
+        use std::os::unix::process::CommandExt;
+        if self.as_nobody {
+            cmd.uid(Self::NOBODY).gid(Self::NOBODY);
+        }
+        cmd
+    }
+}
+
+/// Makes the folder `dir` read-only (`writable = false`) or writable again.
+#[cfg(unix)]
+fn set_writable(dir: &std::path::Path, writable: bool) {
+    use std::os::unix::fs::PermissionsExt;
+    let mode = if writable { 0o755 } else { 0o555 };
+    std::fs::set_permissions(dir, std::fs::Permissions::from_mode(mode)).unwrap();
+}
+
+#[cfg(unix)]
+#[test]
+fn a_read_only_run_folder_fails_naming_the_file_and_the_resumed_run_has_the_same_bytes() {
+    let writer = Writer::new();
+    let root = writer.folder("read-only");
+    let whole = root.join("whole");
+    let (ok, stderr) = finish(writer.command(pretrain_command(&CHECKPOINTED, &whole)));
+    assert!(ok, "{stderr}");
+
+    // Read-only from the start: refused before anything is written.
+    let locked = root.join("locked");
+    std::fs::create_dir(&locked).unwrap();
+    set_writable(&locked, false);
+    let (ok, stderr) = finish(writer.command(pretrain_command(&CHECKPOINTED, &locked)));
+    assert!(!ok, "a run into a read-only folder succeeded");
+    assert_eq!(stderr.trim().lines().count(), 1, "not one line: {stderr}");
+    assert!(
+        stderr.contains(&format!("{}/.lock", locked.display()))
+            && stderr.contains("Permission denied"),
+        "{stderr}"
+    );
+    assert_eq!(listing(&locked), Vec::<String>::new());
+
+    // Read-only once the first checkpoint is written: the next checkpoint fails, the previous
+    // one stays.
+    let run = root.join("run");
+    let mut child = writer
+        .command(pretrain_command(&CHECKPOINTED, &run))
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("the midl binary runs");
+    let started = std::time::Instant::now();
+    while !run.join("checkpoint/manifest.json").exists() {
+        assert!(started.elapsed().as_secs() < 60, "no checkpoint in 60 s");
+        assert!(child.try_wait().unwrap().is_none(), "the run ended early");
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+    set_writable(&run, false);
+    let first = std::fs::read(run.join("checkpoint/state.json")).unwrap();
+    let output = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr).into_owned();
+    set_writable(&run, true);
+    assert!(
+        !output.status.success(),
+        "a run in a read-only folder succeeded: {stderr}"
+    );
+    check_failed_run(&run, &whole, &stderr, "Permission denied");
+    assert!(
+        std::fs::read(run.join("checkpoint/state.json")).unwrap() == first,
+        "the previous checkpoint changed"
+    );
+
+    // Writable again: the run resumes from that checkpoint to the bytes of one never
+    // interrupted.
+    let (ok, stderr) = finish(writer.command(resume_command(&run)));
+    assert!(ok, "{stderr}");
+    assert_same_run(&whole, &run, "a read-only folder and a resume");
+    std::fs::remove_dir_all(root).unwrap();
+}
