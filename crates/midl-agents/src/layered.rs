@@ -25,7 +25,9 @@
 //! **Presets.** A file may hold tables `[presets.NAME]` and choose one with `preset = "NAME"`
 //! (or `--set preset=NAME`): the chosen table is laid over the rest of the file, and the other
 //! overrides over both, so the order is defaults, file, preset, `--set`. The `preset` and
-//! `presets` keys are read here and never reach the config type.
+//! `presets` keys are read here and never reach the config type; an error about a value that the
+//! preset gives names it as written, `presets.NAME.KEY` ([`locate`] does so for the config type's
+//! own checks).
 //!
 //! Nothing here checks ranges; the config type's own `validate` does that afterwards.
 
