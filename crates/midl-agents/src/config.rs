@@ -599,6 +599,28 @@ mod tests {
     }
 
     #[test]
+    fn refusals_name_the_value_what_is_allowed_and_where_the_value_was_written() {
+        let err = load("", &["backbone=3"]).unwrap_err();
+        assert_eq!(err.key(), Some("backbone"));
+        let text = err.to_string();
+        assert!(text.contains('3') && text.contains("`told`"), "{text}");
+        // A preset's value is named where the file wrote it, at every stage.
+        let err = load("preset = \"p\"\n[presets.p]\nseed = \"x\"\n", &[]).unwrap_err();
+        assert_eq!(err.key(), Some("presets.p.seed"), "{err}");
+        let err = load("preset = \"p\"\n[presets.p.agent]\nlr = -1.0\n", &[]).unwrap_err();
+        assert_eq!(err.key(), Some("presets.p.agent.lr"), "{err}");
+        let err = load("preset = \"p\"\n[presets.p]\nsed = 1\n", &[]).unwrap_err();
+        assert_eq!(err.key(), Some("presets.p.sed"), "{err}");
+        // A range that another key sets names that key too.
+        let err = load("", &["planner.num_elites=999"]).unwrap_err();
+        assert_eq!(err.key(), Some("planner.num_elites"), "{err}");
+        assert!(err.to_string().contains("`num_samples`"), "{err}");
+        // One line, whatever the value holds.
+        let err = load("method = \"a\\nb\"\n", &[]).unwrap_err().to_string();
+        assert_eq!(err.lines().count(), 1, "{err}");
+    }
+
+    #[test]
     fn the_planner_is_chosen_by_kind() {
         let config = load("[planner]\nkind = \"cem\"\nnum_elites = 16\n", &[]).unwrap();
         assert!(matches!(config.planner, PlannerConfig::Cem(ref c) if c.num_elites == 16));
