@@ -1,6 +1,6 @@
 //! The `midl` binary end to end: bad configs are refused with the key named and nothing
-//! written; a good one writes every output file; a run killed with SIGKILL and resumed ends
-//! with the bytes of one never interrupted.
+//! written; a good one writes every output file; a run killed with SIGKILL, or failed on a full
+//! disk or a read-only folder, and resumed ends with the bytes of one never interrupted.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -723,11 +723,15 @@ fn a_full_disk_fails_naming_the_file_and_the_resumed_run_has_the_same_bytes() {
     std::fs::remove_dir_all(root).unwrap();
 }
 
-/// Where a test takes write permission away from a run: as root, which permissions do not
-/// stop, the runs are started as the user `nobody` (65534) in a folder it owns; as anyone else,
-/// as that user.
+/// Who runs `midl` where a test takes write permission away: as root, whom permissions do not
+/// stop, the user `nobody` (65534), in a folder it owns, with its own copy of the binary and the
+/// config (the checkout may be in a folder only root can enter); as anyone else, that user.
 #[cfg(unix)]
 struct Writer {
+    /// The folder the runs write into.
+    root: PathBuf,
+    midl: PathBuf,
+    config: PathBuf,
     as_nobody: bool,
 }
 
@@ -735,29 +739,55 @@ struct Writer {
 impl Writer {
     const NOBODY: u32 = 65534;
 
-    fn new() -> Self {
+    /// A fresh folder `name` for the runs.
+    fn new(name: &str) -> Self {
         // SAFETY: geteuid has no preconditions.
+        let as_nobody = unsafe { libc::geteuid() } == 0;
+        let root = scratch(name);
+        std::fs::create_dir_all(&root).unwrap();
+        let (mut midl, mut config) = (PathBuf::from(env!("CARGO_BIN_EXE_midl")), toy_config());
+        if as_nobody {
+            let own = |from: &std::path::Path, name: &str| {
+                let to = root.join(name);
+                std::fs::copy(from, &to).unwrap();
+                to
+            };
+            midl = own(&midl, "midl");
+            config = own(&config, "toy.toml");
+            std::os::unix::fs::chown(&root, Some(Self::NOBODY), Some(Self::NOBODY)).unwrap();
+        }
         Writer {
-            as_nobody: unsafe { libc::geteuid() } == 0,
+            root,
+            midl,
+            config,
+            as_nobody,
         }
     }
 
-    /// A fresh folder the runs may write into.
-    fn folder(&self, name: &str) -> PathBuf {
-        let dir = scratch(name);
-        std::fs::create_dir_all(&dir).unwrap();
-        if self.as_nobody {
-            std::os::unix::fs::chown(&dir, Some(Self::NOBODY), Some(Self::NOBODY)).unwrap();
-        }
-        dir
-    }
-
-    /// `cmd`, run as the writer.
-    fn command(&self, mut cmd: Command) -> Command {
+    fn command(&self) -> Command {
         use std::os::unix::process::CommandExt;
+        let mut cmd = Command::new(&self.midl);
         if self.as_nobody {
             cmd.uid(Self::NOBODY).gid(Self::NOBODY);
         }
+        cmd
+    }
+
+    /// `midl pretrain` of the toy with `sets` into `out`.
+    fn pretrain(&self, sets: &[&str], out: &std::path::Path) -> Command {
+        let mut cmd = self.command();
+        cmd.arg("pretrain").arg(&self.config);
+        for s in sets {
+            cmd.arg("--set").arg(s);
+        }
+        cmd.arg("--out").arg(out);
+        cmd
+    }
+
+    /// `midl pretrain --resume dir`.
+    fn resume(&self, dir: &std::path::Path) -> Command {
+        let mut cmd = self.command();
+        cmd.arg("pretrain").arg("--resume").arg(dir);
         cmd
     }
 }
@@ -773,17 +803,17 @@ fn set_writable(dir: &std::path::Path, writable: bool) {
 #[cfg(unix)]
 #[test]
 fn a_read_only_run_folder_fails_naming_the_file_and_the_resumed_run_has_the_same_bytes() {
-    let writer = Writer::new();
-    let root = writer.folder("read-only");
+    let writer = Writer::new("read-only");
+    let root = writer.root.clone();
     let whole = root.join("whole");
-    let (ok, stderr) = finish(writer.command(pretrain_command(&CHECKPOINTED, &whole)));
+    let (ok, stderr) = finish(writer.pretrain(&CHECKPOINTED, &whole));
     assert!(ok, "{stderr}");
 
     // Read-only from the start: refused before anything is written.
     let locked = root.join("locked");
     std::fs::create_dir(&locked).unwrap();
     set_writable(&locked, false);
-    let (ok, stderr) = finish(writer.command(pretrain_command(&CHECKPOINTED, &locked)));
+    let (ok, stderr) = finish(writer.pretrain(&CHECKPOINTED, &locked));
     assert!(!ok, "a run into a read-only folder succeeded");
     assert_eq!(stderr.trim().lines().count(), 1, "not one line: {stderr}");
     assert!(
@@ -797,7 +827,7 @@ fn a_read_only_run_folder_fails_naming_the_file_and_the_resumed_run_has_the_same
     // one stays.
     let run = root.join("run");
     let mut child = writer
-        .command(pretrain_command(&CHECKPOINTED, &run))
+        .pretrain(&CHECKPOINTED, &run)
         .stderr(std::process::Stdio::piped())
         .spawn()
         .expect("the midl binary runs");
@@ -824,7 +854,7 @@ fn a_read_only_run_folder_fails_naming_the_file_and_the_resumed_run_has_the_same
 
     // Writable again: the run resumes from that checkpoint to the bytes of one never
     // interrupted.
-    let (ok, stderr) = finish(writer.command(resume_command(&run)));
+    let (ok, stderr) = finish(writer.resume(&run));
     assert!(ok, "{stderr}");
     assert_same_run(&whole, &run, "a read-only folder and a resume");
     std::fs::remove_dir_all(root).unwrap();
