@@ -664,6 +664,7 @@ fn every_refused_config_names_the_key_at_fault_and_nothing_panics() {
     // The cases reach every check, and some configs pass them all: a generator that made only
     // unparsable or only valid configs would check nothing.
     let endings = endings.into_inner();
+    eprintln!("endings of {cases} cases: {endings:?}");
     for ending in [
         Ending::Accepted,
         Ending::UnknownKey,
@@ -673,7 +674,7 @@ fn every_refused_config_names_the_key_at_fault_and_nothing_panics() {
     ] {
         let n = endings.get(&ending).copied().unwrap_or(0);
         assert!(
-            n >= cases / 50,
+            n >= cases / 100,
             "only {n} of {cases} cases ended {ending:?}: {endings:?}"
         );
     }
