@@ -364,14 +364,11 @@ fn within_kind<C: DeserializeOwned>(
             with.insert(key.clone(), v.clone());
             let mut single = tree.clone();
             set_path(&mut single, path, Value::Table(with));
-            let given = v.to_string();
-            single.try_into::<C>().err().map(|_| {
-                let reason = if reason.contains(&given) {
-                    reason.to_owned()
-                } else {
-                    format!("{given}: {reason}")
-                };
-                Error::config(format!("{path}.{key}"), reason)
+            // Its own error: the table's may be about another of its keys.
+            single.try_into::<C>().err().map(|e| {
+                let key = format!("{path}.{key}");
+                let reason = self::reason::<C>(defaults, &key, v, &message(&e));
+                Error::config(key, reason)
             })
         })
 }
