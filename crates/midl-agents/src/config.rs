@@ -28,6 +28,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::ddpg::DdpgConfig;
 use crate::layered::{self, Schema};
+use crate::trainer::Phase;
 use crate::{methods, Error, Result};
 
 /// Which world model a run trains: the state-space ensemble (members on raw states; the toy's),
@@ -138,7 +139,7 @@ impl PlannerConfig {
         state_dim: usize,
         action_dim: usize,
     ) -> Result<Box<dyn midl_plan::Planner + Send>> {
-        let key = |e: midl_plan::Error| Error::config("planner", e.to_string());
+        let key = plan_key("planner");
         Ok(match self {
             PlannerConfig::Mppi(c) => {
                 Box::new(midl_plan::Mppi::new(c.clone(), state_dim, action_dim).map_err(key)?)
@@ -375,8 +376,26 @@ impl RunConfig {
     /// [`Error::BadOverride`], each naming what is wrong.
     pub fn load(text: &str, overrides: &[String]) -> Result<Self> {
         let config: RunConfig = layered::resolve_with(text, overrides, &SCHEMA)?;
-        config.validate()?;
+        config
+            .validate()
+            .map_err(|e| layered::locate(e, text, overrides))?;
         Ok(config)
+    }
+
+    /// Everything a run of `phase` checks before it builds a network: the values
+    /// ([`RunConfig::validate`]), the environment (domain, task and the domain's own options)
+    /// and the sizes, against their ceilings and the memory available. What `midl pretrain` and
+    /// `midl finetune` refuse before they write anything; returns the environment's observation
+    /// and action sizes.
+    ///
+    /// # Errors
+    /// As [`RunConfig::validate`], or a key the environment or the size checks refuse.
+    pub fn preflight(&self, phase: Phase) -> Result<(usize, usize)> {
+        self.validate()?;
+        let env = crate::env::make(&self.env, phase, false)?;
+        let dims = (env.spec().observation.dim(), env.spec().action.dim());
+        crate::sizes::check(self, phase, dims.0, dims.1)?;
+        Ok(dims)
     }
 
     /// The fully resolved config as TOML, every key included.
@@ -489,16 +508,22 @@ impl RunConfig {
             self.told.validate().map_err(crate::error::models_key)?;
         }
         if let PlannerConfig::Mppi(c) = &self.planner {
-            c.validate()
-                .map_err(|e| Error::config("planner", e.to_string()))?;
+            c.validate().map_err(plan_key("planner"))?;
         }
         if let PlannerConfig::Cem(c) = &self.planner {
-            c.validate()
-                .map_err(|e| Error::config("planner", e.to_string()))?;
+            c.validate().map_err(plan_key("planner"))?;
         }
-        self.schedules
-            .validate()
-            .map_err(|e| Error::config("schedules", e.to_string()))
+        self.schedules.validate().map_err(plan_key("schedules"))
+    }
+}
+
+/// A planner error of the table `table`, naming its key in full (`planner.temperature`).
+fn plan_key(table: &'static str) -> impl Fn(midl_plan::Error) -> Error {
+    move |e| match e {
+        midl_plan::Error::InvalidConfig { key, value, reason } => {
+            Error::config(format!("{table}.{key}"), format!("{value}: {reason}"))
+        }
+        other => Error::config(table, other.to_string()),
     }
 }
 
@@ -574,11 +599,33 @@ mod tests {
     }
 
     #[test]
+    fn refusals_name_the_value_what_is_allowed_and_where_the_value_was_written() {
+        let err = load("", &["backbone=3"]).unwrap_err();
+        assert_eq!(err.key(), Some("backbone"));
+        let text = err.to_string();
+        assert!(text.contains('3') && text.contains("`told`"), "{text}");
+        // A preset's value is named where the file wrote it, at every stage.
+        let err = load("preset = \"p\"\n[presets.p]\nseed = \"x\"\n", &[]).unwrap_err();
+        assert_eq!(err.key(), Some("presets.p.seed"), "{err}");
+        let err = load("preset = \"p\"\n[presets.p.agent]\nlr = -1.0\n", &[]).unwrap_err();
+        assert_eq!(err.key(), Some("presets.p.agent.lr"), "{err}");
+        let err = load("preset = \"p\"\n[presets.p]\nsed = 1\n", &[]).unwrap_err();
+        assert_eq!(err.key(), Some("presets.p.sed"), "{err}");
+        // A range that another key sets names that key too.
+        let err = load("", &["planner.num_elites=999"]).unwrap_err();
+        assert_eq!(err.key(), Some("planner.num_elites"), "{err}");
+        assert!(err.to_string().contains("`num_samples`"), "{err}");
+        // One line, whatever the value holds.
+        let err = load("method = \"a\\nb\"\n", &[]).unwrap_err().to_string();
+        assert_eq!(err.lines().count(), 1, "{err}");
+    }
+
+    #[test]
     fn the_planner_is_chosen_by_kind() {
         let config = load("[planner]\nkind = \"cem\"\nnum_elites = 16\n", &[]).unwrap();
         assert!(matches!(config.planner, PlannerConfig::Cem(ref c) if c.num_elites == 16));
         let err = load("[planner]\nkind = \"cem\"\ntemperature = 1.0\n", &[]).unwrap_err();
-        assert_eq!(err.key(), Some("planner"), "{err}");
+        assert_eq!(err.key(), Some("planner.temperature"), "{err}");
         assert!(err.to_string().contains("temperature"), "{err}");
     }
 }

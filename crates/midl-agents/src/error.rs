@@ -109,7 +109,8 @@ pub enum Error {
         reason: String,
     },
     /// An output file or folder could not be written.
-    #[error("writing {path}: {source}")]
+    // The OS error is the source, not part of the message, so that midl says it once.
+    #[error("writing {path}")]
     Io {
         /// The file or folder.
         path: PathBuf,
@@ -138,11 +139,12 @@ fn likely_keys(keys: &[String]) -> String {
 pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 impl Error {
-    /// Shorthand for [`Error::InvalidConfig`].
+    /// Shorthand for [`Error::InvalidConfig`]. Line breaks in the key or the reason (a
+    /// multi-line string value quoted in it) are written as `\n`, so the error stays one line.
     pub fn config(key: impl Into<String>, reason: impl Into<String>) -> Self {
         Error::InvalidConfig {
-            key: key.into(),
-            reason: reason.into(),
+            key: one_line(&key.into()),
+            reason: one_line(&reason.into()),
         }
     }
 
@@ -164,6 +166,12 @@ impl Error {
             _ => None,
         }
     }
+}
+
+/// `text` with its line breaks written as `\n` and `\r`: a config's keys and values quoted in
+/// an error, which is one line.
+pub(crate) fn one_line(text: &str) -> String {
+    text.replace('\r', "\\r").replace('\n', "\\n")
 }
 
 /// A models config error with its key (midl-models already writes the full key).

@@ -25,7 +25,9 @@
 //! **Presets.** A file may hold tables `[presets.NAME]` and choose one with `preset = "NAME"`
 //! (or `--set preset=NAME`): the chosen table is laid over the rest of the file, and the other
 //! overrides over both, so the order is defaults, file, preset, `--set`. The `preset` and
-//! `presets` keys are read here and never reach the config type.
+//! `presets` keys are read here and never reach the config type; an error about a value that the
+//! preset gives names it as written, `presets.NAME.KEY` ([`locate`] does so for the config type's
+//! own checks).
 //!
 //! Nothing here checks ranges; the config type's own `validate` does that afterwards.
 
@@ -33,6 +35,7 @@ use serde::de::DeserializeOwned;
 use serde::Serialize;
 use toml::{Table, Value};
 
+use crate::error::one_line;
 use crate::{Error, Result};
 
 /// What the defaults of a config type do not show: see the [module docs](self).
@@ -59,21 +62,89 @@ where
     C: Serialize + DeserializeOwned + Default,
 {
     let mut user: Table = toml::from_str(text).map_err(|e| Error::Toml(e.to_string()))?;
-    apply_preset(&mut user, overrides)?;
+    let preset = take_preset(&mut user, overrides)?;
+    if let Some((_, table)) = &preset {
+        merge(&mut user, table);
+    }
+    let file = user.clone();
+    let written = |err: Error| written_as(err, preset.as_ref(), &file, overrides);
     for text in overrides {
         if !is_preset_override(text) {
             apply_override(&mut user, text)?;
         }
     }
     let defaults = Table::try_from(C::default()).expect("a config's defaults serialise to TOML");
-    check_keys(&user, &defaults, "", &defaults, schema)?;
+    check_keys(&user, &defaults, "", &defaults, schema).map_err(written)?;
     let mut merged = defaults.clone();
     merge(&mut merged, &user);
     match merged.try_into::<C>() {
         Ok(config) => Ok(config),
-        Err(err) => {
-            Err(attribute::<C>(&user, &defaults).unwrap_or_else(|| Error::Toml(message(&err))))
+        Err(err) => Err(written(
+            attribute::<C>(&user, &defaults).unwrap_or_else(|| Error::Toml(message(&err))),
+        )),
+    }
+}
+
+/// `err` (of the config that `text` and `overrides` resolve to) with its key as the user wrote
+/// it: a key that the chosen preset gives is `presets.NAME.KEY` in the file. For the errors of
+/// a config type's own checks, which see the resolved config alone.
+pub fn locate(err: Error, text: &str, overrides: &[String]) -> Error {
+    let Ok(mut user) = toml::from_str::<Table>(text) else {
+        return err;
+    };
+    match take_preset(&mut user, overrides) {
+        Ok(preset) => {
+            if let Some((_, table)) = &preset {
+                merge(&mut user, table);
+            }
+            written_as(err, preset.as_ref(), &user, overrides)
         }
+        Err(_) => err,
+    }
+}
+
+/// `err` with its key moved under `presets.NAME.` when the chosen preset gives the key's value
+/// in `file` (the file with the preset laid over it) and no override sets it (an override's
+/// value wins over the preset's).
+fn written_as(
+    err: Error,
+    preset: Option<&(String, Table)>,
+    file: &Table,
+    overrides: &[String],
+) -> Error {
+    let Some((name, table)) = preset else {
+        return err;
+    };
+    // A table the preset gives may have keys from the rest of the file too: only a table that
+    // the preset gives whole is its.
+    let moved = |key: &str, whole: bool| {
+        let plain = key.split('[').next().unwrap_or(key);
+        let overridden = overrides.iter().any(|o| {
+            o.split_once('=').is_some_and(|(k, _)| {
+                let k = k.trim();
+                k == plain || plain.starts_with(&format!("{k}."))
+            })
+        });
+        let given = match get_path(table, plain) {
+            // By text: NaN is not equal to itself.
+            Some(t @ Value::Table(_)) => {
+                whole || get_path(file, plain).map(Value::to_string) == Some(t.to_string())
+            }
+            Some(_) => true,
+            None => false,
+        };
+        (!overridden && given).then(|| format!("presets.{name}.{key}"))
+    };
+    match err {
+        Error::UnknownKey { key, closest } => Error::UnknownKey {
+            key: moved(&key, true).unwrap_or(key),
+            closest,
+        },
+        Error::InvalidConfig { key, reason } => Error::InvalidConfig {
+            key: moved(&key, false).unwrap_or(key),
+            reason,
+        },
+        other => other,
     }
 }
 
@@ -83,9 +154,9 @@ fn is_preset_override(text: &str) -> bool {
         .is_some_and(|(k, _)| k.trim() == "preset")
 }
 
-/// Takes the `preset` and `presets` keys out of `user` and lays the chosen preset's table over
-/// the rest of it.
-fn apply_preset(user: &mut Table, overrides: &[String]) -> Result<()> {
+/// Takes the `preset` and `presets` keys out of `user`; returns the chosen preset's name and
+/// table.
+fn take_preset(user: &mut Table, overrides: &[String]) -> Result<Option<(String, Table)>> {
     let presets = match user.remove("presets") {
         None => Table::new(),
         Some(Value::Table(t)) => t,
@@ -105,13 +176,10 @@ fn apply_preset(user: &mut Table, overrides: &[String]) -> Result<()> {
         let raw = text.split_once('=').expect("checked").1.trim();
         name = Some(raw.trim_matches('"').to_owned());
     }
-    let Some(name) = name else { return Ok(()) };
+    let Some(name) = name else { return Ok(None) };
     let names = presets.keys().cloned().collect::<Vec<_>>().join(", ");
     match presets.get(&name) {
-        Some(Value::Table(preset)) => {
-            merge(user, preset);
-            Ok(())
-        }
+        Some(Value::Table(preset)) => Ok(Some((name, preset.clone()))),
         Some(_) => Err(Error::config(format!("presets.{name}"), "must be a table")),
         None if names.is_empty() => Err(Error::config(
             "preset",
@@ -132,8 +200,8 @@ pub fn to_toml<C: Serialize>(config: &C) -> String {
 /// Applies one `key=value` override to `tree`.
 fn apply_override(tree: &mut Table, text: &str) -> Result<()> {
     let bad = |reason: String| Error::BadOverride {
-        text: text.to_owned(),
-        reason,
+        text: one_line(text),
+        reason: one_line(&reason),
     };
     let Some((key, raw)) = text.split_once('=') else {
         return Err(bad("expected key=value".into()));
@@ -210,7 +278,7 @@ fn check_keys(
             None => {
                 return Err(Error::UnknownKey {
                     closest: closest_key(&path, root),
-                    key: path,
+                    key: one_line(&path),
                 })
             }
             Some(Value::Table(sub)) => {
@@ -250,11 +318,98 @@ fn attribute<C: DeserializeOwned>(user: &Table, defaults: &Table) -> Option<Erro
     for (path, value) in leaves {
         let mut single = defaults.clone();
         set_path(&mut single, &path, value.clone());
-        if let Err(err) = single.try_into::<C>() {
-            return Some(Error::config(path, message(&err)));
+        if let Err(err) = single.clone().try_into::<C>() {
+            let reason = message(&err);
+            if let Some(found) = within_kind::<C>(defaults, &single, &path, value, &reason) {
+                return Some(found);
+            }
+            return Some(Error::config(
+                &path,
+                self::reason::<C>(defaults, &path, value, &reason),
+            ));
         }
     }
     None
+}
+
+/// For a tagged table (`planner = { kind = "cem", ... }`) at `path` of `tree` that does not
+/// deserialise, the key of it at fault: its kind, or the first key that fails with the kind
+/// alone.
+fn within_kind<C: DeserializeOwned>(
+    defaults: &Table,
+    tree: &Table,
+    path: &str,
+    value: &Value,
+    reason: &str,
+) -> Option<Error> {
+    let Value::Table(table) = value else {
+        return None;
+    };
+    // The kind itself, when it alone (every other key at its default) does not deserialise.
+    let kind = table.get("kind")?;
+    let mut alone = Table::new();
+    alone.insert("kind".into(), kind.clone());
+    let mut probe = tree.clone();
+    set_path(&mut probe, path, Value::Table(alone.clone()));
+    if probe.try_into::<C>().is_err() {
+        let key = format!("{path}.kind");
+        let reason = self::reason::<C>(defaults, &key, kind, reason);
+        return Some(Error::config(key, reason));
+    }
+    table
+        .iter()
+        .filter(|(k, _)| *k != "kind")
+        .find_map(|(key, v)| {
+            let mut with = alone.clone();
+            with.insert(key.clone(), v.clone());
+            let mut single = tree.clone();
+            set_path(&mut single, path, Value::Table(with));
+            // Its own error: the table's may be about another of its keys.
+            single.try_into::<C>().err().map(|e| {
+                let key = format!("{path}.{key}");
+                let reason = self::reason::<C>(defaults, &key, v, &message(&e));
+                Error::config(key, reason)
+            })
+        })
+}
+
+/// Why `value` at `path` does not deserialise, naming the value and what the key allows.
+fn reason<C: DeserializeOwned>(defaults: &Table, path: &str, value: &Value, err: &str) -> String {
+    let given = value.to_string();
+    // A name (an enum's variant) given as another type: serde's message ("invalid type: unit
+    // variant", "wanted exactly 1 element") says neither what was given nor what is allowed.
+    // A string that names no variant draws the list of names from the type itself.
+    if !value.is_str() && matches!(get_path(defaults, path), Some(Value::String(_))) {
+        let mut probe = defaults.clone();
+        set_path(&mut probe, path, Value::String("\u{1}".into()));
+        if let Err(e) = probe.try_into::<C>() {
+            if let Some((_, allowed)) = message(&e).split_once("expected ") {
+                return format!("{given} is not a name; expected {allowed}");
+            }
+        }
+    }
+    let named = err.contains(&given)
+        || value
+            .as_str()
+            .is_some_and(|s| err.contains(&format!("`{s}`")));
+    if named {
+        err.to_owned()
+    } else {
+        format!("{given}: {err}")
+    }
+}
+
+/// The value at a dotted path, if there is one.
+fn get_path<'a>(tree: &'a Table, path: &str) -> Option<&'a Value> {
+    let (parents, last) = match path.rsplit_once('.') {
+        Some((p, l)) => (Some(p), l),
+        None => (None, path),
+    };
+    let mut table = tree;
+    for part in parents.into_iter().flat_map(|p| p.split('.')) {
+        table = table.get(part)?.as_table()?;
+    }
+    table.get(last)
 }
 
 /// Every non-table value of `tree` with its dotted path, in key order.
