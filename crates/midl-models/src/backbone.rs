@@ -136,6 +136,19 @@ pub trait Backbone: Rollout + Send + std::fmt::Debug {
         Ok(())
     }
 
+    /// Sets how many members a planning step runs per row, paper B.2's sparse gating:
+    /// `None` (the default) the dense mixture over every member, `Some(k)` only each row's `k`
+    /// members of largest gate weight `q_ψ(z|s,a)`, their weights renormalised over those `k`
+    /// (the [`crate::told`] docs, "Planning"). Training is unaffected. The provided method, for
+    /// a backbone without dynamics members ([`crate::NoModel`]), accepts only `None`.
+    ///
+    /// # Errors
+    /// [`crate::Error::InvalidConfig`] naming `finetune.plan_top_k` for a `k` outside
+    /// `1..=num_members()`; the setting is then unchanged.
+    fn set_plan_top_k(&mut self, top_k: Option<usize>) -> Result<()> {
+        crate::top_k::validate(top_k, 0)
+    }
+
     /// Sets the learning rate of every optimiser the backbone trains with (TOLD: its model's
     /// and its policy's Adam; the state-space ensemble: its members' and its gate's), for a
     /// phase whose rate differs from the one it was built with (paper Table 9: 1e-4 in

@@ -129,6 +129,7 @@ mod state;
 #[cfg(test)]
 mod testing;
 pub mod told;
+mod top_k;
 
 pub use backbone::{Backbone, UpdateStats};
 pub use batch::Batch;

@@ -480,6 +480,157 @@ fn the_planning_rollout_matches_the_hand_computation() {
     }
 }
 
+// ------------------------------------------------------------------ sparse gating
+
+/// 16 latent rows and actions that spread over the gate's regions.
+fn planning_rows() -> (Mat<f32>, Mat<f32>) {
+    let z = Mat::from_fn(16, 3, |i, j| ((i * 3 + j) as f32 * 0.77).sin() * 1.5);
+    let a = Mat::from_fn(16, 2, |i, j| ((i * 5 + 2 * j) as f32 * 0.31).cos());
+    (z, a)
+}
+
+/// One rollout step of `told`: the next latents and rewards.
+fn step_of(told: &mut Told, z: &Mat<f32>, a: &Mat<f32>) -> (Mat<f32>, Vec<f32>) {
+    let (mut next, mut r) = (Mat::zeros(z.nrows(), z.ncols()), vec![0.0; z.nrows()]);
+    told.step(z.as_ref(), a.as_ref(), next.as_mut(), &mut r)
+        .unwrap();
+    (next, r)
+}
+
+/// The executed action and the final mean of two MPPI plan calls from `state` (the second
+/// warm-started by the first), with the generator of a fixed seed.
+fn plan_of(told: &mut Told, state: &[f32]) -> (Vec<f32>, Vec<f32>) {
+    use midl_plan::{Mode, Mppi, MppiConfig, Planner};
+    let config = MppiConfig {
+        num_samples: 48,
+        num_elites: 8,
+        iterations: 2,
+        horizon: 3,
+        mixture_coef: 0.1,
+        ..MppiConfig::tdmpc()
+    };
+    let mut mppi = Mppi::new(config, 3, 2).unwrap();
+    let mut rng = Seeds::new(4).fork("plan", 0);
+    let mut action = vec![0.0; 2];
+    let mut actions = Vec::new();
+    for _ in 0..2 {
+        mppi.plan(state, told, &mut rng, Mode::Train, &mut action)
+            .unwrap();
+        actions.extend_from_slice(&action);
+    }
+    let m = mppi.mean();
+    let mean = (0..m.nrows())
+        .flat_map(|t| (0..m.ncols()).map(move |j| m[(t, j)]))
+        .collect();
+    (actions, mean)
+}
+
+#[test]
+fn planning_through_every_member_by_top_k_is_the_dense_plan_bit_for_bit() {
+    // With k = |Z| every row keeps every member: the weights are the dense softmax's
+    // exponentials over the same sum in the same order, each member runs on all rows (the
+    // same product, whose elements midl-core sums in one order whatever the other
+    // dimensions), and the weighted predictions are added in member order as the dense step
+    // adds them. So the bits are equal, not only close.
+    let mut told = tiny(3).build(4, 2, &Seeds::new(2));
+    randomize(told.store_mut(), 5, 0.6);
+    let (z, a) = planning_rows();
+    let dense = step_of(&mut told, &z, &a);
+    let state = [0.3, -0.2, 0.5];
+    let dense_plan = plan_of(&mut told, &state);
+    told.set_plan_top_k(Some(3)).unwrap();
+    assert_eq!(told.plan_top_k(), Some(3));
+    assert_eq!(step_of(&mut told, &z, &a), dense);
+    assert_eq!(plan_of(&mut told, &state), dense_plan);
+    // And back: `None` is the dense step again.
+    told.set_plan_top_k(None).unwrap();
+    assert_eq!(step_of(&mut told, &z, &a), dense);
+}
+
+#[test]
+fn with_a_one_hot_gate_planning_through_the_top_member_is_the_dense_plan() {
+    let mut told = tiny(3).build(4, 2, &Seeds::new(2));
+    randomize(told.store_mut(), 5, 0.6);
+    // A gate so sharp that its softmax is one-hot in f32: the top logit leads the next by far
+    // more than the 104 below which exp underflows to 0.
+    for name in ["gate.2.weight", "gate.2.bias"] {
+        let id = told.store().id(name).unwrap();
+        let v = told.store_mut().value_mut(id);
+        for j in 0..v.ncols() {
+            v.col_as_slice_mut(j).iter_mut().for_each(|x| *x *= 1e4);
+        }
+    }
+    let (z, a) = planning_rows();
+    let x = cat(&rows(&z, 0, 16), &rows(&a, 0, 16));
+    let logits = mlp(told.store(), "gate", 2, &x);
+    let mut picked = std::collections::BTreeSet::new();
+    for l in &logits {
+        let mut sorted = l.clone();
+        sorted.sort_by(|p, q| q.partial_cmp(p).unwrap());
+        assert!(sorted[0] - sorted[1] > 200.0, "not one-hot: {l:?}");
+        picked.insert(l.iter().position(|&v| v == sorted[0]).unwrap());
+    }
+    assert!(picked.len() > 1, "the rows must go to different members");
+    // Dense: 1 · f_top + 0 · the others, which is f_top exactly. Top-1: f_top alone, computed
+    // on the member's own rows, with the same bits (midl-core sums each product element and
+    // maps each activation element the same way whatever the number of rows).
+    let dense = step_of(&mut told, &z, &a);
+    told.set_plan_top_k(Some(1)).unwrap();
+    assert_eq!(step_of(&mut told, &z, &a), dense);
+}
+
+#[test]
+fn the_top_k_step_is_the_renormalised_mixture_of_the_k_largest_members() {
+    let mut told = tiny(3).build(4, 2, &Seeds::new(7));
+    randomize(told.store_mut(), 8, 0.9);
+    told.set_plan_top_k(Some(2)).unwrap();
+    let (z, a) = planning_rows();
+    let (next, r) = step_of(&mut told, &z, &a);
+    let s = told.store().clone();
+    let x = cat(&rows(&z, 0, 16), &rows(&a, 0, 16));
+    let logits = mlp(&s, "gate", 2, &x);
+    let r_hand = mlp(&s, "reward", 3, &x);
+    let f: Vec<_> = (0..3)
+        .map(|k| mlp(&s, &format!("dynamics.{k}"), 3, &x))
+        .collect();
+    let mut dropped_weight = 0.0f64;
+    for i in 0..16 {
+        let mut order: Vec<usize> = (0..3).collect();
+        order.sort_by(|&p, &q| logits[i][q].partial_cmp(&logits[i][p]).unwrap());
+        let kept = &order[..2];
+        let e: Vec<f64> = (0..3).map(|k| logits[i][k].exp()).collect();
+        let total: f64 = kept.iter().map(|&k| e[k]).sum();
+        dropped_weight += e[order[2]] / e.iter().sum::<f64>();
+        for d in 0..3 {
+            let mean: f64 = kept.iter().map(|&k| e[k] / total * f[k][i][d]).sum();
+            close(next[(i, d)] as f64, mean, "top-2 next latent");
+        }
+        close(r[i] as f64, r_hand[i][0], "reward");
+    }
+    // The gate is not one-hot here, so the test tells the renormalised top 2 from the dense
+    // mixture.
+    assert!(dropped_weight / 16.0 > 0.05, "{dropped_weight}");
+}
+
+#[test]
+fn a_planning_top_k_out_of_range_is_refused_naming_the_key() {
+    let mut told = tiny(3).build(4, 2, &Seeds::new(2));
+    for bad in [0, 4] {
+        let msg = told.set_plan_top_k(Some(bad)).unwrap_err().to_string();
+        assert!(
+            msg.starts_with(&format!(
+                "invalid config value `finetune.plan_top_k` = {bad}:"
+            )) && msg.contains("1..=3"),
+            "{msg}"
+        );
+        assert_eq!(told.plan_top_k(), None, "a refused value changes nothing");
+    }
+    // One member has no gate; k = 1 is its one member.
+    let mut single = tiny(1).build(4, 2, &Seeds::new(2));
+    Backbone::set_plan_top_k(&mut single, Some(1)).unwrap();
+    assert!(Backbone::set_plan_top_k(&mut single, Some(2)).is_err());
+}
+
 // ------------------------------------------------------------------ learning
 
 /// A linear system `s' = 0.9 s + 0.3 a` in 2-D with the reward `r = s_0 − s_1²`, a function of

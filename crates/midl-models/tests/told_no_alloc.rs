@@ -130,5 +130,31 @@ fn updates_and_planning_calls_allocate_nothing_after_warm_up() {
         calls(&mut told);
         let n = allocations(|| calls(&mut told));
         assert_eq!(n, 0, "K = {k}: {n} allocations in the planning calls");
+        // Sparse gating: the first step sizes the buffers for all 40 rows, so that no later
+        // routing of them, whatever share each member gets, allocates.
+        let mut gate_rng = Seeds::new(3).fork("gate", k as u64);
+        for id in told.store().ids().collect::<Vec<_>>() {
+            if told.store().name(id).starts_with("gate.") {
+                let v = told.store_mut().value_mut(id);
+                for j in 0..v.ncols() {
+                    v.col_as_slice_mut(j)
+                        .iter_mut()
+                        .for_each(|x| *x = uniform(&mut gate_rng, -2.0, 2.0));
+                }
+            }
+        }
+        told.set_plan_top_k(Some(1)).unwrap();
+        calls(&mut told);
+        for top in 1..=k {
+            told.set_plan_top_k(Some(top)).unwrap();
+            let shifted = Mat::from_fn(40, act, |i, j| ((i * 7 + j + top) % 5) as f32 * 0.4 - 0.8);
+            let n = allocations(|| {
+                told.step(z.as_ref(), shifted.as_ref(), next.as_mut(), &mut r)
+                    .unwrap();
+                told.step(z.as_ref(), a.as_ref(), next.as_mut(), &mut r)
+                    .unwrap();
+            });
+            assert_eq!(n, 0, "K = {k}, top {top}: {n} allocations in a sparse step");
+        }
     }
 }

@@ -77,6 +77,10 @@ impl Backbone for Told {
         true
     }
 
+    fn set_plan_top_k(&mut self, top_k: Option<usize>) -> Result<()> {
+        Told::set_plan_top_k(self, top_k)
+    }
+
     fn act(
         &mut self,
         z: MatRef<'_, f32>,

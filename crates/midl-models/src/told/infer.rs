@@ -10,6 +10,7 @@ use super::q::QWorkspace;
 use super::update::add_policy_noise;
 use super::{concat_into, Told};
 use crate::simd::end_wide_vector_state;
+use crate::top_k::TopK;
 
 /// Buffers of the inference paths, sized by the first call.
 #[derive(Debug)]
@@ -30,6 +31,8 @@ pub(crate) struct Infer {
     a: Mat<f32>,
     q1: Vec<f32>,
     q2: Vec<f32>,
+    /// The routing of sparse gating (`Told::set_plan_top_k`).
+    top_k: TopK,
 }
 
 impl Default for Infer {
@@ -47,6 +50,7 @@ impl Default for Infer {
             a: Mat::new(),
             q1: Default::default(),
             q2: Default::default(),
+            top_k: TopK::default(),
         }
     }
 }
@@ -114,7 +118,10 @@ impl Told {
     }
 
     /// The next latent, the gate-weighted mean of the members' predictions: `z: (n,
-    /// latent_dim), a: (n, action_dim)` -> `out: (n, latent_dim)`.
+    /// latent_dim), a: (n, action_dim)` -> `out: (n, latent_dim)`. With a planning top-k
+    /// ([`set_plan_top_k`](Self::set_plan_top_k)) each row's mean is over its `k` members of
+    /// largest gate weight only, the weights renormalised over them (paper B.2's sparse
+    /// gating).
     #[track_caller]
     pub fn next(&mut self, z: MatRef<'_, f32>, a: MatRef<'_, f32>, mut out: MatMut<'_, f32>) {
         self.check_za(z, a);
@@ -128,6 +135,7 @@ impl Told {
             gate,
             store,
             infer,
+            plan_top_k,
             ..
         } = self;
         concat_into(z, a, &mut infer.za);
@@ -137,9 +145,35 @@ impl Told {
             end_wide_vector_state();
             return;
         };
-        // z' = Σ_k q_ψ(k|z, a) d_k(z, a), the mean of the gated mixture (Eq. 6).
         let logits = gate.forward_inference(store, infer.za.as_ref(), &mut infer.gate_ws);
         let (n, k) = (logits.nrows(), logits.ncols());
+        let l = out.ncols();
+        if let Some(top) = *plan_top_k {
+            infer.top_k.route(logits, top);
+            end_wide_vector_state();
+            if infer.top_k.grows(n) {
+                // Routing moves rows between members from call to call; one pass over every
+                // row sizes the shared member workspace for any share of them, so that no
+                // later step grows it (a plan call allocates nothing).
+                members[0].forward_inference(store, infer.za.as_ref(), &mut infer.dyn_ws);
+            }
+            infer.acc.resize_with(n, l, |_, _| 0.0);
+            infer.acc.fill(0.0);
+            // z' = Σ_{k∈S} w_k d_k(z, a) over each row's top set S (`crate::top_k`), each
+            // member on its own rows.
+            for (m, member) in members.iter().enumerate() {
+                if infer.top_k.rows(m).is_empty() {
+                    continue;
+                }
+                let x = infer.top_k.gather(m, infer.za.as_ref());
+                let y = member.forward_inference(store, x, &mut infer.dyn_ws);
+                end_wide_vector_state();
+                infer.top_k.add_weighted(m, y, infer.acc.as_mut());
+            }
+            out.copy_from(infer.acc.as_ref());
+            return;
+        }
+        // z' = Σ_k q_ψ(k|z, a) d_k(z, a), the mean of the gated mixture (Eq. 6).
         infer.probs.resize_with(n, k, |_, _| 0.0);
         infer.probs.copy_from(logits);
         end_wide_vector_state();
@@ -155,7 +189,6 @@ impl Told {
                 infer.probs[(r, j)] /= s;
             }
         }
-        let l = out.ncols();
         infer.acc.resize_with(n, l, |_, _| 0.0);
         infer.acc.fill(0.0);
         for (m, member) in members.iter().enumerate() {
@@ -173,6 +206,27 @@ impl Told {
             }
         }
         out.copy_from(infer.acc.as_ref());
+    }
+
+    /// Sets how many members a planning step runs per row: `None` (the default) the dense
+    /// mixture over all of them; `Some(k)` only each row's `k` members of largest gate
+    /// weight, their weights renormalised over those `k` (paper B.2; the [module
+    /// docs](crate::told), "Planning"). With one member there is no gate, and `Some(1)` is the
+    /// dense step.
+    ///
+    /// # Errors
+    /// [`crate::Error::InvalidConfig`] naming `finetune.plan_top_k` for a `k` outside
+    /// `1..=num_members`; the setting is then unchanged.
+    pub fn set_plan_top_k(&mut self, top_k: Option<usize>) -> crate::Result<()> {
+        crate::top_k::validate(top_k, self.members.len())?;
+        self.plan_top_k = top_k;
+        Ok(())
+    }
+
+    /// How many members a planning step runs per row (`None`: all of them, the dense
+    /// mixture); see [`set_plan_top_k`](Self::set_plan_top_k).
+    pub fn plan_top_k(&self) -> Option<usize> {
+        self.plan_top_k
     }
 
     /// The predicted reward `R(z, a)`: `out: n`.

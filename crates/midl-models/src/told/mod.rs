@@ -77,6 +77,19 @@
 //! sampled member would add noise of the size of the members' disagreement to every return).
 //! The PyTorch anchor's `mppi_plan` plans with the same mean.
 //!
+//! **Sparse gating** ([`Told::set_plan_top_k`], the run config's `finetune.plan_top_k`), the
+//! mixture-of-experts reading of the ensemble (paper B.2): each row's step is the mean over
+//! only its `k` members of largest gate weight `S`, `z' = Σ_{k∈S} w_k d_k(z, a)` with `w_k =
+//! q_ψ(k|z, a) / Σ_{j∈S} q_ψ(j|z, a)`, the gate's distribution (Eq. 24's weights) conditioned
+//! on `S`, which is a softmax over the kept logits as in Shazeer et al.'s sparse gating. The
+//! renormalisation keeps the step a convex combination of member predictions; the truncated
+//! weights alone would pull every step toward the origin by the weight left out. Each member
+//! runs on its own rows only, gathered into one block, so a step costs `k` member passes per
+//! row instead of `K`; ties go to the lower member index. With `k = K` the step is the dense
+//! one bit for bit (the same exponentials, summed and added in the same order), and with a
+//! gate that is one-hot, `k = 1` is too. It changes planning only: the update's rollout is
+//! weighted by the matching, not by the gate.
+//!
 //! ```
 //! use midl_core::rng::Seeds;
 //! use midl_models::{
@@ -207,6 +220,8 @@ pub struct Told {
     infer: infer::Infer,
     score: score::ScoreWork,
     exec: Exec,
+    /// Members per row of a planning step (`None`: the dense mixture); `Told::set_plan_top_k`.
+    plan_top_k: Option<usize>,
 }
 
 impl Told {
@@ -345,6 +360,7 @@ impl Told {
             infer: infer::Infer::default(),
             score: score::ScoreWork::default(),
             exec: Exec::SEQ,
+            plan_top_k: None,
         })
     }
 
