@@ -248,6 +248,13 @@ pub struct FinetuneConfig {
     /// with (`told.lr`); paper Table 9 finetunes at 1e-3 after pretraining at 1e-4.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub lr: Option<f64>,
+    /// Sparse gating when planning (paper B.2, the ensemble as a mixture of experts): each
+    /// rollout row steps through only its `k` members of largest gate weight `q_ψ(z|s,a)`,
+    /// their weights renormalised over those `k`, in `1..=` the backbone's members. Default
+    /// absent: the dense mixture over every member (Eq. 6 with Eq. 24's weights). Training is
+    /// the same either way; see [`midl_models::Backbone::set_plan_top_k`].
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub plan_top_k: Option<usize>,
 }
 
 impl Default for FinetuneConfig {
@@ -264,6 +271,7 @@ impl Default for FinetuneConfig {
             agent_update_every: 2,
             agent_batch_size: 256,
             lr: None,
+            plan_top_k: None,
         }
     }
 }
@@ -362,6 +370,7 @@ const SCHEMA: Schema = Schema {
         "env.action_repeat",
         "env.episode_length",
         "finetune.lr",
+        "finetune.plan_top_k",
     ],
     open: &["env"],
 };
@@ -571,6 +580,18 @@ mod tests {
         );
         let err = load("", &["method=dqn"]).unwrap_err().to_string();
         assert!(err.contains("`dqn`") && err.contains("midl"), "{err}");
+    }
+
+    #[test]
+    fn the_planning_top_k_is_absent_by_default_and_reads_from_the_finetune_table() {
+        let config = RunConfig::default();
+        assert_eq!(config.finetune.plan_top_k, None);
+        assert!(!config.to_toml().contains("plan_top_k"));
+        let config = load("[finetune]\nplan_top_k = 1\n", &[]).unwrap();
+        assert_eq!(config.finetune.plan_top_k, Some(1));
+        assert_eq!(load(&config.to_toml(), &[]).unwrap(), config);
+        let config = load("", &["finetune.plan_top_k=2"]).unwrap();
+        assert_eq!(config.finetune.plan_top_k, Some(2));
     }
 
     #[test]

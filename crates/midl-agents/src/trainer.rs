@@ -519,6 +519,11 @@ impl Trainer {
         if let (Phase::Finetune, Some(lr)) = (phase, config.finetune.lr) {
             backbone.set_learning_rate(lr);
         }
+        if phase == Phase::Finetune {
+            backbone
+                .set_plan_top_k(config.finetune.plan_top_k)
+                .map_err(crate::error::models_key)?;
+        }
         let method = config.method_row()?;
         let settings = PhaseSettings::of(config, phase);
         let k = backbone.num_members();

@@ -125,6 +125,22 @@ fn bad_configs_are_refused_by_key_and_nothing_is_written() {
         matches!(err, Error::InvalidConfig { .. }) && err.to_string().contains("--from"),
         "{err}"
     );
+    // A planning top-k outside the backbone's members (the Oracle's one).
+    for k in ["0", "2"] {
+        let set = format!("finetune.plan_top_k={k}");
+        let err = finetune(
+            &config(&["method=oracle", &set]),
+            None,
+            &out,
+            &RunControl::default(),
+        )
+        .unwrap_err();
+        let msg = err.to_string();
+        assert!(
+            msg.contains("`finetune.plan_top_k`") && msg.contains("1..=1"),
+            "{msg}"
+        );
+    }
     assert!(!out.exists());
 }
 
