@@ -37,6 +37,12 @@ and the gate. Batch 512 sequences, horizon 5, float32.
   ``[0.05, 2]``; the action is one elite's first action drawn by weight, plus the last std's
   noise.
 - ``mppi_plan_single``: the same plan call over the single dynamics MLP of ``told_update``.
+- ``mppi_plan_top1``, ``mppi_plan_top2``: ``mppi_plan`` with sparse gating: each row of a
+  rollout step keeps its ``k`` members of largest gate logit (``torch.topk``), weighted by the
+  softmax of those ``k`` logits (the gate's probabilities renormalised over them); each member
+  runs on its own rows only (gathered by index, its prediction added back by ``index_add_``).
+  The gate's last layer is drawn from N(0, 1) instead of zero, so that the rows spread over
+  the members.
 
 The batch is fixed and synthetic (standard normal observations and rewards, uniform actions in
 ``[-1, 1]``); sampling it is not timed. Adam is PyTorch's fused implementation, as in
@@ -49,7 +55,14 @@ import copy
 
 import timing
 
-CASES = ["told_update", "ensemble_update", "mppi_plan", "mppi_plan_single"]
+CASES = [
+    "told_update",
+    "ensemble_update",
+    "mppi_plan",
+    "mppi_plan_single",
+    "mppi_plan_top1",
+    "mppi_plan_top2",
+]
 
 OBS, ACT, LATENT = 24, 6, 50
 ENC_DIM, MLP_DIM, GATE_DIM = 256, 1024, 256
@@ -126,6 +139,15 @@ class Members(nn.Module):
             self.weights.append(nn.Parameter(w.transpose(1, 2).contiguous()))
             self.biases.append(nn.Parameter(torch.zeros(k, 1, fan_out)))
 
+    def member(self, m, x):
+        """Member ``m`` alone: x: (rows, ZA) -> (rows, LATENT)."""
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            x = torch.addmm(b[m], x, w[m])
+            if i < last:
+                x = F.elu(x)
+        return x
+
     def forward(self, x):
         """x: (k, rows, ZA) -> (k, rows, LATENT)."""
         last = len(self.weights) - 1
@@ -137,9 +159,10 @@ class Members(nn.Module):
 
 
 class Told(nn.Module):
-    def __init__(self, members):
+    def __init__(self, members, top_k=None):
         super().__init__()
         self.members = members
+        self.top_k = top_k
         self.encoder = nn.Sequential(linear(OBS, ENC_DIM), nn.ELU(), linear(ENC_DIM, LATENT))
         if members == 1:
             self.dynamics = mlp(ZA, LATENT)
@@ -181,9 +204,24 @@ class Told(nn.Module):
         members' predictions."""
         if self.members == 1:
             return self.dynamics(za)
+        if self.top_k is not None:
+            return self.next_sparse(za)
         q = F.softmax(self.gate(za), dim=-1)
         preds = self.dynamics(za.expand(self.members, *za.shape))
         return torch.einsum("nk,knl->nl", q, preds)
+
+    def next_sparse(self, za):
+        """Each row's mean over its ``top_k`` members of largest gate logit, weighted by the
+        softmax of those logits; each member on its own rows."""
+        logits, picked = torch.topk(self.gate(za), self.top_k, dim=-1)
+        w = F.softmax(logits, dim=-1)
+        out = torch.zeros(za.shape[0], LATENT)
+        for m in range(self.members):
+            rows, slot = (picked == m).nonzero(as_tuple=True)
+            if rows.numel() > 0:
+                y = self.dynamics.member(m, za[rows])
+                out.index_add_(0, rows, w[rows, slot].unsqueeze(1) * y)
+        return out
 
     def update(self, obs, actions, rewards):
         """obs: ((H+1) B, OBS), actions: (H B, ACT), rewards: (H B, 1); row ``t B + i`` is step
@@ -322,9 +360,16 @@ for case, members in [("told_update", 1), ("ensemble_update", MEMBERS)]:
         batch = synthetic_batch()
         timer.time(case, lambda model=model, batch=batch: model.update(*batch))
 
-for case, members in [("mppi_plan", MEMBERS), ("mppi_plan_single", 1)]:
+for case, members, top_k in [
+    ("mppi_plan", MEMBERS, None),
+    ("mppi_plan_single", 1, None),
+    ("mppi_plan_top1", MEMBERS, 1),
+    ("mppi_plan_top2", MEMBERS, 2),
+]:
     if case in args.only:
-        model = Told(members)
+        model = Told(members, top_k)
+        if top_k is not None:
+            nn.init.normal_(model.gate[2].weight)
         obs = torch.randn(1, OBS)
         timer.time(case, lambda model=model, obs=obs: model.plan(obs))
 

@@ -132,6 +132,8 @@ const BENCHES: &[BenchSpec] = &[
             "ensemble_update",
             "mppi_plan",
             "mppi_plan_single",
+            "mppi_plan_top1",
+            "mppi_plan_top2",
         ],
         torch_script: Some("torch_told.py"),
     },

@@ -10,7 +10,14 @@
 //! - `mppi_plan`: one plan call of midl-plan's [`Mppi`] from an encoded observation on the
 //!   gated 4-member mixture (6 iterations, 512 sequences of which 24 follow the policy,
 //!   horizon 5, 64 elites, temperature 0.5), the encoding included;
-//! - `mppi_plan_single`: the same on the single dynamics model of `told_update`.
+//! - `mppi_plan_single`: the same on the single dynamics model of `told_update`;
+//! - `mppi_plan_top1`, `mppi_plan_top2`: `mppi_plan` with sparse gating
+//!   ([`Told::set_plan_top_k`] 1 and 2): each rollout row steps through only its 1 or 2
+//!   members of largest gate weight. The gate's last layer is drawn from N(0, 1) instead of
+//!   zero, so that the rows spread over the members as a trained gate spreads them (a zero
+//!   layer is uniform and routes every row to member 0). The reference times the same
+//!   sparse plan in PyTorch under the same names; its dense `mppi_plan` is the figure the
+//!   sparse plan replaces.
 //!
 //! `MIDL_THREADS` (default 1) sets the threads of the [`Exec`] handed to the model
 //! ([`Told::set_exec`]), `MIDL_ISA` (`avx512`, `avx2` or `portable`; default the widest the CPU
@@ -137,8 +144,22 @@ fn bench_told(c: &mut Criterion) {
     for j in 0..OBS_DIM {
         obs[(0, j)] = midl_core::rng::standard_normal(&mut rng);
     }
-    for (case, members) in [("mppi_plan", N_EXPERTS), ("mppi_plan_single", 1)] {
+    for (case, members, top_k) in [
+        ("mppi_plan", N_EXPERTS, None),
+        ("mppi_plan_single", 1, None),
+        ("mppi_plan_top1", N_EXPERTS, Some(1)),
+        ("mppi_plan_top2", N_EXPERTS, Some(2)),
+    ] {
         let mut told = paper_told(members, exec);
+        if top_k.is_some() {
+            let id = told.store().id("gate.2.weight").expect("a gated TOLD");
+            let mut rng = Seeds::new(0).fork("gate", 0);
+            let w = told.store_mut().value_mut(id);
+            for j in 0..w.ncols() {
+                fill_normal(w.col_as_slice_mut(j), &mut rng);
+            }
+            told.set_plan_top_k(top_k).expect("k within the members");
+        }
         let latent = told.latent_dim();
         let mut mppi = Mppi::new(mppi_cfg.clone(), latent, ACTION_DIM).expect("config");
         let mut z = midl_core::Mat::zeros(1, latent);
