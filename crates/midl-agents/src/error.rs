@@ -152,9 +152,24 @@ impl Error {
     /// matching that did not converge, an environment's refusal) rather than of its files or
     /// of a stop request: such a run fails the same way again from its checkpoint.
     pub fn is_run_failure(&self) -> bool {
+        // A file that cannot be written (a full disk) is no failure of the computation: the
+        // run continues from its checkpoint once the file can be written.
+        fn numerical(e: &midl_core::Error) -> bool {
+            matches!(
+                e,
+                midl_core::Error::NonFinite { .. } | midl_core::Error::SinkhornNotConverged { .. }
+            )
+        }
         match self {
             Error::AtStep { source, .. } => source.is_run_failure(),
-            Error::Env(_) | Error::Core(_) | Error::Models(_) | Error::NonFinite { .. } => true,
+            Error::NonFinite { .. } => true,
+            Error::Core(e) => numerical(e),
+            Error::Models(midl_models::Error::NonFinite { .. }) => true,
+            Error::Models(midl_models::Error::Core(e)) => numerical(e),
+            Error::Env(e) => matches!(
+                e,
+                midl_envs::Error::InvalidAction { .. } | midl_envs::Error::InvalidState { .. }
+            ),
             _ => false,
         }
     }
@@ -181,5 +196,37 @@ pub(crate) fn models_key(err: midl_models::Error) -> Error {
             Error::config(key, format!("{value}: {reason}"))
         }
         other => Error::Models(other),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_value_no_longer_finite_fails_the_run_and_a_file_that_cannot_be_written_does_not() {
+        let at = |source: Error| Error::AtStep {
+            step: 7,
+            likely: vec!["agent.lr".into()],
+            source: Box::new(source),
+        };
+        assert!(at(Error::NonFinite {
+            what: "critic loss"
+        })
+        .is_run_failure());
+        let nan = midl_models::Error::NonFinite {
+            what: "the TOLD model loss (NaN)".into(),
+        };
+        assert!(at(Error::Models(nan)).is_run_failure());
+        let full = midl_core::Error::Io {
+            path: "model.safetensors".into(),
+            source: std::io::Error::other("File too large"),
+        };
+        assert!(!at(Error::Core(full)).is_run_failure());
+        let text = at(Error::NonFinite {
+            what: "critic loss",
+        })
+        .to_string();
+        assert_eq!(text, "at step 7 (the key likely at fault: `agent.lr`)");
     }
 }
