@@ -120,6 +120,18 @@ pub enum Error {
     },
 }
 
+/// `err` and its causes, joined by `: `, as the `midl` binary prints them.
+pub fn error_chain(err: &dyn std::error::Error) -> String {
+    let mut text = err.to_string();
+    let mut source = err.source();
+    while let Some(e) = source {
+        text.push_str(": ");
+        text.push_str(&e.to_string());
+        source = e.source();
+    }
+    text
+}
+
 /// The tail of [`Error::AtStep`]'s message naming `keys`.
 fn likely_keys(keys: &[String]) -> String {
     match keys {

@@ -67,7 +67,7 @@ pub use config::{
     BackboneKind, EnvConfig, FinetuneConfig, PlannerConfig, PretrainConfig, RunConfig,
 };
 pub use ddpg::{Ddpg, DdpgConfig, DdpgStats};
-pub use error::{Error, Result};
+pub use error::{error_chain, Error, Result};
 pub use eval::{match_winds, WindMatch, RECOVERY_TOLERANCE};
 pub use output::RunDir;
 pub use replay::Replay;

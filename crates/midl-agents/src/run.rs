@@ -178,8 +178,8 @@ fn fail(trainer: &Trainer, dir: &RunDir, err: Error) -> Error {
             step,
             likely,
             source,
-        } => (*step, likely.clone(), error_chain(source)),
-        _ => (trainer.env_steps(), Vec::new(), error_chain(&err)),
+        } => (*step, likely.clone(), crate::error_chain(source.as_ref())),
+        _ => (trainer.env_steps(), Vec::new(), crate::error_chain(&err)),
     };
     let checkpoint_step = crate::checkpoint::latest(dir.path()).map(|_| trainer.checkpointed_at);
     let config = trainer.config();
@@ -204,18 +204,6 @@ fn fail(trainer: &Trainer, dir: &RunDir, err: Error) -> Error {
         checkpoint: checkpoint_step,
         source: Box::new(err),
     }
-}
-
-/// `err` and its causes, joined by `: ` (as the `midl` binary prints them).
-fn error_chain(err: &Error) -> String {
-    let mut text = err.to_string();
-    let mut source = std::error::Error::source(err);
-    while let Some(e) = source {
-        text.push_str(": ");
-        text.push_str(&e.to_string());
-        source = e.source();
-    }
-    text
 }
 
 /// How far a run goes and what it shows: the CLI's and the tests' hooks.

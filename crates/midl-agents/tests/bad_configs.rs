@@ -396,18 +396,6 @@ fn case_strategy() -> BoxedStrategy<Case> {
         .boxed()
 }
 
-/// An error with its sources, as `midl` prints it.
-fn chain(e: &dyn std::error::Error) -> String {
-    let mut text = e.to_string();
-    let mut source = e.source();
-    while let Some(s) = source {
-        text.push_str(": ");
-        text.push_str(&s.to_string());
-        source = s.source();
-    }
-    text
-}
-
 /// Whether dotted key `a` is `b` or a table above it (an array index of `a` aside).
 fn above(a: &str, b: &str) -> bool {
     let a = a.split('[').next().unwrap_or(a);
@@ -458,7 +446,7 @@ fn names(edit: &Edit, stage: Stage) -> Vec<String> {
 /// What a refusal must say of `case`'s edits: the key at fault and, for a value of the wrong
 /// type or variant, the value and what is allowed.
 fn check_error(case: &Case, err: &Error, sets: &[String], stage: Stage) -> Result<(), String> {
-    let text = chain(err);
+    let text = midl_agents::error_chain(err);
     if text.lines().count() != 1 {
         return Err(format!("the error is more than one line: {text}"));
     }

@@ -565,7 +565,7 @@ fn config_errors_name_their_key() {
     .unwrap_err();
     assert_eq!(
         err.to_string(),
-        "invalid planner setting `num_elites` = 600: must be in 1..=num_samples = 512"
+        "invalid planner setting `num_elites` = 600: must be in 1..=`num_samples` = 512"
     );
 }
 

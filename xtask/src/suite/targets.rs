@@ -73,6 +73,16 @@ const MUJOCO_SMOKE: &[&str] = &[
 const SMOKE_ABOUT: &str = "checks the whole path in minutes (tiny networks, episodes of 200 \
                            environment steps; its returns say nothing about the methods):";
 
+/// The smoke scale of every MuJoCo target.
+const MUJOCO_SMOKE_SCALE: Scale = Scale {
+    name: "smoke",
+    about: SMOKE_ABOUT,
+    seeds: 1,
+    pretrain_steps: 1000,
+    finetune_steps: 1000,
+    sets: MUJOCO_SMOKE,
+};
+
 /// An ablation of MIDL: its pretraining with `sets` on top, under its own name.
 const fn ablation(
     name: &'static str,
@@ -160,14 +170,7 @@ pub(crate) static TARGETS: [Target; 4] = [
             ORACLE,
         ],
         scales: &[
-            Scale {
-                name: "smoke",
-                about: SMOKE_ABOUT,
-                seeds: 1,
-                pretrain_steps: 1000,
-                finetune_steps: 1000,
-                sets: MUJOCO_SMOKE,
-            },
+            MUJOCO_SMOKE_SCALE,
             Scale {
                 name: "small",
                 about: "the config's small preset, sized for two CPU cores (hours per domain):",
@@ -210,14 +213,7 @@ pub(crate) static TARGETS: [Target; 4] = [
             pretrained("midl", "MIDL"),
         ],
         scales: &[
-            Scale {
-                name: "smoke",
-                about: SMOKE_ABOUT,
-                seeds: 1,
-                pretrain_steps: 1000,
-                finetune_steps: 1000,
-                sets: MUJOCO_SMOKE,
-            },
+            MUJOCO_SMOKE_SCALE,
             Scale {
                 name: "small",
                 about: "the config's small preset, sized for two CPU cores (hours):",
@@ -268,14 +264,7 @@ pub(crate) static TARGETS: [Target; 4] = [
             ablation("midl-z8", "8 skills", &["ensemble.num_members=8"]),
         ],
         scales: &[
-            Scale {
-                name: "smoke",
-                about: SMOKE_ABOUT,
-                seeds: 1,
-                pretrain_steps: 1000,
-                finetune_steps: 1000,
-                sets: MUJOCO_SMOKE,
-            },
+            MUJOCO_SMOKE_SCALE,
             Scale {
                 name: "small",
                 about: "the config's small preset, sized for two CPU cores (hours):",

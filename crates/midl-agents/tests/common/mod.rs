@@ -88,16 +88,7 @@ pub fn check_resume(
 }
 
 /// An error with its sources, one after another.
-pub fn chain(e: &dyn std::error::Error) -> String {
-    let mut text = e.to_string();
-    let mut source = e.source();
-    while let Some(s) = source {
-        text.push_str(": ");
-        text.push_str(&s.to_string());
-        source = s.source();
-    }
-    text
-}
+pub use midl_agents::error_chain as chain;
 
 /// Rewrites the manifest of the checkpoint or run folder `dir` to match its files as they are
 /// now: what a deliberate edit of a file (a test's stand-in for another machine's checkpoint)
