@@ -88,6 +88,7 @@ pub fn check_resume(
 }
 
 /// An error with its sources, one after another.
+#[allow(unused_imports)] // Not every test binary that shares this module reads errors.
 pub use midl_agents::error_chain as chain;
 
 /// Rewrites the manifest of the checkpoint or run folder `dir` to match its files as they are
