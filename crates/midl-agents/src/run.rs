@@ -495,21 +495,24 @@ fn complete(
     mut metrics: MetricsFile,
     control: &RunControl,
 ) -> Result<Outcome> {
-    match drive(&mut trainer, &dir, &mut metrics, control) {
-        Ok(true) => {}
-        Ok(false) => return Ok(Outcome::Stopped),
-        Err(e) if e.is_run_failure() => return Err(fail(&trainer, &dir, e)),
-        Err(e) => return Err(e),
+    // A failure of the computation is recorded; any other error (a file) passes as it is.
+    let record = |trainer: &Trainer, e: Error| {
+        if e.is_run_failure() {
+            fail(trainer, &dir, e)
+        } else {
+            e
+        }
+    };
+    let finished = drive(&mut trainer, &dir, &mut metrics, control);
+    if !finished.map_err(|e| record(&trainer, e))? {
+        return Ok(Outcome::Stopped);
     }
     let phase = trainer.phase();
     let eval_returns = match phase {
         Phase::Finetune => {
             let episodes = trainer.config().finetune.eval_episodes;
-            match trainer.evaluate(episodes) {
-                Ok(returns) => returns,
-                Err(e) if e.is_run_failure() => return Err(fail(&trainer, &dir, e)),
-                Err(e) => return Err(e),
-            }
+            let returns = trainer.evaluate(episodes);
+            returns.map_err(|e| record(&trainer, e))?
         }
         Phase::Pretrain => Vec::new(),
     };
